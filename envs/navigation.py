@@ -1,0 +1,479 @@
+"""The InforMARL navigation scenario as pure JAX functions over padded, immutable state.
+
+N agents (point masses) move to their own goals among static obstacles. The network system of
+the paper (eq. 1, ``x_t = f(x_{t-1}, u_{t-1}) + w_t``) is written here in *error coordinates*
+``e_i = [p_i - g_i, v_i]``; the disturbance ``w_t`` is injected after the physics step.
+
+Padding. Static shapes come from ``EnvParams.max_agents`` and ``EnvParams.num_obstacles``; the
+number of active agents is *data* (``EnvState.num_agents``), so one compiled program serves
+every team size up to ``max_agents`` under ``vmap``. Entities are ordered
+``[agents (A), goals (A), obstacles (M)]``, E = 2A + M. Padded agents and their goals are inert:
+they never move, collide, earn reward or appear in any graph.
+
+Graph form. The GNNs of ``mad_gnn`` consume the *dense* form: an ``(E, E)`` boolean adjacency
+and an ``(E, E)`` distance matrix, stored once per environment (they do not depend on the ego
+agent), plus per-ego node features ``(A, E, 7)``. Dense masked attention over <= ~100 nodes is
+far faster on CPU and GPU than edge-list segment ops; ``to_graphs_tuple`` gives the equivalent
+padded ``jraph.GraphsTuple`` for library users.
+
+Order of operations in ``step`` (matching the original numpy implementation):
+  1. force = sensitivity * u + contact forces (softplus penetration between colliding entities);
+  2. v <- v (1 - damping) + force / mass * dt;  speed clipped to ``max_speed``;  p <- p + v dt;
+  3. the disturbance ``w_t = std * N(0, I) * exp(-decay * t)`` is added to [p, v];
+  4. rewards, collisions and observations are computed on the new state.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+AGENT, GOAL, OBSTACLE = 0, 1, 2
+OBS_DIM = 6  # [v, p, g - p]
+NODE_DIM = 7  # [v_j - v_i, p_j - p_i, g_j - p_i, type_j]
+DIST_DIM = 4  # [p - g, v]
+
+
+def _is_concrete(x) -> bool:
+    try:
+        np.asarray(x)
+        return True
+    except Exception:  # noqa: BLE001 - tracers raise several error types
+        return False
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvParams:
+    """Every constant of the scenario; reference values are the defaults.
+
+    Frozen and hashable: pass it as a static argument or close over it. ``nominal_*`` fields set
+    the *model* that the disturbance observer uses (paper, Theorem 1: ``w_t = x_t - f(x_{t-1},
+    u_{t-1})``); ``None`` means "same as the simulated physics". Setting them apart from
+    ``mass``/``damping``/``sensitivity`` simulates model mismatch.
+    """
+
+    max_agents: int = 5
+    num_obstacles: int = 3
+    world_size: float = 1.0  # world is [-world_size, world_size]^2
+    spawn_fraction: float = 0.8  # goals and obstacles are drawn in this fraction of the world
+    agent_radius: float = 0.05
+    goal_radius: float = 0.05
+    obstacle_radius: float = 0.05
+    mass: float = 1.0
+    dt: float = 0.1
+    damping: float = 0.25
+    sensitivity: float = 5.0  # force = sensitivity * u
+    max_speed: float = 2.0
+    contact_force: float = 100.0
+    contact_margin: float = 1e-3
+    goal_threshold: float = 0.05  # "inside the goal" when ||p - g|| < goal_threshold
+    goal_reward: float = 5.0
+    collision_penalty: float = 5.0
+    episode_length: int = 25
+    edge_radius: float = 1.0
+    disturbance_std: float = 0.1
+    disturbance_decay: float = 0.1
+    placement_candidates: int = 64  # bounded rejection sampling at reset
+    nominal_mass: float | None = None
+    nominal_damping: float | None = None
+    nominal_sensitivity: float | None = None
+
+    def __post_init__(self):
+        def need(cond, name, what):
+            if not cond:
+                raise ValueError(f"EnvParams.{name} {what}, got {getattr(self, name)!r}")
+
+        for name in ("max_agents", "num_obstacles", "episode_length", "placement_candidates"):
+            need(isinstance(getattr(self, name), (int, np.integer)) and not isinstance(getattr(self, name), bool),
+                 name, "must be an int")
+        need(self.max_agents >= 1, "max_agents", "must be >= 1")
+        need(self.num_obstacles >= 0, "num_obstacles", "must be >= 0")
+        need(self.episode_length >= 1, "episode_length", "must be >= 1")
+        need(self.placement_candidates >= 1, "placement_candidates", "must be >= 1")
+        positive = ("world_size", "agent_radius", "goal_radius", "obstacle_radius", "mass", "dt",
+                    "max_speed", "contact_margin", "edge_radius")
+        for name in positive:
+            v = getattr(self, name)
+            need(isinstance(v, (int, float)) and np.isfinite(v) and v > 0, name, "must be a finite number > 0")
+        nonneg = ("damping", "sensitivity", "contact_force", "goal_threshold", "disturbance_std",
+                  "disturbance_decay", "goal_reward", "collision_penalty")
+        for name in nonneg:
+            v = getattr(self, name)
+            need(isinstance(v, (int, float)) and np.isfinite(v) and v >= 0, name, "must be a finite number >= 0")
+        need(self.damping <= 1, "damping", "must be in [0, 1]")
+        need(0 < self.spawn_fraction <= 1, "spawn_fraction", "must be in (0, 1]")
+        for name in ("nominal_mass", "nominal_damping", "nominal_sensitivity"):
+            v = getattr(self, name)
+            need(v is None or (np.isfinite(v) and v >= 0 and (name != "nominal_mass" or v > 0)),
+                 name, "must be None or a finite number >= 0 (> 0 for mass)")
+
+    @property
+    def num_entities(self) -> int:
+        return 2 * self.max_agents + self.num_obstacles
+
+    @property
+    def nominal(self) -> "EnvParams":
+        """The model that the disturbance observer believes in."""
+        return dataclasses.replace(
+            self,
+            mass=self.mass if self.nominal_mass is None else self.nominal_mass,
+            damping=self.damping if self.nominal_damping is None else self.nominal_damping,
+            sensitivity=self.sensitivity if self.nominal_sensitivity is None else self.nominal_sensitivity,
+            nominal_mass=None, nominal_damping=None, nominal_sensitivity=None,
+        )
+
+    @property
+    def has_model_mismatch(self) -> bool:
+        n = self.nominal
+        return (n.mass, n.damping, n.sensitivity) != (self.mass, self.damping, self.sensitivity)
+
+
+@struct.dataclass
+class EnvState:
+    agent_pos: jax.Array  # (A, 2)
+    agent_vel: jax.Array  # (A, 2)
+    goal_pos: jax.Array  # (A, 2)
+    obstacle_pos: jax.Array  # (M, 2)
+    num_agents: jax.Array  # () int32, active agents are slots [0, num_agents)
+    t: jax.Array  # () int32, steps taken in this episode
+    disturbance: jax.Array  # (A, 4) latest observed w_t in error coordinates [dp, dv]
+
+    @property
+    def agent_mask(self) -> jax.Array:
+        return jnp.arange(self.agent_pos.shape[-2]) < self.num_agents[..., None]
+
+
+@struct.dataclass
+class Observation:
+    """What the policy sees of one environment (A = max_agents, E = 2A + M)."""
+
+    agent_obs: jax.Array  # (A, 6)    [v_i, p_i, g_i - p_i]
+    node_feats: jax.Array  # (A, E, 7) ego graph of agent i: [v_j - v_i, p_j - p_i, g_j - p_i, type_j]
+    entity_type: jax.Array  # (E,) int32
+    edge_dist: jax.Array  # (E, E) pairwise distance on edges, 0 elsewhere
+    adj: jax.Array  # (E, E) bool, 0 < d < edge_radius between active entities
+    entity_mask: jax.Array  # (E,) bool
+    agent_mask: jax.Array  # (A,) bool
+    disturbance: jax.Array  # (A, 4) w_t = e_t - f_nom(e_{t-1}, u_{t-1}), w_0 = e_0
+    t: jax.Array  # () int32
+
+
+@struct.dataclass
+class StepInfo:
+    goal_reached: jax.Array  # (A,) bool, ||p - g|| < goal_threshold
+    agent_collisions: jax.Array  # (A,) int32, number of other agents in contact
+    obstacle_collisions: jax.Array  # (A,) bool, touching any obstacle
+    nonfinite_action: jax.Array  # (A,) bool, the action had a NaN/inf and was replaced by 0
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+
+def _float_dtype():
+    return jnp.zeros(()).dtype  # float32, or float64 under jax_enable_x64
+
+
+def _safe_norm(x: jax.Array) -> jax.Array:
+    """||x|| along the last axis with a finite gradient at 0."""
+    sq = jnp.sum(x * x, axis=-1)
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def _pairwise(a: jax.Array, b: jax.Array) -> tuple[jax.Array, jax.Array]:
+    delta = a[:, None, :] - b[None, :, :]
+    return delta, _safe_norm(delta)
+
+
+def _check_num_agents(num_agents, params: EnvParams):
+    if _is_concrete(num_agents):
+        n = np.asarray(num_agents)
+        if n.ndim != 0 or not np.issubdtype(n.dtype, np.integer):
+            raise ValueError(f"num_agents must be an integer scalar, got {num_agents!r}")
+        if not 1 <= int(n) <= params.max_agents:
+            raise ValueError(f"num_agents must be in [1, max_agents={params.max_agents}], got {int(n)}")
+    # A traced value cannot be checked here; it is clipped into [1, max_agents].
+    return jnp.clip(jnp.asarray(num_agents, jnp.int32), 1, params.max_agents)
+
+
+# --------------------------------------------------------------------------------------------
+# reset
+
+def _place(key, count, half_width, radius, fixed_pos, fixed_radius, fixed_mask, active, num_candidates):
+    """Place ``count`` disks sequentially, each clear of ``fixed`` disks and of earlier ones.
+
+    Bounded rejection sampling: each disk draws ``num_candidates`` uniform candidates and keeps
+    the first one that overlaps nothing; if none does (vanishingly rare at the densities used
+    here), the candidate with the largest clearance. Inactive slots are parked at 0 and ignored.
+    """
+    dtype = fixed_pos.dtype
+    cands = jax.random.uniform(key, (count, num_candidates, 2), dtype, -half_width, half_width)
+
+    def body(placed, i):
+        pos, mask = placed
+        others = jnp.concatenate([fixed_pos, pos])
+        others_r = jnp.concatenate([fixed_radius, jnp.full((count,), radius, dtype)])
+        others_m = jnp.concatenate([fixed_mask, mask])
+        d = _safe_norm(cands[i][:, None, :] - others[None])  # (K, F + count)
+        clearance = jnp.where(others_m[None], d - (radius + others_r)[None], jnp.inf).min(axis=1)
+        ok = clearance >= 0
+        choice = jnp.where(ok.any(), jnp.argmax(ok), jnp.argmax(clearance))
+        p = jnp.where(active[i], cands[i, choice], 0.0)
+        return (pos.at[i].set(p), mask.at[i].set(active[i])), None
+
+    init = (jnp.zeros((count, 2), dtype), jnp.zeros((count,), bool))
+    (pos, _), _ = jax.lax.scan(body, init, jnp.arange(count))
+    return pos
+
+
+def reset(key: jax.Array, params: EnvParams, num_agents) -> tuple[EnvState, Observation]:
+    """Sample an episode start as the reference does.
+
+    1. obstacles uniform in ``spawn_fraction`` of the world;
+    2. agents uniform in the world, not overlapping obstacles or each other;
+    3. goals uniform in ``spawn_fraction`` of the world, not overlapping obstacles or each other.
+    """
+    n = _check_num_agents(num_agents, params)
+    A, M, dtype = params.max_agents, params.num_obstacles, _float_dtype()
+    k_obs, k_agent, k_goal = jax.random.split(key, 3)
+    inner = params.world_size * params.spawn_fraction
+    obstacle_pos = jax.random.uniform(k_obs, (M, 2), dtype, -inner, inner)
+    obs_r = jnp.full((M,), params.obstacle_radius, dtype)
+    obs_m = jnp.ones((M,), bool)
+    active = jnp.arange(A) < n
+    agent_pos = _place(k_agent, A, params.world_size, params.agent_radius, obstacle_pos, obs_r, obs_m,
+                       active, params.placement_candidates)
+    goal_pos = _place(k_goal, A, inner, params.goal_radius, obstacle_pos, obs_r, obs_m,
+                      active, params.placement_candidates)
+    return _initial_state(params, agent_pos, goal_pos, obstacle_pos, n)
+
+
+def reset_to(params: EnvParams, agent_pos, goal_pos, obstacle_pos, num_agents=None) -> tuple[EnvState, Observation]:
+    """A state from given positions, with zero velocities.
+
+    ``agent_pos`` and ``goal_pos`` are ``(N, 2)`` with N <= max_agents (padded here), or, when
+    ``num_agents`` is given, already padded to ``(max_agents, 2)`` with ``num_agents`` as data.
+    ``obstacle_pos`` is ``(num_obstacles, 2)``.
+    """
+    agent_pos, goal_pos, obstacle_pos = (jnp.asarray(x, _float_dtype()) for x in (agent_pos, goal_pos, obstacle_pos))
+    A, M = params.max_agents, params.num_obstacles
+    for name, x in (("agent_pos", agent_pos), ("goal_pos", goal_pos), ("obstacle_pos", obstacle_pos)):
+        if x.ndim != 2 or x.shape[-1] != 2:
+            raise ValueError(f"{name} must have shape (count, 2), got {x.shape}")
+    if agent_pos.shape != goal_pos.shape:
+        raise ValueError(f"agent_pos and goal_pos must have the same shape, got {agent_pos.shape} and {goal_pos.shape}")
+    if obstacle_pos.shape[0] != M:
+        raise ValueError(f"obstacle_pos must have shape ({M}, 2) for num_obstacles={M}, got {obstacle_pos.shape}")
+    if num_agents is None:
+        N = agent_pos.shape[0]
+        if not 1 <= N <= A:
+            raise ValueError(f"agent_pos must hold between 1 and max_agents={A} agents, got {N}")
+        pad = ((0, A - N), (0, 0))
+        agent_pos, goal_pos = jnp.pad(agent_pos, pad), jnp.pad(goal_pos, pad)
+        num_agents = N
+    elif agent_pos.shape[0] != A:
+        raise ValueError(f"with num_agents given, agent_pos must be padded to ({A}, 2), got {agent_pos.shape}")
+    n = _check_num_agents(num_agents, params)
+    mask = (jnp.arange(A) < n)[:, None]
+    return _initial_state(params, agent_pos * mask, goal_pos * mask, obstacle_pos, n)
+
+
+def _initial_state(params, agent_pos, goal_pos, obstacle_pos, n):
+    A = params.max_agents
+    vel = jnp.zeros_like(agent_pos)
+    mask = (jnp.arange(A) < n)[:, None]
+    w0 = jnp.concatenate([agent_pos - goal_pos, vel], axis=-1) * mask  # w_0 = e_0
+    state = EnvState(agent_pos=agent_pos, agent_vel=vel, goal_pos=goal_pos, obstacle_pos=obstacle_pos,
+                     num_agents=jnp.asarray(n, jnp.int32), t=jnp.zeros((), jnp.int32), disturbance=w0)
+    return state, observe(state, params)
+
+
+# --------------------------------------------------------------------------------------------
+# dynamics
+
+def _contact_forces(params: EnvParams, agent_pos, obstacle_pos, agent_mask):
+    """Softplus-penetration contact force on every agent from other agents and obstacles."""
+    k = params.contact_margin
+
+    def force(delta, dist, dist_min, valid):
+        penetration = jax.nn.softplus(-(dist - dist_min) / k) * k
+        safe = jnp.where(dist > 0, dist, 1.0)
+        f = params.contact_force * delta / safe[..., None] * penetration[..., None]
+        return jnp.sum(jnp.where(valid[..., None], f, 0.0), axis=1)
+
+    A = agent_pos.shape[0]
+    delta, dist = _pairwise(agent_pos, agent_pos)
+    pair_ok = agent_mask[:, None] & agent_mask[None, :] & ~jnp.eye(A, dtype=bool)
+    f = force(delta, dist, 2 * params.agent_radius, pair_ok)
+    if obstacle_pos.shape[0]:
+        delta_o, dist_o = _pairwise(agent_pos, obstacle_pos)
+        f = f + force(delta_o, dist_o, params.agent_radius + params.obstacle_radius,
+                      jnp.broadcast_to(agent_mask[:, None], dist_o.shape))
+    return f
+
+
+def physics(params: EnvParams, state: EnvState, action: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The noise-free map ``(p, v), u -> (p', v')``: f in the paper's eq. (1)."""
+    mask = state.agent_mask
+    force = params.sensitivity * action + _contact_forces(params, state.agent_pos, state.obstacle_pos, mask)
+    vel = state.agent_vel * (1.0 - params.damping) + force / params.mass * params.dt
+    speed = _safe_norm(vel)
+    over = speed > params.max_speed
+    vel = jnp.where(over[:, None], vel / jnp.where(over, speed, 1.0)[:, None] * params.max_speed, vel)
+    pos = state.agent_pos + vel * params.dt
+    m = mask[:, None]
+    return jnp.where(m, pos, state.agent_pos), jnp.where(m, vel, state.agent_vel)
+
+
+def sample_disturbance(key: jax.Array, params: EnvParams, t, shape) -> jax.Array:
+    """``w_t = std * N(0, I) * exp(-decay * t)``, t = 1, 2, ... (position part first)."""
+    scale = params.disturbance_std * jnp.exp(-params.disturbance_decay * jnp.asarray(t, _float_dtype()))
+    return scale * jax.random.normal(key, shape, _float_dtype())
+
+
+def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams, disturbance=None):
+    """Advance one step: ``x_t = f(x_{t-1}, u_{t-1}) + w_t`` (paper, eq. 1).
+
+    Args:
+      key: PRNG key for the disturbance (unused when ``disturbance`` is given).
+      action: ``(max_agents, 2)`` control u, before the sensitivity factor. A non-finite
+        component is replaced by 0 (so one bad agent cannot poison the others through contact
+        forces) and flagged in ``info.nonfinite_action``.
+      disturbance: ``None`` samples the decaying process; an ``(max_agents, 4)`` array
+        ``[dp, dv]`` is injected exactly.
+
+    Returns ``(state, obs, rewards (A,), team_reward (), done (), info)``. Every agent's reward is
+    its own; the team reward (their sum) is what the paper's agents share.
+    """
+    A = params.max_agents
+    action = jnp.asarray(action)
+    if action.shape != (A, 2):
+        raise ValueError(f"action must have shape (max_agents, 2) = ({A}, 2), got {action.shape}")
+    action = action.astype(state.agent_pos.dtype)
+    finite = jnp.isfinite(action)
+    nonfinite = ~finite.all(axis=-1)
+    action = jnp.where(finite, action, 0.0)
+    mask = state.agent_mask
+    t = state.t + 1
+    if disturbance is None:
+        disturbance = sample_disturbance(key, params, t, (A, DIST_DIM))
+    else:
+        disturbance = jnp.asarray(disturbance, state.agent_pos.dtype)
+        if disturbance.shape != (A, DIST_DIM):
+            raise ValueError(f"disturbance must have shape ({A}, {DIST_DIM}), got {disturbance.shape}")
+    disturbance = disturbance * mask[:, None]
+
+    pos, vel = physics(params, state, action)
+    pos, vel = pos + disturbance[:, :2], vel + disturbance[:, 2:]
+    if params.has_model_mismatch:
+        pos_nom, vel_nom = physics(params.nominal, state, action)
+        observed_w = jnp.concatenate([pos - pos_nom, vel - vel_nom], axis=-1) * mask[:, None]
+    else:
+        observed_w = disturbance  # e_t - f_nom(e_{t-1}, u_{t-1}) is exactly the injected noise
+
+    new_state = state.replace(agent_pos=pos, agent_vel=vel, t=t, disturbance=observed_w)
+    rewards, info = _rewards(params, new_state)
+    info = info.replace(nonfinite_action=nonfinite & mask)
+    done = t >= params.episode_length
+    return new_state, observe(new_state, params), rewards, rewards.sum(), done, info
+
+
+def _rewards(params: EnvParams, state: EnvState) -> tuple[jax.Array, StepInfo]:
+    mask = state.agent_mask
+    A = mask.shape[0]
+    goal_dist = _safe_norm(state.agent_pos - state.goal_pos)
+    reached = goal_dist < params.goal_threshold
+    _, d_aa = _pairwise(state.agent_pos, state.agent_pos)
+    contact = (d_aa < 2 * params.agent_radius) & mask[:, None] & mask[None, :] & ~jnp.eye(A, dtype=bool)
+    n_contacts = contact.sum(axis=1).astype(jnp.int32)
+    if params.num_obstacles:
+        _, d_ao = _pairwise(state.agent_pos, state.obstacle_pos)
+        hit_obstacle = (d_ao < params.agent_radius + params.obstacle_radius).any(axis=1) & mask
+    else:
+        hit_obstacle = jnp.zeros((A,), bool)
+    r = jnp.where(reached, params.goal_reward, -goal_dist)
+    r = r - params.collision_penalty * n_contacts - params.collision_penalty * hit_obstacle
+    info = StepInfo(goal_reached=reached & mask, agent_collisions=n_contacts, obstacle_collisions=hit_obstacle,
+                    nonfinite_action=jnp.zeros((A,), bool))
+    return jnp.where(mask, r, 0.0), info
+
+
+# --------------------------------------------------------------------------------------------
+# observations and graphs
+
+def entity_arrays(state: EnvState, params: EnvParams):
+    """Positions, velocities, "goals", types and mask of all E entities [agents, goals, obstacles]."""
+    A, M = params.max_agents, params.num_obstacles
+    mask = state.agent_mask
+    pos = jnp.concatenate([state.agent_pos, state.goal_pos, state.obstacle_pos])
+    vel = jnp.concatenate([state.agent_vel, jnp.zeros((A + M, 2), pos.dtype)])
+    goal = jnp.concatenate([state.goal_pos, state.goal_pos, state.obstacle_pos])  # a landmark's goal is itself
+    etype = jnp.concatenate([jnp.full((A,), AGENT), jnp.full((A,), GOAL), jnp.full((M,), OBSTACLE)]).astype(jnp.int32)
+    emask = jnp.concatenate([mask, mask, jnp.ones((M,), bool)])
+    return pos, vel, goal, etype, emask
+
+
+def observe(state: EnvState, params: EnvParams) -> Observation:
+    """Observation of every agent, and the ego-independent adjacency of the environment."""
+    mask = state.agent_mask
+    pos, vel, goal, etype, emask = entity_arrays(state, params)
+    p_i, v_i = state.agent_pos[:, None, :], state.agent_vel[:, None, :]
+    node = jnp.concatenate([
+        vel[None] - v_i, pos[None] - p_i, goal[None] - p_i,
+        jnp.broadcast_to(etype.astype(pos.dtype)[None, :, None], (mask.shape[0], etype.shape[0], 1)),
+    ], axis=-1)
+    node = node * (mask[:, None, None] & emask[None, :, None])
+    _, dist = _pairwise(pos, pos)
+    adj = (dist > 0) & (dist < params.edge_radius) & emask[:, None] & emask[None, :]
+    agent_obs = jnp.concatenate([state.agent_vel, state.agent_pos, state.goal_pos - state.agent_pos], -1)
+    return Observation(
+        agent_obs=agent_obs * mask[:, None], node_feats=node, entity_type=etype,
+        edge_dist=jnp.where(adj, dist, 0.0), adj=adj, entity_mask=emask, agent_mask=mask,
+        disturbance=state.disturbance, t=state.t)
+
+
+def error_state(state: EnvState) -> jax.Array:
+    """Stacked error coordinates ``e = [p - g, v]`` of every agent, zero in padded slots: (A, 4)."""
+    e = jnp.concatenate([state.agent_pos - state.goal_pos, state.agent_vel], axis=-1)
+    return e * state.agent_mask[:, None]
+
+
+def to_graphs_tuple(obs: Observation, ego: int | jax.Array, node_features: Any = None):
+    """The ego graph of agent ``ego`` as a padded ``jraph.GraphsTuple``.
+
+    Graph 0 holds the active entities and the edges between them; graph 1 is jraph's padding
+    graph: the inactive entities, plus one extra node that every unused edge slot points at, so
+    ``jraph.get_node_padding_mask``/``get_edge_padding_mask`` separate padding exactly and
+    padding can never leak into segment ops. Shapes are static (E + 1 nodes, E * E edges).
+    ``nodes`` is a dict with ``features`` (E + 1, 7) and ``entity`` (the original entity index,
+    -1 for the extra node); ``edges`` holds the distance ``d``.
+    """
+    import jraph
+
+    feats = obs.node_feats[ego] if node_features is None else node_features
+    E = obs.entity_mask.shape[0]
+    order = jnp.argsort(~obs.entity_mask, stable=True)  # active entities first, original order kept
+    rank = jnp.argsort(order)  # entity index -> node index
+    n_active = obs.entity_mask.sum()
+    snd, rcv = jnp.meshgrid(jnp.arange(E), jnp.arange(E), indexing="ij")
+    snd, rcv = snd.reshape(-1), rcv.reshape(-1)
+    valid = obs.adj.reshape(-1)
+    edge_order = jnp.argsort(~valid, stable=True)
+    valid_sorted = valid[edge_order]
+    senders = jnp.where(valid_sorted, rank[snd[edge_order]], E)
+    receivers = jnp.where(valid_sorted, rank[rcv[edge_order]], E)
+    dist = jnp.where(valid_sorted, obs.edge_dist.reshape(-1)[edge_order], 0.0)
+    nodes = {
+        "features": jnp.concatenate([feats[order], jnp.zeros((1, feats.shape[-1]), feats.dtype)]),
+        "entity": jnp.concatenate([order, jnp.array([-1])]).astype(jnp.int32),
+    }
+    n_edge = valid.sum()
+    return jraph.GraphsTuple(
+        nodes=nodes, edges={"d": dist[:, None]}, senders=senders.astype(jnp.int32),
+        receivers=receivers.astype(jnp.int32),
+        n_node=jnp.stack([n_active, E + 1 - n_active]).astype(jnp.int32),
+        n_edge=jnp.stack([n_edge, E * E - n_edge]).astype(jnp.int32), globals=None)
