@@ -340,9 +340,9 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams, 
 
     Args:
       key: PRNG key for the disturbance (unused when ``disturbance`` is given).
-      action: ``(max_agents, 2)`` control u, before the sensitivity factor. A non-finite
-        component is replaced by 0 (so one bad agent cannot poison the others through contact
-        forces) and flagged in ``info.nonfinite_action``.
+      action: ``(max_agents, 2)`` control u, before the sensitivity factor. An agent whose
+        action has a NaN or inf applies no force this step (so it cannot poison the others
+        through contact forces) and is flagged in ``info.nonfinite_action``.
       disturbance: ``None`` samples the decaying process; an ``(max_agents, 4)`` array
         ``[dp, dv]`` is injected exactly.
 
@@ -354,9 +354,8 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams, 
     if action.shape != (A, 2):
         raise ValueError(f"action must have shape (max_agents, 2) = ({A}, 2), got {action.shape}")
     action = action.astype(state.agent_pos.dtype)
-    finite = jnp.isfinite(action)
-    nonfinite = ~finite.all(axis=-1)
-    action = jnp.where(finite, action, 0.0)
+    nonfinite = ~jnp.isfinite(action).all(axis=-1)
+    action = jnp.where(nonfinite[:, None], 0.0, action)
     mask = state.agent_mask
     t = state.t + 1
     if disturbance is None:
