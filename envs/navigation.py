@@ -12,7 +12,8 @@ they never move, collide, earn reward or appear in any graph.
 
 Graph form. The GNNs of ``mad_gnn`` consume the *dense* form: an ``(E, E)`` boolean adjacency
 and an ``(E, E)`` distance matrix, stored once per environment (they do not depend on the ego
-agent), plus per-ego node features ``(A, E, 7)``. Dense masked attention over <= ~100 nodes is
+agent), with the entity features ``(E, 7)``; the per-ego node features ``(A, E, 7)`` are a
+derived view, ``Observation.node_feats``. Dense masked attention over <= ~100 nodes is
 far faster on CPU and GPU than edge-list segment ops; ``to_graphs_tuple`` gives the equivalent
 padded ``jraph.GraphsTuple`` for library users.
 
@@ -149,10 +150,16 @@ class EnvState:
 
 @struct.dataclass
 class Observation:
-    """What the policy sees of one environment (A = max_agents, E = 2A + M)."""
+    """What the policy sees of one environment (A = max_agents, E = 2A + M).
+
+    Everything here is stored once per environment. The per-ego node features of the paper's
+    communication graph are a derived view (``node_feats``): they are the entity features
+    shifted into agent i's frame, so storing them would cost A times the memory for no
+    information (and dominated the step time when it was stored).
+    """
 
     agent_obs: jax.Array  # (A, 6)    [v_i, p_i, g_i - p_i]
-    node_feats: jax.Array  # (A, E, 7) ego graph of agent i: [v_j - v_i, p_j - p_i, g_j - p_i, type_j]
+    entity_feats: jax.Array  # (E, 7) [v_j, p_j, g_j, type_j] in world frame, 0 for inactive entities
     entity_type: jax.Array  # (E,) int32
     edge_dist: jax.Array  # (E, E) pairwise distance on edges, 0 elsewhere
     adj: jax.Array  # (E, E) bool, 0 < d < edge_radius between active entities
@@ -160,6 +167,19 @@ class Observation:
     agent_mask: jax.Array  # (A,) bool
     disturbance: jax.Array  # (A, 4) w_t = e_t - f_nom(e_{t-1}, u_{t-1}), w_0 = e_0
     t: jax.Array  # () int32
+
+    @property
+    def ego_offset(self) -> jax.Array:
+        """(A, 7): what agent i subtracts from every entity feature, [v_i, p_i, p_i, 0]."""
+        v, p = self.agent_obs[..., 0:2], self.agent_obs[..., 2:4]
+        return jnp.concatenate([v, p, p, jnp.zeros_like(v[..., :1])], axis=-1)
+
+    @property
+    def node_feats(self) -> jax.Array:
+        """(A, E, 7) ego graph of agent i: ``[v_j - v_i, p_j - p_i, g_j - p_i, type_j]``, zero on
+        inactive entities and for inactive egos (as recorded by the reference)."""
+        mask = self.agent_mask[..., :, None, None] & self.entity_mask[..., None, :, None]
+        return jnp.where(mask, self.entity_feats[..., None, :, :] - self.ego_offset[..., :, None, :], 0.0)
 
 
 @struct.dataclass
@@ -177,16 +197,23 @@ def _float_dtype():
     return jnp.zeros(()).dtype  # float32, or float64 under jax_enable_x64
 
 
-def _safe_norm(x: jax.Array) -> jax.Array:
-    """||x|| along the last axis with a finite gradient at 0."""
-    sq = jnp.sum(x * x, axis=-1)
+def _safe_sqrt(sq: jax.Array) -> jax.Array:
+    """sqrt with a finite gradient at 0."""
     pos = sq > 0
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
 
-def _pairwise(a: jax.Array, b: jax.Array) -> tuple[jax.Array, jax.Array]:
-    delta = a[:, None, :] - b[None, :, :]
-    return delta, _safe_norm(delta)
+def _safe_norm(x: jax.Array) -> jax.Array:
+    """||x|| over a trailing axis of size 2, written by components: XLA:CPU vectorises a
+    reduction over a size-2 minor axis poorly (measured ~3.5x slower in the env step)."""
+    return _safe_sqrt(x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1])
+
+
+def _pairwise(a: jax.Array, b: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Pairwise ``a_i - b_j`` by components and its norm: (dx, dy, dist), each (len(a), len(b))."""
+    dx = a[:, 0][:, None] - b[:, 0][None, :]
+    dy = a[:, 1][:, None] - b[:, 1][None, :]
+    return dx, dy, _safe_sqrt(dx * dx + dy * dy)
 
 
 def _check_num_agents(num_agents, params: EnvParams):
@@ -298,22 +325,17 @@ def _initial_state(params, agent_pos, goal_pos, obstacle_pos, n):
 def _contact_forces(params: EnvParams, agent_pos, obstacle_pos, agent_mask):
     """Softplus-penetration contact force on every agent from other agents and obstacles."""
     k = params.contact_margin
-
-    def force(delta, dist, dist_min, valid):
-        penetration = jax.nn.softplus(-(dist - dist_min) / k) * k
-        safe = jnp.where(dist > 0, dist, 1.0)
-        f = params.contact_force * delta / safe[..., None] * penetration[..., None]
-        return jnp.sum(jnp.where(valid[..., None], f, 0.0), axis=1)
-
     A = agent_pos.shape[0]
-    delta, dist = _pairwise(agent_pos, agent_pos)
-    pair_ok = agent_mask[:, None] & agent_mask[None, :] & ~jnp.eye(A, dtype=bool)
-    f = force(delta, dist, 2 * params.agent_radius, pair_ok)
-    if obstacle_pos.shape[0]:
-        delta_o, dist_o = _pairwise(agent_pos, obstacle_pos)
-        f = f + force(delta_o, dist_o, params.agent_radius + params.obstacle_radius,
-                      jnp.broadcast_to(agent_mask[:, None], dist_o.shape))
-    return f
+    others = jnp.concatenate([agent_pos, obstacle_pos])  # the entities that collide
+    dx, dy, dist = _pairwise(agent_pos, others)
+    M = obstacle_pos.shape[0]
+    dist_min = jnp.concatenate([jnp.full((A,), 2 * params.agent_radius),
+                                jnp.full((M,), params.agent_radius + params.obstacle_radius)]).astype(dist.dtype)
+    other_mask = jnp.concatenate([agent_mask, jnp.ones((M,), bool)])
+    valid = agent_mask[:, None] & other_mask[None, :] & ~jnp.eye(A, A + M, dtype=bool)
+    penetration = jax.nn.softplus(-(dist - dist_min[None]) / k) * k
+    scale = jnp.where(valid, params.contact_force * penetration / jnp.where(dist > 0, dist, 1.0), 0.0)
+    return jnp.stack([(scale * dx).sum(axis=1), (scale * dy).sum(axis=1)], axis=-1)
 
 
 def physics(params: EnvParams, state: EnvState, action: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -386,11 +408,11 @@ def _rewards(params: EnvParams, state: EnvState) -> tuple[jax.Array, StepInfo]:
     A = mask.shape[0]
     goal_dist = _safe_norm(state.agent_pos - state.goal_pos)
     reached = goal_dist < params.goal_threshold
-    _, d_aa = _pairwise(state.agent_pos, state.agent_pos)
+    *_, d_aa = _pairwise(state.agent_pos, state.agent_pos)
     contact = (d_aa < 2 * params.agent_radius) & mask[:, None] & mask[None, :] & ~jnp.eye(A, dtype=bool)
     n_contacts = contact.sum(axis=1).astype(jnp.int32)
     if params.num_obstacles:
-        _, d_ao = _pairwise(state.agent_pos, state.obstacle_pos)
+        *_, d_ao = _pairwise(state.agent_pos, state.obstacle_pos)
         hit_obstacle = (d_ao < params.agent_radius + params.obstacle_radius).any(axis=1) & mask
     else:
         hit_obstacle = jnp.zeros((A,), bool)
@@ -417,21 +439,16 @@ def entity_arrays(state: EnvState, params: EnvParams):
 
 
 def observe(state: EnvState, params: EnvParams) -> Observation:
-    """Observation of every agent, and the ego-independent adjacency of the environment."""
+    """Observation of every agent, and the ego-independent graph of the environment."""
     mask = state.agent_mask
     pos, vel, goal, etype, emask = entity_arrays(state, params)
-    p_i, v_i = state.agent_pos[:, None, :], state.agent_vel[:, None, :]
-    node = jnp.concatenate([
-        vel[None] - v_i, pos[None] - p_i, goal[None] - p_i,
-        jnp.broadcast_to(etype.astype(pos.dtype)[None, :, None], (mask.shape[0], etype.shape[0], 1)),
-    ], axis=-1)
-    node = node * (mask[:, None, None] & emask[None, :, None])
-    _, dist = _pairwise(pos, pos)
+    feats = jnp.concatenate([vel, pos, goal, etype.astype(pos.dtype)[:, None]], axis=-1)
+    *_, dist = _pairwise(pos, pos)
     adj = (dist > 0) & (dist < params.edge_radius) & emask[:, None] & emask[None, :]
     agent_obs = jnp.concatenate([state.agent_vel, state.agent_pos, state.goal_pos - state.agent_pos], -1)
     return Observation(
-        agent_obs=agent_obs * mask[:, None], node_feats=node, entity_type=etype,
-        edge_dist=jnp.where(adj, dist, 0.0), adj=adj, entity_mask=emask, agent_mask=mask,
+        agent_obs=jnp.where(mask[:, None], agent_obs, 0.0), entity_feats=jnp.where(emask[:, None], feats, 0.0),
+        entity_type=etype, edge_dist=jnp.where(adj, dist, 0.0), adj=adj, entity_mask=emask, agent_mask=mask,
         disturbance=state.disturbance, t=state.t)
 
 

@@ -1,0 +1,42 @@
+# Two commands set everything up on a fresh machine: `make test` and `make train N=5`.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed-stamp
+RUN    := JAX_PLATFORMS=$${JAX_PLATFORMS:-cpu} $(BIN)/python
+
+N      ?= 5
+SEEDS  ?= 1
+ARGS   ?=
+
+.PHONY: help venv test test-slow train bench-env bench-train clean
+
+help:
+	@echo "make test          create .venv if needed, install, run the test suite on the CPU"
+	@echo "make train N=5     train the MAD-GNN policy (SEEDS=, ARGS='--key value ...')"
+	@echo "make bench-env     env steps/s table, writes experiments/results/bench_env.json"
+	@echo "make test-slow     the slow tests excluded from the default suite"
+
+# The environment is (re)built whenever pyproject.toml changes.
+$(STAMP): pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e ".[test]"
+	@touch $(STAMP)
+
+venv: $(STAMP)
+
+test: $(STAMP)
+	JAX_PLATFORMS=cpu $(BIN)/python -m pytest
+
+test-slow: $(STAMP)
+	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -m slow
+
+train: $(STAMP)
+	$(RUN) -m experiments.train --n $(N) --seeds $(SEEDS) $(ARGS)
+
+bench-env: $(STAMP)
+	$(RUN) -m experiments.bench_env $(ARGS)
+
+clean:
+	rm -rf $(VENV) .pytest_cache .hypothesis

@@ -1,0 +1,60 @@
+"""Shared plumbing for the `make bench-*` scripts: timing by median, machine description, JSON."""
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import platform
+import time
+
+import jax
+import numpy as np
+
+RESULTS = pathlib.Path(__file__).resolve().parent / "results"
+
+
+def machine() -> dict:
+    dev = jax.devices()[0]
+    return {
+        "platform": dev.platform,
+        "device": getattr(dev, "device_kind", str(dev)),
+        "num_devices": jax.device_count(),
+        "cpu_count": os.cpu_count(),
+        "processor": platform.processor() or platform.machine(),
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+    }
+
+
+def time_median(fn, *args, repeats: int = 5, min_seconds: float = 0.0) -> tuple[float, float, list[float]]:
+    """Compile once (timed separately), then return (compile_s, median_s, all runs)."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    compile_s = time.perf_counter() - t0
+    runs = []
+    while len(runs) < repeats or sum(runs) < min_seconds:
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        runs.append(time.perf_counter() - t0)
+        if len(runs) >= 50:
+            break
+    return compile_s, float(np.median(runs)), runs
+
+
+def write_json(name: str, payload: dict, out: str | None = None) -> pathlib.Path:
+    path = pathlib.Path(out) if out else RESULTS / f"{name}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(payload, indent=2))
+    return path
+
+
+def print_table(rows: list[dict], columns: list[tuple[str, str]]) -> None:
+    """Markdown table: columns are (key, header); floats get thousands separators."""
+    def fmt(v):
+        if isinstance(v, float):
+            return f"{v:,.0f}" if abs(v) >= 100 else f"{v:.3g}"
+        return str(v)
+    print("| " + " | ".join(h for _, h in columns) + " |")
+    print("|" + "|".join("---" for _ in columns) + "|")
+    for r in rows:
+        print("| " + " | ".join(fmt(r[k]) for k, _ in columns) + " |")
