@@ -1,0 +1,416 @@
+"""Graph layers of the MAD-GNN policy (paper, Methodology: eqs. ``policy_param``--``direction_output``).
+
+Two graph networks appear in the policy:
+
+* ``DirectionGNN`` -- the GNN ``Phi(X_t; S_c, theta_2)`` of eq. ``direction_output`` that embeds the
+  observations for the direction term (and, with separate parameters, the critic). It follows
+  InforMARL (Nayak et al., 2023): an entity-type embedding concatenated with the node features and
+  the edge distance feeds a message MLP summed over neighbours, followed by UniMP /
+  TransformerConv attention layers (Shi et al., 2020; paper eq. ``gnn_forward``) with a root (skip)
+  weight and the edge feature in keys and values.
+
+* ``MagnitudeGNN`` -- the zero-preserving GNN ``z_t = Phi(W_t; S_c, theta_1)`` on the disturbance
+  graph. Every layer is ``H^l = sigma(A~(H^{l-1}) H^{l-1} W^l + H^{l-1} B^l)`` (eq. ``generic_gnn``)
+  with no biases, no normalisation, no embeddings and no edge features, ``sigma = ReLU`` between
+  layers and ``A~`` a row-wise softmax attention matrix, so that
+
+      Phi(0) = 0 exactly,   ||Phi(W)||_F <= gamma(Phi) ||W||_F   for every graph,
+
+  which is the hypothesis of Corollary 1. ``magnitude_gnn_gain_bound`` computes an upper bound on
+  ``gamma(Phi)`` from the parameters (see its docstring for the derivation).
+
+Graph form. Both networks run on the *dense* graph of one environment: node features
+``(..., E, F)`` (leading axes, e.g. one per ego agent, are broadcast), a boolean adjacency
+``adj (E, E)`` with ``adj[i, j]`` meaning "i receives from j", optional edge features
+``(E, E, F_e)`` and a node mask ``(E,)``. Padded nodes neither send nor receive: messages are
+masked by ``adj & mask_i & mask_j`` and the outputs of padded nodes are set to zero, so results on
+active nodes equal those on the unpadded graph. Dense masked attention is much faster than
+segment ops for graphs of <= ~100 nodes; every layer also has a ``*_segment`` method implementing
+the same maths with ``jraph.segment_softmax`` / ``jraph.segment_sum`` on an edge list. The segment
+path is the reference the tests compare the dense path against; it shares the parameters.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import jraph
+
+# Attention logits are clipped to this range before the softmax. Within it the softmax is exact;
+# the clip only protects against inf/NaN for adversarially large weights, and any clipped result is
+# still a convex combination (so the magnitude gain bound is unaffected).
+_LOGIT_CLIP = 1e6
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+
+
+def masked_softmax(logits: jax.Array, mask: jax.Array, axis: int = -1) -> jax.Array:
+    """Softmax over ``axis`` restricted to ``mask``; rows with no valid entry give all zeros.
+
+    Masked entries get exactly zero weight, so the result is a convex combination over the valid
+    entries (or zero). NaN/inf logits (overflow with adversarial weights) are sanitised first.
+    """
+    logits = jnp.clip(jnp.nan_to_num(logits, nan=0.0), -_LOGIT_CLIP, _LOGIT_CLIP)
+    filled = jnp.where(mask, logits, -_LOGIT_CLIP)
+    peak = jax.lax.stop_gradient(jnp.max(filled, axis=axis, keepdims=True))
+    ex = jnp.where(mask, jnp.exp(filled - peak), 0.0)
+    denom = jnp.sum(ex, axis=axis, keepdims=True)
+    return ex / jnp.where(denom > 0, denom, 1.0)
+
+
+def edge_mask(adj: jax.Array, node_mask: jax.Array, self_loops: bool = False) -> jax.Array:
+    """``(E, E)`` receive mask: ``adj[i, j] & mask[i] & mask[j]`` (plus ``i == j`` for active i)."""
+    m = adj.astype(bool) & node_mask[..., :, None] & node_mask[..., None, :]
+    if self_loops:
+        eye = jnp.eye(adj.shape[-1], dtype=bool)
+        m = m | (eye & node_mask[..., :, None])
+    return m
+
+
+def masked_mean(h: jax.Array, node_mask: jax.Array) -> jax.Array:
+    """Mean of ``h (..., E, F)`` over active nodes (critic readout); zeros if none is active."""
+    m = node_mask.astype(h.dtype)[..., None]
+    count = jnp.sum(m, axis=-2)
+    return jnp.sum(h * m, axis=-2) / jnp.maximum(count, 1.0)
+
+
+def dense_to_edges(adj, node_mask, edge_feats=None, self_loops: bool = False):
+    """Edge list (senders, receivers, edge features) of the *active* part of a dense graph.
+
+    Reference/test helper, not jittable (the number of edges is data). Nodes are renumbered
+    ``0..n_active-1`` in their original order; returns ``(index, senders, receivers, e)`` where
+    ``index`` are the original indices of the active nodes.
+    """
+    import numpy as np
+
+    adj = np.asarray(adj, bool)
+    node_mask = np.asarray(node_mask, bool)
+    index = np.nonzero(node_mask)[0]
+    sub = adj[np.ix_(index, index)]
+    if self_loops:
+        sub = sub | np.eye(len(index), dtype=bool)
+    receivers, senders = np.nonzero(sub)
+    e = None
+    if edge_feats is not None:
+        ef = np.asarray(edge_feats)
+        if ef.ndim == 2:
+            ef = ef[..., None]
+        e = ef[np.ix_(index, index)][receivers, senders]
+    return index, jnp.asarray(senders, jnp.int32), jnp.asarray(receivers, jnp.int32), (None if e is None else jnp.asarray(e))
+
+
+# --------------------------------------------------------------------------------------------
+# InforMARL message layer
+
+
+class EmbedMessageLayer(nn.Module):
+    """First layer of the direction GNN (InforMARL's entity-embedding message layer).
+
+    For every edge ``j -> i`` the message is ``MLP([x_j, emb(type_j), e_ij])`` and node ``i``
+    receives the *sum* of its neighbours' messages. The MLP is ``Dense -> ReLU -> LayerNorm``
+    followed by ``num_hidden_layers`` blocks of the same (hidden width ``hidden``). The first
+    Dense acting on the concatenation is stored split into a node part (``node_in``, with the
+    bias) and an edge part (``edge_kernel``); this is the same function, computed without an
+    ``(E, E, F_in)`` concatenation.
+    """
+
+    hidden: int = 16
+    num_hidden_layers: int = 1
+    num_types: int = 3
+    embed_dim: int = 2
+    edge_dim: int = 1
+
+    def setup(self):
+        self.embed = nn.Embed(self.num_types, self.embed_dim)
+        self.edge_kernel = self.param("edge_kernel", nn.initializers.lecun_normal(), (self.edge_dim, self.hidden))
+        self.node_in = nn.Dense(self.hidden)
+        self.norms = [nn.LayerNorm() for _ in range(self.num_hidden_layers + 1)]
+        self.hidden_layers = [nn.Dense(self.hidden) for _ in range(self.num_hidden_layers)]
+
+    def _mlp_tail(self, pre):
+        h = self.norms[0](nn.relu(pre))
+        for dense, norm in zip(self.hidden_layers, self.norms[1:]):
+            h = norm(nn.relu(dense(h)))
+        return h
+
+    def _node_part(self, x, entity_type):
+        emb = self.embed(entity_type)
+        emb = jnp.broadcast_to(emb, x.shape[:-1] + (self.embed_dim,))
+        return self.node_in(jnp.concatenate([x, emb], axis=-1))
+
+    def __call__(self, x, entity_type, edge_feats, recv_mask):
+        """Dense path. x (..., E, F), entity_type (E,), edge_feats (E, E, F_e), recv_mask (E, E)."""
+        node = self._node_part(x, entity_type)  # (..., E_j, H)
+        edge = edge_feats @ self.edge_kernel  # (E_i, E_j, H)
+        msg = self._mlp_tail(node[..., None, :, :] + edge)  # (..., E_i, E_j, H)
+        return jnp.sum(jnp.where(recv_mask[..., None], msg, 0.0), axis=-2)
+
+    def segment(self, x, entity_type, edge_feats, senders, receivers):
+        """Reference path on an edge list. x (n, F), entity_type (n,), edge_feats (n_e, F_e)."""
+        node = self._node_part(x, entity_type)
+        pre = node[senders] + edge_feats @ self.edge_kernel
+        return jraph.segment_sum(self._mlp_tail(pre), receivers, num_segments=x.shape[0])
+
+
+# --------------------------------------------------------------------------------------------
+# UniMP / TransformerConv attention layer
+
+
+class GraphTransformerLayer(nn.Module):
+    """UniMP / TransformerConv layer (Shi et al., 2020), heads averaged (paper eq. ``gnn_forward``).
+
+        x_i' = W_root x_i + b_root + mean_h sum_j alpha^h_ij (W_v^h x_j + b_v^h + W_e^h e_ij)
+        alpha^h_ij = softmax_{j in N(i)} ( (W_q^h x_i + b_q^h)^T (W_k^h x_j + b_k^h + W_e^h e_ij) / sqrt(C) )
+
+    The edge projection ``W_e`` (no bias) is shared between keys and values, as in PyG. Because
+    ``W_e e_ij`` is linear in the edge feature, the dense path never forms an ``(E, E, heads, C)``
+    tensor: ``q_i . W_e e_ij = e_ij . (W_e^T q_i)`` and ``sum_j alpha_ij W_e e_ij =
+    W_e (sum_j alpha_ij e_ij)``. A node with no neighbour aggregates zero (root term only).
+    """
+
+    features: int = 16
+    heads: int = 3
+    edge_dim: int = 1  # 0: no edge features
+    root_weight: bool = True
+
+    def setup(self):
+        hc = self.heads * self.features
+        self.query = nn.Dense(hc)
+        self.key = nn.Dense(hc)
+        self.value = nn.Dense(hc)
+        if self.root_weight:
+            self.root = nn.Dense(self.features)
+        if self.edge_dim:
+            self.edge_kernel = self.param("edge_kernel", nn.initializers.lecun_normal(), (self.edge_dim, hc))
+
+    @property
+    def use_edge(self) -> bool:
+        return self.edge_dim > 0
+
+    def _edge_kernel(self, edge_dim):
+        return self.edge_kernel.reshape(self.edge_dim, self.heads, self.features)
+
+    def _qkv(self, x):
+        split = lambda t: t.reshape(t.shape[:-1] + (self.heads, self.features))
+        return split(self.query(x)), split(self.key(x)), split(self.value(x))
+
+    def _finish(self, x, agg):
+        out = jnp.mean(agg, axis=-2)
+        if self.root_weight:
+            out = out + self.root(x)
+        return out
+
+    def __call__(self, x, edge_feats, recv_mask):
+        """Dense path. x (..., E, F), edge_feats (E, E, F_e) or None, recv_mask (E, E)."""
+        q, k, v = self._qkv(x)  # (..., E, H, C)
+        scale = 1.0 / math.sqrt(self.features)
+        logits = jnp.einsum("...ihc,...jhc->...ijh", q, k)
+        if self.use_edge:
+            we = self._edge_kernel(edge_feats.shape[-1])  # (F_e, H, C)
+            qe = jnp.einsum("...ihc,fhc->...ihf", q, we)
+            logits = logits + jnp.einsum("ijf,...ihf->...ijh", edge_feats, qe)
+        alpha = masked_softmax(logits * scale, recv_mask[..., None], axis=-2)  # over j
+        agg = jnp.einsum("...ijh,...jhc->...ihc", alpha, v)
+        if self.use_edge:
+            ae = jnp.einsum("...ijh,ijf->...ihf", alpha, edge_feats)
+            agg = agg + jnp.einsum("...ihf,fhc->...ihc", ae, we)
+        return self._finish(x, agg)
+
+    def segment(self, x, edge_feats, senders, receivers):
+        """Reference path with ``jraph.segment_softmax`` over incoming edges."""
+        n = x.shape[0]
+        q, k, v = self._qkv(x)
+        kj, vj = k[senders], v[senders]
+        if self.use_edge:
+            e = jnp.einsum("ef,fhc->ehc", edge_feats, self._edge_kernel(edge_feats.shape[-1]))
+            kj, vj = kj + e, vj + e
+        logits = jnp.sum(q[receivers] * kj, axis=-1) / math.sqrt(self.features)  # (n_e, H)
+        alpha = jraph.segment_softmax(logits, receivers, num_segments=n)
+        agg = jraph.segment_sum(alpha[..., None] * vj, receivers, num_segments=n)
+        return self._finish(x, agg)
+
+
+# --------------------------------------------------------------------------------------------
+# direction / critic GNN
+
+
+class DirectionGNN(nn.Module):
+    """The direction (and critic) GNN ``v_t = Phi(X_t; S_c, theta_2)`` of eq. ``direction_output``.
+
+    ``EmbedMessageLayer`` followed by ``num_attention_layers`` ``GraphTransformerLayer`` with ReLU
+    between layers. Returns node embeddings ``(..., E, hidden)`` (zero at padded nodes); use
+    ``ego_readout`` (actors) or ``masked_mean`` (critic) for the readout.
+    """
+
+    hidden: int = 16
+    heads: int = 3
+    num_attention_layers: int = 2
+    msg_hidden: int = 16
+    msg_hidden_layers: int = 1
+    num_types: int = 3
+    embed_dim: int = 2
+    edge_dim: int = 1
+
+    def setup(self):
+        self.message = EmbedMessageLayer(self.msg_hidden, self.msg_hidden_layers, self.num_types, self.embed_dim,
+                                         self.edge_dim)
+        self.attention = [GraphTransformerLayer(self.hidden, self.heads, self.edge_dim)
+                          for _ in range(self.num_attention_layers)]
+
+    def __call__(self, x, entity_type, edge_feats, adj, node_mask):
+        """Dense path. x (..., E, F), entity_type (E,), edge_feats (E, E) or (E, E, F_e), adj (E, E)."""
+        if edge_feats.ndim == adj.ndim:
+            edge_feats = edge_feats[..., None]
+        recv = edge_mask(adj, node_mask)
+        alive = node_mask[..., None].astype(x.dtype)
+        h = self.message(x, entity_type, edge_feats, recv) * alive
+        for i, layer in enumerate(self.attention):
+            if i > 0:
+                h = nn.relu(h)
+            h = layer(h, edge_feats, recv) * alive
+        return h
+
+    def segment(self, x, entity_type, edge_feats, senders, receivers):
+        """Reference path on the unpadded graph given as an edge list (edge_feats (n_e, F_e))."""
+        if edge_feats.ndim == 1:
+            edge_feats = edge_feats[:, None]
+        h = self.message.segment(x, entity_type, edge_feats, senders, receivers)
+        for i, layer in enumerate(self.attention):
+            if i > 0:
+                h = nn.relu(h)
+            h = layer.segment(h, edge_feats, senders, receivers)
+        return h
+
+
+def ego_readout(h: jax.Array) -> jax.Array:
+    """Actor readout: ``h (A, E, F)`` computed on agent i's ego graph -> row ``h[i, i]`` (A, F)."""
+    a = h.shape[-3]
+    idx = jnp.arange(a)
+    return h[..., idx, idx, :]
+
+
+# --------------------------------------------------------------------------------------------
+# zero-preserving magnitude GNN
+
+
+class ZeroPreservingAttention(nn.Module):
+    """One magnitude-GNN layer ``A~(H) H W + H B`` (eq. ``generic_gnn`` without the nonlinearity).
+
+    ``A~`` is the row-stochastic softmax attention ``softmax_j(q_i^T k_j / sqrt(C))`` with
+    ``q = H W_q``, ``k = H W_k``; ``heads`` heads are averaged: ``mean_h A~_h H W_h``. No biases
+    anywhere, so the layer maps 0 to 0 exactly (at ``H = 0`` the attention is uniform and multiplies
+    zero). ``B`` is the root (skip) weight.
+    """
+
+    features: int = 16
+    heads: int = 1
+    root_weight: bool = True
+
+    def setup(self):
+        hc = self.heads * self.features
+        self.query = nn.Dense(hc, use_bias=False)
+        self.key = nn.Dense(hc, use_bias=False)
+        self.value = nn.Dense(hc, use_bias=False)
+        if self.root_weight:
+            self.root = nn.Dense(self.features, use_bias=False)
+
+    def _qkv(self, x):
+        split = lambda t: t.reshape(t.shape[:-1] + (self.heads, self.features))
+        return split(self.query(x)), split(self.key(x)), split(self.value(x))
+
+    def _finish(self, x, agg):
+        out = jnp.mean(agg, axis=-2)
+        return out + self.root(x) if self.root_weight else out
+
+    def __call__(self, x, recv_mask):
+        q, k, v = self._qkv(x)
+        logits = jnp.einsum("...ihc,...jhc->...ijh", q, k) / math.sqrt(self.features)
+        alpha = masked_softmax(logits, recv_mask[..., None], axis=-2)
+        return self._finish(x, jnp.einsum("...ijh,...jhc->...ihc", alpha, v))
+
+    def segment(self, x, senders, receivers):
+        n = x.shape[0]
+        q, k, v = self._qkv(x)
+        logits = jnp.sum(q[receivers] * k[senders], axis=-1) / math.sqrt(self.features)
+        alpha = jraph.segment_softmax(logits, receivers, num_segments=n)
+        return self._finish(x, jraph.segment_sum(alpha[..., None] * v[senders], receivers, num_segments=n))
+
+
+class MagnitudeGNN(nn.Module):
+    """Zero-preserving, finite-gain GNN ``z_t = Phi(W_t; S_c, theta_1)`` on the disturbance graph.
+
+    ``features`` lists the width of every layer (the last is the output size of ``z``); ReLU
+    between layers, none after the last. ``self_loops`` adds ``i -> i`` to the attention so an
+    isolated node still attends to itself (the root weight ``B`` also passes its own input).
+    """
+
+    features: Sequence[int] = (16, 16)
+    heads: int = 1
+    self_loops: bool = True
+    root_weight: bool = True
+
+    def setup(self):
+        self.layers = [ZeroPreservingAttention(f, self.heads, self.root_weight) for f in self.features]
+
+    def __call__(self, w, adj, node_mask):
+        """Dense path. w (..., E, F_in), adj (E, E), node_mask (E,) -> z (..., E, features[-1])."""
+        recv = edge_mask(adj, node_mask, self.self_loops)
+        alive = node_mask[..., None].astype(w.dtype)
+        h = w * alive
+        for i, layer in enumerate(self.layers):
+            if i > 0:
+                h = nn.relu(h)
+            h = layer(h, recv) * alive
+        return h
+
+    def segment(self, w, senders, receivers):
+        """Reference path (self loops, if any, must be in the edge list)."""
+        h = w
+        for i, layer in enumerate(self.layers):
+            if i > 0:
+                h = nn.relu(h)
+            h = layer.segment(h, senders, receivers)
+        return h
+
+
+def spectral_norm(w: jax.Array) -> jax.Array:
+    """Largest singular value of a matrix (the l2 operator norm)."""
+    return jnp.linalg.norm(w, ord=2)
+
+
+def magnitude_gnn_gain_bound(params, max_degree, self_loops: bool = True, heads: int = 1) -> jax.Array:
+    """Upper bound on the gain ``gamma(Phi)`` of ``MagnitudeGNN``: ``||Phi(W)||_F <= gamma ||W||_F``.
+
+    Derivation (per time step; ``Phi`` is memoryless, so the same bound holds for the l2 norm over
+    time used in Corollary 1). For a row-stochastic (or zero-row) ``A~`` with at most ``c`` nonzero
+    entries in every column, Jensen gives ``||A~ X||_F^2 <= sum_i sum_j a_ij ||x_j||^2
+    <= (max_j sum_i a_ij) ||X||_F^2 <= c ||X||_F^2``; ``c = max_degree + 1`` with self loops
+    (``max_degree`` without). With ``|ReLU(x)| <= |x|`` every layer satisfies
+    ``||mean_h A~_h H W_h + H B|| <= (sqrt(c) mean_h ||W_h||_2 + ||B||_2) ||H||``, and
+    ``gamma(Phi) <= prod_layers (sqrt(c) mean_h ||W_h||_2 + ||B||_2)``. The bound holds for every
+    graph whose maximum degree is at most ``max_degree`` (``max_degree = E - 1`` covers all graphs
+    on E nodes), whatever the attention scores.
+
+    Args:
+      params: the ``MagnitudeGNN`` parameters (the dict holding ``layers_0``, ``layers_1``, ...).
+    """
+    c = jnp.asarray(max_degree, jnp.float32) + (1.0 if self_loops else 0.0)
+    root_c = jnp.sqrt(jnp.maximum(c, 0.0))
+    gamma = jnp.asarray(1.0, jnp.float32)
+    i = 0
+    while f"layers_{i}" in params:
+        layer = params[f"layers_{i}"]
+        wv = layer["value"]["kernel"]
+        f_in, hc = wv.shape
+        c_out = hc // heads
+        wv = wv.reshape(f_in, heads, c_out)
+        agg = jnp.mean(jnp.stack([spectral_norm(wv[:, h, :]) for h in range(heads)]))
+        root = spectral_norm(layer["root"]["kernel"]) if "root" in layer else 0.0
+        gamma = gamma * (root_c * agg + root)
+        i += 1
+    return gamma

@@ -1,0 +1,230 @@
+"""Linear Recurrent Unit and the stable SSM of the magnitude term (paper, Methodology).
+
+``LRU`` is the diagonal complex Linear Recurrent Unit of Orvieto et al. (2023), acting node-wise
+on the magnitude-GNN output ``z_t`` (paper: ``xi_{t+1} = Lambda xi_t + Gamma(Lambda) B z_t``):
+
+    xi_t = Lambda xi_{t-1} + Gamma B z_t,        y_t = Re(C xi_t) + D z_t,      xi_{-1} = 0,
+
+with ``Lambda = diag(lambda)``, ``lambda = exp(-exp(nu) + i exp(theta))`` so ``|lambda| < 1`` for
+every parameter value, and the normalisation ``Gamma = diag(gamma)``, ``gamma = exp(gamma_log)``
+learnable in log form, initialised at ``sqrt(1 - |lambda|^2)``. (We use Orvieto's indexing, in which
+``xi_t`` already contains ``z_t``; the paper's ``xi_{t+1}`` is our ``xi_t``.)
+
+``StableSSM`` is the magnitude operator before saturation (paper: ``LRU(z) = NN(Re(C xi) + D z) + F z``):
+
+    SSM(z)_t = NN(y_t) + F z_t,    NN = Linear -> SiLU -> Linear -> ReLU -> Linear, all bias-free,
+
+so ``SSM(0) = 0`` exactly, and ``ssm_gain_bound`` bounds its l2 gain (Corollary 1's ``gamma(LRU)``).
+
+Two evaluation modes, agreeing to ~1e-6 in complex64: ``step`` (one time step; rollouts) and
+``__call__`` / ``scan`` (a whole sequence with ``jax.lax.associative_scan``, with episode-start
+resets: at a reset the state restarts from zero before the input of that step is added).
+"""
+from __future__ import annotations
+
+import math
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+# float32 rounds exp(-x) to 1 for x < ~6e-8; clamping the decay rate keeps |lambda| < 1 in floating
+# point too, even for adversarial ``nu`` (|lambda| <= exp(-1e-6) ~ 1 - 1e-6).
+MIN_DECAY = 1e-6
+
+
+def _uniform(lo, hi):
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, lo, hi)
+
+    return init
+
+
+def nu_init(r_min: float, r_max: float):
+    """``nu`` with ``|lambda|^2 ~ U[r_min^2, r_max^2]`` (Orvieto et al., Lemma 3.2)."""
+
+    def init(key, shape, dtype=jnp.float32):
+        u = jax.random.uniform(key, shape, dtype)
+        mod_sq = u * (r_max**2 - r_min**2) + r_min**2
+        return jnp.log(-0.5 * jnp.log(mod_sq))
+
+    return init
+
+
+def theta_init(max_phase: float):
+    """``theta`` with phase ``exp(theta) ~ U(0, max_phase]``."""
+
+    def init(key, shape, dtype=jnp.float32):
+        u = jax.random.uniform(key, shape, dtype, minval=1e-6, maxval=1.0)
+        return jnp.log(max_phase * u)
+
+    return init
+
+
+def lambda_from(nu: jax.Array, theta: jax.Array) -> jax.Array:
+    """``lambda = exp(-exp(nu) + i exp(theta))`` (complex64), ``|lambda| = exp(-exp(nu)) < 1``."""
+    decay = jnp.maximum(jnp.exp(nu), MIN_DECAY)
+    return jnp.exp(jax.lax.complex(-decay, jnp.exp(theta)))
+
+
+def lambda_modulus(nu: jax.Array) -> jax.Array:
+    return jnp.exp(-jnp.maximum(jnp.exp(nu), MIN_DECAY))
+
+
+def reset_binary_op(left, right):
+    """Associative operator of ``xi_t = a_t xi_{t-1} + b_t``: composition of affine maps."""
+    a_l, b_l = left
+    a_r, b_r = right
+    return a_r * a_l, a_r * b_l + b_r
+
+
+class LRU(nn.Module):
+    """Diagonal complex LRU (Orvieto et al., 2023), the recurrent core of the magnitude term.
+
+    Attributes:
+      state_dim: number of complex states ``N`` (64 in the paper's setup).
+      out_dim: output size of ``y_t = Re(C xi_t) + D z_t``.
+      r_min, r_max: initial ``|lambda|`` range (``|lambda|^2 ~ U[r_min^2, r_max^2]``).
+      max_phase: initial phase range ``[0, max_phase]``.
+    """
+
+    state_dim: int = 64
+    out_dim: int = 64
+    r_min: float = 0.85
+    r_max: float = 0.9
+    max_phase: float = 2 * math.pi
+
+    def setup(self):
+        n = self.state_dim
+        self.nu = self.param("nu", nu_init(self.r_min, self.r_max), (n,))
+        self.theta = self.param("theta", theta_init(self.max_phase), (n,))
+        # gamma = sqrt(1 - |lambda|^2) at initialisation, then free (log form).
+        self.gamma_log = self.param(
+            "gamma_log", lambda key, shape: jnp.log(jnp.sqrt(1.0 - lambda_modulus(self.nu) ** 2)), (n,))
+
+        # B (complex, N x in) and D (real, out x in) are stored as bias-free Dense kernels
+        # (transposed: (in, N) and (in, out)) so the input size is inferred at init.
+        # B ~ N(0, 1/(2 in)) per real/imaginary part, C ~ N(0, 1/N) per part, D ~ N(0, 1/in).
+        b_init = nn.initializers.variance_scaling(0.5, "fan_in", "normal")
+        self.B_re = nn.Dense(n, use_bias=False, kernel_init=b_init)
+        self.B_im = nn.Dense(n, use_bias=False, kernel_init=b_init)
+        self.C_re = self.param("C_re", nn.initializers.normal(1.0 / math.sqrt(n)), (self.out_dim, n))
+        self.C_im = self.param("C_im", nn.initializers.normal(1.0 / math.sqrt(n)), (self.out_dim, n))
+        self.D = nn.Dense(self.out_dim, use_bias=False,
+                          kernel_init=nn.initializers.variance_scaling(1.0, "fan_in", "normal"))
+
+    def eigenvalues(self) -> jax.Array:
+        return lambda_from(self.nu, self.theta)
+
+    def _input(self, z):
+        """``Gamma B z`` as complex64, z real (..., in_dim) -> (..., N)."""
+        gamma = jnp.exp(self.gamma_log)
+        return jax.lax.complex(self.B_re(z) * gamma, self.B_im(z) * gamma)
+
+    def _output(self, xi, z):
+        """``Re(C xi) + D z``."""
+        return jnp.real(xi) @ self.C_re.T - jnp.imag(xi) @ self.C_im.T + self.D(z)
+
+    def step(self, xi, z):
+        """One step: ``xi (..., N)`` complex, ``z (..., in_dim)`` -> ``(xi_t, y_t)``."""
+        xi = self.eigenvalues() * xi + self._input(z)
+        return xi, self._output(xi, z)
+
+    def __call__(self, z, resets=None, xi0=None):
+        """Sequence mode with ``jax.lax.associative_scan`` over the leading (time) axis.
+
+        Args:
+          z: ``(T, ..., in_dim)`` real inputs.
+          resets: optional ``(T,)`` (or broadcastable to ``(T, ...)``) bool; where true the state
+            restarts from zero at that step (episode start), before ``z_t`` enters.
+          xi0: optional initial state ``(..., N)`` before step 0 (ignored where ``resets[0]``).
+
+        Returns ``(xi (T, ..., N), y (T, ..., out_dim))``.
+        """
+        bu = self._input(z)  # (T, ..., N)
+        lam = jnp.broadcast_to(self.eigenvalues(), bu.shape)
+        if resets is not None:
+            r = jnp.asarray(resets, bool)
+            r = r.reshape(r.shape + (1,) * (bu.ndim - r.ndim))
+            lam = jnp.where(r, jnp.zeros_like(lam), lam)
+        if xi0 is not None:
+            bu = bu.at[0].add(lam[0] * xi0)
+        _, xi = jax.lax.associative_scan(reset_binary_op, (lam, bu), axis=0)
+        return xi, self._output(xi, z)
+
+    def initial_state(self, batch_shape=()):
+        return jnp.zeros(tuple(batch_shape) + (self.state_dim,), jnp.complex64)
+
+
+class StableSSM(nn.Module):
+    """``SSM(z) = NN(LRU(z)) + F z``: the finite-gain, zero-preserving magnitude operator.
+
+    ``NN`` is bias-free ``Linear(hidden) -> SiLU -> Linear(hidden) -> ReLU -> Linear(out_dim)``,
+    ``F`` a bias-free linear skip. ``|SiLU(x)| <= |x|``, ``|ReLU(x)| <= |x|``, so NN(0) = 0 and
+    ``||NN(y)|| <= ||W_1|| ||W_2|| ||W_3|| ||y||``.
+    """
+
+    state_dim: int = 64
+    lru_out: int = 64
+    hidden: int = 64
+    out_dim: int = 1
+    r_min: float = 0.85
+    r_max: float = 0.9
+    max_phase: float = 2 * math.pi
+
+    def setup(self):
+        self.lru = LRU(self.state_dim, self.lru_out, self.r_min, self.r_max, self.max_phase)
+        self.nn1 = nn.Dense(self.hidden, use_bias=False)
+        self.nn2 = nn.Dense(self.hidden, use_bias=False)
+        self.nn3 = nn.Dense(self.out_dim, use_bias=False)
+        self.skip = nn.Dense(self.out_dim, use_bias=False)
+
+    def _readout(self, y, z):
+        h = nn.relu(self.nn2(nn.silu(self.nn1(y))))
+        return self.nn3(h) + self.skip(z)
+
+    def step(self, xi, z):
+        """One step: returns ``(xi_t, SSM(z)_t)``."""
+        xi, y = self.lru.step(xi, z)
+        return xi, self._readout(y, z)
+
+    def __call__(self, z, resets=None, xi0=None):
+        """Sequence mode (associative scan over the leading time axis); see ``LRU.__call__``."""
+        xi, y = self.lru(z, resets, xi0)
+        return xi, self._readout(y, z)
+
+    def initial_state(self, batch_shape=()):
+        return jnp.zeros(tuple(batch_shape) + (self.state_dim,), jnp.complex64)
+
+
+def lru_max_modulus(lru_params) -> jax.Array:
+    """``max_k |lambda_k|``: the geometric decay rate of the free LRU state."""
+    return jnp.max(lambda_modulus(lru_params["nu"]))
+
+
+def lru_gain_bound(lru_params) -> jax.Array:
+    """Upper bound on the l2 gain of ``z -> y = Re(C xi) + D z``.
+
+    Mode k is a first-order filter ``xi^k_t = lambda_k xi^k_{t-1} + gamma_k (B z_t)_k`` with l2 gain
+    ``gamma_k / (1 - |lambda_k|)`` (its l1 impulse-response norm). Hence ``||xi|| <= max_k
+    gamma_k / (1 - |lambda_k|) ||B||_2 ||z||`` and ``||y|| <= ||Re(C xi)|| + ||D z|| <= (||C||_2
+    max_k gamma_k/(1-|lambda_k|) ||B||_2 + ||D||_2) ||z||`` (B, C complex spectral norms).
+    """
+    mod = lambda_modulus(lru_params["nu"])
+    gamma = jnp.exp(lru_params["gamma_log"])
+    filt = jnp.max(gamma / (1.0 - mod))
+    b = lru_params["B_re"]["kernel"] + 1j * lru_params["B_im"]["kernel"]  # B^T
+    c = lru_params["C_re"] + 1j * lru_params["C_im"]
+    return jnp.linalg.norm(c, 2) * filt * jnp.linalg.norm(b, 2) + jnp.linalg.norm(lru_params["D"]["kernel"], 2)
+
+
+def nn_gain_bound(ssm_params) -> jax.Array:
+    """``||W_1|| ||W_2|| ||W_3||``: gain bound of the bias-free NN (|SiLU(x)|, |ReLU(x)| <= |x|)."""
+    n = lambda name: jnp.linalg.norm(ssm_params[name]["kernel"], 2)
+    return n("nn1") * n("nn2") * n("nn3")
+
+
+def ssm_gain_bound(ssm_params) -> jax.Array:
+    """Upper bound on the l2 gain of ``StableSSM``: ``gamma(NN) gamma(LRU) + ||F||_2``."""
+    return nn_gain_bound(ssm_params) * lru_gain_bound(ssm_params["lru"]) + jnp.linalg.norm(
+        ssm_params["skip"]["kernel"], 2)

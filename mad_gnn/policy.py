@@ -1,0 +1,717 @@
+"""The stabilizing GNN magnitude-and-direction (MAD) policy, its ablations and critics.
+
+Paper: "Distributed Control of Network Systems in the Space of Stabilizing Graph Neural Network
+Policies", Methodology, eqs. ``policy_param``--``direction_output``, Corollary 1 and
+"Practical Implementation with PPO". For every agent i (all functions are per environment; vmap
+over environments and, where needed, time):
+
+    u_t     = u_base,t + |M_t(w_{t:0})| * D_t,            D_t = tanh(y_t),  y_t ~ N(mu_t, diag sigma^2)
+    u_base  = K_p (g - p)                                  (base controller, pre-stabilises the plant)
+    M_t     = min(|SSM(z_{t:0})|, m_max),  z_t = Phi(W_t)  (magnitude: stable SSM on the disturbance GNN)
+    SSM(z)  = NN(LRU(z)) + F z                             (``mad_gnn.lru.StableSSM``)
+    (mu_t, sigma) = psi(x_{t:0}) = Head(GRU(MLP(GNN(X_t)))) (direction, eq. ``direction_output``)
+
+By Corollary 1, with ``|D_t| <= 1`` (componentwise) and the finite gains of ``Phi`` (``mad_gnn.gnn``)
+and of the SSM (``mad_gnn.lru``), ``||u - u_base|| <= gamma(SSM) gamma(Phi) ||w||``
+(``Policy.magnitude_gain_bound``) for *every* parameter value, so the closed loop stays in l_p
+whatever the direction network does. No floor is added to the magnitude: ``u - u_base`` is exactly
+zero when the disturbance history is zero (epsilon appears only inside ``log(M + eps)``).
+
+Log-probability (PPO section): with ``D = (u - u_base)/M`` and ``y = atanh(D)``,
+
+    log pi(u) = log N(y; mu, sigma) - m log M - sum_k log(1 - tanh^2 y_k),
+    log(1 - tanh^2 y) = 2 (log 2 - y - softplus(-2 y))     (numerically stable form).
+
+Re-evaluation under new parameters reconstructs ``D_new = D_old * (M_old / M_new)`` from the stored
+record rather than forming ``u - u_base`` (no cancellation), clips it strictly inside (-1, 1) and
+inverts tanh stably. The sampled log-probability is computed by the *same* function (with
+``M_new = M_old``), so at identical parameters the PPO ratio is exactly 1.
+
+Variants (``PolicyConfig.variant``):
+  * ``"mad_gnn"``           -- ours: GNN direction, GNN+SSM magnitude, base controller, GNN critic.
+  * ``"no_stability"``      -- ablation 1 (= InforMARL): the direction network's Gaussian sample is
+                               the action; no base controller, no magnitude. GNN critic.
+  * ``"centralized_actor"`` -- ablation 2: MAD with an MLP direction on the concatenated observations
+                               of all agents and the SSM magnitude on their concatenated disturbances
+                               (no GNN); base controller kept; only runs at its training N. GNN critic.
+  * ``"mlp_critic"``        -- ablation 3: the MAD actor with an MLP critic on the concatenated
+                               observations of all agents (value only at the training N).
+
+Recurrent state (``PolicyCarry``): per-agent LRU state (complex64) and GRU state, zero at episode
+start. ``act`` resets the carry itself wherever ``obs.t == 0``; ``evaluate_sequence`` re-runs the
+same step function with ``jax.lax.scan`` (exact BPTT), resetting at ``resets`` (default
+``obs.t == 0``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable, NamedTuple, Optional, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mad_gnn.gnn import DirectionGNN, MagnitudeGNN, ego_readout, magnitude_gnn_gain_bound, masked_mean
+from mad_gnn.lru import StableSSM, lru_max_modulus, ssm_gain_bound
+
+VARIANTS = ("mad_gnn", "no_stability", "centralized_actor", "mlp_critic")
+ACTION_DIM = 2
+OBS_DIM = 6  # agent_obs: [v, p, g - p]
+NODE_DIM = 6  # node_feats without the trailing entity-type column (the type is embedded instead)
+DIST_DIM = 4  # disturbance in error coordinates [p - g, v]
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+# --------------------------------------------------------------------------------------------
+# configuration
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyConfig:
+    """Every size and constant of the policy. Frozen and hashable (safe as a jit static arg).
+
+    Defaults follow the paper / InforMARL. ``learn_kp`` makes the base-controller gain learnable as
+    ``K_p = exp(log_kp)`` (initialised at ``kp``), which keeps it positive, so the base controller
+    stays a proportional attraction to the goal; ``K_p`` is shared by all agents.
+    ``num_agents`` is the training N of the centralized parts (``centralized_actor``'s actor,
+    ``mlp_critic``'s critic); ``None`` takes ``env_params.max_agents`` in ``make_policy``.
+    """
+
+    variant: str = "mad_gnn"
+    # direction / critic GNN (InforMARL)
+    gnn_hidden: int = 16
+    gnn_heads: int = 3
+    gnn_attention_layers: int = 2
+    msg_hidden: int = 16
+    msg_hidden_layers: int = 1
+    embed_dim: int = 2
+    num_entity_types: int = 3
+    concat_agent_obs: bool = True  # InforMARL feeds [GNN readout, own observation] to the actor MLP
+    # direction head
+    actor_mlp: Sequence[int] = (64, 64)
+    gru_hidden: int = 64
+    mean_init_gain: float = 0.01
+    log_std_init: float = 0.0
+    # magnitude
+    mag_gnn_features: Sequence[int] = (16, 16)
+    mag_gnn_heads: int = 1
+    mag_self_loops: bool = True
+    lru_states: int = 64
+    lru_out: int = 64
+    ssm_hidden: int = 64
+    lru_r_min: float = 0.85
+    lru_r_max: float = 0.9
+    lru_max_phase: float = 2 * math.pi
+    m_max: float = 2.0
+    # base controller
+    kp: float = 0.5
+    learn_kp: bool = False
+    # numerics
+    eps: float = 1e-6  # only inside log(M + eps)
+    direction_clip: float = 1e-6  # stored directions are clipped to +-(1 - direction_clip) before atanh
+    # critic
+    critic_mlp: Sequence[int] = (64, 64)
+    # centralized parts
+    num_agents: Optional[int] = None
+
+    def __post_init__(self):
+        # tuples, so that the config stays hashable when lists are passed
+        for name in ("actor_mlp", "mag_gnn_features", "critic_mlp"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+
+        def need(cond, name, what):
+            if not cond:
+                raise ValueError(f"PolicyConfig.{name} {what}, got {getattr(self, name)!r}")
+
+        need(self.variant in VARIANTS, "variant", f"must be one of {VARIANTS}")
+        for name in ("gnn_hidden", "gnn_heads", "msg_hidden", "embed_dim", "num_entity_types", "gru_hidden",
+                     "mag_gnn_heads", "lru_states", "lru_out", "ssm_hidden"):
+            v = getattr(self, name)
+            need(isinstance(v, int) and v >= 1, name, "must be a positive int")
+        for name in ("gnn_attention_layers", "msg_hidden_layers"):
+            v = getattr(self, name)
+            need(isinstance(v, int) and v >= 0, name, "must be a non-negative int")
+        for name in ("actor_mlp", "critic_mlp", "mag_gnn_features"):
+            need(all(isinstance(v, int) and v >= 1 for v in getattr(self, name)), name,
+                 "must be a sequence of positive ints")
+        need(len(self.mag_gnn_features) >= 1, "mag_gnn_features", "must have at least one layer")
+        need(self.mean_init_gain > 0, "mean_init_gain", "must be > 0")
+        need(math.isfinite(self.log_std_init), "log_std_init", "must be finite")
+        need(0.0 < self.lru_r_min < self.lru_r_max < 1.0, "lru_r_min", "must satisfy 0 < lru_r_min < lru_r_max < 1")
+        need(self.lru_max_phase > 0, "lru_max_phase", "must be > 0")
+        need(self.m_max > 0 and math.isfinite(self.m_max), "m_max", "must be finite and > 0")
+        need(self.kp > 0 and math.isfinite(self.kp), "kp", "must be finite and > 0")
+        need(0.0 < self.eps < 1.0, "eps", "must be in (0, 1)")
+        need(0.0 < self.direction_clip < 1.0, "direction_clip", "must be in (0, 1)")
+        need(self.num_agents is None or (isinstance(self.num_agents, int) and self.num_agents >= 1),
+             "num_agents", "must be None or a positive int")
+
+    @property
+    def is_mad(self) -> bool:
+        return self.variant != "no_stability"
+
+    @property
+    def centralized_actor(self) -> bool:
+        return self.variant == "centralized_actor"
+
+    @property
+    def centralized_critic(self) -> bool:
+        return self.variant == "mlp_critic"
+
+
+# --------------------------------------------------------------------------------------------
+# records and carries
+
+
+@struct.dataclass
+class PolicyCarry:
+    """Recurrent controller state ``s_t = (xi_t, h_t)`` (paper, after eq. ``direction_output``).
+
+    ``lru``: LRU state xi, complex64, ``(*batch, A, lru_states)`` (``(*batch, 0)``-sized for
+    ``no_stability``; ``(*batch, lru_states)`` for ``centralized_actor``, one SSM for the team).
+    ``gru``: GRU state h, ``(*batch, A, gru_hidden)`` (``(*batch, gru_hidden)`` for
+    ``centralized_actor``).
+    """
+
+    lru: jax.Array
+    gru: jax.Array
+
+
+@struct.dataclass
+class StepOutput:
+    """Everything the actor computes at one step, before sampling (per agent)."""
+
+    mean: jax.Array  # (A, 2) mu
+    log_std: jax.Array  # (2,) state-independent log sigma
+    magnitude: jax.Array  # (A,) M_t = min(|SSM|, m_max)  (ones for no_stability)
+    u_base: jax.Array  # (A, 2) K_p (g - p)            (zeros for no_stability)
+
+
+@struct.dataclass
+class ActionRecord:
+    """What a rollout stores per step (all per agent, one environment).
+
+    ``action`` u (A, 2); ``log_prob`` (A,); ``u_base`` (A, 2); ``magnitude`` M (A,); ``direction``
+    D = tanh(y) (A, 2) (the Gaussian sample itself for ``no_stability``); ``entropy`` (A,) of the
+    Gaussian over y; ``mean`` mu (A, 2). Rows of padded agents are zero.
+    """
+
+    action: jax.Array
+    log_prob: jax.Array
+    u_base: jax.Array
+    magnitude: jax.Array
+    direction: jax.Array
+    entropy: jax.Array
+    mean: jax.Array
+
+
+def reset_carry(carry: PolicyCarry, reset) -> PolicyCarry:
+    """Zero the carry where ``reset`` (a bool scalar, or one per leading batch entry) is true."""
+    def f(c):
+        r = jnp.asarray(reset, bool)
+        r = r.reshape(r.shape + (1,) * (c.ndim - r.ndim))
+        return jnp.where(r, jnp.zeros_like(c), c)
+
+    return jax.tree_util.tree_map(f, carry)
+
+
+# --------------------------------------------------------------------------------------------
+# log-probabilities
+
+
+def gaussian_log_prob(y, mean, log_std):
+    """``sum_k log N(y_k; mean_k, exp(log_std_k)^2)`` over the last axis."""
+    z = (y - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z * z - log_std - _HALF_LOG_2PI, axis=-1)
+
+
+def gaussian_entropy(log_std, batch_shape):
+    """Entropy of ``N(., diag exp(2 log_std))`` broadcast to ``batch_shape``."""
+    return jnp.broadcast_to(jnp.sum(log_std + 0.5 + _HALF_LOG_2PI), batch_shape)
+
+
+def log1m_tanh_sq(y):
+    """``log(1 - tanh(y)^2) = 2 (log 2 - y - softplus(-2 y))``, stable for all y."""
+    return 2.0 * (math.log(2.0) - y - jax.nn.softplus(-2.0 * y))
+
+
+def stable_atanh(d):
+    return 0.5 * (jnp.log1p(d) - jnp.log1p(-d))
+
+
+def mad_log_prob(mean, log_std, direction, magnitude, eps: float = 1e-6, direction_clip: float = 1e-6):
+    """``log pi(u)`` of a MAD action from its direction ``D`` and magnitude ``M`` (PPO section).
+
+    ``log N(y) - m log(M + eps) - sum log(1 - tanh^2 y)`` with ``y = atanh(clip(D))``;
+    ``D`` is clipped to ``+-(1 - direction_clip)`` so saturated samples stay finite.
+    """
+    lim = 1.0 - direction_clip
+    y = stable_atanh(jnp.clip(direction, -lim, lim))
+    m = direction.shape[-1]
+    return (gaussian_log_prob(y, mean, log_std) - m * jnp.log(magnitude + eps)
+            - jnp.sum(log1m_tanh_sq(y), axis=-1))
+
+
+def reconstruct_direction(direction_old, magnitude_old, magnitude_new, u_base_old=None, u_base_new=None):
+    """``D_new = (u - u_base_new) / M_new`` from the stored record without forming ``u - u_base``.
+
+    ``D_new = D_old * (M_old / M_new)`` (+ ``(u_base_old - u_base_new) / M_new`` when the base
+    controller changed, i.e. learnable K_p). Where ``M_new == 0`` the action carries no direction
+    information and ``D_old`` is kept. At identical parameters ``M_old / M_new == 1`` exactly, so
+    ``D_new == D_old`` bit for bit.
+    """
+    pos = magnitude_new > 0
+    safe = jnp.where(pos, magnitude_new, 1.0)
+    d = direction_old * jnp.where(pos, magnitude_old / safe, 1.0)[..., None]
+    if u_base_old is not None and u_base_new is not None:
+        d = d + jnp.where(pos, 1.0 / safe, 0.0)[..., None] * (u_base_old - u_base_new)
+    return d
+
+
+# --------------------------------------------------------------------------------------------
+# networks
+
+
+class MLP(nn.Module):
+    features: Sequence[int]
+    activate_last: bool = True
+
+    @nn.compact
+    def __call__(self, x):
+        for i, f in enumerate(self.features):
+            x = nn.Dense(f)(x)
+            if i < len(self.features) - 1 or self.activate_last:
+                x = nn.relu(x)
+        return x
+
+
+def _direction_gnn(cfg: PolicyConfig, name=None) -> DirectionGNN:
+    return DirectionGNN(hidden=cfg.gnn_hidden, heads=cfg.gnn_heads, num_attention_layers=cfg.gnn_attention_layers,
+                        msg_hidden=cfg.msg_hidden, msg_hidden_layers=cfg.msg_hidden_layers,
+                        num_types=cfg.num_entity_types, embed_dim=cfg.embed_dim, name=name)
+
+
+def _ssm(cfg: PolicyConfig, out_dim: int, name=None) -> StableSSM:
+    return StableSSM(state_dim=cfg.lru_states, lru_out=cfg.lru_out, hidden=cfg.ssm_hidden, out_dim=out_dim,
+                     r_min=cfg.lru_r_min, r_max=cfg.lru_r_max, max_phase=cfg.lru_max_phase, name=name)
+
+
+class GNNDirection(nn.Module):
+    """Direction ``psi(x_{t:0})`` (eq. ``direction_output``): GNN -> MLP -> GRU -> Gaussian head.
+
+    One ego graph per agent (``obs.node_feats (A, E, 7)``); the readout is the ego node.
+    """
+
+    cfg: PolicyConfig
+
+    @nn.compact
+    def __call__(self, h, obs):
+        cfg = self.cfg
+        x = obs.node_feats[..., :NODE_DIM]
+        v = _direction_gnn(cfg, "gnn")(x, obs.entity_type, obs.edge_dist, obs.adj, obs.entity_mask)
+        v = ego_readout(v)  # (A, hidden)
+        if cfg.concat_agent_obs:
+            v = jnp.concatenate([v, obs.agent_obs], axis=-1)
+        v = MLP(cfg.actor_mlp, name="mlp")(v)
+        h, out = nn.GRUCell(cfg.gru_hidden, name="gru")(h, v)
+        mean = nn.Dense(ACTION_DIM, kernel_init=nn.initializers.orthogonal(cfg.mean_init_gain),
+                        bias_init=nn.initializers.zeros, name="mean")(out)
+        log_std = self.param("log_std", nn.initializers.constant(cfg.log_std_init), (ACTION_DIM,))
+        return h, mean, log_std
+
+
+class CentralizedDirection(nn.Module):
+    """Ablation 2 direction: MLP on the concatenated observations of all N agents -> GRU -> head."""
+
+    cfg: PolicyConfig
+    num_agents: int
+
+    @nn.compact
+    def __call__(self, h, obs):
+        cfg = self.cfg
+        a = obs.agent_obs.shape[-2]
+        v = MLP(cfg.actor_mlp, name="mlp")(obs.agent_obs.reshape(a * OBS_DIM))
+        h, out = nn.GRUCell(cfg.gru_hidden, name="gru")(h, v)
+        mean = nn.Dense(a * ACTION_DIM, kernel_init=nn.initializers.orthogonal(cfg.mean_init_gain),
+                        bias_init=nn.initializers.zeros, name="mean")(out)
+        log_std = self.param("log_std", nn.initializers.constant(cfg.log_std_init), (ACTION_DIM,))
+        return h, mean.reshape(a, ACTION_DIM), log_std
+
+
+def disturbance_graph(obs):
+    """Node inputs ``W_t (E, 4)`` of the magnitude GNN: agents carry w_t, goals/obstacles zero."""
+    a = obs.disturbance.shape[-2]
+    e = obs.entity_mask.shape[-1]
+    pad = jnp.zeros((e - a, obs.disturbance.shape[-1]), obs.disturbance.dtype)
+    return jnp.concatenate([obs.disturbance, pad], axis=-2)
+
+
+class GNNMagnitude(nn.Module):
+    """Unsaturated magnitude ``SSM(z_{t:0})``, ``z_t = Phi(W_t)`` (Corollary 1's operator M).
+
+    The disturbance graph does not depend on the ego, so ``Phi`` runs once per environment and
+    each agent reads its own node; the SSM then runs node-wise (shared parameters).
+    """
+
+    cfg: PolicyConfig
+
+    @nn.compact
+    def __call__(self, xi, obs):
+        cfg = self.cfg
+        a = obs.disturbance.shape[-2]
+        z = MagnitudeGNN(cfg.mag_gnn_features, cfg.mag_gnn_heads, cfg.mag_self_loops, name="gnn")(
+            disturbance_graph(obs), obs.adj, obs.entity_mask)[:a]  # (A, z)
+        xi, s = _ssm(cfg, 1, "ssm").step(xi, z)
+        return xi, s[..., 0]
+
+
+class CentralizedMagnitude(nn.Module):
+    """Ablation 2 magnitude: the SSM on the concatenated disturbances of all N agents (no GNN)."""
+
+    cfg: PolicyConfig
+    num_agents: int
+
+    @nn.compact
+    def __call__(self, xi, obs):
+        a = obs.disturbance.shape[-2]
+        xi, s = _ssm(self.cfg, a, "ssm").step(xi, obs.disturbance.reshape(a * DIST_DIM))
+        return xi, s
+
+
+class Actor(nn.Module):
+    """One step of the policy for one environment: ``(carry, obs) -> (carry, StepOutput)``."""
+
+    cfg: PolicyConfig
+    num_agents: int  # training N (only used by the centralized actor)
+
+    def setup(self):
+        cfg = self.cfg
+        if cfg.centralized_actor:
+            self.direction = CentralizedDirection(cfg, self.num_agents)
+            self.magnitude = CentralizedMagnitude(cfg, self.num_agents)
+        else:
+            self.direction = GNNDirection(cfg)
+            if cfg.is_mad:
+                self.magnitude = GNNMagnitude(cfg)
+        if cfg.is_mad and cfg.learn_kp:
+            self.log_kp = self.param("log_kp", nn.initializers.constant(math.log(cfg.kp)), ())
+
+    def _check(self, obs):
+        a = obs.agent_obs.shape[-2]
+        if self.cfg.centralized_actor and a != self.num_agents:
+            raise ValueError(
+                f"variant 'centralized_actor' was built for N={self.num_agents} agents (its MLP input is the "
+                f"concatenation of {self.num_agents} agents' observations) and cannot run with {a} agents; "
+                "use a GNN variant to change the number of agents")
+
+    def kp(self):
+        if self.cfg.learn_kp:
+            return jnp.exp(self.log_kp)
+        return jnp.asarray(self.cfg.kp, jnp.float32)
+
+    def base_controller(self, obs):
+        """``u_base = K_p (g - p)``; ``g - p = agent_obs[:, 4:6]``."""
+        return self.kp() * obs.agent_obs[..., 4:6]
+
+    def __call__(self, carry: PolicyCarry, obs):
+        self._check(obs)
+        gru, mean, log_std = self.direction(carry.gru, obs)
+        a = obs.agent_obs.shape[-2]
+        if not self.cfg.is_mad:
+            out = StepOutput(mean=mean, log_std=log_std, magnitude=jnp.ones((a,), mean.dtype),
+                             u_base=jnp.zeros_like(mean))
+            return PolicyCarry(lru=carry.lru, gru=gru), out
+        lru, s = self.magnitude(carry.lru, obs)
+        magnitude = jnp.minimum(jnp.abs(s), self.cfg.m_max)
+        out = StepOutput(mean=mean, log_std=log_std, magnitude=magnitude, u_base=self.base_controller(obs))
+        return PolicyCarry(lru=lru, gru=gru), out
+
+    def magnitude_unsaturated(self, xi, obs):
+        """``SSM(z_{t:0})`` before ``|.|`` and the ``m_max`` saturation: ``(xi, s (A,))``."""
+        self._check(obs)
+        return self.magnitude(xi, obs)
+
+
+class GNNCritic(nn.Module):
+    """Default critic: the direction-GNN architecture (own parameters) on agent i's ego graph,
+    mean-pooled over active nodes, then an MLP -> value ``(A,)``."""
+
+    cfg: PolicyConfig
+
+    @nn.compact
+    def __call__(self, obs):
+        cfg = self.cfg
+        x = obs.node_feats[..., :NODE_DIM]
+        h = _direction_gnn(cfg, "gnn")(x, obs.entity_type, obs.edge_dist, obs.adj, obs.entity_mask)
+        h = masked_mean(h, obs.entity_mask)  # (A, hidden)
+        v = nn.Dense(1, name="value")(MLP(cfg.critic_mlp, name="mlp")(h))[..., 0]
+        return jnp.where(obs.agent_mask, v, 0.0)
+
+
+class MLPCritic(nn.Module):
+    """Ablation 3 critic: MLP on the concatenated observations of all N agents -> ``(A,)`` values."""
+
+    cfg: PolicyConfig
+    num_agents: int
+
+    @nn.compact
+    def __call__(self, obs):
+        a = obs.agent_obs.shape[-2]
+        if a != self.num_agents:
+            raise ValueError(
+                f"variant 'mlp_critic' has a centralized critic built for N={self.num_agents} agents and cannot "
+                f"evaluate {a} agents (the actor itself runs at any N)")
+        v = nn.Dense(a, name="value")(MLP(self.cfg.critic_mlp, name="mlp")(obs.agent_obs.reshape(a * OBS_DIM)))
+        return jnp.where(obs.agent_mask, v, 0.0)
+
+
+# --------------------------------------------------------------------------------------------
+# the policy object
+
+
+class Policy(NamedTuple):
+    """Pure functions of the policy (all per environment; vmap over environments / time).
+
+    init(key, obs=None) -> params {"actor": ..., "critic": ...}
+    initial_carry(batch_shape=(), num_agents=None) -> PolicyCarry of zeros
+    act(params, carry, obs, key, deterministic=False) -> (carry, ActionRecord)
+    step(params, carry, obs) -> (carry, StepOutput)            (no sampling, no reset)
+    evaluate_sequence(params, obs_seq, actions_seq, resets=None, carry0=None) -> (log_prob (T, A), entropy (T, A))
+    log_prob(params_actor_output: StepOutput, record: ActionRecord) -> (A,)
+    value(params, obs) -> (A,)
+    num_params(params) -> dict
+    magnitude_gain_bound(params, max_degree) -> scalar upper bound on gamma(M)
+    """
+
+    config: PolicyConfig
+    env_params: Any
+    init: Callable
+    initial_carry: Callable
+    act: Callable
+    step: Callable
+    evaluate_sequence: Callable
+    log_prob: Callable
+    value: Callable
+    num_params: Callable
+    magnitude_gain_bound: Callable
+    magnitude_unsaturated: Callable
+    actor_module: nn.Module
+    critic_module: nn.Module
+
+
+def dummy_observation(env_params, num_agents: Optional[int] = None):
+    """An observation of the scenario ``env_params`` (with ``max_agents = num_agents`` if given), for ``init``."""
+    from envs.navigation import reset
+
+    if num_agents is not None and num_agents != env_params.max_agents:
+        env_params = dataclasses.replace(env_params, max_agents=num_agents)
+    shapes = jax.eval_shape(lambda k: reset(k, env_params, env_params.max_agents)[1], jax.random.PRNGKey(0))
+    obs = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    e = obs.entity_mask.shape[-1]
+    a = obs.agent_mask.shape[-1]
+    types = jnp.concatenate([jnp.zeros(a), jnp.ones(a), jnp.full(e - 2 * a, 2)]).astype(obs.entity_type.dtype)
+    return obs.replace(entity_type=types, entity_mask=jnp.ones_like(obs.entity_mask),
+                       agent_mask=jnp.ones_like(obs.agent_mask))
+
+
+def count_params(tree) -> int:
+    return int(sum(x.size for x in jax.tree_util.tree_leaves(tree)))
+
+
+def make_policy(config: PolicyConfig, env_params) -> Policy:
+    """Build the pure functions of the policy for ``config`` on the scenario ``env_params``.
+
+    Parameters do not depend on N for the GNN variants: params from a policy made at N=5 work with
+    the functions of a policy made at N=50 (and the functions infer N from the observation).
+    """
+    if not isinstance(config, PolicyConfig):
+        raise TypeError(f"config must be a PolicyConfig, got {type(config).__name__}")
+    n_train = env_params.max_agents if config.num_agents is None else config.num_agents
+    if (config.centralized_actor or config.centralized_critic) and n_train != env_params.max_agents:
+        raise ValueError(
+            f"PolicyConfig.num_agents={n_train} differs from env_params.max_agents={env_params.max_agents}: "
+            f"variant {config.variant!r} has a centralized part that only runs at its training N")
+    actor = Actor(config, n_train)
+    critic = MLPCritic(config, n_train) if config.centralized_critic else GNNCritic(config)
+
+    def initial_carry(batch_shape=(), num_agents=None):
+        a = env_params.max_agents if num_agents is None else num_agents
+        batch_shape = tuple(batch_shape)
+        if config.centralized_actor:
+            return PolicyCarry(lru=jnp.zeros(batch_shape + (config.lru_states,), jnp.complex64),
+                               gru=jnp.zeros(batch_shape + (config.gru_hidden,), jnp.float32))
+        n_lru = config.lru_states if config.is_mad else 0
+        return PolicyCarry(lru=jnp.zeros(batch_shape + (a, n_lru), jnp.complex64),
+                           gru=jnp.zeros(batch_shape + (a, config.gru_hidden), jnp.float32))
+
+    @jax.jit
+    def _init(key, obs):
+        k_actor, k_critic = jax.random.split(key)
+        carry = initial_carry(num_agents=obs.agent_obs.shape[-2])
+        return {"actor": actor.init(k_actor, carry, obs)["params"], "critic": critic.init(k_critic, obs)["params"]}
+
+    def init(key, obs=None):
+        """Parameters ``{"actor": ..., "critic": ...}``; ``obs`` (one environment) fixes the shapes of
+        the centralized parts (default: an observation of ``env_params``)."""
+        if obs is None:
+            obs = dummy_observation(env_params, n_train)
+        return _init(key, obs)
+
+    def step(params, carry, obs):
+        return actor.apply({"params": params["actor"]}, carry, obs)
+
+    def log_prob(out: StepOutput, record: ActionRecord, agent_mask=None):
+        """``log pi`` of the stored ``record`` under the actor outputs ``out`` (PPO ratio numerator)."""
+        if config.is_mad:
+            learnable = config.learn_kp
+            d = reconstruct_direction(record.direction, record.magnitude, out.magnitude,
+                                      record.u_base if learnable else None, out.u_base if learnable else None)
+            lp = mad_log_prob(out.mean, out.log_std, d, out.magnitude, config.eps, config.direction_clip)
+        else:
+            lp = gaussian_log_prob(record.action, out.mean, out.log_std)
+        return lp if agent_mask is None else jnp.where(agent_mask, lp, 0.0)
+
+    def act(params, carry, obs, key, deterministic: bool = False):
+        carry = reset_carry(carry, obs.t == 0)
+        carry, out = step(params, carry, obs)
+        mask = obs.agent_mask
+        if deterministic:
+            y = out.mean
+        else:
+            y = out.mean + jnp.exp(out.log_std) * jax.random.normal(key, out.mean.shape, out.mean.dtype)
+        if config.is_mad:
+            direction = jnp.tanh(y)
+            action = out.u_base + out.magnitude[:, None] * direction
+        else:
+            direction = action = y
+        m = mask[:, None]
+        partial = ActionRecord(action=jnp.where(m, action, 0.0), log_prob=None, u_base=jnp.where(m, out.u_base, 0.0),
+                               magnitude=jnp.where(mask, out.magnitude, 0.0), direction=jnp.where(m, direction, 0.0),
+                               entropy=jnp.where(mask, gaussian_entropy(out.log_std, mask.shape), 0.0),
+                               mean=jnp.where(m, out.mean, 0.0))
+        # the sampled log-prob goes through exactly the re-evaluation path (ratio 1 at equal params)
+        record = partial.replace(log_prob=log_prob(out, partial, mask))
+        return carry, record
+
+    def evaluate_sequence(params, obs_seq, actions_seq: ActionRecord, resets=None, carry0=None):
+        """Re-run the recurrences over ``T`` steps (``lax.scan``, exact BPTT) and re-evaluate
+        ``log pi`` of the stored actions. ``resets (T,)`` bool (default ``obs_seq.t == 0``) zero the
+        carry before that step; ``carry0`` (default zeros) is the carry before step 0."""
+        if resets is None:
+            resets = obs_seq.t == 0
+        if carry0 is None:
+            carry0 = initial_carry(num_agents=obs_seq.agent_obs.shape[-2])
+
+        def body(carry, inp):
+            obs, rec, reset = inp
+            carry = reset_carry(carry, reset)
+            carry, out = step(params, carry, obs)
+            lp = log_prob(out, rec, obs.agent_mask)
+            ent = jnp.where(obs.agent_mask, gaussian_entropy(out.log_std, obs.agent_mask.shape), 0.0)
+            return carry, (lp, ent)
+
+        _, (lp, ent) = jax.lax.scan(body, carry0, (obs_seq, actions_seq, jnp.asarray(resets, bool)))
+        return lp, ent
+
+    def value(params, obs):
+        return critic.apply({"params": params["critic"]}, obs)
+
+    def num_params(params):
+        counts = {"actor": count_params(params["actor"]), "critic": count_params(params["critic"])}
+        counts["total"] = counts["actor"] + counts["critic"]
+        for part in ("direction", "magnitude"):
+            if part in params["actor"]:
+                counts[f"actor/{part}"] = count_params(params["actor"][part])
+        return counts
+
+    def magnitude_gain_bound(params, max_degree=None):
+        """Upper bound on the l2 gain of ``w -> SSM(Phi(w))`` (>= gain of ``w -> M``, since
+        ``|min(|s|, m_max)| <= |s|``): ``gamma(SSM) * gamma(Phi)`` (Corollary 1).
+
+        ``max_degree``: the largest node degree of the disturbance graphs the bound must cover
+        (``None``: ``E - 1`` for the scenario's ``E``, i.e. every graph). Ignored by the
+        centralized actor, whose magnitude has no GNN."""
+        if not config.is_mad:
+            raise ValueError("variant 'no_stability' has no magnitude operator")
+        mag = params["actor"]["magnitude"]
+        g_ssm = ssm_gain_bound(mag["ssm"])
+        if config.centralized_actor:
+            return g_ssm
+        if max_degree is None:
+            max_degree = 2 * env_params.max_agents + env_params.num_obstacles - 1
+        return g_ssm * magnitude_gnn_gain_bound(mag["gnn"], max_degree, config.mag_self_loops, config.mag_gnn_heads)
+
+    def magnitude_unsaturated(params, xi, obs):
+        return actor.apply({"params": params["actor"]}, xi, obs, method=Actor.magnitude_unsaturated)
+
+    return Policy(config=config, env_params=env_params, init=init, initial_carry=initial_carry, act=act, step=step,
+                  evaluate_sequence=evaluate_sequence, log_prob=log_prob, value=value, num_params=num_params,
+                  magnitude_gain_bound=magnitude_gain_bound, magnitude_unsaturated=magnitude_unsaturated,
+                  actor_module=actor, critic_module=critic)
+
+
+def lru_decay_rate(params) -> jax.Array:
+    """``max |lambda|`` of the magnitude LRU: the free state decays at least this fast."""
+    return lru_max_modulus(params["actor"]["magnitude"]["ssm"]["lru"])
+
+
+def parameter_counts(env_params, variants: Sequence[str] = VARIANTS, **overrides) -> dict:
+    """``{variant: {"actor": n, "critic": n, "total": n, ...}}`` at the given scenario."""
+    out = {}
+    for v in variants:
+        pol = make_policy(PolicyConfig(variant=v, **overrides), env_params)
+        params = jax.eval_shape(pol.init, jax.random.PRNGKey(0))
+        out[v] = pol.num_params(params)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# empirical gain of the magnitude operator
+
+
+def estimate_magnitude_gain(policy: Policy, params, obs, key, horizon: int = 20, steps: int = 200,
+                            lr: float = 0.05, restarts: int = 2):
+    """Estimate ``sup_w ||SSM(Phi(w))||_2 / ||w||_2`` by gradient ascent over disturbance sequences.
+
+    ``obs`` fixes the graph (adjacency, masks); the disturbance ``w (horizon, A, 4)`` is the free
+    variable (rows of padded agents are masked). Gradient ascent (Adam) on ``log ||M(w)|| -
+    log ||w||`` from ``restarts`` random starts; returns the best ratio seen. Uses the unsaturated
+    magnitude, so it is a lower bound on the true gain and must never exceed
+    ``policy.magnitude_gain_bound``.
+    """
+    import optax
+
+    a = obs.agent_obs.shape[-2]
+    xi0 = policy.initial_carry(num_agents=a).lru
+    wmask = obs.agent_mask[None, :, None].astype(jnp.float32)
+
+    def ratio_log(w):
+        w = w * wmask
+
+        def body(xi, w_t):
+            xi, s = policy.magnitude_unsaturated(params, xi, obs.replace(disturbance=w_t, t=jnp.ones((), jnp.int32)))
+            return xi, s
+
+        _, s = jax.lax.scan(body, xi0, w)
+        num = jnp.sum(s**2 * obs.agent_mask)
+        return 0.5 * (jnp.log(num + 1e-30) - jnp.log(jnp.sum(w**2) + 1e-30))
+
+    opt = optax.adam(lr)
+    grad = jax.value_and_grad(ratio_log)
+
+    def run(k):
+        w = jax.random.normal(k, (horizon, a, DIST_DIM))
+
+        def body(c, _):
+            w, st, best = c
+            val, g = grad(w)
+            upd, st = opt.update(jax.tree_util.tree_map(lambda x: -x, g), st)
+            return (optax.apply_updates(w, upd), st, jnp.maximum(best, val)), None
+
+        (w, _, best), _ = jax.lax.scan(body, (w, opt.init(w), -jnp.inf), None, length=steps)
+        return jnp.maximum(best, ratio_log(w))
+
+    best = jax.vmap(run)(jax.random.split(key, restarts))
+    return jnp.exp(jnp.max(best))
