@@ -1,0 +1,426 @@
+"""MAD-GNN policy: API, action construction, log-probabilities and their re-evaluation, recurrence
+(step vs sequence, BPTT), padding and N-transfer, ablations and critics."""
+import dataclasses
+
+import distrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs.navigation import EnvParams, reset, reset_to, step
+from mad_gnn.policy import (VARIANTS, ActionRecord, PolicyConfig, gaussian_log_prob, log1m_tanh_sq, mad_log_prob,
+                            make_policy, parameter_counts, reconstruct_direction)
+
+ENV = EnvParams(max_agents=4, num_obstacles=2, episode_length=10)
+T = 24  # rollouts cross two episode boundaries (t = 10, 20)
+N_ENVS = 3
+
+
+def tree_stack(xs, axis=0):
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a, axis), *xs)
+
+
+def make_rollout(policy, env, num_agents, horizon=T, deterministic=False, disturbance_scale=1.0):
+    """Jitted rollout of one environment with automatic resets; returns (obs_seq, records, states)."""
+
+    def run(params, key):
+        k0, key = jax.random.split(key)
+        state, obs = reset(k0, env, num_agents)
+
+        def body(c, k):
+            state, obs, carry = c
+            k_act, k_env, k_reset = jax.random.split(k, 3)
+            carry, rec = policy.act(params, carry, obs, k_act, deterministic)
+            w = env.disturbance_std * disturbance_scale * jnp.exp(-env.disturbance_decay * (state.t + 1.0)) \
+                * jax.random.normal(k_env, (env.max_agents, 4))
+            state2, obs2, _, _, done, _ = step(k_env, state, rec.action, env, disturbance=w)
+            fresh_state, fresh_obs = reset(k_reset, env, num_agents)
+            pick = lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(done, x, y), a, b)
+            return (pick(fresh_state, state2), pick(fresh_obs, obs2), carry), (obs, rec)
+
+        carry = policy.initial_carry()
+        _, (obs_seq, recs) = jax.lax.scan(body, (state, obs, carry), jax.random.split(key, horizon))
+        return obs_seq, recs
+
+    return jax.jit(run)
+
+
+ROLLOUT_VARIANTS = ("mad_gnn", "no_stability", "centralized_actor")  # mlp_critic has the mad_gnn actor
+
+
+@pytest.fixture(scope="module")
+def setups():
+    """Per variant: policy, params, a rollout and jitted functions (compiled once per module)."""
+    out = {}
+    for variant in VARIANTS:
+        policy = make_policy(PolicyConfig(variant=variant), ENV)
+        params = policy.init(jax.random.PRNGKey(0))
+        s = dict(policy=policy, params=params, act=jax.jit(policy.act, static_argnames="deterministic"),
+                 evaluate=jax.jit(policy.evaluate_sequence), value=jax.jit(policy.value))
+        if variant in ROLLOUT_VARIANTS:
+            s["rollout"] = make_rollout(policy, ENV, ENV.max_agents - 1)
+            s["obs"], s["recs"] = s["rollout"](params, jax.random.PRNGKey(1))
+        out[variant] = s
+    out["mlp_critic"]["obs"] = out["mad_gnn"]["obs"]
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# configuration and API
+
+
+@pytest.mark.parametrize("field,value", [("variant", "informarl"), ("m_max", 0.0), ("kp", -1.0), ("eps", 0.0),
+                                         ("lru_r_min", 0.95), ("gru_hidden", 0), ("actor_mlp", (64, 0)),
+                                         ("direction_clip", 1.0), ("num_agents", 0)])
+def test_config_validation_names_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        PolicyConfig(**{field: value})
+
+
+def test_config_is_hashable():
+    assert hash(PolicyConfig(actor_mlp=[32, 32])) == hash(PolicyConfig(actor_mlp=(32, 32)))
+
+
+def test_record_shapes_and_action_construction(setups):
+    for variant in ROLLOUT_VARIANTS:
+        s = setups[variant]
+        r, obs = s["recs"], s["obs"]
+        a = ENV.max_agents
+        assert r.action.shape == (T, a, 2) and r.log_prob.shape == (T, a) and r.magnitude.shape == (T, a)
+        assert r.direction.shape == (T, a, 2) and r.u_base.shape == (T, a, 2) and r.entropy.shape == (T, a)
+        mask = np.asarray(obs.agent_mask)
+        assert np.isfinite(np.asarray(r.log_prob)).all()
+        assert (np.asarray(r.action)[~mask] == 0).all() and (np.asarray(r.log_prob)[~mask] == 0).all()
+        if variant == "no_stability":
+            np.testing.assert_array_equal(r.action, r.direction)
+            assert (np.asarray(r.u_base) == 0).all()
+            continue
+        np.testing.assert_allclose(r.action, r.u_base + r.magnitude[..., None] * r.direction, atol=1e-6)
+        np.testing.assert_allclose(r.u_base, 0.5 * obs.agent_obs[..., 4:6] * mask[..., None], atol=1e-7)
+        assert (np.abs(np.asarray(r.direction)) <= 1).all()
+        assert (np.asarray(r.magnitude) >= 0).all() and (np.asarray(r.magnitude) <= 2.0).all()
+
+
+def test_initial_carry_shapes():
+    pol = make_policy(PolicyConfig(), ENV)
+    c = pol.initial_carry((2, 3))
+    assert c.lru.shape == (2, 3, ENV.max_agents, 64) and c.lru.dtype == jnp.complex64
+    assert c.gru.shape == (2, 3, ENV.max_agents, 64)
+    assert (np.asarray(c.gru) == 0).all()
+
+
+def test_parameter_counts_about_50k():
+    counts = parameter_counts(EnvParams(max_agents=5, num_obstacles=3))
+    for variant, c in counts.items():
+        assert 30_000 < c["actor"] < 70_000, (variant, c)
+        assert c["total"] == c["actor"] + c["critic"]
+    assert counts["mlp_critic"]["actor"] == counts["mad_gnn"]["actor"]
+    assert counts["no_stability"]["actor"] == counts["mad_gnn"]["actor/direction"]
+
+
+# --------------------------------------------------------------------------------------------
+# log-probabilities
+
+
+def test_log_prob_matches_distrax_change_of_variables():
+    """log pi(u) for u = u_base + M tanh(y) against distrax's bijector log-determinants."""
+    key = jax.random.PRNGKey(5)
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    mu = jax.random.normal(k1, (6, 2))
+    log_std = jnp.array([-0.3, 0.2])
+    m = jax.random.uniform(k2, (6,), minval=0.05, maxval=2.0)
+    u_base = jax.random.normal(k3, (6, 2))
+    y = mu + jnp.exp(log_std) * jax.random.normal(k4, (6, 2))
+    d = jnp.tanh(y)
+    u = u_base + m[:, None] * d
+    ours = mad_log_prob(mu, log_std, d, m, eps=1e-12)
+    for i in range(6):
+        bij = distrax.Chain([distrax.ScalarAffine(shift=u_base[i], scale=m[i]), distrax.Tanh()])
+        dist = distrax.Transformed(distrax.MultivariateNormalDiag(mu[i], jnp.exp(log_std)), distrax.Block(bij, 1))
+        np.testing.assert_allclose(ours[i], dist.log_prob(u[i]), rtol=2e-4, atol=2e-4)
+
+
+def test_stable_tanh_log_det():
+    y = jnp.array([-30.0, -5.0, -0.1, 0.0, 0.3, 4.0, 40.0])
+    np.testing.assert_allclose(log1m_tanh_sq(y)[1:-1], np.log(1 - np.tanh(np.asarray(y[1:-1], np.float64)) ** 2),
+                               rtol=1e-4)
+    assert np.isfinite(np.asarray(log1m_tanh_sq(y))).all()
+
+
+def test_saturated_direction_stays_finite():
+    lp = mad_log_prob(jnp.zeros((1, 2)), jnp.zeros(2), jnp.array([[1.0, -1.0]]), jnp.array([0.5]))
+    assert np.isfinite(np.asarray(lp)).all()
+
+
+def test_reconstruct_direction_avoids_cancellation():
+    d_old = jnp.array([[0.3, -0.99]])
+    np.testing.assert_array_equal(reconstruct_direction(d_old, jnp.array([0.7]), jnp.array([0.7])), d_old)
+    np.testing.assert_allclose(reconstruct_direction(d_old, jnp.array([0.7]), jnp.array([1.4])), d_old / 2)
+    np.testing.assert_array_equal(reconstruct_direction(d_old, jnp.array([0.0]), jnp.array([0.0])), d_old)
+
+
+def test_reevaluated_log_prob_equals_sampled_and_ratio_is_one(setups):
+    for variant in ROLLOUT_VARIANTS:
+        s = setups[variant]
+        lp, ent = s["evaluate"](s["params"], s["obs"], s["recs"])
+        np.testing.assert_allclose(lp, s["recs"].log_prob, atol=1e-5, rtol=1e-6)
+        np.testing.assert_allclose(ent, s["recs"].entropy, atol=1e-6)
+        # same computation layout (single env, jit): bitwise identical, PPO ratio exactly 1
+        ratio = np.asarray(jnp.exp(lp - s["recs"].log_prob))
+        assert (ratio == 1.0).all(), (variant, np.abs(ratio - 1).max())
+
+
+def test_ratio_under_vmap_and_grad(setups):
+    """Vmapped over environments and inside value_and_grad the ratio is 1 up to float32 rounding
+    (XLA may order reductions differently for other batch shapes)."""
+    s = setups["mad_gnn"]
+    policy, params = s["policy"], s["params"]
+    keys = jax.random.split(jax.random.PRNGKey(11), N_ENVS)
+    obs, recs = tree_stack([s["rollout"](params, k) for k in keys])
+
+    def loss(p, obs, recs):
+        lp, ent = jax.vmap(policy.evaluate_sequence, in_axes=(None, 0, 0))(p, obs, recs)
+        ratio = jnp.exp(lp - recs.log_prob)
+        return jnp.mean(ratio), ratio
+
+    (l, ratio), g = jax.jit(jax.value_and_grad(loss, has_aux=True))(params, obs, recs)
+    np.testing.assert_allclose(ratio, 1.0, atol=1e-5)
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(g))
+    # BPTT reaches the recurrent parameters of both the magnitude (LRU) and the direction (GRU)
+    lru_grad = g["actor"]["magnitude"]["ssm"]["lru"]["nu"]
+    gru_grad = jax.tree_util.tree_leaves(g["actor"]["direction"]["gru"])
+    assert float(jnp.abs(lru_grad).sum()) > 0 and sum(float(jnp.abs(x).sum()) for x in gru_grad) > 0
+
+
+def test_reevaluation_under_new_parameters_matches_direct_formula(setups):
+    """With perturbed parameters, log pi of the stored action equals the change-of-variables formula
+    evaluated in float64 from u itself: D = (u - u_base) / M_new."""
+    s = setups["mad_gnn"]
+    policy, obs, recs = s["policy"], s["obs"], s["recs"]
+    new = jax.tree_util.tree_map(lambda p: p * 1.05, s["params"])
+    lp_new, _ = s["evaluate"](new, obs, recs)
+
+    def outputs(params):
+        def body(carry, inp):
+            o, reset = inp
+            carry = jax.tree_util.tree_map(lambda c: jnp.where(reset, 0 * c, c), carry)
+            carry, out = policy.step(params, carry, o)
+            return carry, out
+
+        return jax.lax.scan(body, policy.initial_carry(), (obs, obs.t == 0))[1]
+
+    out = jax.jit(outputs)(new)
+    u = np.asarray(recs.action, np.float64)
+    m_new = np.asarray(out.magnitude, np.float64)
+    d = (u - np.asarray(recs.u_base, np.float64)) / m_new[..., None]
+    lim = 1 - 1e-6
+    y = np.arctanh(np.clip(d, -lim, lim))
+    sd = np.exp(np.asarray(out.log_std, np.float64))[:, None, :]
+    mean = np.asarray(out.mean, np.float64)
+    ref = (np.sum(-0.5 * ((y - mean) / sd) ** 2 - np.log(sd) - 0.5 * np.log(2 * np.pi), -1)
+           - 2 * np.log(m_new + 1e-6) - np.sum(np.log(1 - np.tanh(y) ** 2), -1))
+    mask = np.asarray(obs.agent_mask)
+    sat = (np.abs(d) > 1 - 1e-4).any(-1)  # float64 vs float32 clip inputs differ too much there
+    ok = mask & ~sat
+    assert ok.sum() > 20
+    np.testing.assert_allclose(np.asarray(lp_new)[ok], ref[ok], rtol=1e-3, atol=1e-3)
+    assert np.abs(np.asarray(lp_new) - np.asarray(recs.log_prob))[mask].max() > 1e-3  # it did change
+
+
+def test_deterministic_mode_uses_the_mean(setups):
+    s = setups["mad_gnn"]
+    policy, params = s["policy"], s["params"]
+    obs = jax.tree_util.tree_map(lambda x: x[3], s["obs"])
+    carry = policy.initial_carry()
+    _, r1 = s["act"](params, carry, obs, jax.random.PRNGKey(0), deterministic=True)
+    _, r2 = s["act"](params, carry, obs, jax.random.PRNGKey(1), deterministic=True)
+    np.testing.assert_array_equal(r1.action, r2.action)
+    mask = np.asarray(obs.agent_mask)
+    np.testing.assert_allclose(np.asarray(r1.direction)[mask], np.tanh(np.asarray(r1.mean))[mask], atol=1e-7)
+
+
+def test_no_stability_log_prob_is_the_gaussian(setups):
+    s = setups["no_stability"]
+    r = s["recs"]
+    out_lp = gaussian_log_prob(r.action, r.mean, s["params"]["actor"]["direction"]["log_std"])
+    mask = np.asarray(s["obs"].agent_mask)
+    np.testing.assert_allclose(np.asarray(r.log_prob)[mask], np.asarray(out_lp)[mask], rtol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------
+# recurrence
+
+
+def test_sequence_equals_stepwise_with_resets(setups):
+    """evaluate_sequence (one scan) resets where obs.t == 0 exactly like act does."""
+    s = setups["mad_gnn"]
+    obs = s["obs"]
+    assert int((np.asarray(obs.t) == 0).sum()) >= 3  # the rollout crosses episode boundaries
+    explicit, _ = s["evaluate"](s["params"], obs, s["recs"], obs.t == 0)
+    np.testing.assert_array_equal(explicit, s["recs"].log_prob)
+    # without the mid-sequence resets the result differs (the carry matters)
+    no_reset = jnp.zeros(T, bool).at[0].set(True)
+    other, _ = s["evaluate"](s["params"], obs, s["recs"], no_reset)
+    assert np.abs(np.asarray(other - explicit)[11:]).max() > 1e-4
+
+
+def test_bptt_gradient_equals_unrolled_loop(setups):
+    """The scan in evaluate_sequence differentiates exactly like a Python-unrolled recurrence
+    (across an episode reset at t = 10)."""
+    s = setups["mad_gnn"]
+    policy, params = s["policy"], s["params"]
+    steps = 3
+    obs, recs = jax.tree_util.tree_map(lambda x: x[9:9 + steps], (s["obs"], s["recs"]))
+    assert int(obs.t[1]) == 0  # a reset inside the window
+    first = jnp.zeros(steps, bool).at[0].set(True) | (obs.t == 0)
+    reset_at = np.asarray(obs.t) == 0
+
+    def scanned(p):
+        return jnp.sum(policy.evaluate_sequence(p, obs, recs, first)[0])
+
+    def unrolled(p):
+        carry, total = policy.initial_carry(), 0.0
+        for t in range(steps):
+            o = jax.tree_util.tree_map(lambda x: x[t], obs)
+            r = jax.tree_util.tree_map(lambda x: x[t], recs)
+            if t > 0 and reset_at[t]:
+                carry = policy.initial_carry()
+            carry, out = policy.step(p, carry, o)
+            total = total + jnp.sum(policy.log_prob(out, r, o.agent_mask))
+        return total
+
+    g1 = jax.jit(jax.grad(scanned))(params)
+    g2 = jax.jit(jax.grad(unrolled))(params)
+    for a, b in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g2)):
+        np.testing.assert_allclose(a, b, rtol=2e-3, atol=2e-4)
+
+
+# --------------------------------------------------------------------------------------------
+# stability-relevant exactness
+
+
+def test_zero_disturbance_gives_exactly_the_base_controller(setups):
+    for variant in ("mad_gnn", "centralized_actor"):
+        s = setups[variant]
+        obs = s["obs"].replace(disturbance=jnp.zeros_like(s["obs"].disturbance))
+        policy, params = s["policy"], s["params"]
+
+        def run(obs):
+            def body(carry, o):
+                carry, rec = policy.act(params, carry, o, jax.random.PRNGKey(0))
+                return carry, rec
+
+            return jax.lax.scan(body, policy.initial_carry(), obs)[1]
+
+        r = jax.jit(run)(obs)
+        assert (np.asarray(r.magnitude) == 0).all()
+        np.testing.assert_array_equal(r.action, r.u_base)
+
+
+# --------------------------------------------------------------------------------------------
+# padding, N-transfer, ablation constraints
+
+
+def _positions(n, seed):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(-0.9, 0.9, (n, 2)), rng.uniform(-0.7, 0.7, (n, 2)), rng.uniform(-0.7, 0.7, (2, 2))
+
+
+def test_padded_env_equals_unpadded_env(setups):
+    s = setups["mad_gnn"]
+    policy, params, act, value = s["policy"], s["params"], s["act"], s["value"]
+    agents, goals, obstacles = _positions(3, 0)
+    small_env = dataclasses.replace(ENV, max_agents=3)
+    _, obs_big = reset_to(ENV, agents, goals, obstacles)
+    _, obs_small = reset_to(small_env, agents, goals, obstacles)
+    w = jax.random.normal(jax.random.PRNGKey(0), (3, 4)) * 0.1
+    obs_big = obs_big.replace(disturbance=obs_big.disturbance.at[:3].set(w))
+    obs_small = obs_small.replace(disturbance=w)
+    _, r_big = act(params, policy.initial_carry(), obs_big, jax.random.PRNGKey(0), deterministic=True)
+    _, r_small = act(params, policy.initial_carry(num_agents=3), obs_small, jax.random.PRNGKey(0), deterministic=True)
+    np.testing.assert_allclose(r_big.action[:3], r_small.action, atol=1e-5)
+    np.testing.assert_allclose(r_big.magnitude[:3], r_small.magnitude, atol=1e-6)
+    np.testing.assert_allclose(r_big.log_prob[:3], r_small.log_prob, atol=1e-4)
+    np.testing.assert_allclose(value(params, obs_big)[:3], value(params, obs_small), atol=1e-5)
+
+
+def test_params_from_n5_run_at_n50():
+    env5, env50 = EnvParams(max_agents=5, num_obstacles=3), EnvParams(max_agents=50, num_obstacles=3)
+    pol5 = make_policy(PolicyConfig(), env5)
+    params = pol5.init(jax.random.PRNGKey(0))
+    pol50 = make_policy(PolicyConfig(), env50)
+    shapes50 = jax.eval_shape(pol50.init, jax.random.PRNGKey(0))
+    assert jax.tree_util.tree_map(jnp.shape, params) == jax.tree_util.tree_map(lambda x: x.shape, shapes50)
+    _, obs = jax.jit(reset, static_argnums=(1, 2))(jax.random.PRNGKey(1), env50, 50)
+    carry, rec = jax.jit(pol5.act)(params, pol50.initial_carry(), obs, jax.random.PRNGKey(2))
+    assert rec.action.shape == (50, 2) and np.isfinite(np.asarray(rec.action)).all()
+    assert jax.jit(pol5.value)(params, obs).shape == (50,)
+
+
+def test_centralized_parts_reject_other_n(setups):
+    s = setups["centralized_actor"]
+    other = dataclasses.replace(ENV, max_agents=ENV.max_agents + 1)
+    _, obs = reset(jax.random.PRNGKey(0), other, 3)
+    with pytest.raises(ValueError, match="centralized_actor"):
+        s["policy"].act(s["params"], s["policy"].initial_carry(num_agents=5), obs, jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="num_agents"):
+        make_policy(PolicyConfig(variant="centralized_actor", num_agents=3), ENV)
+    m = setups["mlp_critic"]
+    with pytest.raises(ValueError, match="mlp_critic"):
+        m["policy"].value(m["params"], obs)
+    # its actor is the MAD-GNN actor (same parameter tree), which runs at any N (test_params_from_n5_run_at_n50)
+    assert jax.tree_util.tree_structure(m["params"]["actor"]) == jax.tree_util.tree_structure(
+        setups["mad_gnn"]["params"]["actor"])
+
+
+def test_values_per_agent_and_vmap(setups):
+    for variant in ("mad_gnn", "mlp_critic"):  # the GNN critic is the same module in the other variants
+        s = setups[variant]
+        v = jax.jit(jax.vmap(s["policy"].value, in_axes=(None, 0)))(s["params"], s["obs"])
+        assert v.shape == (T, ENV.max_agents)
+        mask = np.asarray(s["obs"].agent_mask)
+        assert (np.asarray(v)[~mask] == 0).all() and np.isfinite(np.asarray(v)).all()
+
+
+def test_reconstruction_with_a_changed_base_controller():
+    d_old, m_old, m_new = jnp.array([[0.3, -0.9]]), jnp.array([0.7]), jnp.array([1.1])
+    ub_old, ub_new = jnp.array([[0.2, 0.1]]), jnp.array([[0.25, -0.3]])
+    u = ub_old + m_old[:, None] * d_old
+    d_new = reconstruct_direction(d_old, m_old, m_new, ub_old, ub_new)
+    np.testing.assert_allclose(ub_new + m_new[:, None] * d_new, u, atol=1e-6)
+
+
+def test_learnable_kp_is_positive_and_reevaluates(setups):
+    policy = make_policy(PolicyConfig(learn_kp=True, kp=0.8), ENV)
+    params = policy.init(jax.random.PRNGKey(0))
+    np.testing.assert_allclose(jnp.exp(params["actor"]["log_kp"]), 0.8, rtol=1e-6)
+    obs_seq = jax.tree_util.tree_map(lambda x: x[:4], setups["mad_gnn"]["obs"])
+    params2 = jax.tree_util.tree_map(lambda x: x, params)
+    params2["actor"]["log_kp"] = params["actor"]["log_kp"] - 5.0  # exp(.) stays positive
+
+    @jax.jit
+    def run(params, params2):
+        def body(carry, inp):
+            o, k = inp
+            return policy.act(params, carry, o, k)
+
+        _, recs = jax.lax.scan(body, policy.initial_carry(), (obs_seq, jax.random.split(jax.random.PRNGKey(1), 4)))
+        lp, _ = policy.evaluate_sequence(params, obs_seq, recs)
+        lp2, _ = policy.evaluate_sequence(params2, obs_seq, recs)
+        _, out2 = policy.step(params2, policy.initial_carry(), jax.tree_util.tree_map(lambda x: x[0], obs_seq))
+        return recs, lp, lp2, out2
+
+    recs, lp, lp2, out2 = run(params, params2)
+    np.testing.assert_allclose(lp, recs.log_prob, atol=1e-5)
+    assert np.isfinite(np.asarray(lp2)).all() and np.abs(np.asarray(lp2 - lp)).max() > 1e-3
+    np.testing.assert_allclose(out2.u_base, 0.8 * np.exp(-5.0) * obs_seq.agent_obs[0, :, 4:6], rtol=1e-5, atol=1e-8)
+
+
+def test_magnitude_gain_bound_is_finite(setups):
+    for variant in ("mad_gnn", "centralized_actor"):
+        s = setups[variant]
+        b = float(s["policy"].magnitude_gain_bound(s["params"]))
+        assert np.isfinite(b) and b > 0
+    with pytest.raises(ValueError):
+        setups["no_stability"]["policy"].magnitude_gain_bound(setups["no_stability"]["params"])
