@@ -715,3 +715,11 @@ def estimate_magnitude_gain(policy: Policy, params, obs, key, horizon: int = 20,
 
     best = jax.vmap(run)(jax.random.split(key, restarts))
     return jnp.exp(jnp.max(best))
+
+
+def magnitude_gain_report(policy: Policy, params, obs, key, **kwargs) -> dict:
+    """``{"estimate": empirical sup ||M(w)||/||w||, "bound": analytic gamma(SSM) gamma(Phi)}`` on the
+    graph of ``obs`` (the bound uses that graph's maximum degree)."""
+    max_degree = jnp.max(jnp.sum(obs.adj, axis=-1))
+    return {"estimate": estimate_magnitude_gain(policy, params, obs, key, **kwargs),
+            "bound": policy.magnitude_gain_bound(params, max_degree)}

@@ -1,5 +1,15 @@
 """Graph layers: dense masked attention vs the jraph segment reference, padding, zero preservation,
 the magnitude-GNN gain bound, equivariance, jit/vmap."""
+import os
+
+# XLA:CPU's multi-threaded Eigen pool can wedge (block_until_ready never returns, all workers idle)
+# on vmapped programs; seen here on 2 cores. Single-threaded Eigen avoids it. Effective when set
+# before the first computation of the session (ideally in conftest.py / the Makefile).
+if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,6 +20,8 @@ from mad_gnn.gnn import (DirectionGNN, MagnitudeGNN, dense_to_edges, edge_mask, 
                          magnitude_gnn_gain_bound, masked_mean, masked_softmax)
 
 E_MAX = 12  # every random graph is padded to this many nodes, so each function compiles once
+# Tests run small programs: XLA's backend optimisation level 0 halves compile time.
+fast_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
 HYP = dict(max_examples=20, deadline=None, derandomize=True)
 
 
@@ -51,8 +63,10 @@ def direction_gnn():
     g = random_graph(0, 8)
     model = DirectionGNN()
     params = model.init(jax.random.PRNGKey(0), g["x"], g["types"], g["dist"], g["adj"], g["mask"])
-    dense = jax.jit(lambda p, g: model.apply(p, g["x"], g["types"], g["dist"], g["adj"], g["mask"]))
-    segment = jax.jit(lambda p, x, t, e, s, r: model.apply(p, x, t, e, s, r, method=DirectionGNN.segment))
+    raw = lambda p, g: model.apply(p, g["x"], g["types"], g["dist"], g["adj"], g["mask"])
+    dense = fast_jit(raw)
+    dense.raw = raw
+    segment = fast_jit(lambda p, x, t, e, s, r: model.apply(p, x, t, e, s, r, method=DirectionGNN.segment))
     return model, params, dense, segment
 
 
@@ -63,8 +77,10 @@ def magnitude_gnn():
     for loops in (True, False):
         model = MagnitudeGNN(features=(16, 16), heads=2, self_loops=loops)
         params = model.init(jax.random.PRNGKey(1), g["x"][0, :, :4], g["adj"], g["mask"])
-        dense = jax.jit(lambda p, w, adj, mask, model=model: model.apply(p, w, adj, mask))
-        segment = jax.jit(lambda p, w, s, r, model=model: model.apply(p, w, s, r, method=MagnitudeGNN.segment))
+        raw = lambda p, w, adj, mask, model=model: model.apply(p, w, adj, mask)
+        dense = fast_jit(raw)
+        dense.raw = raw
+        segment = fast_jit(lambda p, w, s, r, model=model: model.apply(p, w, s, r, method=MagnitudeGNN.segment))
         out[loops] = (model, params, dense, segment)
     return out
 
@@ -128,7 +144,7 @@ def test_padding_does_not_change_outputs(direction_gnn, magnitude_gnn):
     model, params, _, _ = direction_gnn
     g = random_graph(3, 7, e_max=9)
     big = _embed(g, 5, 4)
-    run = jax.jit(lambda g: model.apply(params, g["x"], g["types"], g["dist"], g["adj"], g["mask"]))
+    run = fast_jit(lambda g: model.apply(params, g["x"], g["types"], g["dist"], g["adj"], g["mask"]))
     small_out, big_out = run(g), run(big)
     np.testing.assert_allclose(big_out[:, :9], small_out, atol=1e-5)
     assert (np.asarray(big_out[:, 9:]) == 0).all()
@@ -203,11 +219,11 @@ def test_jit_and_vmap_over_graphs(direction_gnn, magnitude_gnn):
     model, params, dense, _ = direction_gnn
     gs = [random_graph(s, 4 + s) for s in range(3)]
     batch = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *gs)
-    out = jax.jit(jax.vmap(dense, in_axes=(None, 0)))(params, batch)
+    out = fast_jit(jax.vmap(dense.raw, in_axes=(None, 0)))(params, batch)
     for i, g in enumerate(gs):
         np.testing.assert_allclose(out[i], dense(params, g), atol=1e-5)
     mmodel, mparams, mdense, _ = magnitude_gnn[False]
-    zb = jax.vmap(mdense, in_axes=(None, 0, 0, 0))(mparams, batch["x"][:, 0, :, :4], batch["adj"], batch["mask"])
+    zb = fast_jit(jax.vmap(mdense.raw, in_axes=(None, 0, 0, 0)))(mparams, batch["x"][:, 0, :, :4], batch["adj"], batch["mask"])
     np.testing.assert_allclose(zb[1], mdense(mparams, gs[1]["x"][0, :, :4], gs[1]["adj"], gs[1]["mask"]), atol=1e-5)
 
 

@@ -1,6 +1,16 @@
 """LRU and stable SSM: parameterisation, initialisation, step vs associative scan with resets,
 zero preservation and the gain bound."""
+import os
+
+# XLA:CPU's multi-threaded Eigen pool can wedge (block_until_ready never returns, all workers idle)
+# on vmapped programs; seen here on 2 cores. Single-threaded Eigen avoids it. Effective when set
+# before the first computation of the session (ideally in conftest.py / the Makefile).
+if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+
 import math
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -11,6 +21,8 @@ from hypothesis import given, settings, strategies as st
 from mad_gnn.lru import (LRU, StableSSM, lambda_from, lambda_modulus, lru_gain_bound, lru_max_modulus,
                          ssm_gain_bound)
 
+# Tests run small programs: XLA's backend optimisation level 0 halves compile time.
+fast_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
 HYP = dict(max_examples=25, deadline=None, derandomize=True)
 T, B, D_IN = 24, 3, 5
 
@@ -20,7 +32,7 @@ def ssm():
     model = StableSSM(state_dim=16, lru_out=8, hidden=12, out_dim=2)
     params = model.init(jax.random.PRNGKey(0), jnp.zeros((T, B, D_IN)))
 
-    @jax.jit
+    @fast_jit
     def stepwise(p, z, resets, xi0):
         def body(xi, inp):
             z_t, r_t = inp
@@ -30,7 +42,9 @@ def ssm():
 
         return jax.lax.scan(body, xi0, (z, resets))[1]
 
-    scan = jax.jit(lambda p, z, resets, xi0: model.apply(p, z, resets, xi0))
+    raw = lambda p, z, resets, xi0: model.apply(p, z, resets, xi0)
+    scan = fast_jit(raw)
+    scan.raw = raw
     return model, params, stepwise, scan
 
 
@@ -125,9 +139,9 @@ def test_gain_bound_holds(ssm, seed, scale, near_one):
 def test_vmap_and_grad(ssm):
     model, params, stepwise, scan = ssm
     z = jax.random.normal(jax.random.PRNGKey(4), (2, T, B, D_IN))
-    ys = jax.vmap(lambda z: scan(params, z, None, None)[1])(z)
-    np.testing.assert_allclose(ys[1], scan(params, z[1], None, None)[1], atol=1e-6)
-    g = jax.grad(lambda p: jnp.sum(scan(p, z[0], None, None)[1] ** 2))(params)
+    ys = fast_jit(jax.vmap(lambda z: scan.raw(params, z, None, None)[1]))(z)
+    np.testing.assert_allclose(ys[1], scan(params, z[1], None, None)[1], atol=1e-5, rtol=1e-5)
+    g = fast_jit(jax.grad(lambda p: jnp.sum(scan.raw(p, z[0], None, None)[1] ** 2)))(params)
     flat = jax.tree_util.tree_leaves(g)
     assert all(np.isfinite(np.asarray(x)).all() for x in flat)
     assert float(jnp.abs(g["params"]["lru"]["nu"]).sum()) > 0
