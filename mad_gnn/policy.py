@@ -477,12 +477,14 @@ class Policy(NamedTuple):
     init(key, obs=None) -> params {"actor": ..., "critic": ...}
     initial_carry(batch_shape=(), num_agents=None) -> PolicyCarry of zeros
     act(params, carry, obs, key, deterministic=False) -> (carry, ActionRecord)
+        (zeroes the carry first where obs.t == 0, i.e. at episode start)
     step(params, carry, obs) -> (carry, StepOutput)            (no sampling, no reset)
     evaluate_sequence(params, obs_seq, actions_seq, resets=None, carry0=None) -> (log_prob (T, A), entropy (T, A))
-    log_prob(params_actor_output: StepOutput, record: ActionRecord) -> (A,)
+    log_prob(out: StepOutput, record: ActionRecord, agent_mask=None) -> (A,)   log pi of a stored action
     value(params, obs) -> (A,)
-    num_params(params) -> dict
-    magnitude_gain_bound(params, max_degree) -> scalar upper bound on gamma(M)
+    num_params(params) -> dict {"actor", "critic", "total", "actor/direction", "actor/magnitude"}
+    magnitude_gain_bound(params, max_degree=None) -> scalar upper bound on gamma(M)
+    magnitude_unsaturated(params, xi, obs) -> (xi, SSM output (A,)) before |.| and m_max
     """
 
     config: PolicyConfig
