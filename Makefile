@@ -8,13 +8,18 @@ RUN    := JAX_PLATFORMS=$${JAX_PLATFORMS:-cpu} $(BIN)/python
 N      ?= 5
 SEEDS  ?= 1
 ARGS   ?=
+RUN_DIR ?= runs/mad_gnn_n5_s1
+EVAL_N ?= 5 7 10 20 50
+EPISODES ?= 100
 
-.PHONY: help venv test test-slow train bench-env bench-train clean
+.PHONY: help venv test test-slow train evaluate bench-env bench-train clean
 
 help:
 	@echo "make test          create .venv if needed, install, run the test suite on the CPU"
 	@echo "make train N=5     train the MAD-GNN policy (SEEDS=, ARGS='--key value ...')"
+	@echo "make evaluate RUN_DIR=runs/<name>   evaluate a run at N = EVAL_N (default 5 7 10 20 50)"
 	@echo "make bench-env     env steps/s table, writes experiments/results/bench_env.json"
+	@echo "make bench-train   training-loop env steps/s, writes experiments/results/bench_train.json"
 	@echo "make test-slow     the slow tests excluded from the default suite"
 
 # The environment is (re)built whenever pyproject.toml changes.
@@ -40,3 +45,9 @@ bench-env: $(STAMP)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis
+
+bench-train: $(STAMP)
+	$(RUN) -m experiments.bench_train $(ARGS)
+
+evaluate: $(STAMP)
+	$(RUN) -m experiments.evaluate --run $(RUN_DIR) --n $(EVAL_N) --episodes $(EPISODES)

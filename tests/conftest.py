@@ -3,6 +3,7 @@ import os
 import pathlib
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+import mad_gnn  # noqa: E402,F401  (sets the XLA:CPU flag before any test starts JAX)
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402

@@ -1,0 +1,58 @@
+"""`make bench-train`: env steps per second of the full training loop (rollout + PPO update).
+
+For each N and seed count, one program ``jit(vmap(trainer.run))`` over ``--updates`` updates is
+compiled (timed separately) and then timed by median over ``--repeats`` calls. Throughput counts
+the env steps of all seeds. Prints a table, writes experiments/results/bench_train.json.
+"""
+from __future__ import annotations
+
+import argparse
+
+import jax
+import jax.numpy as jnp
+
+from experiments.bench_common import machine, print_table, time_median, write_json
+from mad_gnn.config import TrainConfig
+from mad_gnn.ppo import make_trainer
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, nargs="+", default=[5, 10])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 8])
+    ap.add_argument("--updates", type=int, default=1, help="updates per timed call")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--variant", default="mad_gnn")
+    ap.add_argument("--num-envs", type=int, default=None)
+    ap.add_argument("--update-epochs", type=int, default=None)
+    ap.add_argument("--num-minibatches", type=int, default=None)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    rows = []
+    for n in args.n:
+        over = {"num_agents": n, "env.max_agents": n, "variant": args.variant}
+        for k in ("num_envs", "update_epochs", "num_minibatches"):
+            if getattr(args, k) is not None:
+                over[k] = getattr(args, k)
+        config = TrainConfig().replace(**over)
+        trainer = make_trainer(config)
+        for s in args.seeds:
+            state = jax.jit(jax.vmap(trainer.init))(jax.random.split(jax.random.PRNGKey(0), s))
+            run = jax.jit(jax.vmap(lambda st: trainer.run(st, args.updates)))
+            compile_s, med, runs = time_median(lambda st: run(st)[1]["episode_return"], state, repeats=args.repeats)
+            steps = s * args.updates * config.steps_per_update
+            rows.append({"N": n, "seeds": s, "env_steps_per_s": steps / med, "s_per_update": med / args.updates,
+                         "compile_s": compile_s, "runs_s": runs,
+                         "eta_2M_steps_min": config.total_env_steps / (steps / med) / 60 * s,
+                         "config": {k: getattr(config, k) for k in ("num_envs", "update_epochs", "num_minibatches")}})
+            print(f"N={n} seeds={s}: {rows[-1]['env_steps_per_s']:,.0f} env-steps/s, {med:.1f} s/update", flush=True)
+    info = machine()
+    print(f"\nmachine: {info}")
+    print_table(rows, [("N", "N"), ("seeds", "seeds"), ("env_steps_per_s", "env-steps/s (all seeds)"),
+                       ("s_per_update", "s/update"), ("eta_2M_steps_min", "min for 2M steps/seed"),
+                       ("compile_s", "compile s")])
+    print(f"wrote {write_json('bench_train', {'machine': info, 'variant': args.variant, 'rows': rows}, args.out)}")
+
+
+if __name__ == "__main__":
+    main()

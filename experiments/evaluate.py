@@ -1,0 +1,80 @@
+"""Evaluate a trained run on other team sizes, as one vmapped program.
+
+``python -m experiments.evaluate --run runs/<name> --n 5 7 10 20 50 --episodes 100``
+
+Deterministic actions, disturbance on. Per N: mean and std of the team return per episode, the
+goal-reach rate and collisions per agent, for every seed of the run (and their mean and std).
+Prints a table and writes ``<run>/eval.json`` (or ``--out``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import jax
+import numpy as np
+
+from experiments.bench_common import machine, print_table
+from mad_gnn import checkpoint as ckpt
+from mad_gnn.evaluate import check_sizes, evaluate
+from mad_gnn.ppo import make_trainer
+
+
+def load_run(run_dir):
+    """(config, vmapped RunnerState) of the latest checkpoint of a run directory."""
+    config = ckpt.read_config(run_dir)
+    trainer = make_trainer(config)
+    keys = jax.random.split(jax.random.PRNGKey(config.seed), config.num_seeds)
+    like = jax.eval_shape(jax.vmap(trainer.init), keys)
+    like = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), like)
+    step, state = ckpt.restore(run_dir, like)
+    return config, state, step
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--run", required=True, help="run directory (runs/<name>)")
+    ap.add_argument("--n", type=int, nargs="+", default=[5, 7, 10])
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=1234, help="evaluation seed (independent of training seeds)")
+    ap.add_argument("--chunk", type=int, default=64, help="episodes per vectorised chunk (memory bound)")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    try:
+        config, state, step = load_run(args.run)
+        check_sizes(config, args.n)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    per_seed = evaluate(config, state.params, args.n, args.episodes, seed=args.seed, chunk=args.chunk, stacked=True)
+    rows = []
+    for n in args.n:
+        r = [ps[n] for ps in per_seed]
+        means = np.array([x["return_mean"] for x in r])
+        rows.append({
+            "N": n, "return_mean": float(means.mean()), "return_std_episodes": float(np.mean([x["return_std"] for x in r])),
+            "return_std_seeds": float(means.std()), "return_per_agent": float(means.mean() / n),
+            "goal_reach_rate": float(np.mean([x["goal_reach_rate"] for x in r])),
+            "collisions_per_agent": float(np.mean([x["collisions_per_agent"] for x in r])),
+        })
+    wall = time.perf_counter() - t0
+    print(f"{args.run} ({config.variant}, trained at N={config.num_agents}, update {step}, {config.num_seeds} seed(s)); "
+          f"{args.episodes} episodes per N, deterministic, disturbance on; {wall:.0f} s")
+    print_table(rows, [("N", "N"), ("return_mean", "return"), ("return_std_episodes", "std (episodes)"),
+                       ("return_std_seeds", "std (seeds)"), ("return_per_agent", "return/agent"),
+                       ("goal_reach_rate", "goal reach"), ("collisions_per_agent", "collisions/agent")])
+    out = pathlib.Path(args.out) if args.out else pathlib.Path(args.run) / "eval.json"
+    out.write_text(json.dumps({"run": str(args.run), "variant": config.variant, "train_n": config.num_agents,
+                               "update": step, "episodes": args.episodes, "seed": args.seed, "wall_s": wall,
+                               "machine": machine(), "rows": rows, "per_seed": [list(ps.values()) for ps in per_seed]},
+                              indent=2))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

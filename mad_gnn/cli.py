@@ -1,0 +1,49 @@
+"""Command-line overrides of ``TrainConfig``: every field is a ``--flag`` (nested ones dotted)."""
+from __future__ import annotations
+
+import argparse
+import typing
+
+from mad_gnn.config import TrainConfig, field_types
+
+
+def _parser_for(tp):
+    """A string -> value converter for a config field's type hint."""
+    origin = typing.get_origin(tp)
+    args = [a for a in typing.get_args(tp) if a is not type(None)]
+    if origin is typing.Union and len(args) == 1:  # Optional[X]
+        inner = _parser_for(args[0])
+        return lambda s: None if s.lower() in ("none", "null") else inner(s)
+    if tp is bool:
+        def parse_bool(s):
+            if s.lower() in ("1", "true", "yes", "on"):
+                return True
+            if s.lower() in ("0", "false", "no", "off"):
+                return False
+            raise argparse.ArgumentTypeError(f"expected true/false, got {s!r}")
+        return parse_bool
+    if origin in (tuple, typing.Sequence) or tp in (tuple,) or str(origin) == "<class 'collections.abc.Sequence'>":
+        return lambda s: tuple(int(x) for x in s.split(",") if x)
+    if tp in (int, float, str):
+        return tp
+    return str
+
+
+def add_config_flags(parser: argparse.ArgumentParser) -> None:
+    defaults = TrainConfig().to_flat()
+    group = parser.add_argument_group("config fields (see mad_gnn/config.py, envs/navigation.py, mad_gnn/policy.py)")
+    for name, tp in field_types().items():
+        flag = "--" + name.replace("_", "-")
+        group.add_argument(flag, dest="cfg:" + name, type=_parser_for(tp), default=None, metavar=type_name(tp),
+                           help=f"default {defaults[name]!r}")
+
+
+def type_name(tp) -> str:
+    return getattr(tp, "__name__", str(tp).replace("typing.", ""))
+
+
+def config_from_args(args: argparse.Namespace, base: TrainConfig | None = None) -> TrainConfig:
+    """The base config (default ``TrainConfig()``) with every flag given on the command line applied."""
+    base = TrainConfig() if base is None else base
+    overrides = {k[4:]: v for k, v in vars(args).items() if k.startswith("cfg:") and v is not None}
+    return base.replace(**overrides) if overrides else base

@@ -1,0 +1,171 @@
+"""One frozen dataclass for every hyperparameter of a training run, validated at the boundary.
+
+``TrainConfig`` nests the environment (``EnvParams``) and the policy (``PolicyConfig``) so that a
+saved run is fully described by one JSON file. ``from_flat``/``to_flat`` map it to and from
+``{"lr": ..., "env.num_obstacles": ..., "policy.kp": ...}`` for the command line.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import typing
+from typing import Any
+
+from envs.navigation import EnvParams
+from mad_gnn.policy import VARIANTS, PolicyConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """PPO (Schulman et al. 2017) with the paper's settings as defaults.
+
+    Sizes: an update collects ``num_envs`` whole episodes (``episode_length`` steps each, so
+    3,200 env steps by default, as in the reference) and takes ``update_epochs`` x
+    ``num_minibatches`` gradient steps on minibatches of whole episodes, so BPTT through the
+    LRU and GRU is exact.
+    """
+
+    variant: str = "mad_gnn"
+    num_agents: int = 5  # team size trained on (the default of train(key)); data, not a shape
+    env: EnvParams = dataclasses.field(default_factory=EnvParams)
+    policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
+    total_env_steps: int = 2_000_000
+    num_envs: int = 128
+    update_epochs: int = 10
+    num_minibatches: int = 4
+    lr: float = 7e-4
+    critic_lr: float = 7e-4
+    adam_eps: float = 1e-5
+    max_grad_norm: float = 10.0
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    ent_coef: float = 0.01
+    vf_coef: float = 1.0
+    huber_delta: float = 10.0
+    value_norm: bool = True
+    value_norm_beta: float = 0.99999
+    normalize_advantages: bool = True
+    anneal_lr: bool = False
+    seed: int = 0
+    num_seeds: int = 1
+    checkpoint_every: int = 50  # updates between checkpoints (the CLI runs in segments of this size)
+    keep_checkpoints: int = 3
+
+    def __post_init__(self):
+        if isinstance(self.env, dict):
+            object.__setattr__(self, "env", EnvParams(**self.env))
+        if isinstance(self.policy, dict):
+            object.__setattr__(self, "policy", PolicyConfig(**self.policy))
+        # the policy's variant is the run's variant; one source of truth
+        if self.policy.variant != self.variant:
+            object.__setattr__(self, "policy", dataclasses.replace(self.policy, variant=self.variant))
+
+        def need(cond, name, what):
+            if not cond:
+                raise ValueError(f"TrainConfig.{name} {what}, got {getattr(self, name)!r}")
+
+        need(self.variant in VARIANTS, "variant", f"must be one of {VARIANTS}")
+        ints = ("num_agents", "total_env_steps", "num_envs", "update_epochs", "num_minibatches", "num_seeds",
+                "checkpoint_every", "keep_checkpoints")
+        for name in ints:
+            v = getattr(self, name)
+            need(isinstance(v, int) and not isinstance(v, bool) and v >= 1, name, "must be an int >= 1")
+        need(isinstance(self.seed, int) and self.seed >= 0, "seed", "must be an int >= 0")
+        need(self.num_agents <= self.env.max_agents, "num_agents",
+             f"must be <= env.max_agents ({self.env.max_agents})")
+        need(self.num_envs % self.num_minibatches == 0, "num_minibatches",
+             f"must divide num_envs ({self.num_envs})")
+        need(self.total_env_steps >= self.steps_per_update, "total_env_steps",
+             f"must be at least one update ({self.steps_per_update} env steps)")
+        for name in ("lr", "critic_lr", "adam_eps", "max_grad_norm", "clip_eps", "huber_delta"):
+            v = getattr(self, name)
+            need(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, "must be a finite number > 0")
+        for name in ("ent_coef", "vf_coef"):
+            v = getattr(self, name)
+            need(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, name, "must be a finite number >= 0")
+        for name in ("gamma", "gae_lambda"):
+            v = getattr(self, name)
+            need(isinstance(v, (int, float)) and 0 <= v <= 1, name, "must be in [0, 1]")
+        need(0 < self.value_norm_beta < 1, "value_norm_beta", "must be in (0, 1)")
+        if self.variant == "centralized_actor" and self.num_agents != self.env.max_agents:
+            raise ValueError("TrainConfig.num_agents: the centralized actor only works at its training N, so "
+                             f"env.max_agents ({self.env.max_agents}) must equal num_agents ({self.num_agents})")
+
+    # derived sizes ------------------------------------------------------------------------
+    @property
+    def steps_per_update(self) -> int:
+        return self.num_envs * self.env.episode_length
+
+    @property
+    def num_updates(self) -> int:
+        return self.total_env_steps // self.steps_per_update
+
+    @property
+    def minibatch_envs(self) -> int:
+        return self.num_envs // self.num_minibatches
+
+    # serialisation ------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        d = dict(d)
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"TrainConfig: unknown field(s) {sorted(unknown)}")
+        env = d.pop("env", {})
+        policy = d.pop("policy", {})
+        policy = {k: tuple(v) if isinstance(v, list) else v for k, v in policy.items()}
+        return cls(env=EnvParams(**env), policy=PolicyConfig(**policy), **d)
+
+    def replace(self, **overrides) -> "TrainConfig":
+        """``replace(lr=1e-3, **{"env.num_obstacles": 0, "policy.kp": 1.0})``."""
+        return self.from_flat({**self.to_flat(), **overrides})
+
+    def to_flat(self) -> dict:
+        out = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if dataclasses.is_dataclass(v):
+                for g in dataclasses.fields(v):
+                    out[f"{f.name}.{g.name}"] = getattr(v, g.name)
+            else:
+                out[f.name] = v
+        return out
+
+    @classmethod
+    def from_flat(cls, flat: dict) -> "TrainConfig":
+        top, nested = {}, {"env": {}, "policy": {}}
+        for k, v in flat.items():
+            if "." in k:
+                group, name = k.split(".", 1)
+                if group not in nested:
+                    raise ValueError(f"TrainConfig: unknown field group {group!r} in {k!r}")
+                nested[group][name] = v
+            else:
+                top[k] = v
+        env_fields = {f.name for f in dataclasses.fields(EnvParams)}
+        pol_fields = {f.name for f in dataclasses.fields(PolicyConfig)}
+        for group, fields in (("env", env_fields), ("policy", pol_fields)):
+            bad = set(nested[group]) - fields
+            if bad:
+                raise ValueError(f"TrainConfig: unknown field(s) {sorted(f'{group}.{b}' for b in bad)}")
+        return cls.from_dict({**top, "env": nested["env"], "policy": nested["policy"]})
+
+
+def field_types() -> dict[str, Any]:
+    """Flat field name -> Python type, for building a command line."""
+    out = {}
+    for cls, prefix in ((TrainConfig, ""), (EnvParams, "env."), (PolicyConfig, "policy.")):
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            if prefix == "" and f.name in ("env", "policy"):
+                continue
+            out[prefix + f.name] = hints[f.name]
+    return out

@@ -1,0 +1,280 @@
+"""End-to-end jitted PPO: rollouts and updates as one program of nested ``lax.scan``.
+
+``make_train(config)`` returns a pure ``train(key, num_agents=None)``; ``jax.vmap(train)``
+runs many seeds (and team sizes: ``num_agents`` is data) in one compiled program.
+``make_trainer(config)`` exposes the pieces (``init``, ``update``, ``run``) that the command line
+uses to run in segments with checkpoints in between; ``train`` is ``run(init(key), all)``.
+
+Structure of one update (PureJaxRL style):
+  1. reset ``num_envs`` environments and roll out one whole episode with the current policy
+     (scan over ``episode_length`` steps), storing observations and ``ActionRecord``s;
+  2. values of every stored observation (the critic is not recurrent), GAE with the episode end
+     terminal, and every agent receiving the shared team reward;
+  3. ``update_epochs`` x ``num_minibatches`` gradient steps (scan over epochs, then over
+     minibatches of whole episodes); each re-runs the LRU and GRU over the episodes from their
+     zero initial state, so BPTT is exact and no stored recurrent state goes stale.
+
+Entropy bonus: the entropy of the Gaussian over the pre-squash direction sample ``y``. The
+entropy of ``u`` itself adds ``m log M + E[sum log(1 - tanh^2 y)]``, which would reward large
+magnitudes and unsaturated directions for reasons unrelated to exploration; it has no closed
+form either. The Gaussian entropy is what the reference (and SAC-style squashed policies) use.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from envs import navigation as nav
+from mad_gnn.config import TrainConfig
+from mad_gnn.policy import ActionRecord, make_policy
+
+
+# --------------------------------------------------------------------------------------------
+# value normalisation (MAPPO's ValueNorm: debiased running mean and variance of the returns)
+
+@struct.dataclass
+class ValueNorm:
+    mean: jax.Array
+    mean_sq: jax.Array
+    debias: jax.Array
+
+    @classmethod
+    def create(cls):
+        z = jnp.zeros((), jnp.float32)
+        return cls(mean=z, mean_sq=z, debias=z)
+
+    def stats(self):
+        d = jnp.maximum(self.debias, 1e-5)
+        mean = self.mean / d
+        var = jnp.maximum(self.mean_sq / d - mean ** 2, 1e-2)
+        return mean, jnp.sqrt(var)
+
+    def update(self, x, mask, beta):
+        w = mask.astype(x.dtype)
+        n = jnp.maximum(w.sum(), 1.0)
+        batch_mean = (x * w).sum() / n
+        batch_sq = (x * x * w).sum() / n
+        return ValueNorm(mean=beta * self.mean + (1 - beta) * batch_mean,
+                         mean_sq=beta * self.mean_sq + (1 - beta) * batch_sq,
+                         debias=beta * self.debias + (1 - beta))
+
+    def normalize(self, x):
+        mean, std = self.stats()
+        return (x - mean) / std
+
+    def denormalize(self, x):
+        mean, std = self.stats()
+        return x * std + mean
+
+
+# --------------------------------------------------------------------------------------------
+# state
+
+@struct.dataclass
+class RunnerState:
+    params: Any
+    opt_state: Any
+    value_norm: ValueNorm
+    key: jax.Array
+    num_agents: jax.Array  # () int32, team size of this run
+    update: jax.Array  # () int32, updates done
+
+
+class Transition(NamedTuple):
+    obs: nav.Observation  # (T, B, ...)
+    record: ActionRecord  # (T, B, A, ...)
+    team_reward: jax.Array  # (T, B)
+    info: nav.StepInfo  # (T, B, A)
+
+
+class Trainer(NamedTuple):
+    config: TrainConfig
+    policy: Any
+    init: Callable  # (key, num_agents=None) -> RunnerState
+    update: Callable  # RunnerState -> (RunnerState, metrics)
+    run: Callable  # (RunnerState, num_updates: static int) -> (RunnerState, metrics stacked over updates)
+
+
+def masked_mean(x, mask):
+    w = jnp.broadcast_to(mask, x.shape).astype(x.dtype)
+    return (x * w).sum() / jnp.maximum(w.sum(), 1.0)
+
+
+def gae(team_reward, values, gamma, lam):
+    """Generalised advantage estimation over one episode per column; the last step is terminal.
+
+    team_reward: (T, B) shared by all agents; values: (T, B, A). Returns (advantages, returns).
+    """
+    r = team_reward[..., None]
+    next_values = jnp.concatenate([values[1:], jnp.zeros_like(values[:1])], axis=0)
+    deltas = r + gamma * next_values - values
+
+    def body(acc, delta):
+        acc = delta + gamma * lam * acc
+        return acc, acc
+
+    _, adv = jax.lax.scan(body, jnp.zeros_like(values[0]), deltas, reverse=True)
+    return adv, adv + values
+
+
+def _optimizer(config: TrainConfig, params) -> optax.GradientTransformation:
+    """Separate Adam for actor and critic (each with its own global-norm clip), as MAPPO."""
+    def schedule(lr):
+        if not config.anneal_lr:
+            return lr
+        steps = config.num_updates * config.update_epochs * config.num_minibatches
+        return optax.linear_schedule(lr, 0.0, steps)
+
+    def chain(lr):
+        return optax.chain(optax.clip_by_global_norm(config.max_grad_norm),
+                           optax.adam(schedule(lr), eps=config.adam_eps))
+
+    labels = {k: ("critic" if k == "critic" else "actor") for k in params}
+    return optax.multi_transform({"actor": chain(config.lr), "critic": chain(config.critic_lr)}, labels)
+
+
+def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Trainer:
+    """Build the pure pieces of a run. ``callback(run_id, update, metrics)``, if given, is called on
+    the host once per update and run (``jax.debug.callback``), e.g. for a progress bar."""
+    env_params = config.env
+    policy = make_policy(config.policy, env_params)
+    B, T = config.num_envs, env_params.episode_length
+    MB = config.minibatch_envs
+
+    def init(key, num_agents=None, run_id=0):
+        n = config.num_agents if num_agents is None else num_agents
+        k_params, k_run = jax.random.split(key)
+        params = policy.init(k_params)
+        opt_state = _optimizer(config, params).init(params)
+        return RunnerState(params=params, opt_state=opt_state, value_norm=ValueNorm.create(), key=k_run,
+                           num_agents=jnp.asarray(n, jnp.int32), update=jnp.zeros((), jnp.int32)), jnp.asarray(run_id)
+
+    def rollout(params, key, num_agents):
+        k_reset, k_steps = jax.random.split(key)
+        states, obs = jax.vmap(nav.reset, in_axes=(0, None, None))(jax.random.split(k_reset, B), env_params, num_agents)
+        carry = policy.initial_carry((B,))
+
+        def env_step(c, k):
+            states, obs, carry = c
+            k_act, k_env = jax.random.split(k)
+            carry, record = jax.vmap(policy.act, in_axes=(None, 0, 0, 0))(params, carry, obs, jax.random.split(k_act, B))
+            states, next_obs, _, team, _, info = jax.vmap(nav.step, in_axes=(0, 0, 0, None))(
+                jax.random.split(k_env, B), states, record.action, env_params)
+            return (states, next_obs, carry), Transition(obs=obs, record=record, team_reward=team, info=info)
+
+        _, traj = jax.lax.scan(env_step, (states, obs, carry), jax.random.split(k_steps, T))
+        return traj
+
+    values_of = jax.vmap(jax.vmap(policy.value, in_axes=(None, 0)), in_axes=(None, 0))  # (T, B, A)
+    resets = jnp.zeros((T,), bool).at[0].set(True)
+
+    def evaluate_batch(params, obs, record):
+        """log pi and entropy of stored actions, (T, B, A), re-running the recurrences."""
+        return jax.vmap(policy.evaluate_sequence, in_axes=(None, 1, 1, None), out_axes=1)(params, obs, record, resets)
+
+    def loss_fn(params, batch, value_norm):
+        traj, adv, targets = batch
+        mask = traj.obs.agent_mask  # (T, mb, A)
+        logp, entropy = evaluate_batch(params, traj.obs, traj.record)
+        log_ratio = logp - traj.record.log_prob
+        ratio = jnp.exp(log_ratio)
+        pg = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - config.clip_eps, 1 + config.clip_eps) * adv)
+        pg_loss = masked_mean(pg, mask)
+        v_pred = values_of(params, traj.obs)  # normalised predictions when value_norm is on
+        v_target = value_norm.normalize(targets) if config.value_norm else targets
+        v_loss = masked_mean(optax.huber_loss(v_pred, v_target, delta=config.huber_delta), mask)
+        ent = masked_mean(entropy, mask)
+        loss = pg_loss + config.vf_coef * v_loss - config.ent_coef * ent
+        stats = {
+            "pg_loss": pg_loss, "v_loss": v_loss, "entropy": ent,
+            "approx_kl": masked_mean((ratio - 1) - log_ratio, mask),
+            "clip_frac": masked_mean((jnp.abs(ratio - 1) > config.clip_eps).astype(jnp.float32), mask),
+            "ratio_dev": jnp.max(jnp.where(mask, jnp.abs(ratio - 1), 0.0)),
+        }
+        return loss, stats
+
+    def update(runner: RunnerState, run_id=0):
+        params = runner.params
+        key, k_roll, k_perm = jax.random.split(runner.key, 3)
+        traj = rollout(params, k_roll, runner.num_agents)
+        mask = traj.obs.agent_mask
+
+        v = values_of(params, traj.obs)
+        v = runner.value_norm.denormalize(v) if config.value_norm else v
+        adv, targets = gae(traj.team_reward, v, config.gamma, config.gae_lambda)
+        value_norm = runner.value_norm.update(targets, mask, config.value_norm_beta) if config.value_norm \
+            else runner.value_norm
+        if config.normalize_advantages:
+            mu = masked_mean(adv, mask)
+            sd = jnp.sqrt(masked_mean((adv - mu) ** 2, mask))
+            adv = (adv - mu) / (sd + 1e-8)
+        adv = jnp.where(mask, adv, 0.0)
+
+        tx = _optimizer(config, params)
+        grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+
+        def epoch(carry, k):
+            params, opt_state = carry
+            perm = jax.random.permutation(k, B).reshape(config.num_minibatches, MB)
+
+            def minibatch(carry, idx):
+                params, opt_state = carry
+                batch = jax.tree.map(lambda x: jnp.take(x, idx, axis=1), (traj, adv, targets))
+                (loss, stats), grads = grad_fn(params, batch, value_norm)
+                updates, opt_state = tx.update(grads, opt_state, params)
+                params = optax.apply_updates(params, updates)
+                stats = {**stats, "loss": loss, "grad_norm": optax.tree.norm(grads)}
+                return (params, opt_state), stats
+
+            return jax.lax.scan(minibatch, (params, opt_state), perm)
+
+        (params, opt_state), stats = jax.lax.scan(epoch, (params, runner.opt_state),
+                                                   jax.random.split(k_perm, config.update_epochs))
+        n = runner.num_agents.astype(jnp.float32)
+        episode_return = traj.team_reward.sum(0)  # (B,)
+        final = jax.tree.map(lambda x: x[-1], traj.info)
+        metrics = {
+            "update": runner.update + 1,
+            "env_steps": (runner.update + 1) * B * T,
+            "episode_return": episode_return.mean(),
+            "episode_return_std": episode_return.std(),
+            "return_per_agent": episode_return.mean() / n,
+            "goal_reach_rate": (final.goal_reached.sum(-1) / n).mean(),
+            "collisions_per_agent": ((traj.info.agent_collisions > 0) | traj.info.obstacle_collisions).sum((0, 2)).mean() / n,
+            "magnitude_mean": masked_mean(traj.record.magnitude, mask),
+            **{k: v.mean() for k, v in stats.items() if k != "ratio_dev"},
+            "ratio_dev_first": stats["ratio_dev"][0, 0],  # must be 0: first minibatch of the first epoch
+            "ratio_dev_max": stats["ratio_dev"].max(),
+        }
+        finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(params)]))
+        metrics["nonfinite"] = ~finite | ~jnp.isfinite(metrics["loss"])
+        if callback is not None:
+            jax.debug.callback(callback, run_id, metrics)
+        new = runner.replace(params=params, opt_state=opt_state, value_norm=value_norm, key=key,
+                             update=runner.update + 1)
+        return new, metrics
+
+    def run(runner: RunnerState, num_updates: int, run_id=0):
+        def body(r, _):
+            return update(r, run_id)
+        return jax.lax.scan(body, runner, None, length=num_updates)
+
+    def init_only(key, num_agents=None):
+        return init(key, num_agents)[0]
+
+    return Trainer(config=config, policy=policy, init=init_only, update=update, run=run)
+
+
+def make_train(config: TrainConfig, callback: Optional[Callable] = None):
+    """PureJaxRL-style: a pure ``train(key, num_agents=None, run_id=0) -> (RunnerState, metrics)``
+    covering the whole run; ``jax.jit(jax.vmap(train))(keys)`` sweeps seeds (and team sizes)."""
+    trainer = make_trainer(config, callback)
+
+    def train(key, num_agents=None, run_id=0):
+        return trainer.run(trainer.init(key, num_agents), config.num_updates, run_id)
+
+    return train

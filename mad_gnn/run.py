@@ -1,0 +1,234 @@
+"""Driving a training run on the host: segments, checkpoints, resume, progress, metrics, plots.
+
+The compiled program is ``jax.vmap(trainer.run)`` over seeds, sharded over ``jax.devices()``
+along the seed axis. The host runs it in segments of ``checkpoint_every`` updates and saves an
+orbax checkpoint after each, so a killed run resumes from its last complete segment and, on the
+same machine, continues bit-identically (the PRNG key is part of the checkpointed state).
+
+Multi-host: call ``jax.distributed.initialize()`` (coordinator address, process count and id,
+or the cluster's environment) before building the trainer; ``jax.devices()`` then spans every
+host, the seed axis is sharded across all of them, and every process runs this same script.
+"""
+from __future__ import annotations
+
+import functools
+import pathlib
+import sys
+import threading
+import time
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from mad_gnn import checkpoint as ckpt
+from mad_gnn.config import TrainConfig
+from mad_gnn.ppo import make_trainer
+
+CURVE_METRICS = ("episode_return", "goal_reach_rate", "collisions_per_agent", "approx_kl")
+
+
+class Progress:
+    """A progress bar with ETA and the latest return, fed by the in-program host callback."""
+
+    def __init__(self, total_updates: int, num_seeds: int, start: int = 0, stream=sys.stderr, enabled=True):
+        self.total, self.num_seeds, self.start = total_updates, num_seeds, start
+        self.stream, self.enabled = stream, enabled
+        self.lock = threading.Lock()
+        self.pending: dict[int, dict[int, float]] = {}
+        self.done = start
+        self.t0 = None
+        self.last_return = float("nan")
+
+    def __call__(self, run_id, metrics):
+        with self.lock:
+            u = int(metrics["update"])
+            row = self.pending.setdefault(u, {})
+            row[int(run_id)] = float(metrics["episode_return"])
+            if len(row) == self.num_seeds:  # every seed finished update u
+                self.done = u
+                self.last_return = float(np.mean(list(row.values())))
+                del self.pending[u]
+                self.render()
+
+    def render(self, final=False):
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if self.t0 is None:
+            self.t0 = now
+            self.t0_done = self.done
+        rate = (self.done - self.t0_done) / max(now - self.t0, 1e-9)
+        eta = (self.total - self.done) / rate if rate > 0 else float("nan")
+        frac = self.done / max(self.total, 1)
+        bar = "#" * int(30 * frac) + "." * (30 - int(30 * frac))
+        eta_s = "--:--" if not np.isfinite(eta) else time.strftime("%H:%M:%S", time.gmtime(eta))
+        self.stream.write(f"\r[{bar}] update {self.done}/{self.total}  ETA {eta_s}  return {self.last_return:9.2f}")
+        if final:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def metrics_rows(metrics: dict, num_seeds: int, wall_time: float) -> list[dict]:
+    """Stacked metrics (seeds, updates) -> one JSON-able dict per update and seed."""
+    host = jax.device_get(metrics)
+    n = np.asarray(host["update"]).shape[1]
+    rows = []
+    for i in range(n):
+        for s in range(num_seeds):
+            r = {k: v[s, i].item() for k, v in host.items()}
+            r.update(seed=s, wall_time=wall_time)
+            rows.append(r)
+    return rows
+
+
+def plot_learning_curve(rows: list[dict], path: pathlib.Path, title: str = "") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not rows:
+        return
+    fig, axes = plt.subplots(1, len(CURVE_METRICS), figsize=(4.2 * len(CURVE_METRICS), 3.4))
+    steps = sorted({r["env_steps"] for r in rows})
+    for ax, key in zip(axes, CURVE_METRICS):
+        by = {s: [r[key] for r in rows if r["env_steps"] == s] for s in steps}
+        mean = np.array([np.mean(by[s]) for s in steps])
+        std = np.array([np.std(by[s]) for s in steps])
+        ax.plot(steps, mean)
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.3)
+        ax.set_xlabel("env steps")
+        ax.set_title(key.replace("_", " "))
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _tensorboard_writer(run_dir: pathlib.Path):
+    """A SummaryWriter if tensorboardX (or torch's) is installed, else None. Optional dependency."""
+    for mod in ("tensorboardX", "torch.utils.tensorboard"):
+        try:
+            module = __import__(mod, fromlist=["SummaryWriter"])
+            return module.SummaryWriter(str(run_dir / "tensorboard"))
+        except Exception:  # noqa: BLE001 - not installed, or broken install
+            continue
+    return None
+
+
+def seed_sharding(num_seeds: int) -> Optional[NamedSharding]:
+    """Shard the leading seed axis over every device when it divides evenly (else None: one device)."""
+    devices = jax.devices()
+    if len(devices) <= 1 or num_seeds % len(devices):
+        return None
+    return NamedSharding(Mesh(np.array(devices), ("seeds",)), PartitionSpec("seeds"))
+
+
+_ACTIVE_PROGRESS: list = [None]
+
+
+def _progress_dispatch(run_id, metrics):
+    """The host callback compiled into cached programs; forwards to the running bar."""
+    bar = _ACTIVE_PROGRESS[0]
+    if bar is not None:
+        bar(run_id, metrics)
+
+
+def _program_key(config: TrainConfig) -> TrainConfig:
+    """Fields that never change the compiled update are normalised away, so resuming with a longer
+    budget (or another seed count) in the same process reuses the compiled program."""
+    fixed = {"checkpoint_every": 1, "keep_checkpoints": 1, "num_seeds": 1, "seed": 0}
+    if not config.anneal_lr:  # the LR schedule is the only use of the budget inside the program
+        fixed["total_env_steps"] = config.steps_per_update
+    return config.replace(**fixed)
+
+
+@functools.lru_cache(maxsize=8)
+def _programs(key: TrainConfig, progress: bool):
+    trainer = make_trainer(key, callback=_progress_dispatch if progress else None)
+    init = jax.jit(jax.vmap(trainer.init))
+
+    @functools.lru_cache(maxsize=4)
+    def segment(length: int):
+        return jax.jit(jax.vmap(lambda s, rid: trainer.run(s, length, rid)))
+
+    return trainer, init, segment
+
+
+def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool = True,
+              num_agents: Optional[np.ndarray] = None, log: Callable[[str], None] = print,
+              stop_after_updates: Optional[int] = None):
+    """Train ``config.num_seeds`` seeds (one program), checkpointing into ``run_dir``.
+
+    ``num_agents``: optional per-seed team sizes (data; default ``config.num_agents`` for all).
+    ``stop_after_updates``: stop after this many updates in total (for tests of resume).
+    Returns ``(state, rows)``: the final vmapped ``RunnerState`` and all metrics rows.
+    """
+    run_dir = pathlib.Path(run_dir)
+    S = config.num_seeds
+    existing = ckpt.latest_step(run_dir)
+    if existing is not None and not resume:
+        raise ckpt.CheckpointError(f"{run_dir} already holds checkpoints (latest update {existing}); "
+                                   "pass resume=True (--resume) to continue it, or choose another run name")
+    if existing is not None:
+        ckpt.check_compatible(ckpt.read_config(run_dir), config)
+
+    bar = Progress(config.num_updates, S, enabled=progress)
+    _ACTIVE_PROGRESS[0] = bar if progress else None
+    _, init, segment_fn = _programs(_program_key(config), progress)
+    keys = jax.random.split(jax.random.PRNGKey(config.seed), S)
+    n = jnp.full((S,), config.num_agents, jnp.int32) if num_agents is None else jnp.asarray(num_agents, jnp.int32)
+    if n.shape != (S,) or int(n.max()) > config.env.max_agents or int(n.min()) < 1:
+        raise ValueError(f"num_agents must hold {S} team sizes in [1, env.max_agents={config.env.max_agents}], got {n}")
+    state = init(keys, n)
+    rows: list[dict] = []
+    start = 0
+    if existing is not None:
+        start, state = ckpt.restore(run_dir, state)
+        rows = [r for r in ckpt.read_metrics(run_dir) if r["update"] <= start]
+        ckpt.write_metrics(run_dir, rows)  # drop what a killed segment logged past its checkpoint
+        log(f"resumed {run_dir} from update {start}")
+    else:
+        ckpt.write_config(run_dir, config)
+        ckpt.write_metrics(run_dir, [])
+    sharding = seed_sharding(S)
+    if sharding is not None:
+        state = jax.device_put(state, sharding)
+        log(f"seed axis sharded over {len(jax.devices())} devices")
+
+    run_ids = jnp.arange(S)
+    total = config.num_updates if stop_after_updates is None else min(config.num_updates, stop_after_updates)
+    writer = _tensorboard_writer(run_dir)
+    bar.done = start
+    t_start = time.perf_counter()
+    u = start
+    while u < total:
+        length = min(config.checkpoint_every, total - u)
+        state, metrics = segment_fn(length)(state, run_ids)
+        jax.block_until_ready(state)
+        u += length
+        new_rows = metrics_rows(metrics, S, time.perf_counter() - t_start)
+        if any(r["nonfinite"] for r in new_rows):
+            log(f"warning: non-finite loss or parameters in updates {u - length + 1}..{u}")
+        ckpt.append_metrics(run_dir, new_rows)
+        rows += new_rows
+        ckpt.save(run_dir, u, state, keep=config.keep_checkpoints)
+        if writer is not None:
+            for r in new_rows:
+                if r["seed"] == 0:
+                    for k, v in r.items():
+                        if isinstance(v, (int, float)):
+                            writer.add_scalar(k, v, r["env_steps"])
+            writer.flush()
+        plot_learning_curve(rows, run_dir / "learning_curve.png", title=f"{config.variant}, N={config.num_agents}")
+    bar.render(final=True)
+    return state, rows
+
+
+def params_of_seed(state, seed: int = 0):
+    """The (actor and critic) parameters of one seed of a vmapped ``RunnerState``."""
+    return jax.tree.map(lambda x: x[seed], state.params)

@@ -1,0 +1,161 @@
+"""PPO: correctness of the pieces, determinism, checkpoints and resume, sweeps over seeds and N."""
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs.navigation import EnvParams
+from mad_gnn import checkpoint as ckpt
+from mad_gnn.config import TrainConfig
+from mad_gnn.ppo import gae, make_train, make_trainer
+from mad_gnn.run import train_run
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def tiny(**kw):
+    base = dict(num_agents=2, env=EnvParams(max_agents=2, num_obstacles=0), num_envs=8, num_minibatches=2,
+                update_epochs=2, total_env_steps=8 * 25 * 4, checkpoint_every=2)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_gae_matches_a_plain_loop():
+    rng = np.random.default_rng(0)
+    T, B, A = 25, 3, 4
+    r, v = rng.normal(size=(T, B)), rng.normal(size=(T, B, A))
+    adv, ret = gae(jnp.asarray(r), jnp.asarray(v), 0.99, 0.95)
+    want = np.zeros((T, B, A))
+    acc = np.zeros((B, A))
+    for t in reversed(range(T)):
+        nv = v[t + 1] if t + 1 < T else 0.0  # the episode end is terminal
+        acc = r[t][:, None] + 0.99 * nv - v[t] + 0.99 * 0.95 * acc
+        want[t] = acc
+    np.testing.assert_allclose(adv, want, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(ret, want + v, rtol=1e-5, atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def tiny_run():
+    config = tiny()
+    train = jax.jit(make_train(config))
+    state, metrics = train(jax.random.PRNGKey(0))
+    return config, train, state, metrics
+
+
+def test_first_ratios_are_one_and_nothing_is_nan(tiny_run):
+    _, _, state, metrics = tiny_run
+    # The first minibatch of the first epoch runs at the behaviour parameters: ratios are 1 up to
+    # float32 rounding (a few ulps; XLA's summation order depends on the batch shape).
+    assert np.all(np.asarray(metrics["ratio_dev_first"]) < 4e-6)
+    assert not np.any(np.asarray(metrics["nonfinite"]))
+    for leaf in jax.tree.leaves(state.params):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    for k, v in metrics.items():
+        assert np.all(np.isfinite(np.asarray(v, np.float64))), k
+
+
+def test_same_seed_same_result(tiny_run):
+    _, train, state, metrics = tiny_run
+    state2, metrics2 = train(jax.random.PRNGKey(0))
+    jax.tree.map(np.testing.assert_array_equal, jax.device_get(state.params), jax.device_get(state2.params))
+    np.testing.assert_array_equal(metrics["episode_return"], metrics2["episode_return"])
+    state3, _ = train(jax.random.PRNGKey(1))
+    assert not np.allclose(jax.tree.leaves(state.params)[0], jax.tree.leaves(state3.params)[0])
+
+
+def test_vmap_over_seeds_and_team_sizes_in_one_program():
+    config = tiny(num_agents=1, env=EnvParams(max_agents=3, num_obstacles=0), total_env_steps=8 * 25 * 2)
+    train = jax.jit(jax.vmap(make_train(config)))
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    sizes = jnp.array([1, 2, 3])
+    state, metrics = train(keys, sizes)
+    assert train._cache_size() == 1
+    np.testing.assert_array_equal(state.num_agents, sizes)
+    assert metrics["episode_return"].shape == (3, 2)
+    # one seed of the sweep equals the same run on its own
+    single_state, single_metrics = jax.jit(make_train(config))(keys[1], 2)
+    np.testing.assert_allclose(metrics["episode_return"][1], single_metrics["episode_return"], rtol=1e-5, atol=1e-4)
+
+
+def test_checkpoint_resume_is_bit_identical(tmp_path):
+    config = tiny(num_seeds=2, total_env_steps=8 * 25 * 4, checkpoint_every=2)
+    full_state, full_rows = train_run(config, tmp_path / "full", progress=False, log=lambda s: None)
+    # a run "killed" after its first checkpoint, then resumed
+    train_run(config, tmp_path / "killed", progress=False, stop_after_updates=2, log=lambda s: None)
+    assert ckpt.latest_step(tmp_path / "killed") == 2
+    with open(tmp_path / "killed" / "metrics.jsonl", "a") as f:  # a half-finished segment's log line
+        f.write(json.dumps({"update": 3, "seed": 0}) + "\n")
+    resumed_state, resumed_rows = train_run(config, tmp_path / "killed", resume=True, progress=False, log=lambda s: None)
+    jax.tree.map(np.testing.assert_array_equal, jax.device_get(full_state), jax.device_get(resumed_state))
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]  # noqa: E731
+    assert strip(resumed_rows) == strip(full_rows)
+    assert strip(ckpt.read_metrics(tmp_path / "killed")) == strip(full_rows)
+    assert (tmp_path / "full" / "learning_curve.png").stat().st_size > 1000
+    assert json.loads((tmp_path / "full" / "config.json").read_text())["num_envs"] == 8
+
+
+def test_checkpoint_refuses_an_incompatible_config(tmp_path):
+    config = tiny(total_env_steps=8 * 25 * 2)
+    train_run(config, tmp_path / "run", progress=False, log=lambda s: None)
+    with pytest.raises(ckpt.CheckpointError, match="already holds checkpoints"):
+        train_run(config, tmp_path / "run", progress=False, log=lambda s: None)
+    with pytest.raises(ckpt.CheckpointError, match="policy.gru_hidden"):
+        train_run(config.replace(**{"policy.gru_hidden": 32}), tmp_path / "run", resume=True, progress=False)
+    with pytest.raises(ckpt.CheckpointError, match="variant"):
+        train_run(config.replace(variant="no_stability"), tmp_path / "run", resume=True, progress=False)
+    # a longer budget is fine: resuming just continues
+    _, rows = train_run(config.replace(total_env_steps=8 * 25 * 3), tmp_path / "run", resume=True,
+                        progress=False, log=lambda s: None)
+    assert rows[-1]["update"] == 3
+
+
+@pytest.mark.parametrize("field, value", [
+    ("lr", -1.0), ("num_envs", 0), ("num_minibatches", 3), ("gamma", 1.5), ("variant", "bogus"),
+    ("clip_eps", 0.0), ("num_agents", 9), ("total_env_steps", 10),
+])
+def test_bad_config_names_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        TrainConfig(**{field: value})
+
+
+def test_centralized_actor_needs_its_training_n():
+    with pytest.raises(ValueError, match="centralized"):
+        TrainConfig(variant="centralized_actor", num_agents=3, env=EnvParams(max_agents=5))
+
+
+def test_config_round_trips_through_json_and_flat_overrides():
+    c = TrainConfig().replace(**{"lr": 1e-3, "env.num_obstacles": 0, "policy.actor_mlp": (32, 32)})
+    assert TrainConfig.from_dict(json.loads(c.to_json())) == c
+    assert c.env.num_obstacles == 0 and c.policy.actor_mlp == (32, 32)
+    with pytest.raises(ValueError, match="env.bogus"):
+        c.replace(**{"env.bogus": 1})
+
+
+def test_sharded_sweep_equals_unsharded():
+    """With 4 (virtual CPU) devices the seed axis is sharded, one seed per device. The results agree
+    with the one-device run to float32 rounding, not bit for bit: the partitioned program runs a
+    batch of 1 per device and XLA:CPU picks kernels (so summation order) by shape. Returns agree
+    to 3e-6 relative. Adam normalises each coordinate's step to about lr, so a rounding-level
+    gradient difference moves a parameter by at most ~2 lr per step: that bounds the parameter
+    check (measured max difference 3e-4 after 4 gradient steps, bound 5.6e-3)."""
+    out = {}
+    for devices in (1, 4):
+        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}", "JAX_PLATFORMS": "cpu"}
+        res = subprocess.run([sys.executable, "-m", "tests.sharding_check"], cwd=ROOT, env=env, capture_output=True,
+                             text=True, timeout=600)
+        assert res.returncode == 0, res.stderr[-3000:]
+        out[devices] = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out[4]["devices"] == 4 and "seeds" in out[4]["sharding"]
+    assert out[1]["devices"] == 1
+    sharded, unsharded = out[4]["all"], out[1]["all"]
+    np.testing.assert_allclose(sharded["returns"], unsharded["returns"], rtol=1e-4, atol=1e-4)
+    config = tiny()
+    steps = config.update_epochs * config.num_minibatches * 2  # 2 updates
+    np.testing.assert_allclose(sharded["params"], unsharded["params"], rtol=0, atol=2 * config.lr * steps)
