@@ -12,11 +12,12 @@ RUN_DIR ?= runs/mad_gnn_n5_s1
 EVAL_N ?= 5 7 10 20 50
 EPISODES ?= 100
 
-.PHONY: help venv test test-slow train evaluate bench-env bench-train clean
+.PHONY: help venv test test-slow train sweep evaluate bench-env bench-train clean
 
 help:
 	@echo "make test          create .venv if needed, install, run the test suite on the CPU"
 	@echo "make train N=5     train the MAD-GNN policy (SEEDS=, ARGS='--key value ...')"
+	@echo "make sweep N=5     the 4 variants x 5 seeds of the training-curve figure"
 	@echo "make evaluate RUN_DIR=runs/<name>   evaluate a run at N = EVAL_N (default 5 7 10 20 50)"
 	@echo "make bench-env     env steps/s table, writes experiments/results/bench_env.json"
 	@echo "make bench-train   training-loop env steps/s, writes experiments/results/bench_train.json"
@@ -51,3 +52,8 @@ bench-train: $(STAMP)
 
 evaluate: $(STAMP)
 	$(RUN) -m experiments.evaluate --run $(RUN_DIR) --n $(EVAL_N) --episodes $(EPISODES)
+
+# The paper's training-curve figure: 4 variants x 5 seeds at N=5, one vmapped program per variant.
+VARIANTS ?= mad_gnn no_stability centralized_actor mlp_critic
+sweep: $(STAMP)
+	for v in $(VARIANTS); do $(RUN) -m experiments.train --n $(N) --seeds 5 --variant $$v --name $${v}_n$(N)_s5 $(ARGS) || exit 1; done

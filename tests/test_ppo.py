@@ -159,3 +159,15 @@ def test_sharded_sweep_equals_unsharded():
     config = tiny()
     steps = config.update_epochs * config.num_minibatches * 2  # 2 updates
     np.testing.assert_allclose(sharded["params"], unsharded["params"], rtol=0, atol=2 * config.lr * steps)
+
+
+def test_ppo_learns_on_a_tiny_problem():
+    """PPO improves the return by a clear margin on N=2 without obstacles (no-stability variant,
+    whose untrained policy starts far from the goal-seeking base controller, so learning shows)."""
+    config = tiny(variant="no_stability", num_envs=32, num_minibatches=4, update_epochs=10,
+                  total_env_steps=32 * 25 * 30)
+    _, metrics = jax.jit(make_train(config))(jax.random.PRNGKey(0))
+    ret = np.asarray(metrics["episode_return"])
+    first, last = ret[:5].mean(), ret[-5:].mean()
+    assert last > first + 15, (first, last)  # observed: about -60 -> -25
+    assert np.all(np.asarray(metrics["ratio_dev_first"]) < 4e-6)
