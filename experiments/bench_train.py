@@ -7,6 +7,7 @@ the env steps of all seeds. Prints a table, writes experiments/results/bench_tra
 from __future__ import annotations
 
 import argparse
+import time
 
 import jax
 import jax.numpy as jnp
@@ -39,7 +40,10 @@ def main(argv=None):
         for s in args.seeds:
             state = jax.jit(jax.vmap(trainer.init))(jax.random.split(jax.random.PRNGKey(0), s))
             run = jax.jit(jax.vmap(lambda st: trainer.run(st, args.updates)))
-            compile_s, med, runs = time_median(lambda st: run(st)[1]["episode_return"], state, repeats=args.repeats)
+            t0 = time.perf_counter()
+            compiled = run.lower(state).compile()  # ahead of time, so compile time is apart from run time
+            compile_s = time.perf_counter() - t0
+            _, med, runs = time_median(lambda st: compiled(st)[1]["episode_return"], state, repeats=args.repeats)
             steps = s * args.updates * config.steps_per_update
             rows.append({"N": n, "seeds": s, "env_steps_per_s": steps / med, "s_per_update": med / args.updates,
                          "compile_s": compile_s, "runs_s": runs,
