@@ -145,13 +145,13 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Tr
     B, T = config.num_envs, env_params.episode_length
     MB = config.minibatch_envs
 
-    def init(key, num_agents=None, run_id=0):
+    def init(key, num_agents=None):
         n = config.num_agents if num_agents is None else num_agents
         k_params, k_run = jax.random.split(key)
         params = policy.init(k_params)
         opt_state = _optimizer(config, params).init(params)
         return RunnerState(params=params, opt_state=opt_state, value_norm=ValueNorm.create(), key=k_run,
-                           num_agents=jnp.asarray(n, jnp.int32), update=jnp.zeros((), jnp.int32)), jnp.asarray(run_id)
+                           num_agents=jnp.asarray(n, jnp.int32), update=jnp.zeros((), jnp.int32))
 
     def rollout(params, key, num_agents):
         k_reset, k_steps = jax.random.split(key)
@@ -263,10 +263,7 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Tr
             return update(r, run_id)
         return jax.lax.scan(body, runner, None, length=num_updates)
 
-    def init_only(key, num_agents=None):
-        return init(key, num_agents)[0]
-
-    return Trainer(config=config, policy=policy, init=init_only, update=update, run=run)
+    return Trainer(config=config, policy=policy, init=init, update=update, run=run)
 
 
 def make_train(config: TrainConfig, callback: Optional[Callable] = None):
