@@ -10,7 +10,6 @@ import argparse
 import time
 
 import jax
-import jax.numpy as jnp
 
 from experiments.bench_common import machine, print_table, time_median, write_json
 from mad_gnn.config import TrainConfig

@@ -7,7 +7,6 @@ checkpoint. Every field of ``TrainConfig`` (and of its ``env.`` and ``policy.`` 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 
