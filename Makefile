@@ -22,6 +22,8 @@ help:
 	@echo "make bench-env     env steps/s table, writes experiments/results/bench_env.json"
 	@echo "make bench-train   training-loop env steps/s, writes experiments/results/bench_train.json"
 	@echo "make test-slow     the slow tests excluded from the default suite"
+	@echo "make fig-stability [RUN_OURS=runs/<mad_gnn run>] [RUN_NOSTAB=runs/<no_stability run>]   paper Fig. 1"
+	@echo "make gifs RUN_DIR=runs/<name>   one deterministic episode per N as GIFs (ARGS='--n 5 20 --seed 0')"
 
 # The environment is (re)built whenever pyproject.toml changes.
 $(STAMP): pyproject.toml
@@ -57,3 +59,13 @@ evaluate: $(STAMP)
 VARIANTS ?= mad_gnn no_stability centralized_actor mlp_critic
 sweep: $(STAMP)
 	for v in $(VARIANTS); do $(RUN) -m experiments.train --n $(N) --seeds 5 --variant $$v --name $${v}_n$(N)_s5 $(ARGS) || exit 1; done
+
+# The paper's stability figure (Fig. 1): untrained panel always, trained panel from the given runs.
+RUN_OURS ?=
+RUN_NOSTAB ?=
+.PHONY: fig-stability gifs
+fig-stability: $(STAMP)
+	$(RUN) -m experiments.fig_stability $(if $(RUN_OURS),--ours $(RUN_OURS)) $(if $(RUN_NOSTAB),--no-stability $(RUN_NOSTAB)) $(ARGS)
+
+gifs: $(STAMP)
+	$(RUN) -m experiments.gifs --run $(RUN_DIR) $(ARGS)

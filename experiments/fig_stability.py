@@ -1,0 +1,255 @@
+"""The paper's stability figure (Fig. 1, ``fig:stability_comp``): ||x_t|| over time for N = 1..10.
+
+``python -m experiments.fig_stability [--ours RUN_DIR] [--no-stability RUN_DIR] [--steps 100]
+[--episodes 8] [--out experiments/results]``
+
+For every team size N the closed loop runs ``--steps`` steps with the environment's decaying
+disturbance on (``nav.step`` with ``disturbance=None`` samples ``w_t = std N(0, I) exp(-decay t)``,
+the process the paper's eq. 1 adds; ``EnvParams.disturbance_std``/``disturbance_decay`` at the
+scenario's values). The plotted quantity is the l2 norm of the stacked error state
+``||[p - g, v]||`` over the N active agents (``nav.error_state`` zeroes padded slots), and each
+curve is the **mean over ``--episodes`` episodes** of that norm.
+
+* Top, untrained: freshly initialised ``mad_gnn`` (ours) and ``no_stability`` (ablation 1,
+  InforMARL) policies, with **stochastic** actions: an untrained direction is random, and
+  Corollary 1 says the MAD closed loop is stable whatever it is, so sampling is the honest test.
+* Bottom, trained: the latest checkpoints of the given run directories (seed ``--run-seed`` of
+  a multi-seed run), with **deterministic** actions (``y = mu``), as in ``mad_gnn.evaluate``.
+  Policies trained at N=5 run at every N: the GNN variants' parameters do not depend on N, and
+  the run's scenario is re-padded to ``max_agents = max(N)`` (the team size itself is data).
+
+Both variants of a panel see the same episodes: the reset, the disturbance and the action
+noise come from separate keys split off the same per-(N, episode) key. All (N, episode) pairs
+of one variant run as one jitted, vmapped program. The y axis is logarithmic because the MAD
+curves decay geometrically. Writes ``fig_stability.png``, ``stability.json`` and
+``stability.md`` (initial and final norm, final/initial, ``sqrt(sum_t ||x_t||^2)``, all from the
+episode-mean curve) to ``--out``.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import sys
+import time
+from typing import Sequence
+
+import mad_gnn  # noqa: F401  (sets the XLA:CPU flag before JAX starts its backend)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from envs import navigation as nav  # noqa: E402
+from mad_gnn.policy import PolicyConfig, make_policy  # noqa: E402
+
+VARIANTS = ("mad_gnn", "no_stability")
+LABELS = {"mad_gnn": "ours (MAD-GNN)", "no_stability": "no stability (InforMARL)"}
+CMAPS = {"mad_gnn": "Blues", "no_stability": "Reds"}
+NS = tuple(range(1, 11))
+
+
+# --------------------------------------------------------------------------------------------
+# the computation (pure)
+
+
+def stability_norms(policy, params, env_params: nav.EnvParams, ns: Sequence[int], steps: int, episodes: int,
+                    key: jax.Array, deterministic: bool) -> jax.Array:
+    """``||e_t||`` for every team size, episode and time: ``(len(ns), episodes, steps + 1)``.
+
+    ``env_params`` must have ``max_agents >= max(ns)``; its ``episode_length`` is set to ``steps``
+    (the env never resets itself; ``done`` is only a flag, but the episode should say what it is).
+    ``policy`` must be built for a scenario with the same ``max_agents`` (its carry is padded to it).
+    One ``jit`` of a doubly vmapped scan: N is data, passed to ``nav.reset`` per environment.
+    """
+    ns = [int(n) for n in ns]
+    if not ns or min(ns) < 1 or max(ns) > env_params.max_agents:
+        raise ValueError(f"team sizes must be in [1, max_agents={env_params.max_agents}], got {ns}")
+    if steps < 1 or episodes < 1:
+        raise ValueError(f"steps and episodes must be >= 1, got {steps} and {episodes}")
+    env = dataclasses.replace(env_params, episode_length=int(steps))
+
+    def episode(actor, k, n):
+        # separate streams, so that two policies given the same key see the same start and noise
+        k_reset, k_dist, k_act = jax.random.split(k, 3)
+        state, obs = nav.reset(k_reset, env, n)
+
+        def body(c, ks):
+            state, obs, carry = c
+            k_a, k_w = ks
+            carry, rec = policy.act(actor, carry, obs, k_a, deterministic=deterministic)
+            state, obs, *_ = nav.step(k_w, state, rec.action, env)  # disturbance=None: w_t is sampled
+            return (state, obs, carry), jnp.linalg.norm(nav.error_state(state))
+
+        xs = (jax.random.split(k_act, steps), jax.random.split(k_dist, steps))
+        _, norms = jax.lax.scan(body, (state, obs, policy.initial_carry()), xs)
+        return jnp.concatenate([jnp.linalg.norm(nav.error_state(state))[None], norms])
+
+    run = jax.jit(jax.vmap(jax.vmap(episode, (None, 0, None)), (None, 0, 0)))
+    keys = jax.random.split(key, (len(ns), episodes))
+    return run({"actor": params["actor"]}, keys, jnp.asarray(ns, jnp.int32))
+
+
+def stability_curves(policy, params, env_params, ns, steps, episodes, key, deterministic) -> jax.Array:
+    """Episode-mean ``||e_t||``: ``(len(ns), steps + 1)``, row i for team size ``ns[i]`` (Fig. 1)."""
+    return stability_norms(policy, params, env_params, ns, steps, episodes, key, deterministic).mean(axis=1)
+
+
+def summary(curve: np.ndarray) -> dict:
+    """The table's numbers for one curve ``(steps + 1,)``."""
+    curve = np.asarray(curve, np.float64)
+    return {"initial": float(curve[0]), "final": float(curve[-1]), "ratio": float(curve[-1] / curve[0]),
+            "l2_sum": float(np.sqrt(np.sum(curve**2)))}
+
+
+# --------------------------------------------------------------------------------------------
+# policies of the two panels
+
+
+def untrained(variant: str, env_params: nav.EnvParams, key: jax.Array):
+    """(policy, params) of a freshly initialised policy of ``variant`` on ``env_params``."""
+    policy = make_policy(PolicyConfig(variant=variant), env_params)
+    return policy, policy.init(key)
+
+
+def trained(run_dir, max_agents: int, seed_index: int = 0):
+    """(variant, policy, actor params, env params, info) of a run's latest checkpoint, re-padded to
+    ``max_agents`` (loading and the acting config come from the evaluation code)."""
+    from experiments.evaluate import load_run
+    from mad_gnn.evaluate import actor_config, check_sizes
+
+    config, state, step = load_run(run_dir)
+    check_sizes(config, list(NS))  # the centralized actor cannot change N
+    if not 0 <= seed_index < config.num_seeds:
+        raise ValueError(f"{run_dir} has {config.num_seeds} seed(s); --run-seed {seed_index} is out of range")
+    env = dataclasses.replace(config.env, max_agents=max_agents)
+    policy = make_policy(actor_config(config), env)
+    params = {"actor": jax.tree.map(lambda x: x[seed_index], state.params["actor"])}
+    info = {"run": str(run_dir), "variant": config.variant, "train_n": config.num_agents, "update": step,
+            "seed_index": seed_index}
+    return config.variant, policy, params, env, info
+
+
+# --------------------------------------------------------------------------------------------
+# output
+
+
+def plot(panels: dict, ns: Sequence[int], path: pathlib.Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+
+    names = list(panels)
+    fig, axes = plt.subplots(len(names), 1, figsize=(7, 3.6 * len(names)), squeeze=False, sharex=True)
+    shades = np.linspace(0.35, 1.0, len(ns))  # lighter for fewer agents
+    for ax, name in zip(axes[:, 0], names):
+        handles = []
+        for variant, res in panels[name]["variants"].items():
+            cmap = plt.get_cmap(CMAPS[variant])
+            curves = np.asarray(res["curves"])
+            for i, _ in enumerate(ns):
+                ax.plot(np.arange(curves.shape[1]), curves[i], color=cmap(shades[i]), lw=1.2)
+            handles.append(Line2D([], [], color=cmap(0.8), lw=2, label=LABELS[variant]))
+        ax.set_yscale("log")
+        ax.set_ylabel(r"$\|x_t\|_2$ (mean over episodes)")
+        ax.set_title(panels[name]["title"])
+        ax.grid(True, which="both", alpha=0.25)
+        ax.legend(handles=handles, title=f"N = {ns[0]}..{ns[-1]} (lighter = fewer)", fontsize=8, title_fontsize=8)
+    axes[-1, 0].set_xlabel("t")
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def markdown(panels: dict, ns: Sequence[int], header: str) -> str:
+    lines = [header, ""]
+    for name, panel in panels.items():
+        lines += [f"## {panel['title']}", "", "| N | variant | initial | final | final/initial | sqrt(sum_t ||x_t||^2) |",
+                  "|---|---|---|---|---|---|"]
+        for i, n in enumerate(ns):
+            for variant, res in panel["variants"].items():
+                r = res["rows"][i]
+                lines.append(f"| {n} | {variant} | {r['initial']:.3g} | {r['final']:.3g} | {r['ratio']:.3g} | "
+                             f"{r['l2_sum']:.3g} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _panel_variant(policy, params, env, ns, args, key, deterministic, info=None) -> dict:
+    t0 = time.perf_counter()
+    curves = np.asarray(jax.device_get(stability_curves(policy, params, env, ns, args.steps, args.episodes, key,
+                                                        deterministic)))
+    res = {"curves": curves.tolist(), "rows": [dict(N=n, **summary(c)) for n, c in zip(ns, curves)],
+           "deterministic": deterministic, "wall_s": time.perf_counter() - t0}
+    if info:
+        res.update(info)
+    return res
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--ours", default=None, help="run directory of a trained mad_gnn policy")
+    ap.add_argument("--no-stability", dest="no_stability", default=None,
+                    help="run directory of a trained no_stability policy")
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--episodes", type=int, default=8, help="episodes per N (the curve is their mean)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the episodes and of the untrained parameters")
+    ap.add_argument("--run-seed", type=int, default=0, help="which seed of a multi-seed run to load")
+    ap.add_argument("--out", default="experiments/results")
+    args = ap.parse_args(argv)
+    ns = list(NS)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    k_init, k_episodes = jax.random.split(jax.random.PRNGKey(args.seed))
+    t0 = time.perf_counter()
+
+    panels = {}
+    env10 = nav.EnvParams(max_agents=max(ns))
+    variants = {}
+    for variant in VARIANTS:
+        policy, params = untrained(variant, env10, k_init)
+        variants[variant] = _panel_variant(policy, params, env10, ns, args, k_episodes, deterministic=False)
+        print(f"untrained {variant}: {variants[variant]['wall_s']:.1f} s", flush=True)
+    panels["untrained"] = {"title": "untrained policies (stochastic actions)", "variants": variants}
+
+    runs = {"mad_gnn": args.ours, "no_stability": args.no_stability}
+    variants = {}
+    try:
+        for expected, run_dir in runs.items():
+            if not run_dir:
+                continue
+            variant, policy, params, env, info = trained(run_dir, max(ns), args.run_seed)
+            if variant != expected:
+                raise ValueError(f"{run_dir} is a {variant!r} run, expected {expected!r}")
+            variants[variant] = _panel_variant(policy, params, env, ns, args, k_episodes, True, info)
+            print(f"trained {variant} ({run_dir}, update {info['update']}): {variants[variant]['wall_s']:.1f} s",
+                  flush=True)
+    except ValueError as e:  # CheckpointError is a ValueError
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if variants:
+        panels["trained"] = {"title": "trained policies (deterministic actions)", "variants": variants}
+    else:
+        print("no run directories given (--ours / --no-stability): drawing the untrained panel only")
+    wall = time.perf_counter() - t0
+
+    header = (f"# Stability (paper Fig. 1)\n\n||[p - g, v]|| over active agents, mean of {args.episodes} episodes "
+              f"per N, {args.steps} steps, disturbance on, seed {args.seed}."
+              + ("" if variants else " No trained runs given: untrained panel only."))
+    plot(panels, ns, out / "fig_stability.png")
+    (out / "stability.md").write_text(markdown(panels, ns, header))
+    from experiments.bench_common import machine
+
+    (out / "stability.json").write_text(json.dumps(
+        {"ns": ns, "steps": args.steps, "episodes": args.episodes, "seed": args.seed, "statistic": "mean",
+         "wall_s": wall, "machine": machine(), "panels": panels}, indent=2))
+    print(markdown(panels, ns, header))
+    print(f"wrote {out / 'fig_stability.png'}, {out / 'stability.json'}, {out / 'stability.md'} ({wall:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
