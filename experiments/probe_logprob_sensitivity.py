@@ -25,9 +25,13 @@ def main(argv=None):
     ap.add_argument("--obstacles", type=int, default=0)
     ap.add_argument("--envs", type=int, default=64)
     ap.add_argument("--scale", type=float, default=1e-3)
+    ap.add_argument("--direction-clip", type=float, default=PolicyConfig.direction_clip)
+    ap.add_argument("--mag-out-dim", type=int, default=PolicyConfig.mag_out_dim)
+    ap.add_argument("--log-std-init", type=float, default=PolicyConfig.log_std_init)
     args = ap.parse_args(argv)
     env = EnvParams(max_agents=args.n, num_obstacles=args.obstacles)
-    pol = make_policy(PolicyConfig(variant=args.variant), env)
+    pol = make_policy(PolicyConfig(variant=args.variant, direction_clip=args.direction_clip,
+                                        log_std_init=args.log_std_init, mag_out_dim=args.mag_out_dim), env)
     params = pol.init(jax.random.PRNGKey(0))
     B, T = args.envs, env.episode_length
     states, obs = jax.vmap(reset, in_axes=(0, None, None))(jax.random.split(jax.random.PRNGKey(1), B), env, args.n)

@@ -32,10 +32,16 @@ class TrainConfig:
     policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
     total_env_steps: int = 2_000_000
     num_envs: int = 128
-    update_epochs: int = 10
-    num_minibatches: int = 4
+    # 4 epochs x 2 minibatches (8 gradient steps per update) reach the return of the reference's
+    # 10 x 4 at the same env steps on the learning test, 5x cheaper (README, "Training defaults")
+    update_epochs: int = 4
+    num_minibatches: int = 2
     lr: float = 7e-4
     critic_lr: float = 7e-4
+    # the magnitude operator's Adam step is lr * this (0 freezes it): log M moves ~10x more per step
+    # than the direction's log-prob (experiments/probe_logprob_sensitivity.py), see the README
+    magnitude_lr_scale: float = 0.1
+    target_kl: float = 0.0  # > 0: skip an update's remaining gradient steps once approx KL > 1.5 target_kl
     adam_eps: float = 1e-5
     max_grad_norm: float = 10.0
     gamma: float = 0.99
@@ -82,7 +88,7 @@ class TrainConfig:
         for name in ("lr", "critic_lr", "adam_eps", "max_grad_norm", "clip_eps", "huber_delta"):
             v = getattr(self, name)
             need(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, "must be a finite number > 0")
-        for name in ("ent_coef", "vf_coef"):
+        for name in ("ent_coef", "vf_coef", "magnitude_lr_scale", "target_kl"):
             v = getattr(self, name)
             need(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, name, "must be a finite number >= 0")
         for name in ("gamma", "gae_lambda"):

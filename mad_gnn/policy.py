@@ -7,7 +7,8 @@ over environments and, where needed, time):
 
     u_t     = u_base,t + |M_t(w_{t:0})| * D_t,            D_t = tanh(y_t),  y_t ~ N(mu_t, diag sigma^2)
     u_base  = K_p (g - p)                                  (base controller, pre-stabilises the plant)
-    M_t     = min(|SSM(z_{t:0})|, m_max),  z_t = Phi(W_t)  (magnitude: stable SSM on the disturbance GNN)
+    M_t     = min(||SSM(z_{t:0})||_2, m_max), z_t = Phi(W_t) (magnitude: stable SSM on the disturbance GNN;
+                                           the SSM has ``mag_out_dim`` outputs per agent, 1 = the paper's |.|)
     SSM(z)  = NN(LRU(z)) + F z                             (``mad_gnn.lru.StableSSM``)
     (mu_t, sigma) = psi(x_{t:0}) = Head(GRU(MLP(GNN(X_t)))) (direction, eq. ``direction_output``)
 
@@ -105,12 +106,18 @@ class PolicyConfig:
     lru_r_max: float = 0.9
     lru_max_phase: float = 2 * math.pi
     m_max: float = 2.0
+    # SSM outputs per agent, M = min(||s||_2, m_max); 1 is |s|. A 16-vector's norm is rarely near
+    # zero, where log M (the PPO ratio's -m log M) is ill-conditioned: see the README, "Training".
+    mag_out_dim: int = 16
     # base controller
     kp: float = 0.5
     learn_kp: bool = False
     # numerics
     eps: float = 1e-6  # only inside log(M + eps)
-    direction_clip: float = 1e-6  # stored directions are clipped to +-(1 - direction_clip) before atanh
+    # re-evaluated directions are clipped to +-(1 - direction_clip) before atanh; 1e-3 bounds |y| by
+    # 3.8 and keeps an action that leaves the new support from dominating the ratio (the reference
+    # clamps at 0.999 too)
+    direction_clip: float = 1e-3
     # critic
     critic_mlp: Sequence[int] = (64, 64)
     # centralized parts
@@ -127,7 +134,7 @@ class PolicyConfig:
 
         need(self.variant in VARIANTS, "variant", f"must be one of {VARIANTS}")
         for name in ("gnn_hidden", "gnn_heads", "msg_hidden", "embed_dim", "num_entity_types", "gru_hidden",
-                     "mag_gnn_heads", "lru_states", "lru_out", "ssm_hidden"):
+                     "mag_gnn_heads", "lru_states", "lru_out", "ssm_hidden", "mag_out_dim"):
             v = getattr(self, name)
             need(isinstance(v, int) and v >= 1, name, "must be a positive int")
         for name in ("gnn_attention_layers", "msg_hidden_layers"):
@@ -348,6 +355,15 @@ def disturbance_graph(obs):
     return jnp.concatenate([obs.disturbance, pad], axis=-2)
 
 
+def safe_norm(s):
+    """``||s||_2`` over the last axis with a zero (not NaN) gradient at ``s = 0``; ``|s|`` for one entry."""
+    if s.shape[-1] == 1:
+        return jnp.abs(s[..., 0])
+    sq = jnp.sum(s * s, axis=-1)
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
 class GNNMagnitude(nn.Module):
     """Unsaturated magnitude ``SSM(z_{t:0})``, ``z_t = Phi(W_t)`` (Corollary 1's operator M).
 
@@ -363,8 +379,8 @@ class GNNMagnitude(nn.Module):
         a = obs.disturbance.shape[-2]
         z = MagnitudeGNN(cfg.mag_gnn_features, cfg.mag_gnn_heads, cfg.mag_self_loops, name="gnn")(
             disturbance_graph(obs), obs.adj, obs.entity_mask)[:a]  # (A, z)
-        xi, s = _ssm(cfg, 1, "ssm").step(xi, z)
-        return xi, s[..., 0]
+        xi, s = _ssm(cfg, cfg.mag_out_dim, "ssm").step(xi, z)
+        return xi, s  # (A, mag_out_dim)
 
 
 class CentralizedMagnitude(nn.Module):
@@ -375,9 +391,9 @@ class CentralizedMagnitude(nn.Module):
 
     @nn.compact
     def __call__(self, xi, obs):
-        a = obs.disturbance.shape[-2]
-        xi, s = _ssm(self.cfg, a, "ssm").step(xi, obs.disturbance.reshape(a * DIST_DIM))
-        return xi, s
+        a, k = obs.disturbance.shape[-2], self.cfg.mag_out_dim
+        xi, s = _ssm(self.cfg, a * k, "ssm").step(xi, obs.disturbance.reshape(a * DIST_DIM))
+        return xi, s.reshape(a, k)
 
 
 class Actor(nn.Module):
@@ -424,12 +440,12 @@ class Actor(nn.Module):
                              u_base=jnp.zeros_like(mean))
             return PolicyCarry(lru=carry.lru, gru=gru), out
         lru, s = self.magnitude(carry.lru, obs)
-        magnitude = jnp.minimum(jnp.abs(s), self.cfg.m_max)
+        magnitude = jnp.minimum(safe_norm(s), self.cfg.m_max)
         out = StepOutput(mean=mean, log_std=log_std, magnitude=magnitude, u_base=self.base_controller(obs))
         return PolicyCarry(lru=lru, gru=gru), out
 
     def magnitude_unsaturated(self, xi, obs):
-        """``SSM(z_{t:0})`` before ``|.|`` and the ``m_max`` saturation: ``(xi, s (A,))``."""
+        """``SSM(z_{t:0})`` before the norm and the ``m_max`` saturation: ``(xi, s (A, mag_out_dim))``."""
         self._check(obs)
         return self.magnitude(xi, obs)
 
@@ -484,7 +500,7 @@ class Policy(NamedTuple):
     value(params, obs) -> (A,)
     num_params(params) -> dict {"actor", "critic", "total", "actor/direction", "actor/magnitude"}
     magnitude_gain_bound(params, max_degree=None) -> scalar upper bound on gamma(M)
-    magnitude_unsaturated(params, xi, obs) -> (xi, SSM output (A,)) before |.| and m_max
+    magnitude_unsaturated(params, xi, obs) -> (xi, SSM output (A, mag_out_dim)) before the norm and m_max
     """
 
     config: PolicyConfig
@@ -697,7 +713,7 @@ def estimate_magnitude_gain(policy: Policy, params, obs, key, horizon: int = 20,
             return xi, s
 
         _, s = jax.lax.scan(body, xi0, w)
-        num = jnp.sum(s**2 * obs.agent_mask)
+        num = jnp.sum(s**2 * obs.agent_mask[:, None])
         return 0.5 * (jnp.log(num + 1e-30) - jnp.log(jnp.sum(w**2) + 1e-30))
 
     opt = optax.adam(lr)

@@ -134,7 +134,13 @@ def _optimizer(config: TrainConfig, params) -> optax.GradientTransformation:
                            optax.adam(schedule(lr), eps=config.adam_eps))
 
     labels = {k: ("critic" if k == "critic" else "actor") for k in params}
-    return optax.multi_transform({"actor": chain(config.lr), "critic": chain(config.critic_lr)}, labels)
+    tx = optax.multi_transform({"actor": chain(config.lr), "critic": chain(config.critic_lr)}, labels)
+    if config.magnitude_lr_scale == 1.0 or "magnitude" not in params.get("actor", {}):
+        return tx
+    # the magnitude operator's steps are scaled after the actor's joint clip and Adam (see TrainConfig)
+    is_mag = {k: jax.tree.map(lambda _: False, v) for k, v in params.items()}
+    is_mag["actor"] = {k: jax.tree.map(lambda _: k == "magnitude", v) for k, v in params["actor"].items()}
+    return optax.chain(tx, optax.masked(optax.scale(config.magnitude_lr_scale), is_mag))
 
 
 def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Trainer:
@@ -217,23 +223,42 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Tr
         tx = _optimizer(config, params)
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
 
+        def grad_step(params, opt_state, idx):
+            batch = jax.tree.map(lambda x: jnp.take(x, idx, axis=1), (traj, adv, targets))
+            (loss, stats), grads = grad_fn(params, batch, value_norm)
+            # KL early stop (as Stable-Baselines3): a step whose pre-step KL is already past
+            # 1.5 x target_kl is not applied, and the update's remaining steps are skipped
+            updates, new_opt = tx.update(grads, opt_state, params)
+            new_params = optax.apply_updates(params, updates)
+            stats = {**stats, "loss": loss, "grad_norm": optax.tree.norm(grads)}
+            if config.target_kl <= 0:
+                return new_params, new_opt, jnp.asarray(False), {**stats, "taken": jnp.asarray(True)}
+            stop = stats["approx_kl"] > 1.5 * config.target_kl
+            keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(stop, b, a), new, old)
+            return keep(new_params, params), keep(new_opt, opt_state), stop, {**stats, "taken": ~stop}
+
+        def skipped_stats(params, opt_state, idx):
+            shapes = jax.eval_shape(grad_step, params, opt_state, idx)[3]
+            return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+        def minibatch(carry, idx):
+            params, opt_state, stopped = carry
+            if config.target_kl <= 0:
+                params, opt_state, _, stats = grad_step(params, opt_state, idx)
+                return (params, opt_state, stopped), stats
+            # lax.cond runs one branch: on CPU/GPU the skipped steps cost nothing (under vmap both run)
+            params, opt_state, stop, stats = jax.lax.cond(
+                stopped, lambda p, o, i: (p, o, jnp.asarray(True), skipped_stats(p, o, i)), grad_step,
+                params, opt_state, idx)
+            return (params, opt_state, stopped | stop), stats
+
         def epoch(carry, k):
-            params, opt_state = carry
             perm = jax.random.permutation(k, B).reshape(config.num_minibatches, MB)
+            return jax.lax.scan(minibatch, carry, perm)
 
-            def minibatch(carry, idx):
-                params, opt_state = carry
-                batch = jax.tree.map(lambda x: jnp.take(x, idx, axis=1), (traj, adv, targets))
-                (loss, stats), grads = grad_fn(params, batch, value_norm)
-                updates, opt_state = tx.update(grads, opt_state, params)
-                params = optax.apply_updates(params, updates)
-                stats = {**stats, "loss": loss, "grad_norm": optax.tree.norm(grads)}
-                return (params, opt_state), stats
-
-            return jax.lax.scan(minibatch, (params, opt_state), perm)
-
-        (params, opt_state), stats = jax.lax.scan(epoch, (params, runner.opt_state),
-                                                   jax.random.split(k_perm, config.update_epochs))
+        (params, opt_state, _), stats = jax.lax.scan(epoch, (params, runner.opt_state, jnp.asarray(False)),
+                                                      jax.random.split(k_perm, config.update_epochs))
+        taken = stats.pop("taken")
         n = runner.num_agents.astype(jnp.float32)
         episode_return = traj.team_reward.sum(0)  # (B,)
         final = jax.tree.map(lambda x: x[-1], traj.info)
@@ -246,9 +271,10 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Tr
             "goal_reach_rate": (final.goal_reached.sum(-1) / n).mean(),
             "collisions_per_agent": ((traj.info.agent_collisions > 0) | traj.info.obstacle_collisions).sum((0, 2)).mean() / n,
             "magnitude_mean": masked_mean(traj.record.magnitude, mask),
-            **{k: v.mean() for k, v in stats.items() if k != "ratio_dev"},
+            **{k: masked_mean(v, taken) for k, v in stats.items() if k != "ratio_dev"},
+            "grad_steps": taken.sum(),
             "ratio_dev_first": stats["ratio_dev"][0, 0],  # must be 0: first minibatch of the first epoch
-            "ratio_dev_max": stats["ratio_dev"].max(),
+            "ratio_dev_max": jnp.where(taken, stats["ratio_dev"], 0.0).max(),
         }
         finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(params)]))
         metrics["nonfinite"] = ~finite | ~jnp.isfinite(metrics["loss"])

@@ -446,3 +446,27 @@ def test_magnitude_gain_bound_is_finite(setups):
         assert np.isfinite(b) and b > 0
     with pytest.raises(ValueError):
         setups["no_stability"]["policy"].magnitude_gain_bound(setups["no_stability"]["params"])
+
+
+def test_safe_norm_is_abs_for_one_output_and_has_a_zero_gradient_at_zero():
+    from mad_gnn.policy import safe_norm
+    s = jnp.array([[-0.3], [0.0], [2.0]])
+    np.testing.assert_array_equal(safe_norm(s), jnp.abs(s[:, 0]))
+    v = jnp.zeros((3, 16)).at[0, 3].set(-0.5)
+    np.testing.assert_allclose(safe_norm(v), [0.5, 0.0, 0.0])
+    g = jax.grad(lambda x: safe_norm(x).sum())(v)
+    assert np.isfinite(np.asarray(g)).all() and float(jnp.abs(g[1:]).max()) == 0.0
+
+
+@pytest.mark.parametrize("k", [1, 4])
+def test_magnitude_is_the_saturated_norm_of_the_ssm_output(k):
+    env = EnvParams(max_agents=3, num_obstacles=1)
+    policy = make_policy(PolicyConfig(mag_out_dim=k), env)
+    params = policy.init(jax.random.PRNGKey(0))
+    _, obs = reset(jax.random.PRNGKey(1), env, 3)
+    carry = policy.initial_carry()
+    _, s = policy.magnitude_unsaturated(params, carry.lru, obs)
+    _, out = policy.step(params, carry, obs)
+    assert s.shape == (3, k)
+    want = np.minimum(np.linalg.norm(np.asarray(s, np.float64), axis=-1), 2.0)
+    np.testing.assert_allclose(out.magnitude, want, rtol=1e-5)

@@ -171,3 +171,19 @@ def test_ppo_learns_on_a_tiny_problem():
     first, last = ret[:5].mean(), ret[-5:].mean()
     assert last > first + 15, (first, last)  # observed: about -60 -> -25
     assert np.all(np.asarray(metrics["ratio_dev_first"]) < 4e-6)
+
+
+def test_magnitude_lr_scale_zero_freezes_the_magnitude_and_target_kl_stops_early():
+    """A tiny ``target_kl`` stops after the first gradient step (KL 0 before it, > 0 after);
+    ``magnitude_lr_scale=0`` leaves the magnitude operator exactly unchanged while the rest learns."""
+    config = tiny(update_epochs=2, num_minibatches=2, total_env_steps=8 * 25, magnitude_lr_scale=0.0,
+                  target_kl=1e-9)
+    trainer = make_trainer(config)
+    s0 = trainer.init(jax.random.PRNGKey(0))
+    s1, m = jax.jit(trainer.update)(s0)
+    assert int(m["grad_steps"]) == 1
+    for a, b in zip(jax.tree.leaves(s0.params["actor"]["magnitude"]), jax.tree.leaves(s1.params["actor"]["magnitude"])):
+        np.testing.assert_array_equal(a, b)
+    moved = [float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(s0.params["actor"]["direction"]),
+                                                         jax.tree.leaves(s1.params["actor"]["direction"]))]
+    assert max(moved) > 0
