@@ -22,6 +22,8 @@ help:
 	@echo "make bench-env     env steps/s table, writes experiments/results/bench_env.json"
 	@echo "make bench-train   training-loop env steps/s, writes experiments/results/bench_train.json"
 	@echo "make test-slow     the slow tests excluded from the default suite"
+	@echo "make paper         train the paper runs (PAPER_STEPS=) and regenerate experiments/RESULTS.md figures and tables"
+	@echo "make paper-eval | paper-report | paper-stability | paper-gifs   one part of it, from the runs already trained"
 	@echo "make fig-stability [RUN_OURS=runs/<mad_gnn run>] [RUN_NOSTAB=runs/<no_stability run>]   paper Fig. 1"
 	@echo "make gifs RUN_DIR=runs/<name>   one deterministic episode per N as GIFs (ARGS='--n 5 20 --seed 0')"
 
@@ -69,3 +71,26 @@ fig-stability: $(STAMP)
 
 gifs: $(STAMP)
 	$(RUN) -m experiments.gifs --run $(RUN_DIR) $(ARGS)
+
+# experiments/RESULTS.md: `make paper` trains the paper's runs (resuming any already there) and
+# regenerates every figure and table; the smaller targets reuse the runs already trained.
+# PAPER_STEPS is env steps per seed (the paper's budget is 2000000; see RESULTS.md for what a CPU affords).
+PAPER_STEPS ?= 32000
+PAPER_RUNS  := runs/paper
+.PHONY: paper paper-runs paper-eval paper-report paper-stability paper-gifs
+paper: paper-runs paper-eval paper-report paper-stability paper-gifs
+
+paper-runs: $(STAMP)
+	STEPS=$(PAPER_STEPS) PY=$(BIN)/python experiments/sweep_cpu.sh
+
+paper-eval: $(STAMP)
+	$(RUN) -m experiments.paper_eval $(ARGS)
+
+paper-report: $(STAMP)
+	$(RUN) -m experiments.paper_report
+
+paper-stability: $(STAMP)
+	$(RUN) -m experiments.fig_stability --ours $(PAPER_RUNS)_mad_gnn_n5_s5 --no-stability $(PAPER_RUNS)_no_stability_n5_s5 --episodes 8
+
+paper-gifs: $(STAMP)
+	for v in mad_gnn no_stability; do $(RUN) -m experiments.gifs --run $(PAPER_RUNS)_$${v}_n5_s5 --n 5 20 --seed 0 || exit 1; done

@@ -187,3 +187,15 @@ def test_magnitude_lr_scale_zero_freezes_the_magnitude_and_target_kl_stops_early
     moved = [float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(s0.params["actor"]["direction"]),
                                                          jax.tree.leaves(s1.params["actor"]["direction"]))]
     assert max(moved) > 0
+
+
+def test_mad_updates_stay_proximal():
+    """The MAD policy's PPO updates stay near the old policy (a regression test for the ill-conditioned
+    log M: with the scalar |s| magnitude, clip 1e-6 and a full magnitude step, this setting measured
+    approx KL 0.9-2.6 and clip fraction 0.3-0.56 per update; with the defaults 0.002-0.007 and <= 0.04)."""
+    config = tiny(env=EnvParams(max_agents=2, num_obstacles=1), num_envs=16, update_epochs=4, num_minibatches=2,
+                  total_env_steps=16 * 25 * 4)
+    _, m = jax.jit(make_train(config))(jax.random.PRNGKey(0))
+    assert float(np.max(m["approx_kl"])) < 0.05, m["approx_kl"]
+    assert float(np.max(m["clip_frac"])) < 0.15, m["clip_frac"]
+    assert not np.any(np.asarray(m["nonfinite"]))

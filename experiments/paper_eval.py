@@ -1,0 +1,100 @@
+"""Evaluate the paper's runs (Table 1 and the transfer study) and write one JSON per run.
+
+``python -m experiments.paper_eval [--runs runs/paper_mad_gnn_n5_s5 ...] [--sizes 5 7 10 20 50 100]``
+
+Every run is trained at N=5. Each team size is evaluated with deterministic actions and the
+disturbance on (``mad_gnn.evaluate.evaluate``: all seeds of a run in one vmapped program), on the
+same evaluation episodes for every variant (``--seed``). Large teams are expensive on a CPU, so
+the number of episodes per size (per training seed) is ``--episodes`` up to N=20 and falls for
+larger N (``--episodes-large``, ``--episodes-100``); the JSON records what was used. Measured on
+2 CPU cores: an N=100 episode takes about 30 s (per-ego graphs of 203 nodes), an N=50 one 4 s. The centralized actor
+only runs at its training N (Table 1's N/A). Writes ``experiments/results/eval_<variant>.json``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+from experiments.bench_common import RESULTS, machine
+from experiments.evaluate import load_run
+from mad_gnn.evaluate import evaluate
+
+VARIANTS = ("mad_gnn", "no_stability", "centralized_actor", "mlp_critic")
+DEFAULT_RUNS = [f"runs/paper_{v}_n5_s5" for v in VARIANTS]
+
+
+def episodes_for(n: int, args) -> int:
+    if n <= 20:
+        return args.episodes
+    return args.episodes_100 if n >= 100 else args.episodes_large
+
+
+def summarize(per_seed: list[dict], n: int) -> dict:
+    """Across training seeds: mean of the per-seed mean returns and their std (Table 1's spread)."""
+    r = [ps[n] for ps in per_seed]
+    means = np.array([x["return_mean"] for x in r])
+    return {
+        "N": n, "episodes": r[0]["episodes"], "seeds": len(r),
+        "return_mean": float(means.mean()), "return_std_seeds": float(means.std()),
+        "return_std_episodes": float(np.mean([x["return_std"] for x in r])),
+        "return_per_agent": float(means.mean() / n),
+        "return_per_agent_std_seeds": float(means.std() / n),
+        "goal_reach_rate": float(np.mean([x["goal_reach_rate"] for x in r])),
+        "collisions_per_agent": float(np.mean([x["collisions_per_agent"] for x in r])),
+        "per_seed_return": [float(m) for m in means],
+    }
+
+
+def evaluate_run(run_dir: str, sizes, args) -> dict:
+    config, state, step = load_run(run_dir)
+    if config.variant == "centralized_actor":
+        sizes = [n for n in sizes if n == config.num_agents]
+    rows, timing = [], {}
+    # N <= 10 share one padded program; each larger N runs alone (padding 5 agents to 100 wastes compute)
+    small = [n for n in sizes if n <= 10]
+    for ns in ([small] if small else []) + [[n] for n in sizes if n > 10]:
+        episodes = episodes_for(max(ns), args)
+        t0 = time.perf_counter()
+        per_seed = evaluate(config, state.params, ns, episodes, seed=args.seed, chunk=args.chunk, stacked=True)
+        key = ",".join(map(str, ns))
+        timing[key] = time.perf_counter() - t0
+        rows += [summarize(per_seed, n) for n in ns]
+        print(f"  {config.variant}: N={key} x {episodes} episodes x {config.num_seeds} seeds in {timing[key]:.0f} s",
+              flush=True)
+    rows.sort(key=lambda r: r["N"])
+    return {"run": run_dir, "variant": config.variant, "train_n": config.num_agents, "update": step,
+            "env_steps": step * config.steps_per_update, "num_seeds": config.num_seeds, "eval_seed": args.seed,
+            "deterministic": True, "disturbance": True, "wall_s": timing, "machine": machine(), "rows": rows}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", nargs="+", default=DEFAULT_RUNS)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[5, 7, 10, 20, 50, 100])
+    ap.add_argument("--episodes", type=int, default=100, help="episodes per N for N <= 20 (Table 1: 100)")
+    ap.add_argument("--episodes-large", type=int, default=10, help="episodes per N for 20 < N < 100")
+    ap.add_argument("--episodes-100", type=int, default=1, help="episodes per N for N >= 100")
+    ap.add_argument("--seed", type=int, default=1234, help="evaluation seed (independent of training seeds)")
+    ap.add_argument("--chunk", type=int, default=20, help="episodes per vectorised chunk (memory bound)")
+    ap.add_argument("--out", default=str(RESULTS))
+    args = ap.parse_args(argv)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for run in args.runs:
+        if not (pathlib.Path(run) / "checkpoints").exists():
+            print(f"skip {run}: no checkpoints (train it first: experiments/sweep_cpu.sh)", file=sys.stderr)
+            continue
+        res = evaluate_run(run, args.sizes, args)
+        path = out / f"eval_{res['variant']}.json"
+        path.write_text(json.dumps(res, indent=2))
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
