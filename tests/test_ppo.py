@@ -173,6 +173,18 @@ def test_ppo_learns_on_a_tiny_problem():
     assert np.all(np.asarray(metrics["ratio_dev_first"]) < 4e-6)
 
 
+def test_ppo_learns_the_mad_policy_on_a_tiny_problem():
+    """MAD-GNN improves on its base controller at N=1 without obstacles: the direction learns to
+    add ``M tanh(y)`` toward the goal (observed: first 5 updates about 0, last 5 about +20)."""
+    config = tiny(num_agents=1, env=EnvParams(max_agents=1, num_obstacles=0), num_envs=32, update_epochs=4,
+                  num_minibatches=2, total_env_steps=32 * 25 * 40)
+    _, metrics = jax.jit(make_train(config))(jax.random.PRNGKey(0))
+    ret = np.asarray(metrics["episode_return"])
+    first, last = ret[:5].mean(), ret[-5:].mean()
+    assert last > first + 10, (first, last)
+    assert np.asarray(metrics["goal_reach_rate"])[-5:].mean() > np.asarray(metrics["goal_reach_rate"])[:5].mean()
+
+
 def test_magnitude_lr_scale_zero_freezes_the_magnitude_and_target_kl_stops_early():
     """A tiny ``target_kl`` stops after the first gradient step (KL 0 before it, > 0 after);
     ``magnitude_lr_scale=0`` leaves the magnitude operator exactly unchanged while the rest learns."""
