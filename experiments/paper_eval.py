@@ -5,7 +5,7 @@
 Every run is trained at N=5. Each team size is evaluated with deterministic actions and the
 disturbance on (``mad_gnn.evaluate.evaluate``: all seeds of a run in one vmapped program), on the
 same evaluation episodes for every variant (``--seed``). Large teams are expensive on a CPU, so
-the number of episodes per size (per training seed) is ``--episodes`` up to N=20 and falls for
+the number of episodes per size (per training seed) is ``--episodes`` up to N=10 and falls for
 larger N (``--episodes-large``, ``--episodes-100``); the JSON records what was used. Measured on
 2 CPU cores: an N=100 episode takes about 30 s (per-ego graphs of 203 nodes), an N=50 one 4 s. The centralized actor
 only runs at its training N (Table 1's N/A). Writes ``experiments/results/eval_<variant>.json``.
@@ -29,7 +29,7 @@ DEFAULT_RUNS = [f"runs/paper_{v}_n5_s5" for v in VARIANTS]
 
 
 def episodes_for(n: int, args) -> int:
-    if n <= 20:
+    if n <= 10:
         return args.episodes
     return args.episodes_100 if n >= 100 else args.episodes_large
 
@@ -76,8 +76,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", nargs="+", default=DEFAULT_RUNS)
     ap.add_argument("--sizes", type=int, nargs="+", default=[5, 7, 10, 20, 50, 100])
-    ap.add_argument("--episodes", type=int, default=100, help="episodes per N for N <= 20 (Table 1: 100)")
-    ap.add_argument("--episodes-large", type=int, default=10, help="episodes per N for 20 < N < 100")
+    ap.add_argument("--episodes", type=int, default=100, help="episodes per N for N <= 10 (Table 1: 100)")
+    ap.add_argument("--episodes-large", type=int, default=10, help="episodes per N for 10 < N < 100")
     ap.add_argument("--episodes-100", type=int, default=1, help="episodes per N for N >= 100")
     ap.add_argument("--seed", type=int, default=1234, help="evaluation seed (independent of training seeds)")
     ap.add_argument("--chunk", type=int, default=20, help="episodes per vectorised chunk (memory bound)")

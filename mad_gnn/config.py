@@ -53,6 +53,7 @@ class TrainConfig:
     value_norm: bool = True
     value_norm_beta: float = 0.99999
     normalize_advantages: bool = True
+    shared_reward: bool = True  # every agent learns from the team reward (the paper); False: its own reward
     anneal_lr: bool = False
     seed: int = 0
     num_seeds: int = 1

@@ -88,6 +88,7 @@ class Transition(NamedTuple):
     obs: nav.Observation  # (T, B, ...)
     record: ActionRecord  # (T, B, A, ...)
     team_reward: jax.Array  # (T, B)
+    agent_reward: jax.Array  # (T, B, A)
     info: nav.StepInfo  # (T, B, A)
 
 
@@ -107,9 +108,10 @@ def masked_mean(x, mask):
 def gae(team_reward, values, gamma, lam):
     """Generalised advantage estimation over one episode per column; the last step is terminal.
 
-    team_reward: (T, B) shared by all agents; values: (T, B, A). Returns (advantages, returns).
+    team_reward: (T, B) shared by all agents (or (T, B, A), one reward per agent); values: (T, B, A).
+    Returns (advantages, returns).
     """
-    r = team_reward[..., None]
+    r = team_reward[..., None] if team_reward.ndim == values.ndim - 1 else team_reward
     next_values = jnp.concatenate([values[1:], jnp.zeros_like(values[:1])], axis=0)
     deltas = r + gamma * next_values - values
 
@@ -168,9 +170,10 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Tr
             states, obs, carry = c
             k_act, k_env = jax.random.split(k)
             carry, record = jax.vmap(policy.act, in_axes=(None, 0, 0, 0))(params, carry, obs, jax.random.split(k_act, B))
-            states, next_obs, _, team, _, info = jax.vmap(nav.step, in_axes=(0, 0, 0, None))(
+            states, next_obs, rewards, team, _, info = jax.vmap(nav.step, in_axes=(0, 0, 0, None))(
                 jax.random.split(k_env, B), states, record.action, env_params)
-            return (states, next_obs, carry), Transition(obs=obs, record=record, team_reward=team, info=info)
+            return (states, next_obs, carry), Transition(obs=obs, record=record, team_reward=team,
+                                                          agent_reward=rewards, info=info)
 
         _, traj = jax.lax.scan(env_step, (states, obs, carry), jax.random.split(k_steps, T))
         return traj
@@ -211,7 +214,8 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Tr
 
         v = values_of(params, traj.obs)
         v = runner.value_norm.denormalize(v) if config.value_norm else v
-        adv, targets = gae(traj.team_reward, v, config.gamma, config.gae_lambda)
+        reward = traj.team_reward if config.shared_reward else traj.agent_reward
+        adv, targets = gae(reward, v, config.gamma, config.gae_lambda)
         value_norm = runner.value_norm.update(targets, mask, config.value_norm_beta) if config.value_norm \
             else runner.value_norm
         if config.normalize_advantages:

@@ -38,6 +38,12 @@ def test_gae_matches_a_plain_loop():
         acc = r[t][:, None] + 0.99 * nv - v[t] + 0.99 * 0.95 * acc
         want[t] = acc
     np.testing.assert_allclose(adv, want, rtol=1e-5, atol=1e-5)
+    # per-agent rewards (shared_reward=False): the same recursion, column by column
+    ra = rng.normal(size=(T, B, A))
+    adv_a, _ = gae(jnp.asarray(ra), jnp.asarray(v), 0.99, 0.95)
+    for a in range(A):
+        adv_1, _ = gae(jnp.asarray(ra[..., a]), jnp.asarray(v[..., a:a + 1]), 0.99, 0.95)
+        np.testing.assert_allclose(adv_a[..., a], adv_1[..., 0], rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(ret, want + v, rtol=1e-5, atol=1e-5)
 
 
