@@ -8,7 +8,9 @@ same evaluation episodes for every variant (``--seed``). Large teams are expensi
 the number of episodes per size (per training seed) is ``--episodes`` up to N=10 and falls for
 larger N (``--episodes-large``, ``--episodes-100``); the JSON records what was used. Measured on
 2 CPU cores: an N=100 episode takes about 30 s (per-ego graphs of 203 nodes), an N=50 one 4 s. The centralized actor
-only runs at its training N (Table 1's N/A). Writes ``experiments/results/eval_<variant>.json``.
+only runs at its training N (Table 1's N/A). The same variant at its initialisation (the run's
+own seeds, update 0) is evaluated at N <= 10 too, as the "before" of each row. Writes
+``experiments/results/eval_<variant>.json``.
 """
 from __future__ import annotations
 
@@ -18,11 +20,13 @@ import pathlib
 import sys
 import time
 
+import jax
 import numpy as np
 
 from experiments.bench_common import RESULTS, machine
 from experiments.evaluate import load_run
 from mad_gnn.evaluate import evaluate
+from mad_gnn.ppo import make_trainer
 
 VARIANTS = ("mad_gnn", "no_stability", "centralized_actor", "mlp_critic")
 DEFAULT_RUNS = [f"runs/paper_{v}_n5_s5" for v in VARIANTS]
@@ -50,6 +54,14 @@ def summarize(per_seed: list[dict], n: int) -> dict:
     }
 
 
+def evaluate_untrained(config, sizes, args) -> list[dict]:
+    """The same variant at its initialisation (the run's own seeds, update 0): Table 1's "before"."""
+    trainer = make_trainer(config)
+    init = jax.vmap(trainer.init)(jax.random.split(jax.random.PRNGKey(config.seed), config.num_seeds))
+    per_seed = evaluate(config, init.params, sizes, args.episodes, seed=args.seed, chunk=args.chunk, stacked=True)
+    return [summarize(per_seed, n) for n in sizes]
+
+
 def evaluate_run(run_dir: str, sizes, args) -> dict:
     config, state, step = load_run(run_dir)
     if config.variant == "centralized_actor":
@@ -67,9 +79,11 @@ def evaluate_run(run_dir: str, sizes, args) -> dict:
         print(f"  {config.variant}: N={key} x {episodes} episodes x {config.num_seeds} seeds in {timing[key]:.0f} s",
               flush=True)
     rows.sort(key=lambda r: r["N"])
+    untrained_rows = evaluate_untrained(config, small, args)
     return {"run": run_dir, "variant": config.variant, "train_n": config.num_agents, "update": step,
             "env_steps": step * config.steps_per_update, "num_seeds": config.num_seeds, "eval_seed": args.seed,
-            "deterministic": True, "disturbance": True, "wall_s": timing, "machine": machine(), "rows": rows}
+            "deterministic": True, "disturbance": True, "wall_s": timing, "machine": machine(), "rows": rows,
+            "untrained_rows": untrained_rows}
 
 
 def main(argv=None):
@@ -82,12 +96,22 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=1234, help="evaluation seed (independent of training seeds)")
     ap.add_argument("--chunk", type=int, default=20, help="episodes per vectorised chunk (memory bound)")
     ap.add_argument("--out", default=str(RESULTS))
+    ap.add_argument("--only-untrained", action="store_true", help="only add the untrained rows to existing JSON")
     args = ap.parse_args(argv)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for run in args.runs:
         if not (pathlib.Path(run) / "checkpoints").exists():
             print(f"skip {run}: no checkpoints (train it first: experiments/sweep_cpu.sh)", file=sys.stderr)
+            continue
+        if args.only_untrained:  # add the untrained rows to an existing evaluation
+            config = load_run(run)[0]
+            path = out / f"eval_{config.variant}.json"
+            res = json.loads(path.read_text())
+            small = [r["N"] for r in res["rows"] if r["N"] <= 10]
+            res["untrained_rows"] = evaluate_untrained(config, small, args)
+            path.write_text(json.dumps(res, indent=2))
+            print(f"wrote {path} (untrained rows)")
             continue
         res = evaluate_run(run, args.sizes, args)
         path = out / f"eval_{res['variant']}.json"

@@ -80,7 +80,7 @@ def plot_training(runs: dict, path: pathlib.Path, window: int) -> dict:
                       "wall_s": float(max(r["wall_time"] for r in rows))}
     ax.set_xlabel("env steps")
     ax.set_ylabel("team return per episode (training batch)")
-    ax.set_title(f"training at N=5: mean ± std over seeds (moving average of {window} updates)")
+    ax.set_title(f"N=5: mean ± std over seeds ({window}-update moving average)")
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
@@ -128,6 +128,11 @@ def tables(evals: dict, training: dict) -> str:
                  for n in (5, 7, 10)]
         paper = [fmt(PAPER_TABLE1[v].get(n), 3) for n in (5, 7, 10)]
         lines.append(f"| {LABELS[v]} | " + " | ".join(cells + paper) + " |")
+        if ev and ev.get("untrained_rows"):
+            ub = {r["N"]: r for r in ev["untrained_rows"]}
+            cells = [f"{ub[n]['return_mean']:.2f} ± {ub[n]['return_std_seeds']:.2f}" if n in ub else "N/A"
+                     for n in (5, 7, 10)]
+            lines.append(f"| {LABELS[v]}, untrained | " + " | ".join(cells + ["", "", ""]) + " |")
     lines += ["", "## Goal reach and collisions", "",
               "| variant | N | episodes | seeds | return | std (seeds) | std (episodes) | return/agent | goal reach | collisions/agent |",
               "|---|---|---|---|---|---|---|---|---|---|"]
