@@ -33,13 +33,13 @@ class TrainConfig:
     total_env_steps: int = 2_000_000
     num_envs: int = 128
     # 4 epochs of minibatches of 16 episodes reach the return of the reference's 10 epochs at the
-    # same env steps on the learning test, with 5x fewer gradient passes (README, "Training")
+    # same env steps on the learning test, with 2.5x less gradient compute (README, "Training")
     update_epochs: int = 4
     num_minibatches: int = 8
     lr: float = 7e-4
     critic_lr: float = 7e-4
-    # the magnitude operator's Adam step is lr * this (0 freezes it): log M moves ~10x more per step
-    # than the direction's log-prob (experiments/probe_logprob_sensitivity.py), see the README
+    # the magnitude operator's Adam step is lr * this (0 freezes it): per parameter change, log pi
+    # moves 6-20x more through M than through the direction (experiments/probe_logprob_sensitivity.py)
     magnitude_lr_scale: float = 0.1
     target_kl: float = 0.0  # > 0: skip an update's remaining gradient steps once approx KL > 1.5 target_kl
     adam_eps: float = 1e-5
