@@ -54,6 +54,28 @@ NS = tuple(range(1, 11))
 # the computation (pure)
 
 
+def rollout_states(policy, actor, env: nav.EnvParams, key: jax.Array, num_agents, steps: int,
+                   deterministic: bool):
+    """The ``EnvState`` trajectory ``(steps + 1, ...)`` of one episode, t = 0 first (pure, jittable).
+
+    ``key`` is split into separate reset, disturbance and action streams, so that two policies
+    given the same key see the same start and the same disturbance (``nav.step`` samples w_t).
+    """
+    k_reset, k_dist, k_act = jax.random.split(key, 3)
+    state, obs = nav.reset(k_reset, env, num_agents)
+
+    def body(c, ks):
+        state, obs, carry = c
+        k_a, k_w = ks
+        carry, rec = policy.act(actor, carry, obs, k_a, deterministic=deterministic)
+        state, obs, *_ = nav.step(k_w, state, rec.action, env)  # disturbance=None: w_t is sampled
+        return (state, obs, carry), state
+
+    xs = (jax.random.split(k_act, steps), jax.random.split(k_dist, steps))
+    _, traj = jax.lax.scan(body, (state, obs, policy.initial_carry()), xs)
+    return jax.tree.map(lambda s0, s: jnp.concatenate([s0[None], s]), state, traj)
+
+
 def stability_norms(policy, params, env_params: nav.EnvParams, ns: Sequence[int], steps: int, episodes: int,
                     key: jax.Array, deterministic: bool) -> jax.Array:
     """``||e_t||`` for every team size, episode and time: ``(len(ns), episodes, steps + 1)``.
@@ -71,20 +93,8 @@ def stability_norms(policy, params, env_params: nav.EnvParams, ns: Sequence[int]
     env = dataclasses.replace(env_params, episode_length=int(steps))
 
     def episode(actor, k, n):
-        # separate streams, so that two policies given the same key see the same start and noise
-        k_reset, k_dist, k_act = jax.random.split(k, 3)
-        state, obs = nav.reset(k_reset, env, n)
-
-        def body(c, ks):
-            state, obs, carry = c
-            k_a, k_w = ks
-            carry, rec = policy.act(actor, carry, obs, k_a, deterministic=deterministic)
-            state, obs, *_ = nav.step(k_w, state, rec.action, env)  # disturbance=None: w_t is sampled
-            return (state, obs, carry), jnp.linalg.norm(nav.error_state(state))
-
-        xs = (jax.random.split(k_act, steps), jax.random.split(k_dist, steps))
-        _, norms = jax.lax.scan(body, (state, obs, policy.initial_carry()), xs)
-        return jnp.concatenate([jnp.linalg.norm(nav.error_state(state))[None], norms])
+        states = rollout_states(policy, actor, env, k, n, steps, deterministic)
+        return jnp.linalg.norm(jax.vmap(nav.error_state)(states), axis=(-2, -1))
 
     run = jax.jit(jax.vmap(jax.vmap(episode, (None, 0, None)), (None, 0, 0)))
     keys = jax.random.split(key, (len(ns), episodes))

@@ -19,36 +19,20 @@ import sys
 import mad_gnn  # noqa: F401  (sets the XLA:CPU flag before JAX starts its backend)
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 
 from envs import navigation as nav  # noqa: E402
+from experiments.fig_stability import rollout_states  # noqa: E402
 
 
 def episode_states(policy, params, env_params: nav.EnvParams, num_agents: int, steps: int, key: jax.Array,
                    deterministic: bool = True):
     """The ``EnvState`` trajectory ``(steps + 1, ...)`` of one episode, t = 0 first.
 
-    ``key`` is split exactly as ``experiments.fig_stability.stability_norms`` splits an episode's
-    key (reset, disturbance, actions), so the same key gives the same episode in both.
+    The rollout is ``experiments.fig_stability.rollout_states``, so the same key gives the same
+    episode in both.
     """
     env = dataclasses.replace(env_params, episode_length=int(steps))
-    k_reset, k_dist, k_act = jax.random.split(key, 3)
-
-    @jax.jit
-    def run(actor):
-        state, obs = nav.reset(k_reset, env, num_agents)
-
-        def body(c, ks):
-            state, obs, carry = c
-            k_a, k_w = ks
-            carry, rec = policy.act(actor, carry, obs, k_a, deterministic=deterministic)
-            state, obs, *_ = nav.step(k_w, state, rec.action, env)  # disturbance=None: w_t is sampled
-            return (state, obs, carry), state
-
-        xs = (jax.random.split(k_act, steps), jax.random.split(k_dist, steps))
-        _, traj = jax.lax.scan(body, (state, obs, policy.initial_carry()), xs)
-        return jax.tree.map(lambda s0, s: jnp.concatenate([s0[None], s]), state, traj)
-
+    run = jax.jit(lambda actor: rollout_states(policy, actor, env, key, num_agents, steps, deterministic))
     return jax.device_get(run({"actor": params["actor"]}))
 
 
