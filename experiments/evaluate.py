@@ -34,6 +34,23 @@ def load_run(run_dir):
     return config, state, step
 
 
+def summarize_seeds(per_seed: list[dict], n: int) -> dict:
+    """Across training seeds at team size ``n``: the mean of the per-seed mean returns and their std
+    (Table 1's spread), the mean episode std, per-agent return, goal reach and collisions."""
+    r = [ps[n] for ps in per_seed]
+    means = np.array([x["return_mean"] for x in r])
+    return {
+        "N": n, "episodes": r[0]["episodes"], "seeds": len(r),
+        "return_mean": float(means.mean()), "return_std_seeds": float(means.std()),
+        "return_std_episodes": float(np.mean([x["return_std"] for x in r])),
+        "return_per_agent": float(means.mean() / n),
+        "return_per_agent_std_seeds": float(means.std() / n),
+        "goal_reach_rate": float(np.mean([x["goal_reach_rate"] for x in r])),
+        "collisions_per_agent": float(np.mean([x["collisions_per_agent"] for x in r])),
+        "per_seed_return": [float(m) for m in means],
+    }
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", required=True, help="run directory (runs/<name>)")
@@ -51,16 +68,7 @@ def main(argv=None):
         return 2
     t0 = time.perf_counter()
     per_seed = evaluate(config, state.params, args.n, args.episodes, seed=args.seed, chunk=args.chunk, stacked=True)
-    rows = []
-    for n in args.n:
-        r = [ps[n] for ps in per_seed]
-        means = np.array([x["return_mean"] for x in r])
-        rows.append({
-            "N": n, "return_mean": float(means.mean()), "return_std_episodes": float(np.mean([x["return_std"] for x in r])),
-            "return_std_seeds": float(means.std()), "return_per_agent": float(means.mean() / n),
-            "goal_reach_rate": float(np.mean([x["goal_reach_rate"] for x in r])),
-            "collisions_per_agent": float(np.mean([x["collisions_per_agent"] for x in r])),
-        })
+    rows = [summarize_seeds(per_seed, n) for n in args.n]
     wall = time.perf_counter() - t0
     print(f"{args.run} ({config.variant}, trained at N={config.num_agents}, update {step}, {config.num_seeds} seed(s)); "
           f"{args.episodes} episodes per N, deterministic, disturbance on; {wall:.0f} s")

@@ -21,10 +21,9 @@ import sys
 import time
 
 import jax
-import numpy as np
 
 from experiments.bench_common import RESULTS, machine
-from experiments.evaluate import load_run
+from experiments.evaluate import load_run, summarize_seeds
 from mad_gnn.evaluate import evaluate
 from mad_gnn.ppo import make_trainer
 
@@ -38,28 +37,12 @@ def episodes_for(n: int, args) -> int:
     return args.episodes_100 if n >= 100 else args.episodes_large
 
 
-def summarize(per_seed: list[dict], n: int) -> dict:
-    """Across training seeds: mean of the per-seed mean returns and their std (Table 1's spread)."""
-    r = [ps[n] for ps in per_seed]
-    means = np.array([x["return_mean"] for x in r])
-    return {
-        "N": n, "episodes": r[0]["episodes"], "seeds": len(r),
-        "return_mean": float(means.mean()), "return_std_seeds": float(means.std()),
-        "return_std_episodes": float(np.mean([x["return_std"] for x in r])),
-        "return_per_agent": float(means.mean() / n),
-        "return_per_agent_std_seeds": float(means.std() / n),
-        "goal_reach_rate": float(np.mean([x["goal_reach_rate"] for x in r])),
-        "collisions_per_agent": float(np.mean([x["collisions_per_agent"] for x in r])),
-        "per_seed_return": [float(m) for m in means],
-    }
-
-
 def evaluate_untrained(config, sizes, args) -> list[dict]:
     """The same variant at its initialisation (the run's own seeds, update 0): Table 1's "before"."""
     trainer = make_trainer(config)
     init = jax.vmap(trainer.init)(jax.random.split(jax.random.PRNGKey(config.seed), config.num_seeds))
     per_seed = evaluate(config, init.params, sizes, args.episodes, seed=args.seed, chunk=args.chunk, stacked=True)
-    return [summarize(per_seed, n) for n in sizes]
+    return [summarize_seeds(per_seed, n) for n in sizes]
 
 
 def evaluate_run(run_dir: str, sizes, args) -> dict:
@@ -75,7 +58,7 @@ def evaluate_run(run_dir: str, sizes, args) -> dict:
         per_seed = evaluate(config, state.params, ns, episodes, seed=args.seed, chunk=args.chunk, stacked=True)
         key = ",".join(map(str, ns))
         timing[key] = time.perf_counter() - t0
-        rows += [summarize(per_seed, n) for n in ns]
+        rows += [summarize_seeds(per_seed, n) for n in ns]
         print(f"  {config.variant}: N={key} x {episodes} episodes x {config.num_seeds} seeds in {timing[key]:.0f} s",
               flush=True)
     rows.sort(key=lambda r: r["N"])

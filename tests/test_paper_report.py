@@ -1,7 +1,7 @@
 """The paper's report: curves over seeds, the ablation table beside the paper's numbers (no training)."""
 import numpy as np
 
-from experiments.paper_eval import summarize
+from experiments.evaluate import summarize_seeds
 from experiments.paper_report import PAPER_TABLE1, curve, smooth, tables
 
 
@@ -21,7 +21,7 @@ def test_smooth_is_a_trailing_mean():
 def test_summary_spreads_over_training_seeds_and_table_marks_na():
     per_seed = [{5: {"episodes": 100, "return_mean": m, "return_std": 1.0, "goal_reach_rate": 0.5,
                      "collisions_per_agent": 0.1}} for m in (10.0, 20.0)]
-    row = summarize(per_seed, 5)
+    row = summarize_seeds(per_seed, 5)
     assert row["return_mean"] == 15.0 and row["return_std_seeds"] == 5.0 and row["return_per_agent"] == 3.0
     text = tables({"centralized_actor": {"rows": [row]}}, {})
     line = next(ln for ln in text.splitlines() if ln.startswith("| centralized actor |"))
