@@ -70,12 +70,12 @@ def plot_training(runs: dict, path: pathlib.Path, window: int) -> dict:
         ax.plot(steps, m, color=COLORS[v], label=LABELS[v])
         ax.fill_between(steps, m - s, m + s, color=COLORS[v], alpha=0.2)
         last = rows[-1]["update"]
-        final = [r["episode_return"] for r in rows if r["update"] > last - window]
-        summary[v] = {"updates": last, "env_steps": int(steps[-1]), "seeds": len({r["seed"] for r in rows}),
-                      "final_return_mean": float(np.mean(final)),
-                      "final_return_std_seeds": float(np.std([np.mean([r["episode_return"] for r in rows
-                                                                       if r["update"] > last - window and r["seed"] == sd])
-                                                               for sd in sorted({r["seed"] for r in rows})])),
+        final = [r for r in rows if r["update"] > last - window]  # the last ``window`` updates
+        seeds = sorted({r["seed"] for r in rows})
+        per_seed = [np.mean([r["episode_return"] for r in final if r["seed"] == sd]) for sd in seeds]
+        summary[v] = {"updates": last, "env_steps": int(steps[-1]), "seeds": len(seeds),
+                      "final_return_mean": float(np.mean([r["episode_return"] for r in final])),
+                      "final_return_std_seeds": float(np.std(per_seed)),
                       "first_return_mean": float(mean[0]),
                       "wall_s": float(max(r["wall_time"] for r in rows))}
     ax.set_xlabel("env steps")
