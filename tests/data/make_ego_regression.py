@@ -1,0 +1,43 @@
+"""Records the ``policy.graph = "ego"`` regression values in ``ego_regression.npz``.
+
+Run once, at commit 94bdf0d (before the scene graph mode existed), with
+``python -m tests.data.make_ego_regression``. ``tests/test_networks.py`` checks that today's ego
+mode reproduces these outputs at the same parameters (``init(PRNGKey(0))``). Re-running it after
+that commit records today's values instead, which would make the test vacuous: don't.
+"""
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.navigation import EnvParams, reset, step
+from mad_gnn.policy import PolicyConfig, make_policy
+
+ENV = EnvParams(max_agents=4, num_obstacles=2, episode_length=6)
+NUM_AGENTS = 3  # one padded slot
+OUT = pathlib.Path(__file__).with_name("ego_regression.npz")
+
+
+def record(variant):
+    policy = make_policy(PolicyConfig(variant=variant), ENV)
+    params = policy.init(jax.random.PRNGKey(0))
+    state, obs = reset(jax.random.PRNGKey(1), ENV, NUM_AGENTS)
+    carry = policy.initial_carry()
+    out = {"action": [], "log_prob": [], "mean": [], "magnitude": [], "value": []}
+    for k in jax.random.split(jax.random.PRNGKey(2), ENV.episode_length):
+        k_act, k_env = jax.random.split(k)
+        carry, rec = policy.act(params, carry, obs, k_act)
+        out["value"].append(policy.value(params, obs))
+        for name in ("action", "log_prob", "mean", "magnitude"):
+            out[name].append(getattr(rec, name))
+        state, obs, *_ = step(k_env, state, rec.action, ENV)
+    return {f"{variant}/{k}": np.asarray(jnp.stack(v)) for k, v in out.items()}
+
+
+if __name__ == "__main__":
+    arrays = {}
+    for v in ("mad_gnn", "no_stability"):
+        arrays.update(record(v))
+    np.savez(OUT, **arrays)
+    print(f"wrote {OUT}: {sorted(arrays)}")
