@@ -1,8 +1,10 @@
 """`make bench-train`: env steps per second of the full training loop (rollout + PPO update).
 
-For each N and seed count, one program ``jit(vmap(trainer.run))`` over ``--updates`` updates is
-compiled (timed separately) and then timed by median over ``--repeats`` calls. Throughput counts
-the env steps of all seeds. Prints a table, writes experiments/results/bench_train.json.
+For each graph mode, N and seed count, one program ``jit(vmap(trainer.run))`` over ``--updates``
+updates is compiled (timed separately) and then timed by median over ``--repeats`` calls.
+Throughput counts the env steps of all seeds. Both graph modes (``policy.graph`` = scene, ego) run
+in the same invocation, so their ratio is measured on the same machine at the same time. Prints
+a table, writes experiments/results/bench_train.json.
 """
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ def main(argv=None):
     ap.add_argument("--updates", type=int, default=1, help="updates per timed call")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--variant", default="mad_gnn")
+    ap.add_argument("--graph", nargs="+", default=["scene", "ego"], choices=["scene", "ego"])
     ap.add_argument("--num-envs", type=int, default=None)
     ap.add_argument("--update-epochs", type=int, default=None)
     ap.add_argument("--num-minibatches", type=int, default=None)
@@ -30,30 +33,38 @@ def main(argv=None):
     args = ap.parse_args(argv)
     rows = []
     for n in args.n:
-        over = {"num_agents": n, "env.max_agents": n, "variant": args.variant}
-        for k in ("num_envs", "update_epochs", "num_minibatches"):
-            if getattr(args, k) is not None:
-                over[k] = getattr(args, k)
-        config = TrainConfig().replace(**over)
-        trainer = make_trainer(config)
-        for s in args.seeds:
-            state = jax.jit(jax.vmap(trainer.init))(jax.random.split(jax.random.PRNGKey(0), s))
-            run = jax.jit(jax.vmap(lambda st: trainer.run(st, args.updates)))
-            t0 = time.perf_counter()
-            compiled = run.lower(state).compile()  # ahead of time, so compile time is apart from run time
-            compile_s = time.perf_counter() - t0
-            _, med, runs = time_median(lambda st: compiled(st)[1]["episode_return"], state, repeats=args.repeats)
-            steps = s * args.updates * config.steps_per_update
-            rows.append({"N": n, "seeds": s, "env_steps_per_s": steps / med, "s_per_update": med / args.updates,
-                         "compile_s": compile_s, "runs_s": runs,
-                         "eta_2M_steps_min": config.total_env_steps / (steps / med) / 60 * s,
-                         "config": {k: getattr(config, k) for k in ("num_envs", "update_epochs", "num_minibatches")}})
-            print(f"N={n} seeds={s}: {rows[-1]['env_steps_per_s']:,.0f} env-steps/s, {med:.1f} s/update", flush=True)
+        for graph in args.graph:
+            over = {"num_agents": n, "env.max_agents": n, "variant": args.variant, "policy.graph": graph}
+            for k in ("num_envs", "update_epochs", "num_minibatches"):
+                if getattr(args, k) is not None:
+                    over[k] = getattr(args, k)
+            config = TrainConfig().replace(**over)
+            trainer = make_trainer(config)
+            for s in args.seeds:
+                state = jax.jit(jax.vmap(trainer.init))(jax.random.split(jax.random.PRNGKey(0), s))
+                run = jax.jit(jax.vmap(lambda st: trainer.run(st, args.updates)))
+                t0 = time.perf_counter()
+                compiled = run.lower(state).compile()  # ahead of time, so compile time is apart from run time
+                compile_s = time.perf_counter() - t0
+                _, med, runs = time_median(lambda st: compiled(st)[1]["episode_return"], state, repeats=args.repeats)
+                steps = s * args.updates * config.steps_per_update
+                rows.append({"graph": graph, "N": n, "seeds": s, "env_steps_per_s": steps / med,
+                             "s_per_update": med / args.updates, "compile_s": compile_s, "runs_s": runs,
+                             "min_2M_steps_per_seed": config.total_env_steps / (steps / med) / 60 * s,
+                             "config": {k: getattr(config, k) for k in ("num_envs", "update_epochs", "num_minibatches")}})
+                print(f"graph={graph} N={n} seeds={s}: {rows[-1]['env_steps_per_s']:,.0f} env-steps/s, "
+                      f"{med:.2f} s/update", flush=True)
+        ego = {(r["N"], r["seeds"]): r for r in rows if r["graph"] == "ego" and r["N"] == n}
+        for r in rows:
+            if r["graph"] == "scene" and r["N"] == n and (n, r["seeds"]) in ego:
+                r["speedup_vs_ego"] = r["env_steps_per_s"] / ego[(n, r["seeds"])]["env_steps_per_s"]
     info = machine()
     print(f"\nmachine: {info}")
-    print_table(rows, [("N", "N"), ("seeds", "seeds"), ("env_steps_per_s", "env-steps/s (all seeds)"),
-                       ("s_per_update", "s/update"), ("eta_2M_steps_min", "min for 2M steps/seed"),
-                       ("compile_s", "compile s")])
+    for r in rows:
+        r.setdefault("speedup_vs_ego", float("nan"))
+    print_table(rows, [("graph", "graph"), ("N", "N"), ("seeds", "seeds"), ("env_steps_per_s", "env-steps/s (all seeds)"),
+                       ("speedup_vs_ego", "scene / ego"), ("s_per_update", "s/update"),
+                       ("min_2M_steps_per_seed", "min for 2M steps/seed"), ("compile_s", "compile s")])
     print(f"wrote {write_json('bench_train', {'machine': info, 'variant': args.variant, 'rows': rows}, args.out)}")
 
 

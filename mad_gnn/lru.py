@@ -125,9 +125,17 @@ class LRU(nn.Module):
         """``Re(C xi) + D z``."""
         return jnp.real(xi) @ self.C_re.T - jnp.imag(xi) @ self.C_im.T + self.D(z)
 
+    def state_update(self, xi, z):
+        """``xi_t = Lambda xi_{t-1} + Gamma B z_t``: the only part with memory."""
+        return self.eigenvalues() * xi + self._input(z)
+
+    def output(self, xi, z):
+        """``y_t = Re(C xi_t) + D z_t`` (memoryless, so it can run on a whole sequence at once)."""
+        return self._output(xi, z)
+
     def step(self, xi, z):
         """One step: ``xi (..., N)`` complex, ``z (..., in_dim)`` -> ``(xi_t, y_t)``."""
-        xi = self.eigenvalues() * xi + self._input(z)
+        xi = self.state_update(xi, z)
         return xi, self._output(xi, z)
 
     def __call__(self, z, resets=None, xi0=None):
@@ -183,10 +191,18 @@ class StableSSM(nn.Module):
         h = nn.relu(self.nn2(nn.silu(self.nn1(y))))
         return self.nn3(h) + self.skip(z)
 
+    def state_update(self, xi, z):
+        """The LRU state update (see ``LRU.state_update``)."""
+        return self.lru.state_update(xi, z)
+
+    def readout(self, xi, z):
+        """``SSM(z)_t`` from the state ``xi_t`` and the input ``z_t`` (memoryless)."""
+        return self._readout(self.lru.output(xi, z), z)
+
     def step(self, xi, z):
         """One step: returns ``(xi_t, SSM(z)_t)``."""
-        xi, y = self.lru.step(xi, z)
-        return xi, self._readout(y, z)
+        xi = self.state_update(xi, z)
+        return xi, self.readout(xi, z)
 
     def __call__(self, z, resets=None, xi0=None):
         """Sequence mode (associative scan over the leading time axis); see ``LRU.__call__``."""

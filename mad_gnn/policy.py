@@ -1,4 +1,7 @@
-"""The stabilizing GNN magnitude-and-direction (MAD) policy, its ablations and critics.
+"""The stabilizing GNN magnitude-and-direction (MAD) policy: assembly, sampling, log-probabilities.
+
+The networks themselves (direction, magnitude, critics) are in ``mad_gnn.networks``; this module
+turns them into the pure functions of ``Policy`` and owns the change-of-variables log-probability.
 
 Paper: "Distributed Control of Network Systems in the Space of Stabilizing Graph Neural Network
 Policies", Methodology, eqs. ``policy_param``--``direction_output``, Corollary 1 and
@@ -39,9 +42,13 @@ Variants (``PolicyConfig.variant``):
                                observations of all agents (value only at the training N).
 
 Recurrent state (``PolicyCarry``): per-agent LRU state (complex64) and GRU state, zero at episode
-start. ``act`` resets the carry itself wherever ``obs.t == 0``; ``evaluate_sequence`` re-runs the
-same step function with ``jax.lax.scan`` (exact BPTT), resetting at ``resets`` (default
-``obs.t == 0``).
+start. ``act`` resets the carry itself wherever ``obs.t == 0``; ``evaluate_sequence`` runs the
+graph networks on every stored step at once and scans only the GRU and LRU state updates over
+time (exact BPTT), resetting at ``resets`` (default ``obs.t == 0``).
+
+Graph mode (``PolicyConfig.graph``, see ``mad_gnn.networks``): ``"scene"`` (default) runs one
+message-passing pass per environment, agent i reading node i of the communication graph;
+``"ego"`` is InforMARL's per-agent ego graph.
 """
 from __future__ import annotations
 
@@ -54,14 +61,16 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from mad_gnn.gnn import DirectionGNN, MagnitudeGNN, ego_readout, magnitude_gnn_gain_bound, masked_mean
-from mad_gnn.lru import StableSSM, lru_max_modulus, ssm_gain_bound
+from mad_gnn.gnn import magnitude_gnn_gain_bound
+from mad_gnn.lru import lru_max_modulus, ssm_gain_bound
+from mad_gnn.networks import (ACTION_DIM, DIST_DIM, GRAPH_MODES, NODE_DIM, OBS_DIM, Actor, Encoding, GNNCritic,
+                              MLPCritic, PolicyCarry, StepOutput, safe_norm)
+
+__all__ = ["VARIANTS", "GRAPH_MODES", "PolicyConfig", "Policy", "PolicyCarry", "StepOutput", "Encoding",
+           "ActionRecord", "make_policy", "mad_log_prob", "gaussian_log_prob", "reconstruct_direction",
+           "safe_norm", "parameter_counts", "ACTION_DIM", "OBS_DIM", "NODE_DIM", "DIST_DIM"]
 
 VARIANTS = ("mad_gnn", "no_stability", "centralized_actor", "mlp_critic")
-ACTION_DIM = 2
-OBS_DIM = 6  # agent_obs: [v, p, g - p]
-NODE_DIM = 6  # node_feats without the trailing entity-type column (the type is embedded instead)
-DIST_DIM = 4  # disturbance in error coordinates [p - g, v]
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
@@ -81,7 +90,9 @@ class PolicyConfig:
     """
 
     variant: str = "mad_gnn"
-    # direction / critic GNN (InforMARL)
+    # direction / critic GNN (InforMARL): "scene" runs one message-passing pass per environment,
+    # "ego" one per agent on its own ego graph (InforMARL's form; A times the work)
+    graph: str = "scene"
     gnn_hidden: int = 16
     gnn_heads: int = 3
     gnn_attention_layers: int = 2
@@ -133,6 +144,7 @@ class PolicyConfig:
                 raise ValueError(f"PolicyConfig.{name} {what}, got {getattr(self, name)!r}")
 
         need(self.variant in VARIANTS, "variant", f"must be one of {VARIANTS}")
+        need(self.graph in GRAPH_MODES, "graph", f"must be one of {GRAPH_MODES}")
         for name in ("gnn_hidden", "gnn_heads", "msg_hidden", "embed_dim", "num_entity_types", "gru_hidden",
                      "mag_gnn_heads", "lru_states", "lru_out", "ssm_hidden", "mag_out_dim"):
             v = getattr(self, name)
@@ -170,30 +182,6 @@ class PolicyConfig:
 
 # --------------------------------------------------------------------------------------------
 # records and carries
-
-
-@struct.dataclass
-class PolicyCarry:
-    """Recurrent controller state ``s_t = (xi_t, h_t)`` (paper, after eq. ``direction_output``).
-
-    ``lru``: LRU state xi, complex64, ``(*batch, A, lru_states)`` (``(*batch, 0)``-sized for
-    ``no_stability``; ``(*batch, lru_states)`` for ``centralized_actor``, one SSM for the team).
-    ``gru``: GRU state h, ``(*batch, A, gru_hidden)`` (``(*batch, gru_hidden)`` for
-    ``centralized_actor``).
-    """
-
-    lru: jax.Array
-    gru: jax.Array
-
-
-@struct.dataclass
-class StepOutput:
-    """Everything the actor computes at one step, before sampling (per agent)."""
-
-    mean: jax.Array  # (A, 2) mu
-    log_std: jax.Array  # (2,) state-independent log sigma
-    magnitude: jax.Array  # (A,) M_t = min(|SSM|, m_max)  (ones for no_stability)
-    u_base: jax.Array  # (A, 2) K_p (g - p)            (zeros for no_stability)
 
 
 @struct.dataclass
@@ -275,212 +263,6 @@ def reconstruct_direction(direction_old, magnitude_old, magnitude_new, u_base_ol
     if u_base_old is not None and u_base_new is not None:
         d = d + jnp.where(pos, 1.0 / safe, 0.0)[..., None] * (u_base_old - u_base_new)
     return d
-
-
-# --------------------------------------------------------------------------------------------
-# networks
-
-
-class MLP(nn.Module):
-    features: Sequence[int]
-    activate_last: bool = True
-
-    @nn.compact
-    def __call__(self, x):
-        for i, f in enumerate(self.features):
-            x = nn.Dense(f)(x)
-            if i < len(self.features) - 1 or self.activate_last:
-                x = nn.relu(x)
-        return x
-
-
-def _direction_gnn(cfg: PolicyConfig, name=None) -> DirectionGNN:
-    return DirectionGNN(hidden=cfg.gnn_hidden, heads=cfg.gnn_heads, num_attention_layers=cfg.gnn_attention_layers,
-                        msg_hidden=cfg.msg_hidden, msg_hidden_layers=cfg.msg_hidden_layers,
-                        num_types=cfg.num_entity_types, embed_dim=cfg.embed_dim, name=name)
-
-
-def _ssm(cfg: PolicyConfig, out_dim: int, name=None) -> StableSSM:
-    return StableSSM(state_dim=cfg.lru_states, lru_out=cfg.lru_out, hidden=cfg.ssm_hidden, out_dim=out_dim,
-                     r_min=cfg.lru_r_min, r_max=cfg.lru_r_max, max_phase=cfg.lru_max_phase, name=name)
-
-
-class GNNDirection(nn.Module):
-    """Direction ``psi(x_{t:0})`` (eq. ``direction_output``): GNN -> MLP -> GRU -> Gaussian head.
-
-    One ego graph per agent (``obs.node_feats (A, E, 7)``); the readout is the ego node.
-    """
-
-    cfg: PolicyConfig
-
-    @nn.compact
-    def __call__(self, h, obs):
-        cfg = self.cfg
-        x = obs.node_feats[..., :NODE_DIM]
-        v = _direction_gnn(cfg, "gnn")(x, obs.entity_type, obs.edge_dist, obs.adj, obs.entity_mask)
-        v = ego_readout(v)  # (A, hidden)
-        if cfg.concat_agent_obs:
-            v = jnp.concatenate([v, obs.agent_obs], axis=-1)
-        v = MLP(cfg.actor_mlp, name="mlp")(v)
-        h, out = nn.GRUCell(cfg.gru_hidden, name="gru")(h, v)
-        mean = nn.Dense(ACTION_DIM, kernel_init=nn.initializers.orthogonal(cfg.mean_init_gain),
-                        bias_init=nn.initializers.zeros, name="mean")(out)
-        log_std = self.param("log_std", nn.initializers.constant(cfg.log_std_init), (ACTION_DIM,))
-        return h, mean, log_std
-
-
-class CentralizedDirection(nn.Module):
-    """Ablation 2 direction: MLP on the concatenated observations of all N agents -> GRU -> head."""
-
-    cfg: PolicyConfig
-    num_agents: int
-
-    @nn.compact
-    def __call__(self, h, obs):
-        cfg = self.cfg
-        a = obs.agent_obs.shape[-2]
-        v = MLP(cfg.actor_mlp, name="mlp")(obs.agent_obs.reshape(a * OBS_DIM))
-        h, out = nn.GRUCell(cfg.gru_hidden, name="gru")(h, v)
-        mean = nn.Dense(a * ACTION_DIM, kernel_init=nn.initializers.orthogonal(cfg.mean_init_gain),
-                        bias_init=nn.initializers.zeros, name="mean")(out)
-        log_std = self.param("log_std", nn.initializers.constant(cfg.log_std_init), (ACTION_DIM,))
-        return h, mean.reshape(a, ACTION_DIM), log_std
-
-
-def disturbance_graph(obs):
-    """Node inputs ``W_t (E, 4)`` of the magnitude GNN: agents carry w_t, goals/obstacles zero."""
-    a = obs.disturbance.shape[-2]
-    e = obs.entity_mask.shape[-1]
-    pad = jnp.zeros((e - a, obs.disturbance.shape[-1]), obs.disturbance.dtype)
-    return jnp.concatenate([obs.disturbance, pad], axis=-2)
-
-
-def safe_norm(s):
-    """``||s||_2`` over the last axis with a zero (not NaN) gradient at ``s = 0``; ``|s|`` for one entry."""
-    if s.shape[-1] == 1:
-        return jnp.abs(s[..., 0])
-    sq = jnp.sum(s * s, axis=-1)
-    pos = sq > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
-
-
-class GNNMagnitude(nn.Module):
-    """Unsaturated magnitude ``SSM(z_{t:0})``, ``z_t = Phi(W_t)`` (Corollary 1's operator M).
-
-    The disturbance graph does not depend on the ego, so ``Phi`` runs once per environment and
-    each agent reads its own node; the SSM then runs node-wise (shared parameters).
-    """
-
-    cfg: PolicyConfig
-
-    @nn.compact
-    def __call__(self, xi, obs):
-        cfg = self.cfg
-        a = obs.disturbance.shape[-2]
-        z = MagnitudeGNN(cfg.mag_gnn_features, cfg.mag_gnn_heads, cfg.mag_self_loops, name="gnn")(
-            disturbance_graph(obs), obs.adj, obs.entity_mask)[:a]  # (A, z)
-        xi, s = _ssm(cfg, cfg.mag_out_dim, "ssm").step(xi, z)
-        return xi, s  # (A, mag_out_dim)
-
-
-class CentralizedMagnitude(nn.Module):
-    """Ablation 2 magnitude: the SSM on the concatenated disturbances of all N agents (no GNN)."""
-
-    cfg: PolicyConfig
-    num_agents: int
-
-    @nn.compact
-    def __call__(self, xi, obs):
-        a, k = obs.disturbance.shape[-2], self.cfg.mag_out_dim
-        xi, s = _ssm(self.cfg, a * k, "ssm").step(xi, obs.disturbance.reshape(a * DIST_DIM))
-        return xi, s.reshape(a, k)
-
-
-class Actor(nn.Module):
-    """One step of the policy for one environment: ``(carry, obs) -> (carry, StepOutput)``."""
-
-    cfg: PolicyConfig
-    num_agents: int  # training N (only used by the centralized actor)
-
-    def setup(self):
-        cfg = self.cfg
-        if cfg.centralized_actor:
-            self.direction = CentralizedDirection(cfg, self.num_agents)
-            self.magnitude = CentralizedMagnitude(cfg, self.num_agents)
-        else:
-            self.direction = GNNDirection(cfg)
-            if cfg.is_mad:
-                self.magnitude = GNNMagnitude(cfg)
-        if cfg.is_mad and cfg.learn_kp:
-            self.log_kp = self.param("log_kp", nn.initializers.constant(math.log(cfg.kp)), ())
-
-    def _check(self, obs):
-        a = obs.agent_obs.shape[-2]
-        if self.cfg.centralized_actor and a != self.num_agents:
-            raise ValueError(
-                f"variant 'centralized_actor' was built for N={self.num_agents} agents (its MLP input is the "
-                f"concatenation of {self.num_agents} agents' observations) and cannot run with {a} agents; "
-                "use a GNN variant to change the number of agents")
-
-    def kp(self):
-        if self.cfg.learn_kp:
-            return jnp.exp(self.log_kp)
-        return jnp.asarray(self.cfg.kp, jnp.float32)
-
-    def base_controller(self, obs):
-        """``u_base = K_p (g - p)``; ``g - p = agent_obs[:, 4:6]``."""
-        return self.kp() * obs.agent_obs[..., 4:6]
-
-    def __call__(self, carry: PolicyCarry, obs):
-        self._check(obs)
-        gru, mean, log_std = self.direction(carry.gru, obs)
-        a = obs.agent_obs.shape[-2]
-        if not self.cfg.is_mad:
-            out = StepOutput(mean=mean, log_std=log_std, magnitude=jnp.ones((a,), mean.dtype),
-                             u_base=jnp.zeros_like(mean))
-            return PolicyCarry(lru=carry.lru, gru=gru), out
-        lru, s = self.magnitude(carry.lru, obs)
-        magnitude = jnp.minimum(safe_norm(s), self.cfg.m_max)
-        out = StepOutput(mean=mean, log_std=log_std, magnitude=magnitude, u_base=self.base_controller(obs))
-        return PolicyCarry(lru=lru, gru=gru), out
-
-    def magnitude_unsaturated(self, xi, obs):
-        """``SSM(z_{t:0})`` before the norm and the ``m_max`` saturation: ``(xi, s (A, mag_out_dim))``."""
-        self._check(obs)
-        return self.magnitude(xi, obs)
-
-
-class GNNCritic(nn.Module):
-    """Default critic: the direction-GNN architecture (own parameters) on agent i's ego graph,
-    mean-pooled over active nodes, then an MLP -> value ``(A,)``."""
-
-    cfg: PolicyConfig
-
-    @nn.compact
-    def __call__(self, obs):
-        cfg = self.cfg
-        x = obs.node_feats[..., :NODE_DIM]
-        h = _direction_gnn(cfg, "gnn")(x, obs.entity_type, obs.edge_dist, obs.adj, obs.entity_mask)
-        h = masked_mean(h, obs.entity_mask)  # (A, hidden)
-        v = nn.Dense(1, name="value")(MLP(cfg.critic_mlp, name="mlp")(h))[..., 0]
-        return jnp.where(obs.agent_mask, v, 0.0)
-
-
-class MLPCritic(nn.Module):
-    """Ablation 3 critic: MLP on the concatenated observations of all N agents -> ``(A,)`` values."""
-
-    cfg: PolicyConfig
-    num_agents: int
-
-    @nn.compact
-    def __call__(self, obs):
-        a = obs.agent_obs.shape[-2]
-        if a != self.num_agents:
-            raise ValueError(
-                f"variant 'mlp_critic' has a centralized critic built for N={self.num_agents} agents and cannot "
-                f"evaluate {a} agents (the actor itself runs at any N)")
-        v = nn.Dense(a, name="value")(MLP(self.cfg.critic_mlp, name="mlp")(obs.agent_obs.reshape(a * OBS_DIM)))
-        return jnp.where(obs.agent_mask, v, 0.0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -613,24 +395,38 @@ def make_policy(config: PolicyConfig, env_params) -> Policy:
         record = partial.replace(log_prob=log_prob(out, partial, mask))
         return carry, record
 
+    def encode(params, obs):
+        return actor.apply({"params": params["actor"]}, obs, method=Actor.encode)
+
+    def recur(params, carry, enc):
+        return actor.apply({"params": params["actor"]}, carry, enc, method=Actor.recur)
+
+    def heads(params, enc, carry):
+        return actor.apply({"params": params["actor"]}, enc, carry, method=Actor.heads)
+
     def evaluate_sequence(params, obs_seq, actions_seq: ActionRecord, resets=None, carry0=None):
-        """Re-run the recurrences over ``T`` steps (``lax.scan``, exact BPTT) and re-evaluate
-        ``log pi`` of the stored actions. ``resets (T,)`` bool (default ``obs_seq.t == 0``) zero the
-        carry before that step; ``carry0`` (default zeros) is the carry before step 0."""
+        """Re-evaluate ``log pi`` of ``T`` stored actions, re-running the recurrences (exact BPTT).
+
+        The graph networks have no memory, so they run on all ``T`` steps at once (``encode``);
+        only the GRU and LRU state updates are scanned over time (``recur``), then the heads run on
+        all steps at once. These are the operations of ``step``, so at unchanged parameters the
+        log-probabilities equal the sampled ones. ``resets (T,)`` bool (default ``obs_seq.t == 0``)
+        zero the carry before that step; ``carry0`` (default zeros) is the carry before step 0."""
         if resets is None:
             resets = obs_seq.t == 0
         if carry0 is None:
             carry0 = initial_carry(num_agents=obs_seq.agent_obs.shape[-2])
+        enc = jax.vmap(encode, in_axes=(None, 0))(params, obs_seq)
 
         def body(carry, inp):
-            obs, rec, reset = inp
-            carry = reset_carry(carry, reset)
-            carry, out = step(params, carry, obs)
-            lp = log_prob(out, rec, obs.agent_mask)
-            ent = jnp.where(obs.agent_mask, gaussian_entropy(out.log_std, obs.agent_mask.shape), 0.0)
-            return carry, (lp, ent)
+            e, reset = inp
+            carry = recur(params, reset_carry(carry, reset), e)
+            return carry, carry
 
-        _, (lp, ent) = jax.lax.scan(body, carry0, (obs_seq, actions_seq, jnp.asarray(resets, bool)))
+        _, carries = jax.lax.scan(body, carry0, (enc, jnp.asarray(resets, bool)))
+        out = jax.vmap(heads, in_axes=(None, 0, 0))(params, enc, carries)
+        lp = jax.vmap(log_prob)(out, actions_seq, obs_seq.agent_mask)
+        ent = jax.vmap(lambda ls, m: jnp.where(m, gaussian_entropy(ls, m.shape), 0.0))(out.log_std, obs_seq.agent_mask)
         return lp, ent
 
     def value(params, obs):

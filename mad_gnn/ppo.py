@@ -96,6 +96,8 @@ class Trainer(NamedTuple):
     config: TrainConfig
     policy: Any
     init: Callable  # (key, num_agents=None) -> RunnerState
+    rollout: Callable  # (params, key, num_agents) -> Transition (T, num_envs, ...)
+    loss: Callable  # (params, (traj, adv, targets), value_norm) -> (loss, stats): one minibatch's PPO loss
     update: Callable  # RunnerState -> (RunnerState, metrics)
     run: Callable  # (RunnerState, num_updates: static int) -> (RunnerState, metrics stacked over updates)
 
@@ -293,7 +295,7 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Tr
             return update(r, run_id)
         return jax.lax.scan(body, runner, None, length=num_updates)
 
-    return Trainer(config=config, policy=policy, init=init, update=update, run=run)
+    return Trainer(config=config, policy=policy, init=init, rollout=rollout, loss=loss_fn, update=update, run=run)
 
 
 def make_train(config: TrainConfig, callback: Optional[Callable] = None):

@@ -66,7 +66,8 @@ def direction_gnn():
     raw = lambda p, g: model.apply(p, g["x"], g["types"], g["dist"], g["adj"], g["mask"])
     dense = fast_jit(raw)
     dense.raw = raw
-    segment = fast_jit(lambda p, x, t, e, s, r: model.apply(p, x, t, e, s, r, method=DirectionGNN.segment))
+    segment = fast_jit(lambda p, x, t, e, s, r, o=None: model.apply(p, x, t, e, s, r, o, method=DirectionGNN.segment))
+    dense.scene = fast_jit(lambda p, g, o: model.apply(p, g["x"][0], g["types"], g["dist"], g["adj"], g["mask"], offset=o))
     return model, params, dense, segment
 
 
@@ -107,6 +108,25 @@ def test_direction_gnn_dense_matches_segment_reference(direction_gnn, n_active, 
         ref = segment(params, g["x"][ego][take], g["types"][take], e, snd, rcv)[:n]
         np.testing.assert_allclose(out[ego][index], ref, atol=2e-5, rtol=2e-5)
     assert (out[:, ~np.asarray(g["mask"])] == 0).all()  # padded nodes output nothing
+
+
+@settings(**HYP)
+@given(n_active=st.integers(1, E_MAX), seed=st.integers(0, 2**31 - 1))
+def test_scene_gnn_dense_matches_segment_reference(direction_gnn, n_active, seed):
+    """Scene mode: one graph, messages ``j -> i`` read ``x_j - offset_i``. The dense path folds
+    the offset into an (E, H) correction; the jraph reference forms ``x_j - offset_i`` on every
+    edge of the unpadded edge list."""
+    model, params, dense, segment = direction_gnn
+    g = random_graph(seed, n_active)
+    x, offset = g["x"][0], g["x"][1]
+    out = np.asarray(dense.scene(params, g, offset))
+    take, n, snd, rcv, e = padded_edges(g)
+    ref = segment(params, x[take], g["types"][take], e, snd, rcv, offset[take])[:n]
+    np.testing.assert_allclose(out[take[:n]], ref, atol=2e-5, rtol=2e-5)
+    assert (out[~np.asarray(g["mask"])] == 0).all()
+    # the offset is used: with a zero offset the result differs wherever a node has a neighbour
+    if np.asarray(g["adj"]).any():
+        assert np.abs(np.asarray(dense.scene(params, g, jnp.zeros_like(offset))) - out).max() > 1e-4
 
 
 @settings(**HYP)

@@ -183,9 +183,10 @@ def test_reevaluated_log_prob_equals_sampled_and_ratio_is_one(setups):
         lp, ent = s["evaluate"](s["params"], s["obs"], s["recs"])
         np.testing.assert_allclose(lp, s["recs"].log_prob, atol=1e-5, rtol=1e-6)
         np.testing.assert_allclose(ent, s["recs"].entropy, atol=1e-6)
-        # same computation layout (single env, jit): bitwise identical, PPO ratio exactly 1
+        # the sequence path runs the graph networks on all steps at once, so XLA may round them
+        # differently from the one-step rollout: the ratio is 1 to a few float32 ulps (2.4e-7 seen)
         ratio = np.asarray(jnp.exp(lp - s["recs"].log_prob))
-        assert (ratio == 1.0).all(), (variant, np.abs(ratio - 1).max())
+        assert np.abs(ratio - 1).max() < 1e-6, (variant, np.abs(ratio - 1).max())
 
 
 def test_ratio_under_vmap_and_grad(setups):
@@ -276,7 +277,8 @@ def test_sequence_equals_stepwise_with_resets(setups):
     obs = s["obs"]
     assert int((np.asarray(obs.t) == 0).sum()) >= 3  # the rollout crosses episode boundaries
     explicit, _ = s["evaluate"](s["params"], obs, s["recs"], obs.t == 0)
-    np.testing.assert_array_equal(explicit, s["recs"].log_prob)
+    # equal up to float32 rounding of the time-batched graph networks (a few ulps)
+    np.testing.assert_allclose(explicit, s["recs"].log_prob, rtol=1e-6, atol=1e-6)
     # without the mid-sequence resets the result differs (the carry matters)
     no_reset = jnp.zeros(T, bool).at[0].set(True)
     other, _ = s["evaluate"](s["params"], obs, s["recs"], no_reset)

@@ -1,0 +1,372 @@
+"""The networks of the MAD-GNN policy: direction, magnitude and critics (Flax modules).
+
+Paper, Methodology, eqs. ``policy_param``--``direction_output``. ``mad_gnn.policy`` assembles them
+into the policy and its log-probabilities; this module only computes.
+
+Every network step is split into a *non-recurrent* part and a *recurrent* part, so that a whole
+stored sequence can run its graph networks on every step at once and scan over time only where
+there is memory (the GRU of the direction, the LRU of the magnitude):
+
+    enc_t   = Actor.encode(obs_t)            graph networks, MLPs, base controller   (batched over t)
+    carry_t = Actor.recur(carry_{t-1}, enc_t) GRU cell and LRU state update            (lax.scan over t)
+    out_t   = Actor.heads(enc_t, carry_t)    Gaussian mean, LRU readout, SSM, ||.||  (batched over t)
+
+``Actor.__call__`` is exactly ``heads(enc, recur(carry, enc))`` with ``enc = encode(obs)``, so a
+rollout (one step at a time) and a re-evaluation (whole sequences) run the same operations.
+
+Graph modes (``PolicyConfig.graph``) of the direction and critic GNNs:
+  * ``"scene"`` (default): one message-passing pass over the environment's communication graph
+    (nodes: agents, goals, obstacles; edges within the communication radius). Agent i aggregates
+    the messages of its neighbours, i.e. its local graph ``G_c^[i]``; a message ``j -> i``
+    carries ``x_j`` in the receiver's frame ``[v_j - v_i, p_j - p_i, g_j - p_i]``, the edge
+    distance and ``j``'s entity embedding (``mad_gnn.gnn.receiver_offset``). Agent i's direction
+    reads node i; the critic combines node i with the mean over the scene.
+  * ``"ego"``: InforMARL's per-agent ego graph: every agent runs the whole GNN on its own copy of
+    the graph in its own frame and reads its own node (A times the work of ``"scene"``).
+
+The magnitude GNN is ego-independent in both modes: it runs once per environment on the
+disturbance graph and each agent reads its own node.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mad_gnn.gnn import DirectionGNN, MagnitudeGNN, ego_readout, masked_mean, receiver_offset
+from mad_gnn.lru import StableSSM
+
+ACTION_DIM = 2
+OBS_DIM = 6  # agent_obs: [v, p, g - p]
+NODE_DIM = 6  # node features without the trailing entity-type column (the type is embedded instead)
+DIST_DIM = 4  # disturbance in error coordinates [p - g, v]
+GRAPH_MODES = ("scene", "ego")
+
+
+# --------------------------------------------------------------------------------------------
+# what the networks produce
+
+
+@struct.dataclass
+class PolicyCarry:
+    """Recurrent controller state ``s_t = (xi_t, h_t)`` (paper, after eq. ``direction_output``).
+
+    ``lru``: LRU state xi, complex64, ``(*batch, A, lru_states)`` (``(*batch, A, 0)``-sized for
+    ``no_stability``; ``(*batch, lru_states)`` for ``centralized_actor``, one SSM for the team).
+    ``gru``: GRU state h, ``(*batch, A, gru_hidden)`` (``(*batch, gru_hidden)`` for
+    ``centralized_actor``).
+    """
+
+    lru: jax.Array
+    gru: jax.Array
+
+
+@struct.dataclass
+class Encoding:
+    """The non-recurrent part of one actor step (per environment).
+
+    ``direction``: the GRU input (A, actor_mlp[-1]) (``(actor_mlp[-1],)`` centralized);
+    ``magnitude``: the LRU input z_t = Phi(W_t) (A, z) (the team's disturbances, centralized; an
+    empty (A, 0) array for ``no_stability``); ``u_base``: K_p (g - p), (A, 2).
+    """
+
+    direction: jax.Array
+    magnitude: jax.Array
+    u_base: jax.Array
+
+
+@struct.dataclass
+class StepOutput:
+    """Everything the actor computes at one step, before sampling (per agent)."""
+
+    mean: jax.Array  # (A, 2) mu
+    log_std: jax.Array  # (2,) state-independent log sigma
+    magnitude: jax.Array  # (A,) M_t = min(||SSM||, m_max)  (ones for no_stability)
+    u_base: jax.Array  # (A, 2) K_p (g - p)             (zeros for no_stability)
+
+
+# --------------------------------------------------------------------------------------------
+# building blocks
+
+
+class MLP(nn.Module):
+    features: Sequence[int]
+    activate_last: bool = True
+
+    @nn.compact
+    def __call__(self, x):
+        for i, f in enumerate(self.features):
+            x = nn.Dense(f)(x)
+            if i < len(self.features) - 1 or self.activate_last:
+                x = nn.relu(x)
+        return x
+
+
+def direction_gnn(cfg, name=None) -> DirectionGNN:
+    return DirectionGNN(hidden=cfg.gnn_hidden, heads=cfg.gnn_heads, num_attention_layers=cfg.gnn_attention_layers,
+                        msg_hidden=cfg.msg_hidden, msg_hidden_layers=cfg.msg_hidden_layers,
+                        num_types=cfg.num_entity_types, embed_dim=cfg.embed_dim, name=name)
+
+
+def stable_ssm(cfg, out_dim: int, name=None) -> StableSSM:
+    return StableSSM(state_dim=cfg.lru_states, lru_out=cfg.lru_out, hidden=cfg.ssm_hidden, out_dim=out_dim,
+                     r_min=cfg.lru_r_min, r_max=cfg.lru_r_max, max_phase=cfg.lru_max_phase, name=name)
+
+
+def graph_embeddings(gnn: DirectionGNN, graph: str, obs) -> jax.Array:
+    """Node embeddings of the direction/critic GNN: ``(E, H)`` for ``"scene"``, ``(A, E, H)`` for
+    ``"ego"`` (one ego graph per agent, ``obs.node_feats``)."""
+    if graph == "scene":
+        x = obs.entity_feats[..., :NODE_DIM]
+        return gnn(x, obs.entity_type, obs.edge_dist, obs.adj, obs.entity_mask, offset=receiver_offset(x))
+    x = obs.node_feats[..., :NODE_DIM]
+    return gnn(x, obs.entity_type, obs.edge_dist, obs.adj, obs.entity_mask)
+
+
+def agent_readout(h: jax.Array, graph: str, num_agents: int) -> jax.Array:
+    """Agent i's embedding ``(A, H)``: node i of the scene graph, or node i of its own ego graph."""
+    return h[..., :num_agents, :] if graph == "scene" else ego_readout(h)
+
+
+def safe_norm(s):
+    """``||s||_2`` over the last axis with a zero (not NaN) gradient at ``s = 0``; ``|s|`` for one entry."""
+    if s.shape[-1] == 1:
+        return jnp.abs(s[..., 0])
+    sq = jnp.sum(s * s, axis=-1)
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def disturbance_graph(obs):
+    """Node inputs ``W_t (E, 4)`` of the magnitude GNN: agents carry w_t, goals/obstacles zero."""
+    a = obs.disturbance.shape[-2]
+    e = obs.entity_mask.shape[-1]
+    pad = jnp.zeros((e - a, obs.disturbance.shape[-1]), obs.disturbance.dtype)
+    return jnp.concatenate([obs.disturbance, pad], axis=-2)
+
+
+# --------------------------------------------------------------------------------------------
+# direction psi(x_{t:0}) = Head(GRU(MLP(GNN(X_t))))   (eq. direction_output)
+
+
+class GNNDirection(nn.Module):
+    """Direction: GNN -> readout (+ own observation) -> MLP -> GRU -> Gaussian mean head."""
+
+    cfg: Any
+
+    def setup(self):
+        cfg = self.cfg
+        self.gnn = direction_gnn(cfg)
+        self.mlp = MLP(cfg.actor_mlp)
+        self.gru = nn.GRUCell(cfg.gru_hidden)
+        self.mean = nn.Dense(ACTION_DIM, kernel_init=nn.initializers.orthogonal(cfg.mean_init_gain),
+                             bias_init=nn.initializers.zeros)
+        self.log_std = self.param("log_std", nn.initializers.constant(cfg.log_std_init), (ACTION_DIM,))
+
+    def encode(self, obs):
+        a = obs.agent_obs.shape[-2]
+        v = agent_readout(graph_embeddings(self.gnn, self.cfg.graph, obs), self.cfg.graph, a)
+        if self.cfg.concat_agent_obs:
+            v = jnp.concatenate([v, obs.agent_obs], axis=-1)
+        return self.mlp(v)
+
+    def recur(self, h, x):
+        return self.gru(h, x)[0]
+
+    def head(self, h):
+        return self.mean(h), self.log_std
+
+
+class CentralizedDirection(nn.Module):
+    """Ablation 2 direction: MLP on the concatenated observations of all N agents -> GRU -> head."""
+
+    cfg: Any
+    num_agents: int
+
+    def setup(self):
+        cfg = self.cfg
+        self.mlp = MLP(cfg.actor_mlp)
+        self.gru = nn.GRUCell(cfg.gru_hidden)
+        self.mean = nn.Dense(self.num_agents * ACTION_DIM, kernel_init=nn.initializers.orthogonal(cfg.mean_init_gain),
+                             bias_init=nn.initializers.zeros)
+        self.log_std = self.param("log_std", nn.initializers.constant(cfg.log_std_init), (ACTION_DIM,))
+
+    def encode(self, obs):
+        a = obs.agent_obs.shape[-2]
+        return self.mlp(obs.agent_obs.reshape(a * OBS_DIM))
+
+    def recur(self, h, x):
+        return self.gru(h, x)[0]
+
+    def head(self, h):
+        return self.mean(h).reshape(self.num_agents, ACTION_DIM), self.log_std
+
+
+# --------------------------------------------------------------------------------------------
+# magnitude M(w) = min(||SSM(Phi(w))||, m_max)   (Corollary 1's operator)
+
+
+class GNNMagnitude(nn.Module):
+    """Unsaturated magnitude ``SSM(z_{t:0})``, ``z_t = Phi(W_t)``.
+
+    The disturbance graph does not depend on the ego, so ``Phi`` runs once per environment and
+    each agent reads its own node; the SSM then runs node-wise (shared parameters).
+    """
+
+    cfg: Any
+
+    def setup(self):
+        cfg = self.cfg
+        self.gnn = MagnitudeGNN(cfg.mag_gnn_features, cfg.mag_gnn_heads, cfg.mag_self_loops)
+        self.ssm = stable_ssm(cfg, cfg.mag_out_dim)
+
+    def encode(self, obs):
+        a = obs.disturbance.shape[-2]
+        return self.gnn(disturbance_graph(obs), obs.adj, obs.entity_mask)[:a]  # (A, z)
+
+    def recur(self, xi, z):
+        return self.ssm.state_update(xi, z)
+
+    def head(self, xi, z):
+        return self.ssm.readout(xi, z)  # (A, mag_out_dim)
+
+
+class CentralizedMagnitude(nn.Module):
+    """Ablation 2 magnitude: the SSM on the concatenated disturbances of all N agents (no GNN)."""
+
+    cfg: Any
+    num_agents: int
+
+    def setup(self):
+        self.ssm = stable_ssm(self.cfg, self.num_agents * self.cfg.mag_out_dim)
+
+    def encode(self, obs):
+        a = obs.disturbance.shape[-2]
+        return obs.disturbance.reshape(a * DIST_DIM)
+
+    def recur(self, xi, z):
+        return self.ssm.state_update(xi, z)
+
+    def head(self, xi, z):
+        return self.ssm.readout(xi, z).reshape(self.num_agents, self.cfg.mag_out_dim)
+
+
+# --------------------------------------------------------------------------------------------
+# the actor
+
+
+class Actor(nn.Module):
+    """One step of the policy for one environment, in three parts (see the module docstring)."""
+
+    cfg: Any
+    num_agents: int  # training N (only used by the centralized actor)
+
+    def setup(self):
+        cfg = self.cfg
+        if cfg.centralized_actor:
+            self.direction = CentralizedDirection(cfg, self.num_agents)
+            self.magnitude = CentralizedMagnitude(cfg, self.num_agents)
+        else:
+            self.direction = GNNDirection(cfg)
+            if cfg.is_mad:
+                self.magnitude = GNNMagnitude(cfg)
+        if cfg.is_mad and cfg.learn_kp:
+            self.log_kp = self.param("log_kp", nn.initializers.constant(math.log(cfg.kp)), ())
+
+    def _check(self, obs):
+        a = obs.agent_obs.shape[-2]
+        if self.cfg.centralized_actor and a != self.num_agents:
+            raise ValueError(
+                f"variant 'centralized_actor' was built for N={self.num_agents} agents (its MLP input is the "
+                f"concatenation of {self.num_agents} agents' observations) and cannot run with {a} agents; "
+                "use a GNN variant to change the number of agents")
+
+    def kp(self):
+        if self.cfg.learn_kp:
+            return jnp.exp(self.log_kp)
+        return jnp.asarray(self.cfg.kp, jnp.float32)
+
+    def base_controller(self, obs):
+        """``u_base = K_p (g - p)``; ``g - p = agent_obs[:, 4:6]``."""
+        return self.kp() * obs.agent_obs[..., 4:6]
+
+    def encode(self, obs) -> Encoding:
+        self._check(obs)
+        x = self.direction.encode(obs)
+        if not self.cfg.is_mad:
+            a = obs.agent_obs.shape[-2]
+            return Encoding(direction=x, magnitude=jnp.zeros((a, 0), x.dtype), u_base=jnp.zeros((a, ACTION_DIM)))
+        return Encoding(direction=x, magnitude=self.magnitude.encode(obs), u_base=self.base_controller(obs))
+
+    def recur(self, carry: PolicyCarry, enc: Encoding) -> PolicyCarry:
+        gru = self.direction.recur(carry.gru, enc.direction)
+        lru = self.magnitude.recur(carry.lru, enc.magnitude) if self.cfg.is_mad else carry.lru
+        return PolicyCarry(lru=lru, gru=gru)
+
+    def heads(self, enc: Encoding, carry: PolicyCarry) -> StepOutput:
+        mean, log_std = self.direction.head(carry.gru)
+        if not self.cfg.is_mad:
+            return StepOutput(mean=mean, log_std=log_std, magnitude=jnp.ones(mean.shape[:-1], mean.dtype),
+                              u_base=enc.u_base)
+        s = self.magnitude.head(carry.lru, enc.magnitude)
+        return StepOutput(mean=mean, log_std=log_std, magnitude=jnp.minimum(safe_norm(s), self.cfg.m_max),
+                          u_base=enc.u_base)
+
+    def __call__(self, carry: PolicyCarry, obs):
+        enc = self.encode(obs)
+        carry = self.recur(carry, enc)
+        return carry, self.heads(enc, carry)
+
+    def magnitude_unsaturated(self, xi, obs):
+        """``SSM(z_{t:0})`` before the norm and the ``m_max`` saturation: ``(xi, s (A, mag_out_dim))``."""
+        self._check(obs)
+        z = self.magnitude.encode(obs)
+        xi = self.magnitude.recur(xi, z)
+        return xi, self.magnitude.head(xi, z)
+
+
+# --------------------------------------------------------------------------------------------
+# critics
+
+
+class GNNCritic(nn.Module):
+    """Default critic: the direction-GNN architecture with its own parameters, then an MLP -> value (A,).
+
+    ``"scene"``: ``[mean over the scene's active nodes, node i]``, so each agent gets its own value
+    from one graph pass. ``"ego"``: the mean over agent i's ego graph (InforMARL).
+    """
+
+    cfg: Any
+
+    @nn.compact
+    def __call__(self, obs):
+        cfg = self.cfg
+        h = graph_embeddings(direction_gnn(cfg, "gnn"), cfg.graph, obs)
+        pooled = masked_mean(h, obs.entity_mask)  # (H,) scene, (A, H) ego
+        if cfg.graph == "scene":
+            a = obs.agent_obs.shape[-2]
+            own = h[..., :a, :]
+            pooled = jnp.concatenate([jnp.broadcast_to(pooled[..., None, :], own.shape), own], axis=-1)
+        v = nn.Dense(1, name="value")(MLP(cfg.critic_mlp, name="mlp")(pooled))[..., 0]
+        return jnp.where(obs.agent_mask, v, 0.0)
+
+
+class MLPCritic(nn.Module):
+    """Ablation 3 critic: MLP on the concatenated observations of all N agents -> ``(A,)`` values."""
+
+    cfg: Any
+    num_agents: int
+
+    @nn.compact
+    def __call__(self, obs):
+        a = obs.agent_obs.shape[-2]
+        if a != self.num_agents:
+            raise ValueError(
+                f"variant 'mlp_critic' has a centralized critic built for N={self.num_agents} agents and cannot "
+                f"evaluate {a} agents (the actor itself runs at any N)")
+        v = nn.Dense(a, name="value")(MLP(self.cfg.critic_mlp, name="mlp")(obs.agent_obs.reshape(a * OBS_DIM)))
+        return jnp.where(obs.agent_mask, v, 0.0)

@@ -1,0 +1,155 @@
+"""The two graph modes of the direction and critic networks (``PolicyConfig.graph``).
+
+``"scene"`` (one message-passing pass per environment): permutation equivariance, invariance to a
+shift of the whole world, locality (agent i only hears its communication graph), padding
+invariance. ``"ego"`` (InforMARL's per-agent ego graphs): the outputs recorded before the scene
+mode existed are reproduced. The dense scene path against the jraph segment reference is in
+``tests/test_gnn.py``; the stability tests run in both modes in ``tests/test_stability.py``.
+"""
+import dataclasses
+import functools
+import pathlib
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs.navigation import EnvParams, observe, reset_to
+from mad_gnn.networks import direction_gnn, graph_embeddings
+from mad_gnn.policy import PolicyConfig, make_policy
+from tests.data import make_ego_regression
+
+fast_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
+ENV = EnvParams(max_agents=4, num_obstacles=3)
+REGRESSION = pathlib.Path(__file__).parent / "data" / "ego_regression.npz"
+
+
+def scene(seed, n=4, env=ENV):
+    """An observation of a random scene with moving agents and a nonzero disturbance."""
+    rng = np.random.default_rng(seed)
+    agents, goals = rng.uniform(-0.9, 0.9, (n, 2)), rng.uniform(-0.7, 0.7, (n, 2))
+    obstacles = rng.uniform(-0.7, 0.7, (env.num_obstacles, 2))
+    state, _ = reset_to(env, agents, goals, obstacles)
+    vel = jnp.zeros((env.max_agents, 2)).at[:n].set(rng.normal(size=(n, 2)) * 0.3)
+    w = jnp.zeros((env.max_agents, 4)).at[:n].set(rng.normal(size=(n, 4)) * 0.1)
+    return state.replace(agent_vel=vel, disturbance=w)
+
+
+@pytest.fixture(scope="module")
+def scene_policy():
+    policy = make_policy(PolicyConfig(graph="scene"), ENV)
+    params = fast_jit(policy.init)(jax.random.PRNGKey(0))
+    # larger direction means, so the tests compare more than the tiny initial head (gain 0.01)
+    head = params["actor"]["direction"]["mean"]
+    params["actor"]["direction"]["mean"] = dict(head, kernel=head["kernel"] * 100.0)
+
+    @fast_jit
+    def outputs(params, state):
+        obs = observe(state, ENV)
+        _, out = policy.step(params, policy.initial_carry(), obs)
+        return {"mean": out.mean, "magnitude": out.magnitude, "value": policy.value(params, obs)}
+
+    return policy, params, outputs
+
+
+def test_scene_mode_is_permutation_equivariant(scene_policy):
+    """Relabelling the agents (with their goals) permutes every per-agent output; relabelling the
+    obstacles changes nothing."""
+    _, params, outputs = scene_policy
+    state = scene(0)
+    base = outputs(params, state)
+    assert np.abs(np.asarray(base["mean"])).max() > 1e-2  # the test compares real outputs
+    perm = np.array([2, 0, 3, 1])
+    permuted = state.replace(agent_pos=state.agent_pos[perm], agent_vel=state.agent_vel[perm],
+                             goal_pos=state.goal_pos[perm], disturbance=state.disturbance[perm])
+    out = outputs(params, permuted)
+    for k in base:
+        np.testing.assert_allclose(out[k], np.asarray(base[k])[perm], rtol=1e-5, atol=1e-5, err_msg=k)
+    shuffled = outputs(params, state.replace(obstacle_pos=state.obstacle_pos[::-1]))
+    for k in base:
+        np.testing.assert_allclose(shuffled[k], base[k], rtol=1e-5, atol=1e-5, err_msg=k)
+
+
+def test_scene_gnn_and_critic_are_invariant_to_a_shift_of_the_world(scene_policy):
+    """Messages read the sender in the receiver's frame, so the graph network (and the critic,
+    which reads only it) does not see where the world is. The actor also reads the agent's own
+    absolute position (``concat_agent_obs``, as InforMARL), so its invariance is tested without it."""
+    policy, params, outputs = scene_policy
+    state = scene(1)
+    shift = jnp.array([0.37, -0.21])
+    moved = state.replace(agent_pos=state.agent_pos + shift, goal_pos=state.goal_pos + shift,
+                          obstacle_pos=state.obstacle_pos + shift)
+
+    class Embed(nn.Module):
+        @nn.compact
+        def __call__(self, obs):
+            return graph_embeddings(direction_gnn(policy.config, "gnn"), "scene", obs)
+
+    embed = {"params": params["critic"]}
+    h, h_moved = (Embed().apply(embed, observe(s, ENV)) for s in (state, moved))
+    np.testing.assert_allclose(h_moved, h, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(outputs(params, moved)["value"], outputs(params, state)["value"], rtol=1e-4, atol=1e-5)
+    blind = make_policy(PolicyConfig(graph="scene", concat_agent_obs=False), ENV)
+    p = blind.init(jax.random.PRNGKey(3))
+    means = [blind.step(p, blind.initial_carry(), observe(s, ENV))[1].mean for s in (state, moved)]
+    np.testing.assert_allclose(means[1], means[0], rtol=1e-4, atol=1e-6)
+
+
+def test_scene_mode_only_hears_the_communication_graph(scene_policy):
+    """Two clusters farther apart than the communication radius: moving the far cluster's entities
+    (within it) leaves the near agents' outputs unchanged, since no message crosses the gap."""
+    _, params, outputs = scene_policy
+    env = dataclasses.replace(ENV, edge_radius=0.5)
+    near = np.array([[-0.9, -0.9], [-0.8, -0.9]])
+    far = np.array([[0.6, 0.6], [0.7, 0.5]])
+    goals = np.concatenate([near + 0.05, far - 0.05])
+    state, _ = reset_to(env, np.concatenate([near, far]), goals, np.array([[-0.85, -0.75], [0.8, 0.8], [0.5, 0.8]]))
+    moved = state.replace(agent_pos=state.agent_pos.at[2:].add(jnp.array([0.1, -0.05])),
+                          obstacle_pos=state.obstacle_pos.at[1].add(jnp.array([-0.1, 0.05])))
+    policy = make_policy(PolicyConfig(graph="scene"), env)
+    step = fast_jit(lambda s: policy.step(params, policy.initial_carry(), observe(s, env))[1].mean)
+    a, b = np.asarray(step(state)), np.asarray(step(moved))
+    np.testing.assert_array_equal(a[:2], b[:2])  # bit for bit: nothing reaches them
+    assert np.abs(a[2:] - b[2:]).max() > 1e-4  # while the far agents do react
+
+
+@pytest.mark.parametrize("graph", ["scene", "ego"])
+def test_padded_env_equals_unpadded_env(graph):
+    """The same 3-agent scene in a 3-slot and a 5-slot environment gives the same actions,
+    magnitudes, log-probabilities and values."""
+    big, small = dataclasses.replace(ENV, max_agents=5), dataclasses.replace(ENV, max_agents=3)
+    state = scene(2, n=3, env=big)
+    small_state, _ = reset_to(small, state.agent_pos[:3], state.goal_pos[:3], state.obstacle_pos)
+    small_state = small_state.replace(agent_vel=state.agent_vel[:3], disturbance=state.disturbance[:3])
+    cfg = PolicyConfig(graph=graph)
+    pol_big, pol_small = make_policy(cfg, big), make_policy(cfg, small)
+    params = pol_big.init(jax.random.PRNGKey(4))
+
+    def run(pol, env, s):
+        obs = observe(s, env)
+        _, rec = pol.act(params, pol.initial_carry(), obs.replace(t=jnp.ones((), jnp.int32)), jax.random.PRNGKey(5),
+                         deterministic=True)
+        return rec, pol.value(params, obs)
+
+    (r_big, v_big), (r_small, v_small) = run(pol_big, big, state), run(pol_small, small, small_state)
+    np.testing.assert_allclose(r_big.action[:3], r_small.action, atol=1e-5)
+    np.testing.assert_allclose(r_big.magnitude[:3], r_small.magnitude, atol=1e-6)
+    np.testing.assert_allclose(r_big.log_prob[:3], r_small.log_prob, atol=1e-4)
+    np.testing.assert_allclose(v_big[:3], v_small, atol=1e-5)
+    assert (np.asarray(r_big.action[3:]) == 0).all() and (np.asarray(v_big[3:]) == 0).all()
+
+
+@pytest.mark.parametrize("variant", ["mad_gnn", "no_stability"])
+def test_ego_mode_reproduces_the_outputs_recorded_before_the_scene_mode(variant, monkeypatch):
+    """``tests/data/ego_regression.npz`` was recorded at commit 94bdf0d, before the scene mode and
+    the networks' refactoring: the same parameters and episode give the same actions, log-probs,
+    means, magnitudes and values up to float32 rounding (the layer norm's variance is now
+    computed in two passes, which moves results by a few ulps)."""
+    want = np.load(REGRESSION)
+    monkeypatch.setattr(make_ego_regression, "PolicyConfig", functools.partial(PolicyConfig, graph="ego"))
+    got = make_ego_regression.record(variant)
+    assert set(got) == {k for k in want.files if k.startswith(variant + "/")}
+    for k, v in got.items():
+        np.testing.assert_allclose(v, want[k], rtol=2e-5, atol=2e-6, err_msg=k)
