@@ -12,7 +12,7 @@ RUN_DIR ?= runs/mad_gnn_n5_s1
 EVAL_N ?= 5 7 10 20 50
 EPISODES ?= 100
 
-.PHONY: help venv test test-slow train sweep evaluate bench-env bench-train clean
+.PHONY: help venv test test-slow train sweep evaluate bench-env bench-train bench-eval profile-update clean
 
 help:
 	@echo "make test          create .venv if needed, install, run the test suite on the CPU"
@@ -20,7 +20,9 @@ help:
 	@echo "make sweep N=5     the 4 variants x 5 seeds of the training-curve figure"
 	@echo "make evaluate RUN_DIR=runs/<name>   evaluate a run at N = EVAL_N (default 5 7 10 20 50)"
 	@echo "make bench-env     env steps/s table, writes experiments/results/bench_env.json"
-	@echo "make bench-train   training-loop env steps/s, writes experiments/results/bench_train.json"
+	@echo "make bench-train   training-loop env steps/s, both graph modes, writes experiments/results/bench_train.json"
+	@echo "make bench-eval    s to evaluate 100 episodes at N = 5..200, writes experiments/results/bench_eval.json"
+	@echo "make profile-update  where one PPO update's time goes, writes experiments/results/profile_update.json"
 	@echo "make test-slow     the slow tests excluded from the default suite"
 	@echo "make paper         train the paper runs (PAPER_STEPS=) and regenerate experiments/RESULTS.md figures and tables"
 	@echo "make paper-eval | paper-report | paper-stability | paper-gifs   one part of it, from the runs already trained"
@@ -53,6 +55,12 @@ clean:
 
 bench-train: $(STAMP)
 	$(RUN) -m experiments.bench_train $(ARGS)
+
+bench-eval: $(STAMP)
+	$(RUN) -m experiments.bench_eval $(ARGS)
+
+profile-update: $(STAMP)
+	$(RUN) -m experiments.profile_update $(ARGS)
 
 evaluate: $(STAMP)
 	$(RUN) -m experiments.evaluate --run $(RUN_DIR) --n $(EVAL_N) --episodes $(EPISODES)

@@ -26,6 +26,8 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--variant", default="mad_gnn")
     ap.add_argument("--graph", nargs="+", default=["scene", "ego"], choices=["scene", "ego"])
+    ap.add_argument("--ego-max-n", type=int, default=5, help="the ego mode runs only at N <= this (it is slow)")
+    ap.add_argument("--ego-max-seeds", type=int, default=1, help="and only with at most this many seeds")
     ap.add_argument("--num-envs", type=int, default=None)
     ap.add_argument("--update-epochs", type=int, default=None)
     ap.add_argument("--num-minibatches", type=int, default=None)
@@ -41,6 +43,10 @@ def main(argv=None):
             config = TrainConfig().replace(**over)
             trainer = make_trainer(config)
             for s in args.seeds:
+                if graph == "ego" and (n > args.ego_max_n or s > args.ego_max_seeds):
+                    print(f"graph=ego N={n} seeds={s}: skipped (--ego-max-n {args.ego_max_n}, "
+                          f"--ego-max-seeds {args.ego_max_seeds})", flush=True)
+                    continue
                 state = jax.jit(jax.vmap(trainer.init))(jax.random.split(jax.random.PRNGKey(0), s))
                 run = jax.jit(jax.vmap(lambda st: trainer.run(st, args.updates)))
                 t0 = time.perf_counter()
@@ -54,6 +60,9 @@ def main(argv=None):
                              "config": {k: getattr(config, k) for k in ("num_envs", "update_epochs", "num_minibatches")}})
                 print(f"graph={graph} N={n} seeds={s}: {rows[-1]['env_steps_per_s']:,.0f} env-steps/s, "
                       f"{med:.2f} s/update", flush=True)
+                # written after every row, so a long benchmark that is stopped keeps what it measured
+                write_json("bench_train", {"machine": machine(), "variant": args.variant, "rows": rows,
+                                           "complete": False}, args.out)
         ego = {(r["N"], r["seeds"]): r for r in rows if r["graph"] == "ego" and r["N"] == n}
         for r in rows:
             if r["graph"] == "scene" and r["N"] == n and (n, r["seeds"]) in ego:
@@ -65,7 +74,7 @@ def main(argv=None):
     print_table(rows, [("graph", "graph"), ("N", "N"), ("seeds", "seeds"), ("env_steps_per_s", "env-steps/s (all seeds)"),
                        ("speedup_vs_ego", "scene / ego"), ("s_per_update", "s/update"),
                        ("min_2M_steps_per_seed", "min for 2M steps/seed"), ("compile_s", "compile s")])
-    print(f"wrote {write_json('bench_train', {'machine': info, 'variant': args.variant, 'rows': rows}, args.out)}")
+    print(f"wrote {write_json('bench_train', {'machine': info, 'variant': args.variant, 'rows': rows, 'complete': True}, args.out)}")
 
 
 if __name__ == "__main__":

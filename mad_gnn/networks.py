@@ -341,18 +341,27 @@ class GNNCritic(nn.Module):
     """
 
     cfg: Any
+    episode_length: int = 25  # for ``cfg.critic_time``
 
     @nn.compact
     def __call__(self, obs):
         cfg = self.cfg
+        a = obs.agent_obs.shape[-2]
         h = graph_embeddings(direction_gnn(cfg, "gnn"), cfg.graph, obs)
         pooled = masked_mean(h, obs.entity_mask)  # (H,) scene, (A, H) ego
         if cfg.graph == "scene":
-            a = obs.agent_obs.shape[-2]
             own = h[..., :a, :]
             pooled = jnp.concatenate([jnp.broadcast_to(pooled[..., None, :], own.shape), own], axis=-1)
-        v = nn.Dense(1, name="value")(MLP(cfg.critic_mlp, name="mlp")(pooled))[..., 0]
-        return jnp.where(obs.agent_mask, v, 0.0)
+        v = nn.Dense(1, name="value")(MLP(cfg.critic_mlp, name="mlp")(with_time(pooled, obs, cfg, self.episode_length)))
+        return jnp.where(obs.agent_mask, v[..., 0], 0.0)
+
+
+def with_time(x, obs, cfg, episode_length):
+    """``[x, t / T]`` per row when ``cfg.critic_time`` (else ``x``)."""
+    if not cfg.critic_time:
+        return x
+    t = jnp.broadcast_to(obs.t.astype(x.dtype) / episode_length, x.shape[:-1] + (1,))
+    return jnp.concatenate([x, t], axis=-1)
 
 
 class MLPCritic(nn.Module):
@@ -360,6 +369,7 @@ class MLPCritic(nn.Module):
 
     cfg: Any
     num_agents: int
+    episode_length: int = 25  # for ``cfg.critic_time``
 
     @nn.compact
     def __call__(self, obs):
@@ -368,5 +378,6 @@ class MLPCritic(nn.Module):
             raise ValueError(
                 f"variant 'mlp_critic' has a centralized critic built for N={self.num_agents} agents and cannot "
                 f"evaluate {a} agents (the actor itself runs at any N)")
-        v = nn.Dense(a, name="value")(MLP(self.cfg.critic_mlp, name="mlp")(obs.agent_obs.reshape(a * OBS_DIM)))
+        x = with_time(obs.agent_obs.reshape(a * OBS_DIM), obs, self.cfg, self.episode_length)
+        v = nn.Dense(a, name="value")(MLP(self.cfg.critic_mlp, name="mlp")(x))
         return jnp.where(obs.agent_mask, v, 0.0)

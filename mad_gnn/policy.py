@@ -131,6 +131,9 @@ class PolicyConfig:
     direction_clip: float = 1e-3
     # critic
     critic_mlp: Sequence[int] = (64, 64)
+    # the critic also reads t / episode_length: an episode ends at a fixed t (a terminal step), so
+    # the value depends on the time left, which a memoryless critic cannot otherwise see
+    critic_time: bool = False
     # centralized parts
     num_agents: Optional[int] = None
 
@@ -334,7 +337,8 @@ def make_policy(config: PolicyConfig, env_params) -> Policy:
             f"PolicyConfig.num_agents={n_train} differs from env_params.max_agents={env_params.max_agents}: "
             f"variant {config.variant!r} has a centralized part that only runs at its training N")
     actor = Actor(config, n_train)
-    critic = MLPCritic(config, n_train) if config.centralized_critic else GNNCritic(config)
+    horizon = env_params.episode_length
+    critic = MLPCritic(config, n_train, horizon) if config.centralized_critic else GNNCritic(config, horizon)
 
     def initial_carry(batch_shape=(), num_agents=None):
         a = env_params.max_agents if num_agents is None else num_agents

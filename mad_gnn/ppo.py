@@ -14,10 +14,12 @@ Structure of one update (PureJaxRL style):
      minibatches of whole episodes); each re-runs the LRU and GRU over the episodes from their
      zero initial state, so BPTT is exact and no stored recurrent state goes stale.
 
-Entropy bonus: the entropy of the Gaussian over the pre-squash direction sample ``y``. The
-entropy of ``u`` itself adds ``m log M + E[sum log(1 - tanh^2 y)]``, which would reward large
-magnitudes and unsaturated directions for reasons unrelated to exploration; it has no closed
-form either. The Gaussian entropy is what the reference (and SAC-style squashed policies) use.
+Entropy bonus: the entropy of the Gaussian over the pre-squash direction sample ``y``. Its
+gradient on the state-independent ``log sigma`` is a constant, so it widens sigma without limit.
+The original implementation's bonus is instead the entropy of ``u`` at the sampled action: the
+Gaussian's plus the log-det-Jacobian ``m log M + sum log(1 - tanh^2 y)``, which limits itself
+(saturating tanh costs entropy) and also rewards a larger M. Which one learns better is open
+(issue 12); this docstring used to say the reference uses the Gaussian's, which was wrong.
 """
 from __future__ import annotations
 

@@ -159,6 +159,14 @@ def _programs(key: TrainConfig, progress: bool):
     return trainer, init, segment
 
 
+def programs(config: TrainConfig, progress: bool = False):
+    """The compiled pieces ``train_run`` uses, cached per program: ``(trainer, init, segment)`` with
+    ``init = jit(vmap(trainer.init))`` over ``(keys, num_agents)`` and ``segment(length) =
+    jit(vmap(run length updates))`` over ``(states, run_ids)``. Sweeps, tests and resumes that
+    share a config (up to the budget, seed and seed count) share one compilation."""
+    return _programs(_program_key(config), progress)
+
+
 def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool = True,
               num_agents: Optional[np.ndarray] = None, log: Callable[[str], None] = print,
               stop_after_updates: Optional[int] = None):

@@ -1,4 +1,6 @@
 """The environment reproduces the original numpy implementation step for step."""
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,10 +9,26 @@ import pytest
 from envs.navigation import EnvParams, reset_to, step
 
 
+MAX_N = 10  # the largest recorded team: every episode is replayed with max_agents = MAX_N + pad
+
+
+@functools.lru_cache(maxsize=None)
+def rollout_fn(params):
+    """One compiled replay per scenario shape (the N of an episode is data, padded to max_agents)."""
+    @jax.jit
+    def rollout(state, actions, dists):
+        def body(s, aw):
+            s, o, r, team, done, _ = step(jax.random.PRNGKey(0), s, aw[0], params, disturbance=aw[1])
+            return s, (s, o, r, team, done)
+        return jax.lax.scan(body, state, (actions, dists))[1]
+    return rollout
+
+
 def replay(ep, pad, dtype_tol):
-    """Replay one recorded episode; return the worst absolute error per quantity."""
+    """Replay one recorded episode in a scenario of ``MAX_N + pad`` agent slots (so with pad = 0 the
+    10-agent episodes run unpadded and the others padded); return the worst error per quantity."""
     N, M = int(ep["n_agents"]), int(ep["n_obstacles"])
-    A = N + pad
+    A = MAX_N + pad
     params = EnvParams(max_agents=A, num_obstacles=M)
     # Entity index of the recorded (unpadded) order inside the padded order.
     idx = np.r_[0:N, A:A + N, 2 * A:2 * A + M]
@@ -40,14 +58,7 @@ def replay(ep, pad, dtype_tol):
     actions = np.zeros((T, A, 2)); actions[:, :N] = ep["actions"]
     dists = np.zeros((T, A, 4)); dists[:, :N] = ep["disturbances"]
 
-    @jax.jit
-    def rollout(state, actions, dists):
-        def body(s, aw):
-            s, o, r, team, done, _ = step(jax.random.PRNGKey(0), s, aw[0], params, disturbance=aw[1])
-            return s, (s, o, r, team, done)
-        return jax.lax.scan(body, state, (actions, dists))[1]
-
-    states, obss, rs, teams, dones = jax.device_get(rollout(state, jnp.asarray(actions), jnp.asarray(dists)))
+    states, obss, rs, teams, dones = jax.device_get(rollout_fn(params)(state, jnp.asarray(actions), jnp.asarray(dists)))
     for t in range(T):
         state, obs = jax.tree.map(lambda x: x[t], (states, obss))
         check("pos", state.agent_pos[:N], ep["agent_pos"][t], t)

@@ -4,18 +4,14 @@ Untrained policies on a scenario padded to 10 agents, stochastic actions, distur
 """
 import os
 
-# As in test_stability.py: single-threaded Eigen avoids an XLA:CPU wedge on vmapped programs.
-if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+import jax
+import numpy as np
+import pytest
+from PIL import Image
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-from PIL import Image  # noqa: E402
-
-from envs.navigation import EnvParams  # noqa: E402
-from experiments.fig_stability import stability_curves, stability_norms, summary, untrained  # noqa: E402
-from experiments.gifs import episode_states, write_episode_gif  # noqa: E402
+from envs.navigation import EnvParams
+from experiments.fig_stability import stability_curves, stability_norms, summary, untrained
+from experiments.gifs import episode_states, write_episode_gif
 
 ENV10 = EnvParams(max_agents=10)
 NS = (1, 5, 10)

@@ -1,13 +1,5 @@
 """LRU and stable SSM: parameterisation, initialisation, step vs associative scan with resets,
 zero preservation and the gain bound."""
-import os
-
-# XLA:CPU's multi-threaded Eigen pool can wedge (block_until_ready never returns, all workers idle)
-# on vmapped programs; seen here on 2 cores. Single-threaded Eigen avoids it. Effective when set
-# before the first computation of the session (ideally in conftest.py / the Makefile).
-if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
-
 import math
 
 import functools

@@ -21,7 +21,6 @@ from mad_gnn.networks import direction_gnn, graph_embeddings
 from mad_gnn.policy import PolicyConfig, make_policy
 from tests.data import make_ego_regression
 
-fast_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
 ENV = EnvParams(max_agents=4, num_obstacles=3)
 REGRESSION = pathlib.Path(__file__).parent / "data" / "ego_regression.npz"
 
@@ -40,12 +39,12 @@ def scene(seed, n=4, env=ENV):
 @pytest.fixture(scope="module")
 def scene_policy():
     policy = make_policy(PolicyConfig(graph="scene"), ENV)
-    params = fast_jit(policy.init)(jax.random.PRNGKey(0))
+    params = jax.jit(policy.init)(jax.random.PRNGKey(0))
     # larger direction means, so the tests compare more than the tiny initial head (gain 0.01)
     head = params["actor"]["direction"]["mean"]
     params["actor"]["direction"]["mean"] = dict(head, kernel=head["kernel"] * 100.0)
 
-    @fast_jit
+    @jax.jit
     def outputs(params, state):
         obs = observe(state, ENV)
         _, out = policy.step(params, policy.initial_carry(), obs)
@@ -87,13 +86,13 @@ def test_scene_gnn_and_critic_are_invariant_to_a_shift_of_the_world(scene_policy
         def __call__(self, obs):
             return graph_embeddings(direction_gnn(policy.config, "gnn"), "scene", obs)
 
-    embed = {"params": params["critic"]}
-    h, h_moved = (Embed().apply(embed, observe(s, ENV)) for s in (state, moved))
-    np.testing.assert_allclose(h_moved, h, rtol=1e-4, atol=1e-5)
+    embed = jax.jit(lambda s: Embed().apply({"params": params["critic"]}, observe(s, ENV)))
+    np.testing.assert_allclose(embed(moved), embed(state), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(outputs(params, moved)["value"], outputs(params, state)["value"], rtol=1e-4, atol=1e-5)
     blind = make_policy(PolicyConfig(graph="scene", concat_agent_obs=False), ENV)
-    p = blind.init(jax.random.PRNGKey(3))
-    means = [blind.step(p, blind.initial_carry(), observe(s, ENV))[1].mean for s in (state, moved)]
+    p = jax.jit(blind.init)(jax.random.PRNGKey(3))
+    mean = jax.jit(lambda s: blind.step(p, blind.initial_carry(), observe(s, ENV))[1].mean)
+    means = [mean(s) for s in (state, moved)]
     np.testing.assert_allclose(means[1], means[0], rtol=1e-4, atol=1e-6)
 
 
@@ -109,7 +108,7 @@ def test_scene_mode_only_hears_the_communication_graph(scene_policy):
     moved = state.replace(agent_pos=state.agent_pos.at[2:].add(jnp.array([0.1, -0.05])),
                           obstacle_pos=state.obstacle_pos.at[1].add(jnp.array([-0.1, 0.05])))
     policy = make_policy(PolicyConfig(graph="scene"), env)
-    step = fast_jit(lambda s: policy.step(params, policy.initial_carry(), observe(s, env))[1].mean)
+    step = jax.jit(lambda s: policy.step(params, policy.initial_carry(), observe(s, env))[1].mean)
     a, b = np.asarray(step(state)), np.asarray(step(moved))
     np.testing.assert_array_equal(a[:2], b[:2])  # bit for bit: nothing reaches them
     assert np.abs(a[2:] - b[2:]).max() > 1e-4  # while the far agents do react
@@ -125,13 +124,15 @@ def test_padded_env_equals_unpadded_env(graph):
     small_state = small_state.replace(agent_vel=state.agent_vel[:3], disturbance=state.disturbance[:3])
     cfg = PolicyConfig(graph=graph)
     pol_big, pol_small = make_policy(cfg, big), make_policy(cfg, small)
-    params = pol_big.init(jax.random.PRNGKey(4))
+    params = jax.jit(pol_big.init)(jax.random.PRNGKey(4))
 
     def run(pol, env, s):
-        obs = observe(s, env)
-        _, rec = pol.act(params, pol.initial_carry(), obs.replace(t=jnp.ones((), jnp.int32)), jax.random.PRNGKey(5),
-                         deterministic=True)
-        return rec, pol.value(params, obs)
+        def f(s):
+            obs = observe(s, env)
+            _, rec = pol.act(params, pol.initial_carry(), obs.replace(t=jnp.ones((), jnp.int32)),
+                             jax.random.PRNGKey(5), deterministic=True)
+            return rec, pol.value(params, obs)
+        return jax.jit(f)(s)
 
     (r_big, v_big), (r_small, v_small) = run(pol_big, big, state), run(pol_small, small, small_state)
     np.testing.assert_allclose(r_big.action[:3], r_small.action, atol=1e-5)
@@ -149,7 +150,22 @@ def test_ego_mode_reproduces_the_outputs_recorded_before_the_scene_mode(variant,
     computed in two passes, which moves results by a few ulps)."""
     want = np.load(REGRESSION)
     monkeypatch.setattr(make_ego_regression, "PolicyConfig", functools.partial(PolicyConfig, graph="ego"))
-    got = make_ego_regression.record(variant)
+    got = make_ego_regression.record(variant, jit=True)
     assert set(got) == {k for k in want.files if k.startswith(variant + "/")}
     for k, v in got.items():
         np.testing.assert_allclose(v, want[k], rtol=2e-5, atol=2e-6, err_msg=k)
+
+
+@pytest.mark.parametrize("variant", ["mad_gnn", "mlp_critic"])
+def test_critic_time_input_is_the_only_difference(variant):
+    """``policy.critic_time`` adds ``t / T`` to the critic's input: the value then depends on t,
+    without it the same observation at another t has the same value."""
+    state = scene(3)
+    values = {}
+    for timed in (False, True):
+        pol = make_policy(PolicyConfig(variant=variant, critic_time=timed), ENV)
+        params = jax.jit(pol.init)(jax.random.PRNGKey(6))
+        value = jax.jit(lambda s, t: pol.value(params, observe(s, ENV).replace(t=t)))
+        values[timed] = [np.asarray(value(state, jnp.asarray(t, jnp.int32))) for t in (0, 12, 24)]
+    np.testing.assert_array_equal(values[False][0], values[False][2])
+    assert np.abs(values[True][0] - values[True][2]).max() > 1e-4

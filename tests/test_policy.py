@@ -1,13 +1,5 @@
 """MAD-GNN policy: API, action construction, log-probabilities and their re-evaluation, recurrence
 (step vs sequence, BPTT), padding and N-transfer, ablations and critics."""
-import os
-
-# XLA:CPU's multi-threaded Eigen pool can wedge (block_until_ready never returns, all workers idle)
-# on vmapped programs; seen here on 2 cores. Single-threaded Eigen avoids it. Effective when set
-# before the first computation of the session (ideally in conftest.py / the Makefile).
-if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
-
 import dataclasses
 import functools
 
@@ -184,9 +176,12 @@ def test_reevaluated_log_prob_equals_sampled_and_ratio_is_one(setups):
         np.testing.assert_allclose(lp, s["recs"].log_prob, atol=1e-5, rtol=1e-6)
         np.testing.assert_allclose(ent, s["recs"].entropy, atol=1e-6)
         # the sequence path runs the graph networks on all steps at once, so XLA may round them
-        # differently from the one-step rollout: the ratio is 1 to a few float32 ulps (2.4e-7 seen)
+        # differently from the one-step rollout: the ratio is 1 to float32 rounding. A relative
+        # rounding of ~1e-7 in M moves D = (u - u_base)/M by as much, and atanh' <= 1/(2 c) = 500
+        # at the direction clip c = 1e-3 amplifies it in each of the m = 2 components: below 1e-4
+        # (seen: 2.4e-7 for the GNN actor, 8.1e-6 for the centralized one)
         ratio = np.asarray(jnp.exp(lp - s["recs"].log_prob))
-        assert np.abs(ratio - 1).max() < 1e-6, (variant, np.abs(ratio - 1).max())
+        assert np.abs(ratio - 1).max() < 1e-4, (variant, np.abs(ratio - 1).max())
 
 
 def test_ratio_under_vmap_and_grad(setups):

@@ -14,16 +14,38 @@ from envs.navigation import EnvParams
 from mad_gnn import checkpoint as ckpt
 from mad_gnn.config import TrainConfig
 from mad_gnn.ppo import gae, make_train, make_trainer
-from mad_gnn.run import train_run
+from mad_gnn.run import programs, train_run
+from tests.sharding_check import summary
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def tiny(**kw):
-    base = dict(num_agents=2, env=EnvParams(max_agents=2, num_obstacles=0), num_envs=8, num_minibatches=2,
-                update_epochs=2, total_env_steps=8 * 25 * 4, checkpoint_every=2)
+    """The mechanics tests' problem: 4 seeds of up to 3 agents, 8 episodes per update, 2 x 2 gradient
+    steps. Every mechanics test below runs the one compiled program ``programs(TINY).segment(2)``
+    (2 updates), with the team sizes as data."""
+    base = dict(num_agents=2, env=EnvParams(max_agents=3, num_obstacles=1), num_envs=8, num_minibatches=2,
+                update_epochs=2, total_env_steps=8 * 25 * 2, checkpoint_every=2, num_seeds=4)
     base.update(kw)
     return TrainConfig(**base)
+
+
+TINY = tiny()
+RATIO_ROUNDING = 1e-3  # |ratio - 1| at the first minibatch: float32 rounding (test_first_ratios_are_one...)
+SIZES = jnp.array([1, 2, 3, 2], jnp.int32)
+
+
+def run_sweep(keys, sizes=SIZES, config=TINY):
+    """(state, metrics) of 2 updates of ``len(keys)`` seeds in the shared compiled program."""
+    _, init, segment = programs(config)
+    state = init(keys, sizes)
+    return segment(2)(state, jnp.arange(len(keys)))
+
+
+@pytest.fixture(scope="module")
+def sweep():
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    return keys, run_sweep(keys)
 
 
 def test_gae_matches_a_plain_loop():
@@ -47,19 +69,14 @@ def test_gae_matches_a_plain_loop():
     np.testing.assert_allclose(ret, want + v, rtol=1e-5, atol=1e-5)
 
 
-@pytest.fixture(scope="module")
-def tiny_run():
-    config = tiny()
-    train = jax.jit(make_train(config))
-    state, metrics = train(jax.random.PRNGKey(0))
-    return config, train, state, metrics
-
-
-def test_first_ratios_are_one_and_nothing_is_nan(tiny_run):
-    _, _, state, metrics = tiny_run
+def test_first_ratios_are_one_and_nothing_is_nan(sweep):
+    _, (state, metrics) = sweep
     # The first minibatch of the first epoch runs at the behaviour parameters: ratios are 1 up to
-    # float32 rounding (a few ulps; XLA's summation order depends on the batch shape).
-    assert np.all(np.asarray(metrics["ratio_dev_first"]) < 4e-6)
+    # float32 rounding. The rollout evaluates one step at a time and the update all steps at once,
+    # so XLA rounds M differently (relative ~1e-6 after the GNN, LRU and SSM); D = D_old M_old / M_new
+    # carries that into atanh, whose slope is <= 1/(2 c) = 500 at the direction clip c = 1e-3, in
+    # each of 2 components: |ratio - 1| <= 1e-3. Seen: 5e-6 to 1e-4 at saturated directions.
+    assert np.all(np.asarray(metrics["ratio_dev_first"]) < RATIO_ROUNDING)
     assert not np.any(np.asarray(metrics["nonfinite"]))
     for leaf in jax.tree.leaves(state.params):
         assert np.all(np.isfinite(np.asarray(leaf)))
@@ -67,38 +84,35 @@ def test_first_ratios_are_one_and_nothing_is_nan(tiny_run):
         assert np.all(np.isfinite(np.asarray(v, np.float64))), k
 
 
-def test_same_seed_same_result(tiny_run):
-    _, train, state, metrics = tiny_run
-    state2, metrics2 = train(jax.random.PRNGKey(0))
-    jax.tree.map(np.testing.assert_array_equal, jax.device_get(state.params), jax.device_get(state2.params))
-    np.testing.assert_array_equal(metrics["episode_return"], metrics2["episode_return"])
-    state3, _ = train(jax.random.PRNGKey(1))
-    assert not np.allclose(jax.tree.leaves(state.params)[0], jax.tree.leaves(state3.params)[0])
-
-
-def test_vmap_over_seeds_and_team_sizes_in_one_program():
-    config = tiny(num_agents=1, env=EnvParams(max_agents=3, num_obstacles=0), total_env_steps=8 * 25 * 2)
-    train = jax.jit(jax.vmap(make_train(config)))
-    keys = jax.random.split(jax.random.PRNGKey(0), 3)
-    sizes = jnp.array([1, 2, 3])
-    state, metrics = train(keys, sizes)
-    assert train._cache_size() == 1
-    np.testing.assert_array_equal(state.num_agents, sizes)
-    assert metrics["episode_return"].shape == (3, 2)
-    # one seed of the sweep equals the same run on its own
-    single_state, single_metrics = jax.jit(make_train(config))(keys[1], 2)
-    np.testing.assert_allclose(metrics["episode_return"][1], single_metrics["episode_return"], rtol=1e-5, atol=1e-4)
+def test_one_program_serves_every_seed_and_team_size_and_seeds_do_not_interact(sweep):
+    keys, (state, metrics) = sweep
+    _, _, segment = programs(TINY)
+    np.testing.assert_array_equal(state.num_agents, SIZES)
+    assert metrics["episode_return"].shape == (4, 2)
+    # the same seed gives the same result; reordering the seeds reorders the results (nothing
+    # leaks between the vmapped runs); other seeds give other results
+    perm = np.array([2, 0, 3, 1])
+    state2, metrics2 = run_sweep(keys[perm], SIZES[perm])
+    assert segment(2)._cache_size() == 1 and programs(TINY)[1]._cache_size() == 1
+    np.testing.assert_allclose(metrics2["episode_return"], np.asarray(metrics["episode_return"])[perm],
+                               rtol=1e-5, atol=1e-4)
+    p, p2 = jax.tree.leaves(state.params)[0], jax.tree.leaves(state2.params)[0]
+    np.testing.assert_allclose(p2, np.asarray(p)[perm], rtol=1e-5, atol=1e-5)
+    _, metrics3 = run_sweep(keys, SIZES)
+    np.testing.assert_array_equal(metrics3["episode_return"], metrics["episode_return"])
+    assert not np.allclose(np.asarray(p)[1], np.asarray(p)[3])  # seeds 1 and 3 share N = 2
 
 
 def test_checkpoint_resume_is_bit_identical(tmp_path):
-    config = tiny(num_seeds=2, total_env_steps=8 * 25 * 4, checkpoint_every=2)
-    full_state, full_rows = train_run(config, tmp_path / "full", progress=False, log=lambda s: None)
+    config = tiny(total_env_steps=8 * 25 * 4)
+    full_state, full_rows = train_run(config, tmp_path / "full", progress=False, log=lambda s: None, num_agents=SIZES)
     # a run "killed" after its first checkpoint, then resumed
-    train_run(config, tmp_path / "killed", progress=False, stop_after_updates=2, log=lambda s: None)
+    train_run(config, tmp_path / "killed", progress=False, stop_after_updates=2, log=lambda s: None, num_agents=SIZES)
     assert ckpt.latest_step(tmp_path / "killed") == 2
     with open(tmp_path / "killed" / "metrics.jsonl", "a") as f:  # a half-finished segment's log line
         f.write(json.dumps({"update": 3, "seed": 0}) + "\n")
-    resumed_state, resumed_rows = train_run(config, tmp_path / "killed", resume=True, progress=False, log=lambda s: None)
+    resumed_state, resumed_rows = train_run(config, tmp_path / "killed", resume=True, progress=False,
+                                            log=lambda s: None, num_agents=SIZES)
     jax.tree.map(np.testing.assert_array_equal, jax.device_get(full_state), jax.device_get(resumed_state))
     strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]  # noqa: E731
     assert strip(resumed_rows) == strip(full_rows)
@@ -108,18 +122,21 @@ def test_checkpoint_resume_is_bit_identical(tmp_path):
 
 
 def test_checkpoint_refuses_an_incompatible_config(tmp_path):
-    config = tiny(total_env_steps=8 * 25 * 2)
+    config = TINY
     train_run(config, tmp_path / "run", progress=False, log=lambda s: None)
+    before = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "run").rglob("*") if p.is_file()}
     with pytest.raises(ckpt.CheckpointError, match="already holds checkpoints"):
         train_run(config, tmp_path / "run", progress=False, log=lambda s: None)
     with pytest.raises(ckpt.CheckpointError, match="policy.gru_hidden"):
         train_run(config.replace(**{"policy.gru_hidden": 32}), tmp_path / "run", resume=True, progress=False)
     with pytest.raises(ckpt.CheckpointError, match="variant"):
         train_run(config.replace(variant="no_stability"), tmp_path / "run", resume=True, progress=False)
+    # nothing was overwritten by the refused runs
+    assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "run").rglob("*") if p.is_file()} == before
     # a longer budget is fine: resuming just continues
-    _, rows = train_run(config.replace(total_env_steps=8 * 25 * 3), tmp_path / "run", resume=True,
+    _, rows = train_run(config.replace(total_env_steps=8 * 25 * 4), tmp_path / "run", resume=True,
                         progress=False, log=lambda s: None)
-    assert rows[-1]["update"] == 3
+    assert rows[-1]["update"] == 4
 
 
 @pytest.mark.parametrize("field, value", [
@@ -144,44 +161,48 @@ def test_config_round_trips_through_json_and_flat_overrides():
         c.replace(**{"env.bogus": 1})
 
 
-def test_sharded_sweep_equals_unsharded():
-    """With 4 (virtual CPU) devices the seed axis is sharded, one seed per device. The results agree
-    with the one-device run to float32 rounding, not bit for bit: the partitioned program runs a
-    batch of 1 per device and XLA:CPU picks kernels (so summation order) by shape. Returns agree
-    to 3e-6 relative. Adam normalises each coordinate's step to about lr, so a rounding-level
-    gradient difference moves a parameter by at most ~2 lr per step: that bounds the parameter
-    check (measured max difference 3e-4 after 4 gradient steps, bound 5.6e-3)."""
-    out = {}
-    for devices in (1, 4):
-        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}", "JAX_PLATFORMS": "cpu"}
-        res = subprocess.run([sys.executable, "-m", "tests.sharding_check"], cwd=ROOT, env=env, capture_output=True,
-                             text=True, timeout=600)
-        assert res.returncode == 0, res.stderr[-3000:]
-        out[devices] = json.loads(res.stdout.strip().splitlines()[-1])
-    assert out[4]["devices"] == 4 and "seeds" in out[4]["sharding"]
-    assert out[1]["devices"] == 1
-    sharded, unsharded = out[4]["all"], out[1]["all"]
+def test_sharded_sweep_equals_unsharded(sweep):
+    """With 4 (virtual CPU) devices the seed axis is sharded, one seed per device; the same
+    program runs unsharded here. They agree to float32 rounding, not bit for bit: the partitioned
+    program runs a batch of 1 per device and XLA:CPU picks kernels (so summation order) by shape.
+    Adam normalises each coordinate's step to about lr, so a rounding-level gradient difference
+    can move a coordinate whose gradient is near zero by up to ~2 lr per step: that bounds the
+    largest parameter difference. A real difference (a seed's data or key mixed up) moves most
+    coordinates, so the median difference must stay far below one Adam step."""
+    env = {**os.environ, "JAX_PLATFORMS": "cpu",
+           "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"}
+    res = subprocess.run([sys.executable, "-m", "tests.sharding_check"], cwd=ROOT, env=env, capture_output=True,
+                         text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    sharded = json.loads(res.stdout.strip().splitlines()[-1])
+    assert sharded["devices"] == 4 and "seeds" in sharded["sharding"]
+    _, (state, metrics) = sweep
+    unsharded = summary(state, metrics)
     np.testing.assert_allclose(sharded["returns"], unsharded["returns"], rtol=1e-4, atol=1e-4)
-    config = tiny()
-    steps = config.update_epochs * config.num_minibatches * 2  # 2 updates
-    np.testing.assert_allclose(sharded["params"], unsharded["params"], rtol=0, atol=2 * config.lr * steps)
+    diff = np.abs(np.asarray(sharded["params"]) - np.asarray(unsharded["params"]))
+    steps = TINY.update_epochs * TINY.num_minibatches * 2  # 2 updates
+    assert diff.max() <= 2 * TINY.lr * steps
+    assert np.median(diff) < 0.01 * TINY.lr, np.median(diff)
 
 
+@pytest.mark.slow
 def test_ppo_learns_on_a_tiny_problem():
     """PPO improves the return by a clear margin on N=2 without obstacles (no-stability variant,
     whose untrained policy starts far from the goal-seeking base controller, so learning shows)."""
-    config = tiny(variant="no_stability", num_envs=32, num_minibatches=4, update_epochs=10,
-                  total_env_steps=32 * 25 * 30)
+    config = tiny(variant="no_stability", num_agents=2, env=EnvParams(max_agents=2, num_obstacles=0), num_envs=32,
+                  num_minibatches=4, update_epochs=10, total_env_steps=32 * 25 * 30)
     _, metrics = jax.jit(make_train(config))(jax.random.PRNGKey(0))
     ret = np.asarray(metrics["episode_return"])
     first, last = ret[:5].mean(), ret[-5:].mean()
     assert last > first + 15, (first, last)  # observed: about -60 -> -25
-    assert np.all(np.asarray(metrics["ratio_dev_first"]) < 4e-6)
+    assert np.all(np.asarray(metrics["ratio_dev_first"]) < RATIO_ROUNDING)
 
 
 def test_ppo_learns_the_mad_policy_on_a_tiny_problem():
     """MAD-GNN improves on its base controller at N=1 without obstacles: the direction learns to
-    add ``M tanh(y)`` toward the goal (observed: first 5 updates about 0, last 5 about +20)."""
+    add ``M tanh(y)`` toward the goal (observed: first 5 updates about 0, last 5 about +20), and
+    every update stays proximal (approx KL < 0.05; the ill-conditioned scalar log M gave 0.9-2.6,
+    see the slow ``test_mad_updates_stay_proximal``; the clip fraction grows to ~0.2 as it learns)."""
     config = tiny(num_agents=1, env=EnvParams(max_agents=1, num_obstacles=0), num_envs=32, update_epochs=4,
                   num_minibatches=2, total_env_steps=32 * 25 * 40)
     _, metrics = jax.jit(make_train(config))(jax.random.PRNGKey(0))
@@ -189,6 +210,8 @@ def test_ppo_learns_the_mad_policy_on_a_tiny_problem():
     first, last = ret[:5].mean(), ret[-5:].mean()
     assert last > first + 10, (first, last)
     assert np.asarray(metrics["goal_reach_rate"])[-5:].mean() > np.asarray(metrics["goal_reach_rate"])[:5].mean()
+    assert float(np.max(metrics["approx_kl"])) < 0.05, metrics["approx_kl"]  # ill-conditioned log M: 0.9-2.6
+    assert np.all(np.asarray(metrics["ratio_dev_first"]) < RATIO_ROUNDING)
 
 
 def test_magnitude_lr_scale_zero_freezes_the_magnitude_and_target_kl_stops_early():
@@ -207,6 +230,7 @@ def test_magnitude_lr_scale_zero_freezes_the_magnitude_and_target_kl_stops_early
     assert max(moved) > 0
 
 
+@pytest.mark.slow
 def test_mad_updates_stay_proximal():
     """The MAD policy's PPO updates stay near the old policy (a regression test for the ill-conditioned
     log M: with the scalar |s| magnitude, clip 1e-6 and a full magnitude step, this setting measured

@@ -4,14 +4,6 @@ Property tests (hypothesis) draw random and adversarial parameters (|lambda| up 
 scaled up to 30x), random team sizes N in [1, 20] and random graphs (random worlds). Closed-loop
 tests run the real environment with its decaying disturbance.
 """
-import os
-
-# XLA:CPU's multi-threaded Eigen pool can wedge (block_until_ready never returns, all workers idle)
-# on vmapped programs; seen here on 2 cores. Single-threaded Eigen avoids it. Effective when set
-# before the first computation of the session (ideally in conftest.py / the Makefile).
-if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
-
 import functools
 import math
 
@@ -27,7 +19,7 @@ from mad_gnn.policy import PolicyConfig, magnitude_gain_report, make_policy
 
 # Tests run small programs: XLA's backend optimisation level 0 halves compile time.
 fast_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
-HYP = dict(max_examples=10, deadline=None, derandomize=True)
+HYP = dict(max_examples=6, deadline=None, derandomize=True)  # per graph mode
 ENV20 = EnvParams(max_agents=20, num_obstacles=2)  # N in [1, 20] is data: one compilation
 
 
@@ -48,9 +40,12 @@ def adversarial(params, scale, rho):
     return dict(params, actor=dict(params["actor"], magnitude=mag))
 
 
-@pytest.fixture(scope="module")
-def mad20():
-    return make_policy(PolicyConfig(), ENV20)
+GRAPHS = ("scene", "ego")  # every stability property is checked in both graph modes of the direction
+
+
+@pytest.fixture(scope="module", params=GRAPHS)
+def mad20(request):
+    return make_policy(PolicyConfig(graph=request.param), ENV20)
 
 
 # --------------------------------------------------------------------------------------------
@@ -141,7 +136,7 @@ def gain_run(mad20):
     return run
 
 
-@settings(max_examples=6, deadline=None, derandomize=True)
+@settings(max_examples=4, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 20), scale=st.sampled_from([0.5, 1.0, 5.0]),
        rho=st.sampled_from([0.5, 0.9, 0.999]))
 def test_empirical_gain_never_exceeds_the_bound(gain_run, seed, n, scale, rho):
@@ -207,15 +202,15 @@ def _summary(e, w):
     return e[:, 0], e[:, -1], l2_ratio
 
 
-@pytest.fixture(scope="module")
-def free_mad():
+@pytest.fixture(scope="module", params=GRAPHS)
+def free_mad(request):
     """MAD-GNN in obstacle-free worlds (shared by the convergence and contrast tests)."""
-    return closed_loop(make_policy(PolicyConfig(), FREE), FREE, HORIZON)(*_inits(0), 1.0, False)
+    return closed_loop(make_policy(PolicyConfig(graph=request.param), FREE), FREE, HORIZON)(*_inits(0), 1.0, False)
 
 
-@pytest.fixture(scope="module")
-def obstacle_loop():
-    return closed_loop(make_policy(PolicyConfig(), OBSTACLES), OBSTACLES, HORIZON)
+@pytest.fixture(scope="module", params=GRAPHS)
+def obstacle_loop(request):
+    return closed_loop(make_policy(PolicyConfig(graph=request.param), OBSTACLES), OBSTACLES, HORIZON)
 
 
 def test_closed_loop_converges_without_obstacles(free_mad):
@@ -246,11 +241,15 @@ def test_adversarial_direction_stays_bounded_and_converges(obstacle_loop):
     assert (e_end < 1e-2 * e0).all()
 
 
-def test_contrast_untrained_no_stability_does_not_converge(free_mad):
+@pytest.fixture(scope="module")
+def free_no_stability():
+    return closed_loop(make_policy(PolicyConfig(variant="no_stability"), FREE), FREE, HORIZON)(*_inits(0), 1.0, False)
+
+
+def test_contrast_untrained_no_stability_does_not_converge(free_mad, free_no_stability):
     """Reported, not a guarantee: the untrained InforMARL-style policy (ablation 1) wanders off,
     while MAD-GNN from the same inits and worlds converges."""
-    e_ns, w_ns = closed_loop(make_policy(PolicyConfig(variant="no_stability"), FREE), FREE, HORIZON)(
-        *_inits(0), 1.0, False)
+    e_ns, w_ns = free_no_stability
     e0, end_ns, ratio_ns = _summary(e_ns, w_ns)
     _, end_mad, ratio_mad = _summary(*free_mad)
     print(f"no_stability: ||e_T|| median {np.median(end_ns):.2f} (||e_0|| median {np.median(e0):.2f}), "

@@ -19,16 +19,18 @@ NUM_AGENTS = 3  # one padded slot
 OUT = pathlib.Path(__file__).with_name("ego_regression.npz")
 
 
-def record(variant):
+def record(variant, jit=False):
+    """The episode's outputs; recorded eagerly (``jit=False``), the test replays them jitted."""
     policy = make_policy(PolicyConfig(variant=variant), ENV)
     params = policy.init(jax.random.PRNGKey(0))
     state, obs = reset(jax.random.PRNGKey(1), ENV, NUM_AGENTS)
     carry = policy.initial_carry()
+    act, value = (jax.jit(policy.act), jax.jit(policy.value)) if jit else (policy.act, policy.value)
     out = {"action": [], "log_prob": [], "mean": [], "magnitude": [], "value": []}
     for k in jax.random.split(jax.random.PRNGKey(2), ENV.episode_length):
         k_act, k_env = jax.random.split(k)
-        carry, rec = policy.act(params, carry, obs, k_act)
-        out["value"].append(policy.value(params, obs))
+        carry, rec = act(params, carry, obs, k_act)
+        out["value"].append(value(params, obs))
         for name in ("action", "log_prob", "mean", "magnitude"):
             out[name].append(getattr(rec, name))
         state, obs, *_ = step(k_env, state, rec.action, ENV)
