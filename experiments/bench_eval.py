@@ -5,7 +5,7 @@ For each graph mode and N, ``--episodes`` deterministic 25-step episodes of the 
 episodes, each chunk vmapped), compiled ahead of time so compile and run times are apart; the
 run time is the median of ``--repeats`` calls. The parameters are an initialisation: the cost
 does not depend on their values. The ego mode's per-agent graphs cost O(N E^2) memory per
-step, so it is skipped above ``--ego-max-n``. Prints a table, writes
+step, so it is skipped above ``--ego-max-n``. The JSON is rewritten after every row. Prints a table, writes
 experiments/results/bench_eval.json.
 """
 from __future__ import annotations
@@ -59,7 +59,8 @@ def main(argv=None):
     ap.add_argument("--graph", nargs="+", default=["scene", "ego"], choices=["scene", "ego"])
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--ego-max-n", type=int, default=50, help="largest N run in the ego mode")
+    ap.add_argument("--ego-max-n", type=int, default=20,
+                    help="largest N run in the ego mode (at N=50 one call takes about 7 minutes here)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     rows = []
@@ -73,11 +74,12 @@ def main(argv=None):
             r = rows[-1]
             print(f"graph={graph} N={n}: {r['run_s']:.2f} s for {args.episodes} episodes "
                   f"(compile {r['compile_s']:.1f} s)", flush=True)
+            write_json("bench_eval", {"machine": machine(), "rows": rows, "complete": False}, args.out)
     info = machine()
     print(f"\nmachine: {info}")
     print_table(rows, [("graph", "graph"), ("N", "N"), ("episodes", "episodes"), ("run_s", "s (median)"),
                        ("ms_per_episode", "ms / episode"), ("compile_s", "compile s")])
-    print(f"wrote {write_json('bench_eval', {'machine': info, 'rows': rows}, args.out)}")
+    print(f"wrote {write_json('bench_eval', {'machine': info, 'rows': rows, 'complete': True}, args.out)}")
 
 
 if __name__ == "__main__":

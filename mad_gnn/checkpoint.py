@@ -42,7 +42,13 @@ def read_config(run_dir: pathlib.Path) -> TrainConfig:
     path = pathlib.Path(run_dir) / "config.json"
     if not path.exists():
         raise CheckpointError(f"{run_dir} is not a run directory: {path} is missing")
-    return TrainConfig.from_dict(json.loads(path.read_text()))
+    saved = json.loads(path.read_text())
+    # runs saved before policy.graph existed used the per-agent ego graphs; the actor's parameters
+    # have the same shapes in both modes, so reading them as "scene" would silently change the policy
+    policy = saved.get("policy")
+    if isinstance(policy, dict) and "graph" not in policy:
+        saved["policy"] = {**policy, "graph": "ego"}
+    return TrainConfig.from_dict(saved)
 
 
 def check_compatible(saved: TrainConfig, config: TrainConfig) -> None:

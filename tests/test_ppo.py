@@ -241,3 +241,14 @@ def test_mad_updates_stay_proximal():
     assert float(np.max(m["approx_kl"])) < 0.05, m["approx_kl"]
     assert float(np.max(m["clip_frac"])) < 0.15, m["clip_frac"]
     assert not np.any(np.asarray(m["nonfinite"]))
+
+
+def test_runs_saved_before_the_graph_mode_read_as_ego(tmp_path):
+    """A config.json written before ``policy.graph`` existed describes an ego-graph policy; the
+    actor's parameters fit both modes, so reading it as the new default would change the policy."""
+    saved = TINY.to_dict()
+    del saved["policy"]["graph"]
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    assert ckpt.read_config(tmp_path).policy.graph == "ego"
+    ckpt.write_config(tmp_path, TINY)
+    assert ckpt.read_config(tmp_path) == TINY

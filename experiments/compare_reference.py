@@ -1,0 +1,105 @@
+"""Training curves beside the original implementation's (``../shared/reference/authors_learning_curves.csv``).
+
+``python -m experiments.compare_reference --run ~/runs/<name> [--run ...] [--variant mad_gnn] [--out fig.png]``
+
+For each run: the mean episode return (over its seeds) at the reference's checkpoints (the mean
+of the updates within +-8k env steps of each point, as the reference's README), beside the
+reference's mean over its seeds, and the wall-clock minutes this run took to reach each point
+and to first reach a return of +150 and +220 (its metrics' ``wall_time``). Draws both curves
+against env steps. Prints a table; writes ``--json`` if given.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import pathlib
+
+import numpy as np
+
+REFERENCE = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "reference" / "authors_learning_curves.csv"
+POINTS = (32_000, 100_000, 200_000, 300_000, 500_000, 1_000_000, 1_500_000, 2_000_000)
+WINDOW = 8_000
+LEVELS = (150.0, 220.0)
+
+
+def reference_curves(variant: str, path=REFERENCE):
+    """{seed: (steps, returns)} of the reference's ``variant``."""
+    if not pathlib.Path(path).exists():
+        raise FileNotFoundError(f"reference curves not found at {path}; the checkout needs ../shared/ beside it")
+    by_seed: dict = {}
+    with open(path) as f:
+        for row in csv.DictReader(f):
+            if row["variant"] == variant:
+                by_seed.setdefault(row["seed"], []).append((int(row["env_steps"]), float(row["average_episode_reward"])))
+    return {s: tuple(np.array(v) for v in zip(*sorted(rows))) for s, rows in by_seed.items()}
+
+
+def run_curve(run_dir):
+    """(steps, mean return over seeds, wall seconds) per update of a run directory."""
+    rows = [json.loads(line) for line in open(pathlib.Path(run_dir).expanduser() / "metrics.jsonl") if line.strip()]
+    steps = sorted({r["env_steps"] for r in rows})
+    ret = np.array([np.mean([r["episode_return"] for r in rows if r["env_steps"] == s]) for s in steps])
+    wall = np.array([max(r["wall_time"] for r in rows if r["env_steps"] == s) for s in steps])
+    return np.array(steps), ret, wall
+
+
+def at(steps, values, point):
+    sel = np.abs(steps - point) <= WINDOW
+    return float(values[sel].mean()) if sel.any() else float("nan")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--run", action="append", required=True, help="a run directory (repeatable)")
+    ap.add_argument("--variant", default="mad_gnn", choices=["mad_gnn", "no_stability"])
+    ap.add_argument("--out", default=None, help="figure path (PNG)")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    ref = reference_curves(args.variant)
+    ref_at = {p: float(np.mean([at(s, r, p) for s, r in ref.values()])) for p in POINTS}
+    result = {"variant": args.variant, "reference": ref_at, "runs": {}}
+    header = "| run | " + " | ".join(f"{p // 1000}k" for p in POINTS) + " | min to +150 | min to +220 |"
+    print(header)
+    print("|" + "---|" * (len(POINTS) + 3))
+    print("| reference | " + " | ".join(f"{ref_at[p]:+.0f}" for p in POINTS) + " | | |")
+    for run in args.run:
+        steps, ret, wall = run_curve(run)
+        vals = {p: at(steps, ret, p) for p in POINTS}
+        reach = {}
+        for level in LEVELS:
+            hit = np.nonzero(ret >= level)[0]
+            reach[level] = float(wall[hit[0]] / 60) if len(hit) else None
+        result["runs"][run] = {"at": vals, "minutes_to": reach, "final_steps": int(steps[-1]),
+                               "minutes": float(wall[-1] / 60)}
+        fmt = lambda v: "" if not np.isfinite(v) else f"{v:+.0f}"  # noqa: E731
+        mins = lambda v: "not reached" if v is None else f"{v:.1f}"  # noqa: E731
+        print(f"| {pathlib.Path(run).name} | " + " | ".join(fmt(vals[p]) for p in POINTS)
+              + f" | {mins(reach[150.0])} | {mins(reach[220.0])} |")
+    if args.out:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for i, (s, r) in enumerate(ref.values()):
+            ax.plot(s, r, color="0.6", lw=0.8, label="reference seeds" if i == 0 else None)
+        for run in args.run:
+            steps, ret, _ = run_curve(run)
+            ax.plot(steps, ret, lw=1.5, label=pathlib.Path(run).name)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("mean episode return")
+        ax.set_title(f"{args.variant}: this project against the original implementation")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(args.out, dpi=110)
+        print(f"wrote {args.out}")
+    if args.json:
+        pathlib.Path(args.json).write_text(json.dumps(result, indent=2))
+        print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
