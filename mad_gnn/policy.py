@@ -29,7 +29,7 @@ Log-probability (PPO section): with ``D = (u - u_base)/M`` and ``y = atanh(D)``,
 Re-evaluation under new parameters reconstructs ``D_new = D_old * (M_old / M_new)`` from the stored
 record rather than forming ``u - u_base`` (no cancellation), clips it strictly inside (-1, 1) and
 inverts tanh stably. The sampled log-probability is computed by the *same* function (with
-``M_new = M_old``), so at identical parameters the PPO ratio is exactly 1.
+``M_new = M_old``), so at identical parameters the PPO ratio is 1 up to float32 rounding.
 
 Variants (``PolicyConfig.variant``):
   * ``"mad_gnn"``           -- ours: GNN direction, GNN+SSM magnitude, base controller, GNN critic.
@@ -414,7 +414,8 @@ def make_policy(config: PolicyConfig, env_params) -> Policy:
         The graph networks have no memory, so they run on all ``T`` steps at once (``encode``);
         only the GRU and LRU state updates are scanned over time (``recur``), then the heads run on
         all steps at once. These are the operations of ``step``, so at unchanged parameters the
-        log-probabilities equal the sampled ones. ``resets (T,)`` bool (default ``obs_seq.t == 0``)
+        log-probabilities equal the sampled ones up to float32 rounding (XLA rounds a batch over
+        time differently from one step; see the README, "Speed"). ``resets (T,)`` bool (default ``obs_seq.t == 0``)
         zero the carry before that step; ``carry0`` (default zeros) is the carry before step 0."""
         if resets is None:
             resets = obs_seq.t == 0
