@@ -23,7 +23,6 @@ import optax
 
 from experiments.bench_common import machine, print_table, time_median, write_json
 from mad_gnn.config import TrainConfig
-from mad_gnn.networks import Actor
 from mad_gnn.policy import reset_carry
 from mad_gnn.ppo import _optimizer, make_trainer
 
@@ -40,7 +39,6 @@ def parse_override(text):
 def profile(config: TrainConfig, repeats: int):
     trainer = make_trainer(config)
     policy = trainer.policy
-    actor = policy.actor_module
     runner = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     params = runner.params
     n = runner.num_agents
@@ -50,24 +48,22 @@ def profile(config: TrainConfig, repeats: int):
     obs, rec = mb.obs, mb.record
     T = obs.t.shape[0]
     resets = jnp.zeros((T,), bool).at[0].set(True)
-    ap = lambda p: {"params": p["actor"]}
-
     # the pieces of evaluate_sequence, over (T, MB): vmap over MB of (vmap over T | scan over T)
     def encode(p, o):
-        return jax.vmap(jax.vmap(lambda x: actor.apply(ap(p), x, method=Actor.encode)))(o)
+        return jax.vmap(jax.vmap(lambda x: policy.encode(p, x)))(o)
 
     def recur(p, enc):
         carry0 = policy.initial_carry((config.minibatch_envs,))
 
         def body(c, inp):
             e, r = inp
-            c = jax.vmap(lambda ci, ei: actor.apply(ap(p), reset_carry(ci, r), ei, method=Actor.recur))(c, e)
+            c = jax.vmap(lambda ci, ei: policy.recur(p, reset_carry(ci, r), ei))(c, e)
             return c, c
 
         return jax.lax.scan(body, carry0, (enc, resets))[1]
 
     def heads(p, enc, carries):
-        out = jax.vmap(jax.vmap(lambda e, c: actor.apply(ap(p), e, c, method=Actor.heads)))(enc, carries)
+        out = jax.vmap(jax.vmap(lambda e, c: policy.heads(p, e, c)))(enc, carries)
         return jax.vmap(jax.vmap(policy.log_prob))(out, rec, obs.agent_mask)
 
     enc = jax.jit(encode)(params, obs)

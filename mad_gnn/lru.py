@@ -121,22 +121,18 @@ class LRU(nn.Module):
         gamma = jnp.exp(self.gamma_log)
         return jax.lax.complex(self.B_re(z) * gamma, self.B_im(z) * gamma)
 
-    def _output(self, xi, z):
-        """``Re(C xi) + D z``."""
+    def output(self, xi, z):
+        """``y_t = Re(C xi_t) + D z_t`` (memoryless, so it can run on a whole sequence at once)."""
         return jnp.real(xi) @ self.C_re.T - jnp.imag(xi) @ self.C_im.T + self.D(z)
 
     def state_update(self, xi, z):
         """``xi_t = Lambda xi_{t-1} + Gamma B z_t``: the only part with memory."""
         return self.eigenvalues() * xi + self._input(z)
 
-    def output(self, xi, z):
-        """``y_t = Re(C xi_t) + D z_t`` (memoryless, so it can run on a whole sequence at once)."""
-        return self._output(xi, z)
-
     def step(self, xi, z):
         """One step: ``xi (..., N)`` complex, ``z (..., in_dim)`` -> ``(xi_t, y_t)``."""
         xi = self.state_update(xi, z)
-        return xi, self._output(xi, z)
+        return xi, self.output(xi, z)
 
     def __call__(self, z, resets=None, xi0=None):
         """Sequence mode with ``jax.lax.associative_scan`` over the leading (time) axis.
@@ -158,7 +154,7 @@ class LRU(nn.Module):
         if xi0 is not None:
             bu = bu.at[0].add(lam[0] * xi0)
         _, xi = jax.lax.associative_scan(reset_binary_op, (lam, bu), axis=0)
-        return xi, self._output(xi, z)
+        return xi, self.output(xi, z)
 
     def initial_state(self, batch_shape=()):
         return jnp.zeros(tuple(batch_shape) + (self.state_dim,), jnp.complex64)

@@ -280,6 +280,9 @@ class Policy(NamedTuple):
     act(params, carry, obs, key, deterministic=False) -> (carry, ActionRecord)
         (zeroes the carry first where obs.t == 0, i.e. at episode start)
     step(params, carry, obs) -> (carry, StepOutput)            (no sampling, no reset)
+    encode(params, obs) -> Encoding                              the non-recurrent part of step (graph networks)
+    recur(params, carry, enc) -> carry                          the GRU and LRU state updates
+    heads(params, enc, carry) -> StepOutput                     step = heads(enc, recur(carry, enc))
     evaluate_sequence(params, obs_seq, actions_seq, resets=None, carry0=None) -> (log_prob (T, A), entropy (T, A))
     log_prob(out: StepOutput, record: ActionRecord, agent_mask=None) -> (A,)   log pi of a stored action
     value(params, obs) -> (A,)
@@ -294,6 +297,9 @@ class Policy(NamedTuple):
     initial_carry: Callable
     act: Callable
     step: Callable
+    encode: Callable
+    recur: Callable
+    heads: Callable
     evaluate_sequence: Callable
     log_prob: Callable
     value: Callable
@@ -466,7 +472,7 @@ def make_policy(config: PolicyConfig, env_params) -> Policy:
         return actor.apply({"params": params["actor"]}, xi, obs, method=Actor.magnitude_unsaturated)
 
     return Policy(config=config, env_params=env_params, init=init, initial_carry=initial_carry, act=act, step=step,
-                  evaluate_sequence=evaluate_sequence, log_prob=log_prob, value=value, num_params=num_params,
+                  encode=encode, recur=recur, heads=heads, evaluate_sequence=evaluate_sequence, log_prob=log_prob, value=value, num_params=num_params,
                   magnitude_gain_bound=magnitude_gain_bound, magnitude_unsaturated=magnitude_unsaturated,
                   actor_module=actor, critic_module=critic)
 

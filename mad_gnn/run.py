@@ -187,7 +187,7 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
 
     bar = Progress(config.num_updates, S, enabled=progress)
     _ACTIVE_PROGRESS[0] = bar if progress else None
-    _, init, segment_fn = _programs(_program_key(config), progress)
+    _, init, segment_fn = programs(config, progress)
     keys = jax.random.split(jax.random.PRNGKey(config.seed), S)
     n = jnp.full((S,), config.num_agents, jnp.int32) if num_agents is None else jnp.asarray(num_agents, jnp.int32)
     if n.shape != (S,) or int(n.max()) > config.env.max_agents or int(n.min()) < 1:
