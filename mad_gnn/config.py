@@ -13,7 +13,7 @@ import typing
 from typing import Any
 
 from envs.navigation import EnvParams
-from mad_gnn.policy import VARIANTS, PolicyConfig
+from mad_gnn.policy import ENTROPIES, VARIANTS, PolicyConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +48,9 @@ class TrainConfig:
     gae_lambda: float = 0.95
     clip_eps: float = 0.2
     ent_coef: float = 0.01
+    # "gaussian": entropy of the pre-squash y (its gradient on log sigma is a constant +ent_coef);
+    # "action": entropy of u = u_base + M tanh(y) at the stored action, the original's (ppo.py)
+    entropy_bonus: str = "gaussian"
     vf_coef: float = 1.0
     huber_delta: float = 10.0
     value_norm: bool = True
@@ -74,6 +77,7 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} {what}, got {getattr(self, name)!r}")
 
         need(self.variant in VARIANTS, "variant", f"must be one of {VARIANTS}")
+        need(self.entropy_bonus in ENTROPIES, "entropy_bonus", f"must be one of {ENTROPIES}")
         ints = ("num_agents", "total_env_steps", "num_envs", "update_epochs", "num_minibatches", "num_seeds",
                 "checkpoint_every", "keep_checkpoints")
         for name in ints:

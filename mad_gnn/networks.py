@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from mad_gnn.gnn import DirectionGNN, MagnitudeGNN, ego_readout, masked_mean, receiver_offset
+from mad_gnn.gnn import DirectionGNN, LayerNorm, MagnitudeGNN, ego_readout, masked_mean, receiver_offset
 from mad_gnn.lru import StableSSM
 
 ACTION_DIM = 2
@@ -94,15 +94,24 @@ class StepOutput:
 
 
 class MLP(nn.Module):
+    """ReLU MLP. ``layer_norm``: the MAPPO/InforMARL form, LayerNorm on the input and after each
+    activated layer (the original implementation's MLPs), which keeps a randomly initialised
+    network's inputs, e.g. GNN embeddings of scale ~5, from swamping a small input like t / T."""
+
     features: Sequence[int]
     activate_last: bool = True
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, x):
+        if self.layer_norm:
+            x = LayerNorm(name="norm_in")(x)
         for i, f in enumerate(self.features):
             x = nn.Dense(f)(x)
             if i < len(self.features) - 1 or self.activate_last:
                 x = nn.relu(x)
+                if self.layer_norm:
+                    x = LayerNorm(name=f"norm_{i}")(x)
         return x
 
 
@@ -352,7 +361,8 @@ class GNNCritic(nn.Module):
         if cfg.graph == "scene":
             own = h[..., :a, :]
             pooled = jnp.concatenate([jnp.broadcast_to(pooled[..., None, :], own.shape), own], axis=-1)
-        v = nn.Dense(1, name="value")(MLP(cfg.critic_mlp, name="mlp")(with_time(pooled, obs, cfg, self.episode_length)))
+        x = with_time(pooled, obs, cfg, self.episode_length)
+        v = nn.Dense(1, name="value")(MLP(cfg.critic_mlp, layer_norm=cfg.critic_layer_norm, name="mlp")(x))
         return jnp.where(obs.agent_mask, v[..., 0], 0.0)
 
 
@@ -379,5 +389,5 @@ class MLPCritic(nn.Module):
                 f"variant 'mlp_critic' has a centralized critic built for N={self.num_agents} agents and cannot "
                 f"evaluate {a} agents (the actor itself runs at any N)")
         x = with_time(obs.agent_obs.reshape(a * OBS_DIM), obs, self.cfg, self.episode_length)
-        v = nn.Dense(a, name="value")(MLP(self.cfg.critic_mlp, name="mlp")(x))
+        v = nn.Dense(a, name="value")(MLP(self.cfg.critic_mlp, layer_norm=self.cfg.critic_layer_norm, name="mlp")(x))
         return jnp.where(obs.agent_mask, v, 0.0)

@@ -134,6 +134,8 @@ class PolicyConfig:
     # the critic also reads t / episode_length: an episode ends at a fixed t (a terminal step), so
     # the value depends on the time left, which a memoryless critic cannot otherwise see
     critic_time: bool = False
+    # LayerNorm on the critic MLP's input and after each hidden layer (the original's MLPs)
+    critic_layer_norm: bool = False
     # centralized parts
     num_agents: Optional[int] = None
 
@@ -252,6 +254,21 @@ def mad_log_prob(mean, log_std, direction, magnitude, eps: float = 1e-6, directi
             - jnp.sum(log1m_tanh_sq(y), axis=-1))
 
 
+def mad_log_det_jacobian(direction, magnitude, eps: float = 1e-6, direction_clip: float = 1e-6):
+    """``log |det du/dy| = m log(M + eps) + sum log(1 - tanh^2 y)`` of ``u = u_base + M tanh(y)``.
+
+    Added to the Gaussian's entropy it gives a one-sample estimate of the entropy of ``u``
+    (``H(u) = H(y) + E log|det du/dy|``), the original implementation's entropy bonus. ``D`` is
+    clipped as in ``mad_log_prob``, so the two stay consistent: ``log pi(u) = log N(y) - this``.
+    """
+    lim = 1.0 - direction_clip
+    y = stable_atanh(jnp.clip(direction, -lim, lim))
+    return direction.shape[-1] * jnp.log(magnitude + eps) + jnp.sum(log1m_tanh_sq(y), axis=-1)
+
+
+ENTROPIES = ("gaussian", "action")
+
+
 def reconstruct_direction(direction_old, magnitude_old, magnitude_new, u_base_old=None, u_base_new=None):
     """``D_new = (u - u_base_new) / M_new`` from the stored record without forming ``u - u_base``.
 
@@ -283,8 +300,10 @@ class Policy(NamedTuple):
     encode(params, obs) -> Encoding                              the non-recurrent part of step (graph networks)
     recur(params, carry, enc) -> carry                          the GRU and LRU state updates
     heads(params, enc, carry) -> StepOutput                     step = heads(enc, recur(carry, enc))
-    evaluate_sequence(params, obs_seq, actions_seq, resets=None, carry0=None) -> (log_prob (T, A), entropy (T, A))
+    evaluate_sequence(params, obs_seq, actions_seq, resets=None, carry0=None, entropy_kind="gaussian")
+        -> (log_prob (T, A), entropy (T, A))
     log_prob(out: StepOutput, record: ActionRecord, agent_mask=None) -> (A,)   log pi of a stored action
+    entropy(out, record, agent_mask, kind="gaussian") -> (A,)   the entropy bonus ("gaussian" of y, "action" of u)
     value(params, obs) -> (A,)
     num_params(params) -> dict {"actor", "critic", "total", "actor/direction", "actor/magnitude"}
     magnitude_gain_bound(params, max_degree=None) -> scalar upper bound on gamma(M)
@@ -302,6 +321,7 @@ class Policy(NamedTuple):
     heads: Callable
     evaluate_sequence: Callable
     log_prob: Callable
+    entropy: Callable
     value: Callable
     num_params: Callable
     magnitude_gain_bound: Callable
@@ -372,16 +392,33 @@ def make_policy(config: PolicyConfig, env_params) -> Policy:
     def step(params, carry, obs):
         return actor.apply({"params": params["actor"]}, carry, obs)
 
+    def new_direction(out: StepOutput, record: ActionRecord):
+        """The stored action's direction under the new magnitude (and base controller)."""
+        learnable = config.learn_kp
+        return reconstruct_direction(record.direction, record.magnitude, out.magnitude,
+                                     record.u_base if learnable else None, out.u_base if learnable else None)
+
     def log_prob(out: StepOutput, record: ActionRecord, agent_mask=None):
         """``log pi`` of the stored ``record`` under the actor outputs ``out`` (PPO ratio numerator)."""
         if config.is_mad:
-            learnable = config.learn_kp
-            d = reconstruct_direction(record.direction, record.magnitude, out.magnitude,
-                                      record.u_base if learnable else None, out.u_base if learnable else None)
-            lp = mad_log_prob(out.mean, out.log_std, d, out.magnitude, config.eps, config.direction_clip)
+            lp = mad_log_prob(out.mean, out.log_std, new_direction(out, record), out.magnitude, config.eps,
+                              config.direction_clip)
         else:
             lp = gaussian_log_prob(record.action, out.mean, out.log_std)
         return lp if agent_mask is None else jnp.where(agent_mask, lp, 0.0)
+
+    def entropy(out: StepOutput, record: ActionRecord, agent_mask, kind: str = "gaussian"):
+        """Entropy bonus per agent: ``"gaussian"``, of the pre-squash ``y`` (constant in the state,
+        its gradient on ``log sigma`` is constant); ``"action"``, of ``u`` at the stored action
+        (the Gaussian's plus ``mad_log_det_jacobian``), which saturating tanh lowers. They are the
+        same for ``no_stability``, whose action is ``y``."""
+        if kind not in ENTROPIES:
+            raise ValueError(f"entropy kind must be one of {ENTROPIES}, got {kind!r}")
+        ent = gaussian_entropy(out.log_std, agent_mask.shape)
+        if kind == "action" and config.is_mad:
+            ent = ent + mad_log_det_jacobian(new_direction(out, record), out.magnitude, config.eps,
+                                             config.direction_clip)
+        return jnp.where(agent_mask, ent, 0.0)
 
     def act(params, carry, obs, key, deterministic: bool = False):
         carry = reset_carry(carry, obs.t == 0)
@@ -414,7 +451,8 @@ def make_policy(config: PolicyConfig, env_params) -> Policy:
     def heads(params, enc, carry):
         return actor.apply({"params": params["actor"]}, enc, carry, method=Actor.heads)
 
-    def evaluate_sequence(params, obs_seq, actions_seq: ActionRecord, resets=None, carry0=None):
+    def evaluate_sequence(params, obs_seq, actions_seq: ActionRecord, resets=None, carry0=None,
+                          entropy_kind: str = "gaussian"):
         """Re-evaluate ``log pi`` of ``T`` stored actions, re-running the recurrences (exact BPTT).
 
         The graph networks have no memory, so they run on all ``T`` steps at once (``encode``);
@@ -422,7 +460,8 @@ def make_policy(config: PolicyConfig, env_params) -> Policy:
         all steps at once. These are the operations of ``step``, so at unchanged parameters the
         log-probabilities equal the sampled ones up to float32 rounding (XLA rounds a batch over
         time differently from one step; see the README, "Speed"). ``resets (T,)`` bool (default ``obs_seq.t == 0``)
-        zero the carry before that step; ``carry0`` (default zeros) is the carry before step 0."""
+        zero the carry before that step; ``carry0`` (default zeros) is the carry before step 0;
+        ``entropy_kind`` picks the entropy returned (see ``entropy``)."""
         if resets is None:
             resets = obs_seq.t == 0
         if carry0 is None:
@@ -437,7 +476,7 @@ def make_policy(config: PolicyConfig, env_params) -> Policy:
         _, carries = jax.lax.scan(body, carry0, (enc, jnp.asarray(resets, bool)))
         out = jax.vmap(heads, in_axes=(None, 0, 0))(params, enc, carries)
         lp = jax.vmap(log_prob)(out, actions_seq, obs_seq.agent_mask)
-        ent = jax.vmap(lambda ls, m: jnp.where(m, gaussian_entropy(ls, m.shape), 0.0))(out.log_std, obs_seq.agent_mask)
+        ent = jax.vmap(lambda o, r, m: entropy(o, r, m, entropy_kind))(out, actions_seq, obs_seq.agent_mask)
         return lp, ent
 
     def value(params, obs):
@@ -472,7 +511,8 @@ def make_policy(config: PolicyConfig, env_params) -> Policy:
         return actor.apply({"params": params["actor"]}, xi, obs, method=Actor.magnitude_unsaturated)
 
     return Policy(config=config, env_params=env_params, init=init, initial_carry=initial_carry, act=act, step=step,
-                  encode=encode, recur=recur, heads=heads, evaluate_sequence=evaluate_sequence, log_prob=log_prob, value=value, num_params=num_params,
+                  encode=encode, recur=recur, heads=heads, evaluate_sequence=evaluate_sequence, log_prob=log_prob, entropy=entropy,
+                  value=value, num_params=num_params,
                   magnitude_gain_bound=magnitude_gain_bound, magnitude_unsaturated=magnitude_unsaturated,
                   actor_module=actor, critic_module=critic)
 

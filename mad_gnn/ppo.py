@@ -14,15 +14,16 @@ Structure of one update (PureJaxRL style):
      minibatches of whole episodes); each re-runs the LRU and GRU over the episodes from their
      zero initial state, so BPTT is exact and no stored recurrent state goes stale.
 
-Entropy bonus: the entropy of the Gaussian over the pre-squash direction sample ``y``. Its
-gradient on the state-independent ``log sigma`` is a constant, so it widens sigma without limit.
-The original implementation's bonus is instead the entropy of ``u`` at the sampled action: the
-Gaussian's plus the log-det-Jacobian ``m log M + sum log(1 - tanh^2 y)``, which limits itself
-(saturating tanh costs entropy) and also rewards a larger M. Which one learns better is open
-(issue 12); this docstring used to say the reference uses the Gaussian's, which was wrong.
+Entropy bonus (``config.entropy_bonus``): ``"gaussian"`` is the entropy of the Gaussian over the
+pre-squash direction sample ``y``. Its gradient on the state-independent ``log sigma`` is a
+constant, so it widens sigma without limit. ``"action"``, the original implementation's bonus, is
+the entropy of ``u`` at the stored action: the Gaussian's plus the log-det-Jacobian
+``m log M + sum log(1 - tanh^2 y)`` (``policy.mad_log_det_jacobian``), which limits itself
+(saturating tanh costs entropy) and also rewards a larger M.
 """
 from __future__ import annotations
 
+from functools import partial
 from typing import Any, Callable, NamedTuple, Optional
 
 import jax
@@ -99,6 +100,8 @@ class Trainer(NamedTuple):
     policy: Any
     init: Callable  # (key, num_agents=None) -> RunnerState
     rollout: Callable  # (params, key, num_agents) -> Transition (T, num_envs, ...)
+    advantages: Callable  # (params, traj, value_norm) -> (adv, targets, value_norm, values)
+    schedule: Callable  # key -> (update_epochs, num_minibatches, minibatch_envs) episode indices
     loss: Callable  # (params, (traj, adv, targets), value_norm) -> (loss, stats): one minibatch's PPO loss
     update: Callable  # RunnerState -> (RunnerState, metrics)
     run: Callable  # (RunnerState, num_updates: static int) -> (RunnerState, metrics stacked over updates)
@@ -107,6 +110,13 @@ class Trainer(NamedTuple):
 def masked_mean(x, mask):
     w = jnp.broadcast_to(mask, x.shape).astype(x.dtype)
     return (x * w).sum() / jnp.maximum(w.sum(), 1.0)
+
+
+def explained_variance(pred, target, mask):
+    """``1 - Var(target - pred) / Var(target)`` over the real agents (1: perfect, 0: the mean)."""
+    res, tgt = target - pred, target - masked_mean(target, mask)
+    var_res = masked_mean((res - masked_mean(res, mask)) ** 2, mask)
+    return 1.0 - var_res / jnp.maximum(masked_mean(tgt ** 2, mask), 1e-8)
 
 
 def gae(team_reward, values, gamma, lam):
@@ -187,7 +197,8 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Tr
 
     def evaluate_batch(params, obs, record):
         """log pi and entropy of stored actions, (T, B, A), re-running the recurrences."""
-        return jax.vmap(policy.evaluate_sequence, in_axes=(None, 1, 1, None), out_axes=1)(params, obs, record, resets)
+        evaluate = partial(policy.evaluate_sequence, entropy_kind=config.entropy_bonus)
+        return jax.vmap(evaluate, in_axes=(None, 1, 1, None), out_axes=1)(params, obs, record, resets)
 
     def loss_fn(params, batch, value_norm):
         traj, adv, targets = batch
@@ -210,23 +221,37 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Tr
         }
         return loss, stats
 
+    def advantages(params, traj: Transition, value_norm: ValueNorm):
+        """``(adv, targets, value_norm, values)`` of a rollout, each (T, B, A) but the norm.
+
+        Every real agent is credited with the team reward (``shared_reward``) or its own; the
+        value normaliser and the advantage normalisation see only real agents, and padded slots
+        get advantage 0, so they add nothing to the loss. ``values`` are the critic's estimates
+        before it has trained on these episodes (for the held-out explained variance)."""
+        mask = traj.obs.agent_mask
+        v = values_of(params, traj.obs)
+        v = value_norm.denormalize(v) if config.value_norm else v
+        reward = traj.team_reward if config.shared_reward else traj.agent_reward
+        adv, targets = gae(reward, v, config.gamma, config.gae_lambda)
+        new_norm = value_norm.update(targets, mask, config.value_norm_beta) if config.value_norm else value_norm
+        if config.normalize_advantages:
+            mu = masked_mean(adv, mask)
+            sd = jnp.sqrt(masked_mean((adv - mu) ** 2, mask))
+            adv = (adv - mu) / (sd + 1e-8)
+        return jnp.where(mask, adv, 0.0), targets, new_norm, v
+
+    def schedule(key):
+        """Minibatches of whole episodes, (update_epochs, num_minibatches, minibatch_envs): each
+        epoch is a fresh permutation, so every episode is used exactly once per epoch."""
+        perms = jax.vmap(lambda k: jax.random.permutation(k, B))(jax.random.split(key, config.update_epochs))
+        return perms.reshape(config.update_epochs, config.num_minibatches, MB)
+
     def update(runner: RunnerState, run_id=0):
         params = runner.params
         key, k_roll, k_perm = jax.random.split(runner.key, 3)
         traj = rollout(params, k_roll, runner.num_agents)
         mask = traj.obs.agent_mask
-
-        v = values_of(params, traj.obs)
-        v = runner.value_norm.denormalize(v) if config.value_norm else v
-        reward = traj.team_reward if config.shared_reward else traj.agent_reward
-        adv, targets = gae(reward, v, config.gamma, config.gae_lambda)
-        value_norm = runner.value_norm.update(targets, mask, config.value_norm_beta) if config.value_norm \
-            else runner.value_norm
-        if config.normalize_advantages:
-            mu = masked_mean(adv, mask)
-            sd = jnp.sqrt(masked_mean((adv - mu) ** 2, mask))
-            adv = (adv - mu) / (sd + 1e-8)
-        adv = jnp.where(mask, adv, 0.0)
+        adv, targets, value_norm, v = advantages(params, traj, runner.value_norm)
 
         tx = _optimizer(config, params)
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
@@ -260,12 +285,11 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Tr
                 params, opt_state, idx)
             return (params, opt_state, stopped | stop), stats
 
-        def epoch(carry, k):
-            perm = jax.random.permutation(k, B).reshape(config.num_minibatches, MB)
+        def epoch(carry, perm):
             return jax.lax.scan(minibatch, carry, perm)
 
         (params, opt_state, _), stats = jax.lax.scan(epoch, (params, runner.opt_state, jnp.asarray(False)),
-                                                      jax.random.split(k_perm, config.update_epochs))
+                                                      schedule(k_perm))
         taken = stats.pop("taken")
         n = runner.num_agents.astype(jnp.float32)
         episode_return = traj.team_reward.sum(0)  # (B,)
@@ -279,6 +303,7 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Tr
             "goal_reach_rate": (final.goal_reached.sum(-1) / n).mean(),
             "collisions_per_agent": ((traj.info.agent_collisions > 0) | traj.info.obstacle_collisions).sum((0, 2)).mean() / n,
             "magnitude_mean": masked_mean(traj.record.magnitude, mask),
+            "explained_variance": explained_variance(v, targets, mask),
             **{k: masked_mean(v, taken) for k, v in stats.items() if k != "ratio_dev"},
             "grad_steps": taken.sum(),
             "ratio_dev_first": stats["ratio_dev"][0, 0],  # must be 0: first minibatch of the first epoch
@@ -297,7 +322,8 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Tr
             return update(r, run_id)
         return jax.lax.scan(body, runner, None, length=num_updates)
 
-    return Trainer(config=config, policy=policy, init=init, rollout=rollout, loss=loss_fn, update=update, run=run)
+    return Trainer(config=config, policy=policy, init=init, rollout=rollout, advantages=advantages,
+                   schedule=schedule, loss=loss_fn, update=update, run=run)
 
 
 def make_train(config: TrainConfig, callback: Optional[Callable] = None):

@@ -169,3 +169,22 @@ def test_critic_time_input_is_the_only_difference(variant):
         values[timed] = [np.asarray(value(state, jnp.asarray(t, jnp.int32))) for t in (0, 12, 24)]
     np.testing.assert_array_equal(values[False][0], values[False][2])
     assert np.abs(values[True][0] - values[True][2]).max() > 1e-4
+
+
+def test_critic_layer_norm_normalises_the_mlp_input_and_leaves_the_actor_alone():
+    """``policy.critic_layer_norm``: LayerNorm on the critic MLP's input and hidden layers (the
+    original's MLPs). It adds only the norms' parameters, masks padded agents, and makes the MLP
+    blind to a common scale of its input, so GNN embeddings of scale ~5 cannot swamp t / T."""
+    obs = observe(scene(3), ENV)
+    plain, normed = (make_policy(PolicyConfig(critic_layer_norm=ln, critic_time=True), ENV) for ln in (False, True))
+    c0 = plain.critic_module.init(jax.random.PRNGKey(0), obs)["params"]
+    c1 = normed.critic_module.init(jax.random.PRNGKey(0), obs)["params"]
+    assert set(c1["mlp"]) == set(c0["mlp"]) | {"norm_in", "norm_0", "norm_1"}
+    assert jax.tree.structure(c0["gnn"]) == jax.tree.structure(c1["gnn"])
+    v = np.asarray(normed.critic_module.apply({"params": c1}, obs))
+    assert np.isfinite(v).all() and np.all(v[~np.asarray(obs.agent_mask)] == 0)
+    from mad_gnn.networks import MLP
+    x = jax.random.normal(jax.random.PRNGKey(1), (4, 33))
+    mlp = MLP((64, 64), layer_norm=True)
+    p = mlp.init(jax.random.PRNGKey(2), x)
+    np.testing.assert_allclose(mlp.apply(p, 7.0 * x), mlp.apply(p, x), rtol=1e-4, atol=1e-5)

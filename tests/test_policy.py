@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from envs.navigation import EnvParams, reset, reset_to, step
-from mad_gnn.policy import (VARIANTS, ActionRecord, PolicyConfig, gaussian_log_prob, log1m_tanh_sq, mad_log_prob,
-                            make_policy, parameter_counts, reconstruct_direction)
+from mad_gnn.policy import (VARIANTS, PolicyConfig, gaussian_entropy, log1m_tanh_sq,
+                            mad_log_det_jacobian, mad_log_prob, make_policy, parameter_counts, reconstruct_direction)
 
 # Tests run small programs: XLA's backend optimisation level 0 halves compile time.
 fast_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
@@ -150,6 +150,85 @@ def test_log_prob_matches_distrax_change_of_variables():
         np.testing.assert_allclose(ours[i], dist.log_prob(u[i]), rtol=2e-4, atol=2e-4)
 
 
+def _sample_mad_actions(n, mean, log_std, m, u_base, seed=0):
+    y = mean + np.exp(log_std) * np.random.default_rng(seed).normal(size=(n, 2))
+    return u_base + m * np.tanh(y), np.tanh(y)
+
+
+def test_sampled_log_prob_is_the_density_of_u_at_the_deployed_clip():
+    """exp(log pi(u)) at the deployed direction clip against a histogram of 10^6 sampled actions
+    u = u_base + M tanh(y): the change of variables is checked against the distribution itself,
+    not against another formula. The Gaussian is wide enough that some samples saturate tanh."""
+    clip = PolicyConfig().direction_clip
+    mean, log_std, m, u_base = np.array([0.6, -1.1]), np.array([-0.1, 0.2]), 0.8, np.array([0.3, -0.2])
+    u, _ = _sample_mad_actions(1_000_000, mean, log_std, m, u_base)
+    counts, ex, ey = np.histogram2d(u[:, 0], u[:, 1], bins=30,
+                                    range=[[u_base[0] - m, u_base[0] + m], [u_base[1] - m, u_base[1] + m]])
+    area = (ex[1] - ex[0]) * (ey[1] - ey[0])
+    # the bin average of the density (a 10 x 10 midpoint grid in each bin: near |D| = 1 it is steep)
+    sub = 10
+    fx = ex[0] + (np.arange(30 * sub) + 0.5) * (ex[1] - ex[0]) / sub
+    fy = ey[0] + (np.arange(30 * sub) + 0.5) * (ey[1] - ey[0]) / sub
+    d = (np.stack(np.meshgrid(fx, fy, indexing="ij"), -1) - u_base) / m
+    lp = mad_log_prob(jnp.asarray(mean, jnp.float32), jnp.asarray(log_std, jnp.float32),
+                      jnp.asarray(d.reshape(-1, 2), jnp.float32), jnp.full((d.size // 2,), m, jnp.float32),
+                      direction_clip=clip)
+    density = np.exp(np.asarray(lp, np.float64)).reshape(30, sub, 30, sub).mean((1, 3))
+    hist = counts / (counts.sum() * area)
+    well = counts > 1000  # relative counting noise (1 sigma) < 3.2%
+    assert well.sum() > 200
+    np.testing.assert_allclose(hist[well], density[well], rtol=0.15)
+    assert np.median(np.abs(hist[well] / density[well] - 1)) < 0.03
+    # and the density integrates to the probability of the histogram's support, 1
+    assert abs((density * area).sum() - 1.0) < 0.02
+
+
+def test_action_entropy_estimate_is_the_entropy_of_u():
+    """The ``"action"`` entropy bonus (Gaussian entropy + log|det du/dy| at the sample) averages to
+    the differential entropy of u, measured from a histogram of the samples; the Gaussian's
+    entropy alone is off by the Jacobian term, which saturation makes large and negative."""
+    clip = PolicyConfig().direction_clip
+    mean, log_std, m = np.array([0.4, -1.5]), np.array([0.3, 0.1]), 0.6
+    u, d = _sample_mad_actions(2_000_000, mean, log_std, m, np.zeros(2), seed=1)
+    est = (gaussian_entropy(jnp.asarray(log_std, jnp.float32), ())
+           + jnp.mean(mad_log_det_jacobian(jnp.asarray(d, jnp.float32), jnp.full((len(d),), m, jnp.float32),
+                                           direction_clip=clip)))
+    # u's components are independent (diagonal Gaussian, elementwise tanh): H(u) = sum of 1-D entropies
+    hist_h = 0.0
+    for k in range(2):
+        c, e = np.histogram(u[:, k], bins=4000, range=(-m, m))
+        p = c[c > 0] / c.sum()
+        hist_h += -(p * np.log(p / (e[1] - e[0]))).sum()
+    assert abs(float(est) - hist_h) < 0.03, (float(est), hist_h)
+    assert float(gaussian_entropy(jnp.asarray(log_std), ())) - hist_h > 1.0  # the Jacobian term matters here
+
+
+def test_policy_entropy_kinds(setups):
+    """``evaluate_sequence(entropy_kind="action")`` is the Gaussian entropy plus the log-det term of
+    the stored direction, consistent with the log-prob: log pi(u) = log N(y) - log|det|. For
+    no_stability (u = y) the two kinds agree."""
+    s = setups["mad_gnn"]
+    r, mask = s["recs"], np.asarray(s["obs"].agent_mask)
+    lp, ent_y = s["evaluate"](s["params"], s["obs"], r)
+    _, ent_u = fast_jit(functools.partial(s["policy"].evaluate_sequence, entropy_kind="action"))(
+        s["params"], s["obs"], r)
+    clip = s["policy"].config.direction_clip
+    log_det = mad_log_det_jacobian(r.direction, r.magnitude, direction_clip=clip)
+    np.testing.assert_allclose(np.asarray(ent_u - ent_y)[mask], np.asarray(log_det)[mask], rtol=1e-4, atol=1e-4)
+    y = np.arctanh(np.clip(np.asarray(r.direction, np.float64), -(1 - clip), 1 - clip))
+    log_std = np.asarray(s["params"]["actor"]["direction"]["log_std"], np.float64)
+    log_n = np.sum(-0.5 * ((y - np.asarray(r.mean)) / np.exp(log_std)) ** 2 - log_std - 0.5 * np.log(2 * np.pi), -1)
+    np.testing.assert_allclose(np.asarray(lp)[mask], (log_n - np.asarray(log_det))[mask], rtol=1e-3, atol=1e-3)
+    assert np.all(np.asarray(ent_u)[~mask] == 0)
+    n = setups["no_stability"]
+    _, e1 = n["evaluate"](n["params"], n["obs"], n["recs"])
+    _, e2 = fast_jit(functools.partial(n["policy"].evaluate_sequence, entropy_kind="action"))(
+        n["params"], n["obs"], n["recs"])
+    np.testing.assert_array_equal(e1, e2)
+    with pytest.raises(ValueError, match="entropy kind"):
+        s["policy"].entropy(None, None, mask, "bogus")
+
+
 def test_stable_tanh_log_det():
     y = jnp.array([-30.0, -5.0, -0.1, 0.0, 0.3, 4.0, 40.0])
     np.testing.assert_allclose(log1m_tanh_sq(y)[1:-1], np.log(1 - np.tanh(np.asarray(y[1:-1], np.float64)) ** 2),
@@ -228,14 +307,15 @@ def test_reevaluation_under_new_parameters_matches_direct_formula(setups):
     u = np.asarray(recs.action, np.float64)
     m_new = np.asarray(out.magnitude, np.float64)
     d = (u - np.asarray(recs.u_base, np.float64)) / m_new[..., None]
-    lim = 1 - 1e-6
+    lim = 1 - policy.config.direction_clip  # the deployed clip, as the policy applies it
     y = np.arctanh(np.clip(d, -lim, lim))
     sd = np.exp(np.asarray(out.log_std, np.float64))[:, None, :]
     mean = np.asarray(out.mean, np.float64)
     ref = (np.sum(-0.5 * ((y - mean) / sd) ** 2 - np.log(sd) - 0.5 * np.log(2 * np.pi), -1)
            - 2 * np.log(m_new + 1e-6) - np.sum(np.log(1 - np.tanh(y) ** 2), -1))
     mask = np.asarray(obs.agent_mask)
-    sat = (np.abs(d) > 1 - 1e-4).any(-1)  # float64 vs float32 clip inputs differ too much there
+    # float32 and float64 may fall on either side of the clip right at its edge: leave those out
+    sat = (np.abs(np.abs(d) - lim) < 1e-5).any(-1)
     ok = mask & ~sat
     assert ok.sum() > 20
     np.testing.assert_allclose(np.asarray(lp_new)[ok], ref[ok], rtol=1e-3, atol=1e-3)
@@ -255,11 +335,16 @@ def test_deterministic_mode_uses_the_mean(setups):
 
 
 def test_no_stability_log_prob_is_the_gaussian(setups):
+    """no_stability samples an unbounded Gaussian action: its log-prob is the float64 normal
+    density of the action (independent of ``gaussian_log_prob``), and the mean is the deterministic action."""
     s = setups["no_stability"]
     r = s["recs"]
-    out_lp = gaussian_log_prob(r.action, r.mean, s["params"]["actor"]["direction"]["log_std"])
+    sd = np.exp(np.asarray(s["params"]["actor"]["direction"]["log_std"], np.float64))
+    z = (np.asarray(r.action, np.float64) - np.asarray(r.mean, np.float64)) / sd
+    want = np.sum(-0.5 * z ** 2 - np.log(sd) - 0.5 * np.log(2 * np.pi), -1)
     mask = np.asarray(s["obs"].agent_mask)
-    np.testing.assert_allclose(np.asarray(r.log_prob)[mask], np.asarray(out_lp)[mask], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(r.log_prob)[mask], want[mask], rtol=1e-5, atol=1e-5)
+    assert np.abs(np.asarray(r.action)[mask]).max() > 1.0  # unbounded: not squashed
 
 
 # --------------------------------------------------------------------------------------------
