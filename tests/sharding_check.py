@@ -1,5 +1,5 @@
 """Run by test_ppo.test_sharded_sweep_equals_unsharded in a subprocess (the device count is fixed
-at JAX start-up): 2 updates of test_ppo's 4-seed sweep in its shared program, with the seed axis
+at JAX start-up): 2 updates of the tests' 4-seed sweep (tests/tiny.py) in its shared program, with the seed axis
 sharded over every device, printed as JSON."""
 import json
 
@@ -17,7 +17,7 @@ def summary(state, metrics):
 def main():
     import mad_gnn  # noqa: F401
     from mad_gnn.run import programs, seed_sharding
-    from tests.test_ppo import SIZES, TINY
+    from tests.tiny import SIZES, TINY
 
     _, init, segment = programs(TINY)
     state = init(jax.random.split(jax.random.PRNGKey(0), 4), SIZES)

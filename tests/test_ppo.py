@@ -1,4 +1,5 @@
-"""PPO: correctness of the pieces, determinism, checkpoints and resume, sweeps over seeds and N."""
+"""PPO: the pieces of the learning path, determinism, checkpoints and resume, sweeps over seeds and
+N. The tests share one compiled program (tests/tiny.py), so they live in one module (one xdist worker)."""
 import json
 import os
 import pathlib
@@ -13,33 +14,12 @@ import pytest
 from envs.navigation import EnvParams
 from mad_gnn import checkpoint as ckpt
 from mad_gnn.config import TrainConfig
-from mad_gnn.ppo import gae, make_train, make_trainer
+from mad_gnn.ppo import gae, make_trainer
 from mad_gnn.run import programs, train_run
 from tests.sharding_check import summary
+from tests.tiny import RATIO_ROUNDING, SIZES, TINY, run_sweep, tiny
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-
-
-def tiny(**kw):
-    """The mechanics tests' problem: 4 seeds of up to 3 agents, 8 episodes per update, 2 x 2 gradient
-    steps. Every mechanics test below runs the one compiled program ``programs(TINY).segment(2)``
-    (2 updates), with the team sizes as data."""
-    base = dict(num_agents=2, env=EnvParams(max_agents=3, num_obstacles=1), num_envs=8, num_minibatches=2,
-                update_epochs=2, total_env_steps=8 * 25 * 2, checkpoint_every=2, num_seeds=4)
-    base.update(kw)
-    return TrainConfig(**base)
-
-
-TINY = tiny()
-RATIO_ROUNDING = 1e-3  # |ratio - 1| at the first minibatch: float32 rounding (test_first_ratios_are_one...)
-SIZES = jnp.array([1, 2, 3, 2], jnp.int32)
-
-
-def run_sweep(keys, sizes=SIZES, config=TINY):
-    """(state, metrics) of 2 updates of ``len(keys)`` seeds in the shared compiled program."""
-    _, init, segment = programs(config)
-    state = init(keys, sizes)
-    return segment(2)(state, jnp.arange(len(keys)))
 
 
 @pytest.fixture(scope="module")
@@ -165,10 +145,10 @@ def test_sharded_sweep_equals_unsharded(sweep):
     """With 4 (virtual CPU) devices the seed axis is sharded, one seed per device; the same
     program runs unsharded here. They agree to float32 rounding, not bit for bit: the partitioned
     program runs a batch of 1 per device and XLA:CPU picks kernels (so summation order) by shape.
-    Adam normalises each coordinate's step to about lr, so a rounding-level gradient difference
-    can move a coordinate whose gradient is near zero by up to ~2 lr per step: that bounds the
-    largest parameter difference. A real difference (a seed's data or key mixed up) moves most
-    coordinates, so the median difference must stay far below one Adam step."""
+    Measured over the first 2,000 parameters of each seed: the largest difference is 8.5e-5 lr
+    (one Adam step is about lr), the median 0; two seeds' keys swapped give a median of 320 lr and
+    move 98% of the coordinates by more than 0.1 lr. The bounds below sit 600x above the first and
+    far below the second."""
     env = {**os.environ, "JAX_PLATFORMS": "cpu",
            "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"}
     res = subprocess.run([sys.executable, "-m", "tests.sharding_check"], cwd=ROOT, env=env, capture_output=True,
@@ -179,68 +159,9 @@ def test_sharded_sweep_equals_unsharded(sweep):
     _, (state, metrics) = sweep
     unsharded = summary(state, metrics)
     np.testing.assert_allclose(sharded["returns"], unsharded["returns"], rtol=1e-4, atol=1e-4)
-    diff = np.abs(np.asarray(sharded["params"]) - np.asarray(unsharded["params"]))
-    steps = TINY.update_epochs * TINY.num_minibatches * 2  # 2 updates
-    assert diff.max() <= 2 * TINY.lr * steps
-    assert np.median(diff) < 0.01 * TINY.lr, np.median(diff)
-
-
-@pytest.mark.slow
-def test_ppo_learns_on_a_tiny_problem():
-    """PPO improves the return by a clear margin on N=2 without obstacles (no-stability variant,
-    whose untrained policy starts far from the goal-seeking base controller, so learning shows)."""
-    config = tiny(variant="no_stability", num_agents=2, env=EnvParams(max_agents=2, num_obstacles=0), num_envs=32,
-                  num_minibatches=4, update_epochs=10, total_env_steps=32 * 25 * 30)
-    _, metrics = jax.jit(make_train(config))(jax.random.PRNGKey(0))
-    ret = np.asarray(metrics["episode_return"])
-    first, last = ret[:5].mean(), ret[-5:].mean()
-    assert last > first + 15, (first, last)  # observed: about -60 -> -25
-    assert np.all(np.asarray(metrics["ratio_dev_first"]) < RATIO_ROUNDING)
-
-
-def test_ppo_learns_the_mad_policy_on_a_tiny_problem():
-    """MAD-GNN improves on its base controller at N=1 without obstacles: the direction learns to
-    add ``M tanh(y)`` toward the goal (observed: first 5 updates about 0, last 5 about +20), and
-    every update stays proximal (approx KL < 0.05; the ill-conditioned scalar log M gave 0.9-2.6,
-    see the slow ``test_mad_updates_stay_proximal``; the clip fraction grows to ~0.2 as it learns)."""
-    config = tiny(num_agents=1, env=EnvParams(max_agents=1, num_obstacles=0), num_envs=32, update_epochs=4,
-                  num_minibatches=2, total_env_steps=32 * 25 * 40)
-    _, metrics = jax.jit(make_train(config))(jax.random.PRNGKey(0))
-    ret = np.asarray(metrics["episode_return"])
-    first, last = ret[:5].mean(), ret[-5:].mean()
-    assert last > first + 10, (first, last)
-    assert np.asarray(metrics["goal_reach_rate"])[-5:].mean() > np.asarray(metrics["goal_reach_rate"])[:5].mean()
-    assert float(np.max(metrics["approx_kl"])) < 0.05, metrics["approx_kl"]  # ill-conditioned log M: 0.9-2.6
-    assert np.all(np.asarray(metrics["ratio_dev_first"]) < RATIO_ROUNDING)
-
-
-def test_magnitude_lr_scale_zero_freezes_the_magnitude_and_target_kl_stops_early():
-    """A tiny ``target_kl`` stops after the first gradient step (KL 0 before it, > 0 after);
-    ``magnitude_lr_scale=0`` leaves the magnitude operator exactly unchanged while the rest learns."""
-    config = tiny(update_epochs=2, num_minibatches=2, total_env_steps=8 * 25, magnitude_lr_scale=0.0,
-                  target_kl=1e-9)
-    trainer = make_trainer(config)
-    s0 = trainer.init(jax.random.PRNGKey(0))
-    s1, m = jax.jit(trainer.update)(s0)
-    assert int(m["grad_steps"]) == 1
-    for a, b in zip(jax.tree.leaves(s0.params["actor"]["magnitude"]), jax.tree.leaves(s1.params["actor"]["magnitude"])):
-        np.testing.assert_array_equal(a, b)
-    moved = [float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(s0.params["actor"]["direction"]),
-                                                         jax.tree.leaves(s1.params["actor"]["direction"]))]
-    assert max(moved) > 0
-
-
-@pytest.mark.slow
-def test_mad_updates_stay_proximal():
-    """The MAD policy's PPO updates stay near the old policy (a regression test for the ill-conditioned
-    log M: with the scalar |s| magnitude, clip 1e-6 and a full magnitude step, this setting measured
-    approx KL 0.9-2.6 and clip fraction 0.3-0.56 per update; with the defaults 0.002-0.007 and <= 0.04)."""
-    config = tiny(env=EnvParams(max_agents=2, num_obstacles=1), num_envs=16, update_epochs=4, num_minibatches=2,
-                  total_env_steps=16 * 25 * 4)
-    _, m = jax.jit(make_train(config))(jax.random.PRNGKey(0))
-    assert float(np.max(m["approx_kl"])) < 0.05, m["approx_kl"]
-    assert float(np.max(m["clip_frac"])) < 0.15, m["clip_frac"]
-    assert not np.any(np.asarray(m["nonfinite"]))
+    diff = np.abs(np.asarray(sharded["params"]) - np.asarray(unsharded["params"])) / TINY.lr
+    assert diff.max() < 0.05, diff.max()
+    assert np.median(diff) < 1e-3, np.median(diff)
 
 
 def test_runs_saved_before_the_graph_mode_read_as_ego(tmp_path):
@@ -252,3 +173,133 @@ def test_runs_saved_before_the_graph_mode_read_as_ego(tmp_path):
     assert ckpt.read_config(tmp_path).policy.graph == "ego"
     ckpt.write_config(tmp_path, TINY)
     assert ckpt.read_config(tmp_path) == TINY
+
+
+# --------------------------------------------------------------------------------------------
+# the learning path, piece by piece: value normaliser, advantages and credit, minibatches, loss
+
+
+def test_value_norm_round_trip_debiasing_and_mask():
+    from mad_gnn.ppo import ValueNorm
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(3.0, 2.0, size=(25, 4, 3)), jnp.float32)
+    mask = jnp.asarray(rng.random((25, 4, 3)) < 0.7)
+    vn = ValueNorm.create().update(x, mask, 0.99999)
+    # debiased: after one update the statistics are the batch's own, though beta is ~1
+    mean, std = vn.stats()
+    xm = np.asarray(x)[np.asarray(mask)]
+    np.testing.assert_allclose(mean, xm.mean(), rtol=1e-3)
+    np.testing.assert_allclose(std, xm.std(), rtol=1e-3)
+    np.testing.assert_allclose(vn.denormalize(vn.normalize(x)), x, rtol=1e-5, atol=1e-5)
+    # masked entries do not count: changing them changes nothing
+    junk = jnp.where(mask, x, 1e6)
+    np.testing.assert_array_equal(jax.tree.leaves(ValueNorm.create().update(junk, mask, 0.99999)),
+                                  jax.tree.leaves(vn))
+    # a second batch (beta 0.5) gives the debiased weighted average: batch 1 weighs 0.5 (1 - 0.99999)
+    vn2 = vn.update(x + 10.0, mask, 0.5)
+    w1, w2 = 0.5 * (1 - 0.99999), 0.5
+    np.testing.assert_allclose(vn2.stats()[0], (w1 * xm.mean() + w2 * (xm.mean() + 10)) / (w1 + w2), rtol=1e-4)
+
+
+@pytest.fixture(scope="module")
+def batch():
+    """One rollout of the TINY problem at N = 2 of 3 slots (one padded slot), its advantages, and
+    a first minibatch of 4 episodes."""
+    trainer = make_trainer(TINY)
+    state = trainer.init(jax.random.PRNGKey(3), 2)
+    traj = jax.jit(trainer.rollout)(state.params, jax.random.PRNGKey(4), state.num_agents)
+    adv, targets, vn, v = jax.jit(trainer.advantages)(state.params, traj, state.value_norm)
+    idx = jnp.arange(4)
+    mb = jax.tree.map(lambda x: jnp.take(x, idx, axis=1), (traj, adv, targets))
+    return trainer, state, traj, (adv, targets, vn, v), mb
+
+
+def test_each_environment_gets_its_own_reset_and_disturbances(batch):
+    _, _, traj, _, _ = batch
+    obs = traj.obs
+    scene0 = np.asarray(obs.entity_feats[0])  # (B, E, 7): agents, goals and obstacles at reset
+    B = scene0.shape[0]
+    assert len({scene0[b].tobytes() for b in range(B)}) == B
+    w = np.asarray(obs.disturbance[3])  # (B, A, 4) a few steps in: the sampled process
+    real = np.asarray(obs.agent_mask[3])
+    assert len({w[b][real[b]].tobytes() for b in range(B)}) == B
+    assert np.all(w[~real] == 0.0)
+
+
+def test_team_reward_credit_and_advantage_normalisation_with_padded_agents(batch):
+    """Every real agent is credited with the team reward at every step (GAE in float64 from the
+    stored team reward and values); the normalisation's statistics and the value normaliser see
+    only real agents; padded slots get advantage 0."""
+    _, _, traj, (adv, targets, vn, v), _ = batch
+    mask = np.asarray(traj.obs.agent_mask)
+    assert (~mask).any() and mask.any()
+    r, val = np.asarray(traj.team_reward, np.float64), np.asarray(v, np.float64)
+    T = r.shape[0]
+    raw = np.zeros_like(val)
+    acc = np.zeros_like(val[0])
+    for t in reversed(range(T)):
+        nv = val[t + 1] if t + 1 < T else 0.0
+        acc = r[t][:, None] + TINY.gamma * nv - val[t] + TINY.gamma * TINY.gae_lambda * acc
+        raw[t] = acc
+    np.testing.assert_allclose(np.asarray(targets)[mask], (raw + val)[mask], rtol=1e-4, atol=1e-3)
+    a = np.asarray(adv)
+    assert np.all(a[~mask] == 0.0)
+    np.testing.assert_allclose(a[mask].mean(), 0.0, atol=1e-5)
+    np.testing.assert_allclose(a[mask].std(), 1.0, rtol=1e-4)
+    want = (raw[mask] - raw[mask].mean()) / raw[mask].std()
+    np.testing.assert_allclose(a[mask], want, rtol=1e-3, atol=1e-3)
+    from mad_gnn.ppo import ValueNorm
+    ref = ValueNorm.create().update(jnp.asarray(np.asarray(targets)[mask]), jnp.ones(int(mask.sum()), bool),
+                                    TINY.value_norm_beta)
+    np.testing.assert_allclose(jax.tree.leaves(vn), jax.tree.leaves(ref), rtol=1e-5)
+
+
+def test_each_episode_is_used_exactly_once_per_epoch(batch):
+    trainer = batch[0]
+    idx = np.asarray(trainer.schedule(jax.random.PRNGKey(0)))
+    assert idx.shape == (TINY.update_epochs, TINY.num_minibatches, TINY.minibatch_envs)
+    for e in range(TINY.update_epochs):
+        assert sorted(idx[e].ravel().tolist()) == list(range(TINY.num_envs))
+    assert not np.array_equal(idx[0], idx[1])  # reshuffled every epoch
+
+
+def test_ppo_loss_terms_signs_and_value_targets(batch):
+    """At the behaviour parameters the ratio is 1, so the clipped surrogate's loss is -mean(adv);
+    the entropy bonus enters with a minus sign (more entropy, lower loss); the value loss is the
+    Huber loss against the *normalised* targets."""
+    trainer, state, _, (_, _, vn, _), mb = batch
+    traj, adv, targets = mb
+    mask = traj.obs.agent_mask
+    loss, st = jax.jit(trainer.loss)(state.params, mb, vn)
+    np.testing.assert_allclose(st["pg_loss"], -float(np.asarray(adv)[np.asarray(mask)].mean()), atol=1e-4)
+    np.testing.assert_allclose(loss, st["pg_loss"] + TINY.vf_coef * st["v_loss"] - TINY.ent_coef * st["entropy"],
+                               rtol=1e-6)
+    import optax
+    from mad_gnn.ppo import masked_mean
+    v_pred = jax.vmap(jax.vmap(trainer.policy.value, in_axes=(None, 0)), in_axes=(None, 0))(state.params, traj.obs)
+    want = masked_mean(optax.huber_loss(v_pred, vn.normalize(targets), delta=TINY.huber_delta), mask)
+    np.testing.assert_allclose(st["v_loss"], want, rtol=1e-5)
+    # the entropy bonus's sign: raising log sigma raises the entropy and lowers the loss
+    wider = jax.tree.map(lambda x: x, state.params)  # a copy of the dict structure
+    wider["actor"]["direction"]["log_std"] = state.params["actor"]["direction"]["log_std"] + 0.1
+    _, st2 = jax.jit(trainer.loss)(wider, mb, vn)
+    assert st2["entropy"] > st["entropy"]
+
+
+def test_a_ppo_step_raises_the_surrogate_it_optimised(batch):
+    """One gradient step on a minibatch (the trainer's optimiser) raises that minibatch's clipped
+    surrogate and lowers its value loss: the gradient points the right way."""
+    import optax
+    from mad_gnn.ppo import _optimizer
+    trainer, state, _, (_, _, vn, _), mb = batch
+    tx = _optimizer(TINY.replace(lr=1e-4, critic_lr=1e-4), state.params)
+
+    @jax.jit
+    def step(params):
+        (_, st0), g = jax.value_and_grad(trainer.loss, has_aux=True)(params, mb, vn)
+        upd, _ = tx.update(g, tx.init(params), params)
+        return st0, trainer.loss(optax.apply_updates(params, upd), mb, vn)[1]
+
+    st0, st1 = step(state.params)
+    assert -st1["pg_loss"] > -st0["pg_loss"], (st0["pg_loss"], st1["pg_loss"])
+    assert st1["v_loss"] < st0["v_loss"]
