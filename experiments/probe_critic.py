@@ -2,8 +2,8 @@
 
 ``python -m experiments.probe_critic [--run DIR] [--n 5] [--steps 400] [--override policy.kp=1.0 ...]``
 
-Rolls out two independent sets of ``num_envs`` episodes with one policy (the initial one, or the
-latest checkpoint of ``--run``): one to fit, one held out. It then fits the critic alone, from its
+Rolls out independent sets of ``num_envs`` episodes with one policy (the initial one, or the
+latest checkpoint of ``--run``): ``--fit-rollouts`` to fit on, one held out. It then fits the critic alone, from its
 initial (or the run's) parameters, to the Monte-Carlo discounted team returns of the first set
 (targets that do not depend on the critic), with the trainer's Huber loss, value normaliser and
 Adam, and prints the held-out explained variance as it fits. The baseline is the best function of
@@ -39,6 +39,7 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=5)
     ap.add_argument("--steps", type=int, default=400, help="critic Adam steps")
     ap.add_argument("--minibatch", type=int, default=16, help="episodes per critic step")
+    ap.add_argument("--fit-rollouts", type=int, default=8, help="rollouts of num_envs episodes to fit on")
     ap.add_argument("--override", nargs="*", default=[], help="flat TrainConfig overrides, key=value")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -59,9 +60,11 @@ def main(argv=None):
         state = jax.tree.map(lambda x: x[0], vstate).replace(num_agents=jnp.asarray(args.n, jnp.int32))
         print(f"policy of {args.run} at update {step}")
     params = state.params
-    k1, k2 = jax.random.split(jax.random.PRNGKey(args.seed + 1))
+    k_held, *k_fit = jax.random.split(jax.random.PRNGKey(args.seed + 1), 1 + args.fit_rollouts)
     rollout = jax.jit(trainer.rollout)
-    fit, held = rollout(params, k1, state.num_agents), rollout(params, k2, state.num_agents)
+    held = rollout(params, k_held, state.num_agents)
+    fits = [rollout(params, k, state.num_agents) for k in k_fit]
+    fit = jax.tree.map(lambda *x: jnp.concatenate(x, axis=1), *fits)  # (T, fit_rollouts * num_envs, ...)
     policy = trainer.policy
     values_of = jax.jit(jax.vmap(jax.vmap(policy.value, in_axes=(None, 0)), in_axes=(None, 0)))
     T = config.env.episode_length
@@ -106,7 +109,7 @@ def main(argv=None):
     rng = np.random.default_rng(args.seed)
     print(f"{'critic steps':>12} {'EV held-out (MC return)':>24} {'fit loss':>9}")
     print(f"{0:12d} {held_ev(critic):24.3f}")
-    B = config.num_envs
+    B = config.num_envs * args.fit_rollouts
     for s in range(1, args.steps + 1):
         idx = jnp.asarray(rng.choice(B, args.minibatch, replace=False))
         critic, opt, lval = step(critic, opt, idx, mc_f)  # Monte-Carlo targets: no bootstrap drift

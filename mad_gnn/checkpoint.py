@@ -38,16 +38,24 @@ def write_config(run_dir: pathlib.Path, config: TrainConfig) -> None:
     tmp.replace(run_dir / "config.json")  # atomic
 
 
+# fields that runs saved before they existed had, with the value they had then
+LEGACY_VALUES = {"policy.graph": "ego", "policy.critic_time": False, "policy.critic_layer_norm": False,
+                 "entropy_bonus": "gaussian"}
+
+
 def read_config(run_dir: pathlib.Path) -> TrainConfig:
     path = pathlib.Path(run_dir) / "config.json"
     if not path.exists():
         raise CheckpointError(f"{run_dir} is not a run directory: {path} is missing")
     saved = json.loads(path.read_text())
-    # runs saved before policy.graph existed used the per-agent ego graphs; the actor's parameters
-    # have the same shapes in both modes, so reading them as "scene" would silently change the policy
-    policy = saved.get("policy")
-    if isinstance(policy, dict) and "graph" not in policy:
-        saved["policy"] = {**policy, "graph": "ego"}
+    # a field added after a run was saved takes the value that run had, not today's default: e.g.
+    # the actor's parameters have the same shapes in both graph modes, so reading an ego-graph run
+    # as "scene" would silently change its policy
+    for name, value in LEGACY_VALUES.items():
+        group, _, field = name.rpartition(".")
+        holder = saved.get(group) if group else saved
+        if isinstance(holder, dict) and field not in holder:
+            holder[field] = value
     return TrainConfig.from_dict(saved)
 
 

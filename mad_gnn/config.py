@@ -50,7 +50,7 @@ class TrainConfig:
     ent_coef: float = 0.01
     # "gaussian": entropy of the pre-squash y (its gradient on log sigma is a constant +ent_coef);
     # "action": entropy of u = u_base + M tanh(y) at the stored action, the original's (ppo.py)
-    entropy_bonus: str = "gaussian"
+    entropy_bonus: str = "action"
     vf_coef: float = 1.0
     huber_delta: float = 10.0
     value_norm: bool = True

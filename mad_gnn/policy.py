@@ -121,7 +121,8 @@ class PolicyConfig:
     # zero, where log M (the PPO ratio's -m log M) is ill-conditioned: see the README, "Training".
     mag_out_dim: int = 16
     # base controller
-    kp: float = 0.5
+    # the original's K_p (its curves used 1.0): at N=5 the first update's return is +30 against -44 at 0.5
+    kp: float = 1.0
     learn_kp: bool = False
     # numerics
     eps: float = 1e-6  # only inside log(M + eps)
@@ -132,8 +133,9 @@ class PolicyConfig:
     # critic
     critic_mlp: Sequence[int] = (64, 64)
     # the critic also reads t / episode_length: an episode ends at a fixed t (a terminal step), so
-    # the value depends on the time left, which a memoryless critic cannot otherwise see
-    critic_time: bool = False
+    # the value depends on the time left, which a memoryless critic cannot otherwise see (the
+    # original's critic is recurrent). At N=5, 200k steps: +22 / +25 with it, -19 / -5 without.
+    critic_time: bool = True
     # LayerNorm on the critic MLP's input and after each hidden layer (the original's MLPs)
     critic_layer_norm: bool = False
     # centralized parts

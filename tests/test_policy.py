@@ -106,7 +106,7 @@ def test_record_shapes_and_action_construction(setups):
             assert (np.asarray(r.u_base) == 0).all()
             continue
         np.testing.assert_allclose(r.action, r.u_base + r.magnitude[..., None] * r.direction, atol=1e-6)
-        np.testing.assert_allclose(r.u_base, 0.5 * obs.agent_obs[..., 4:6] * mask[..., None], atol=1e-7)
+        np.testing.assert_allclose(r.u_base, s["policy"].config.kp * obs.agent_obs[..., 4:6] * mask[..., None], atol=1e-7)
         assert (np.abs(np.asarray(r.direction)) <= 1).all()
         assert (np.asarray(r.magnitude) >= 0).all() and (np.asarray(r.magnitude) <= 2.0).all()
 

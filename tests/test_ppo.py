@@ -164,13 +164,18 @@ def test_sharded_sweep_equals_unsharded(sweep):
     assert np.median(diff) < 1e-3, np.median(diff)
 
 
-def test_runs_saved_before_the_graph_mode_read_as_ego(tmp_path):
-    """A config.json written before ``policy.graph`` existed describes an ego-graph policy; the
-    actor's parameters fit both modes, so reading it as the new default would change the policy."""
+def test_runs_saved_before_a_field_existed_read_with_the_value_they_had(tmp_path):
+    """A config.json written before ``policy.graph`` (and the critic and entropy options) existed
+    describes an ego-graph policy without them; the actor's parameters fit both modes, so reading
+    it with today's defaults would silently change the policy."""
     saved = TINY.to_dict()
-    del saved["policy"]["graph"]
+    for name in ("graph", "critic_time", "critic_layer_norm"):
+        del saved["policy"][name]
+    del saved["entropy_bonus"]
     (tmp_path / "config.json").write_text(json.dumps(saved))
-    assert ckpt.read_config(tmp_path).policy.graph == "ego"
+    old = ckpt.read_config(tmp_path)
+    assert old.policy.graph == "ego" and old.policy.critic_time is False and old.policy.critic_layer_norm is False
+    assert old.entropy_bonus == "gaussian"
     ckpt.write_config(tmp_path, TINY)
     assert ckpt.read_config(tmp_path) == TINY
 

@@ -66,3 +66,23 @@ def test_mad_updates_stay_proximal():
     assert float(np.max(m["approx_kl"])) < 0.05, m["approx_kl"]
     assert float(np.max(m["clip_frac"])) < 0.15, m["clip_frac"]
     assert not np.any(np.asarray(m["nonfinite"]))
+
+
+@pytest.mark.slow
+def test_default_config_at_n5_keeps_up_with_the_original_implementation():
+    """The default configuration at N=5 with the shared team reward, 1 seed, 200k env steps (64
+    updates; about 15 min on a 2-core CPU): the mean return of the updates within 8k steps of
+    100k and of 200k is at least the original implementation's mean over its seeds there
+    (../shared/reference/authors_learning_curves.csv: -43 and +27), and no update is non-finite.
+    This is issue 12's bar; it fails today at 200k (RESULTS.md, the probes)."""
+    from experiments.compare_reference import at, reference_curves
+    from mad_gnn.config import TrainConfig
+
+    config = TrainConfig(num_agents=5, total_env_steps=64 * 3200)
+    _, m = jax.jit(make_train(config))(jax.random.PRNGKey(0))
+    steps, ret = np.asarray(m["env_steps"]), np.asarray(m["episode_return"])
+    assert not np.any(np.asarray(m["nonfinite"]))
+    ref = reference_curves("mad_gnn")
+    for point in (100_000, 200_000):
+        want = float(np.mean([at(s, r, point) for s, r in ref.values()]))
+        assert at(steps, ret, point) >= want, (point, at(steps, ret, point), want)
