@@ -37,7 +37,10 @@ class TrainConfig:
     update_epochs: int = 4
     num_minibatches: int = 8
     lr: float = 7e-4
-    critic_lr: float = 7e-4
+    # with policy.critic_layer_norm, the critic explains the held-out return faster at 3e-3 (0.11
+    # against 0.04 after 800 steps, experiments/probe_critic.py), and at N=5 the return held at
+    # +31 by 157k steps instead of falling to +1 (RESULTS.md, probes; 1 seed). The original: 7e-4.
+    critic_lr: float = 3e-3
     # the magnitude operator's Adam step is lr * this (0 freezes it): per parameter change, log pi
     # moves 6-20x more through M than through the direction (experiments/probe_logprob_sensitivity.py)
     magnitude_lr_scale: float = 0.1

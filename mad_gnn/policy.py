@@ -136,8 +136,10 @@ class PolicyConfig:
     # the value depends on the time left, which a memoryless critic cannot otherwise see (the
     # original's critic is recurrent). At N=5, 200k steps: +22 / +25 with it, -19 / -5 without.
     critic_time: bool = True
-    # LayerNorm on the critic MLP's input and after each hidden layer (the original's MLPs)
-    critic_layer_norm: bool = False
+    # LayerNorm on the critic MLP's input and after each hidden layer (the original's MLPs): the
+    # GNN embeddings (scale ~5 at initialisation) otherwise swamp t / T and the critic explains
+    # little of the return (TrainConfig.critic_lr)
+    critic_layer_norm: bool = True
     # centralized parts
     num_agents: Optional[int] = None
 
