@@ -1,7 +1,8 @@
 """`make bench-train`: env steps per second of the full training loop (rollout + PPO update).
 
-For each graph mode, N and seed count, one program ``jit(vmap(trainer.run))`` over ``--updates``
-updates is compiled (timed separately) and then timed by median over ``--repeats`` calls.
+For each graph mode, N and seed count, the program that ``make train`` runs
+(``mad_gnn.run.programs(config).segment``: vmapped over seeds, unbatched for one seed) over
+``--updates`` updates is compiled (timed separately) and then timed by median over ``--repeats`` calls.
 Throughput counts the env steps of all seeds. Both graph modes (``policy.graph`` = scene, ego) run
 in the same invocation, so their ratio is measured on the same machine at the same time. Prints
 a table, writes experiments/results/bench_train.json.
@@ -12,10 +13,11 @@ import argparse
 import time
 
 import jax
+import jax.numpy as jnp
 
 from experiments.bench_common import machine, print_table, time_median, write_json
 from mad_gnn.config import TrainConfig
-from mad_gnn.ppo import make_trainer
+from mad_gnn.run import programs
 
 
 def main(argv=None):
@@ -41,18 +43,20 @@ def main(argv=None):
                 if getattr(args, k) is not None:
                     over[k] = getattr(args, k)
             config = TrainConfig().replace(**over)
-            trainer = make_trainer(config)
             for s in args.seeds:
                 if graph == "ego" and (n > args.ego_max_n or s > args.ego_max_seeds):
                     print(f"graph=ego N={n} seeds={s}: skipped (--ego-max-n {args.ego_max_n}, "
                           f"--ego-max-seeds {args.ego_max_seeds})", flush=True)
                     continue
-                state = jax.jit(jax.vmap(trainer.init))(jax.random.split(jax.random.PRNGKey(0), s))
-                run = jax.jit(jax.vmap(lambda st: trainer.run(st, args.updates)))
+                # the program `make train` runs (mad_gnn.run.programs: one seed runs unbatched)
+                _, init, segment = programs(config)
+                state = init(jax.random.split(jax.random.PRNGKey(0), s), jnp.full((s,), n, jnp.int32))
+                rids = jnp.arange(s)
                 t0 = time.perf_counter()
-                compiled = run.lower(state).compile()  # ahead of time, so compile time is apart from run time
+                compiled = segment(args.updates).lower(state, rids).compile()  # compile time apart from run time
                 compile_s = time.perf_counter() - t0
-                _, med, runs = time_median(lambda st: compiled(st)[1]["episode_return"], state, repeats=args.repeats)
+                _, med, runs = time_median(lambda st: compiled(st, rids)[1]["episode_return"], state,
+                                           repeats=args.repeats)
                 steps = s * args.updates * config.steps_per_update
                 rows.append({"graph": graph, "N": n, "seeds": s, "env_steps_per_s": steps / med,
                              "s_per_update": med / args.updates, "compile_s": compile_s, "runs_s": runs,

@@ -154,7 +154,15 @@ def _programs(key: TrainConfig, progress: bool):
 
     @functools.lru_cache(maxsize=4)
     def segment(length: int):
-        return jax.jit(jax.vmap(lambda s, rid: trainer.run(s, length, rid)))
+        many = jax.vmap(lambda s, rid: trainer.run(s, length, rid))
+
+        def one(s, rid):
+            # a single seed runs unbatched: XLA:CPU runs the vmapped program with a batch of 1
+            # about 1.2x slower (its kernels are chosen by shape; experiments/bench_train.py)
+            out = trainer.run(jax.tree.map(lambda x: x[0], s), length, rid[0])
+            return jax.tree.map(lambda x: x[None], out)
+
+        return jax.jit(lambda s, rid: one(s, rid) if rid.shape[0] == 1 else many(s, rid))
 
     return trainer, init, segment
 
@@ -162,7 +170,7 @@ def _programs(key: TrainConfig, progress: bool):
 def programs(config: TrainConfig, progress: bool = False):
     """The compiled pieces ``train_run`` uses, cached per program: ``(trainer, init, segment)`` with
     ``init = jit(vmap(trainer.init))`` over ``(keys, num_agents)`` and ``segment(length) =
-    jit(vmap(run length updates))`` over ``(states, run_ids)``. Sweeps, tests and resumes that
+    jit(vmap(run length updates))`` over ``(states, run_ids)`` (unbatched inside for one seed). Sweeps, tests and resumes that
     share a config (up to the budget, seed and seed count) share one compilation."""
     return _programs(_program_key(config), progress)
 

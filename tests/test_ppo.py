@@ -83,6 +83,20 @@ def test_one_program_serves_every_seed_and_team_size_and_seeds_do_not_interact(s
     assert not np.allclose(np.asarray(p)[1], np.asarray(p)[3])  # seeds 1 and 3 share N = 2
 
 
+def test_one_seed_runs_unbatched_and_matches_its_seed_in_a_sweep(sweep):
+    """``programs(...).segment`` runs a single seed without vmap (faster on XLA:CPU); it computes
+    the same update as that seed inside the 4-seed sweep, to float32 rounding (the batched and
+    unbatched programs may sum in another order: returns to 1e-4 relative, parameters far below
+    one Adam step of lr)."""
+    keys, (state, metrics) = sweep
+    state1, metrics1 = run_sweep(keys[:1], SIZES[:1])
+    np.testing.assert_allclose(metrics1["episode_return"], np.asarray(metrics["episode_return"])[:1],
+                               rtol=1e-4, atol=1e-4)
+    for a, b in zip(jax.tree.leaves(state1.params), jax.tree.leaves(state.params)):
+        assert a.shape == (1,) + b.shape[1:]
+        assert np.abs(np.asarray(a)[0] - np.asarray(b)[0]).max() < 0.05 * TINY.lr
+
+
 def test_checkpoint_resume_is_bit_identical(tmp_path):
     config = tiny(total_env_steps=8 * 25 * 4)
     full_state, full_rows = train_run(config, tmp_path / "full", progress=False, log=lambda s: None, num_agents=SIZES)

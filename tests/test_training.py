@@ -24,10 +24,13 @@ def test_ppo_learns_on_a_tiny_problem():
 
 
 def test_ppo_learns_the_mad_policy_on_a_tiny_problem():
-    """MAD-GNN improves on its base controller at N=1 without obstacles: the direction learns to
-    add ``M tanh(y)`` toward the goal (observed: first 5 updates about 0, last 5 about +20), and
-    every update stays proximal (approx KL < 0.05; the ill-conditioned scalar log M gave 0.9-2.6,
-    see the slow ``test_mad_updates_stay_proximal``; the clip fraction grows to ~0.2 as it learns)."""
+    """MAD-GNN improves on its base controller at N=1 without obstacles, with the default
+    configuration: the direction learns to add ``M tanh(y)`` toward the goal (observed: first 5
+    updates +10, last 5 +25; goal reach 0.57 -> 0.83); the critic learns to predict returns on
+    episodes it has not trained on (explained variance on each update's fresh episodes, observed
+    0.02 over the first 5 updates, 0.34 over the last 10); and every update stays proximal
+    (approx KL < 0.05; the ill-conditioned scalar log M gave 0.9-2.6, see the slow
+    ``test_mad_updates_stay_proximal``). The fast proxy of the slow N=5 test below."""
     config = tiny(num_agents=1, env=EnvParams(max_agents=1, num_obstacles=0), num_envs=32, update_epochs=4,
                   num_minibatches=2, total_env_steps=32 * 25 * 40)
     _, metrics = jax.jit(make_train(config))(jax.random.PRNGKey(0))
@@ -35,6 +38,8 @@ def test_ppo_learns_the_mad_policy_on_a_tiny_problem():
     first, last = ret[:5].mean(), ret[-5:].mean()
     assert last > first + 10, (first, last)
     assert np.asarray(metrics["goal_reach_rate"])[-5:].mean() > np.asarray(metrics["goal_reach_rate"])[:5].mean()
+    ev = np.asarray(metrics["explained_variance"])
+    assert ev[-10:].mean() > 0.2 and ev[-10:].mean() > ev[:5].mean() + 0.15, ev
     assert float(np.max(metrics["approx_kl"])) < 0.05, metrics["approx_kl"]  # ill-conditioned log M: 0.9-2.6
     assert np.all(np.asarray(metrics["ratio_dev_first"]) < RATIO_ROUNDING)
 
