@@ -79,7 +79,8 @@ def test_default_config_at_n5_keeps_up_with_the_original_implementation():
     updates; about 15 min on a 2-core CPU): the mean return of the updates within 8k steps of
     100k and of 200k is at least the original implementation's mean over its seeds there
     (../shared/reference/authors_learning_curves.csv: -43 and +27), and no update is non-finite.
-    This is issue 12's bar; it fails today at 200k (RESULTS.md, the probes)."""
+    This is issue 12's bar. With the defaults before the critic change it failed at 200k (-1;
+    RESULTS.md, the probes); the current defaults were at +31 at 157k, not yet run to 200k."""
     from experiments.compare_reference import at, reference_curves
     from mad_gnn.config import TrainConfig
 
