@@ -1,4 +1,5 @@
-"""Shared plumbing for the `make bench-*` scripts: timing by median, machine description, JSON."""
+"""Shared plumbing for the `make bench-*` scripts and probes: timing by median, machine
+description, JSON, ``key=value`` config overrides."""
 from __future__ import annotations
 
 import json
@@ -11,6 +12,15 @@ import jax
 import numpy as np
 
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
+
+
+def parse_override(text: str) -> tuple[str, object]:
+    """``"policy.kp=1.0"`` -> ``("policy.kp", 1.0)``: the value as JSON, else as a string."""
+    key, value = text.split("=", 1)
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
 
 
 def machine() -> dict:

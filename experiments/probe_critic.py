@@ -1,6 +1,6 @@
 """How much of the return can the critic explain? A diagnostic of the advantages' quality (issue 12).
 
-``python -m experiments.probe_critic [--run DIR] [--n 5] [--steps 400] [--override policy.kp=1.0 ...]``
+``python -m experiments.probe_critic [--run DIR] [--n 5] [--steps 400] [--override critic_lr=3e-3 ...]``
 
 Rolls out independent sets of ``num_envs`` episodes with one policy (the initial one, or the
 latest checkpoint of ``--run``): ``--fit-rollouts`` to fit on, one held out. It then fits the critic alone, from its
@@ -13,7 +13,6 @@ advantages carry little state information, whatever the number of critic steps.
 from __future__ import annotations
 
 import argparse
-import json
 
 import jax
 import jax.numpy as jnp
@@ -21,16 +20,10 @@ import numpy as np
 import optax
 
 import mad_gnn  # noqa: F401
+from experiments.bench_common import parse_override
+from experiments.evaluate import load_run
 from mad_gnn.config import TrainConfig
-from mad_gnn.ppo import ValueNorm, explained_variance, make_trainer, masked_mean
-
-
-def parse_override(items):
-    out = {}
-    for it in items:
-        k, v = it.split("=", 1)
-        out[k] = json.loads(v) if v not in ("true", "false") else v == "true"
-    return out
+from mad_gnn.ppo import ValueNorm, explained_variance, gae, make_trainer, masked_mean
 
 
 def main(argv=None):
@@ -44,39 +37,30 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
 
+    overrides = dict(parse_override(o) for o in args.override)
     if args.run:
-        from mad_gnn import checkpoint as ckpt
-        config = ckpt.read_config(args.run).replace(**parse_override(args.override))
+        config, vstate, step = load_run(args.run)
+        config = config.replace(**overrides)
+        print(f"policy of {args.run} (its first seed) at update {step}")
     else:
-        config = TrainConfig(num_agents=args.n).replace(**parse_override(args.override))
+        config = TrainConfig(num_agents=args.n).replace(**overrides)
     trainer = make_trainer(config)
-    state = trainer.init(jax.random.PRNGKey(args.seed), args.n)
-    if args.run:
-        from mad_gnn.run import programs
-        _, init, _ = programs(config)
-        vstate = init(jax.random.split(jax.random.PRNGKey(config.seed), config.num_seeds),
-                      jnp.full((config.num_seeds,), args.n, jnp.int32))
-        step, vstate = ckpt.restore(args.run, vstate)
-        state = jax.tree.map(lambda x: x[0], vstate).replace(num_agents=jnp.asarray(args.n, jnp.int32))
-        print(f"policy of {args.run} at update {step}")
-    params = state.params
+    params = (jax.tree.map(lambda x: x[0], vstate.params) if args.run
+              else trainer.init(jax.random.PRNGKey(args.seed), args.n).params)
+    num_agents = jnp.asarray(args.n, jnp.int32)
     k_held, *k_fit = jax.random.split(jax.random.PRNGKey(args.seed + 1), 1 + args.fit_rollouts)
     rollout = jax.jit(trainer.rollout)
-    held = rollout(params, k_held, state.num_agents)
-    fits = [rollout(params, k, state.num_agents) for k in k_fit]
+    held = rollout(params, k_held, num_agents)
+    fits = [rollout(params, k, num_agents) for k in k_fit]
     fit = jax.tree.map(lambda *x: jnp.concatenate(x, axis=1), *fits)  # (T, fit_rollouts * num_envs, ...)
     policy = trainer.policy
-    values_of = jax.jit(jax.vmap(jax.vmap(policy.value, in_axes=(None, 0)), in_axes=(None, 0)))
+    values = jax.vmap(jax.vmap(policy.value, in_axes=(None, 0)), in_axes=(None, 0))  # (T, B, A)
+    values_of = jax.jit(values)
     T = config.env.episode_length
 
     def mc_returns(traj):
-        r = np.asarray(traj.team_reward)
-        disc = np.zeros_like(r)
-        acc = np.zeros(r.shape[1])
-        for t in reversed(range(T)):
-            acc = r[t] + config.gamma * acc
-            disc[t] = acc
-        return jnp.asarray(np.broadcast_to(disc[..., None], np.asarray(traj.obs.agent_mask).shape).copy())
+        """Discounted team return-to-go per agent: GAE with lambda 1 and values 0."""
+        return gae(traj.team_reward, jnp.zeros(traj.obs.agent_mask.shape), config.gamma, 1.0)[1]
 
     mask_f, mask_h = fit.obs.agent_mask, held.obs.agent_mask
     mc_f, mc_h = mc_returns(fit), mc_returns(held)
@@ -91,7 +75,7 @@ def main(argv=None):
     opt = tx.init(critic)
 
     def loss(c, obs, tgt, mask):
-        pred = jax.vmap(jax.vmap(policy.value, in_axes=(None, 0)), in_axes=(None, 0))({**params, "critic": c}, obs)
+        pred = values({**params, "critic": c}, obs)
         return masked_mean(optax.huber_loss(pred, vn.normalize(tgt), delta=config.huber_delta), mask)
 
     @jax.jit

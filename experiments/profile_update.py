@@ -21,19 +21,10 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from experiments.bench_common import machine, print_table, time_median, write_json
+from experiments.bench_common import machine, parse_override, print_table, time_median, write_json
 from mad_gnn.config import TrainConfig
 from mad_gnn.policy import reset_carry
 from mad_gnn.ppo import _optimizer, make_trainer
-
-
-def parse_override(text):
-    key, value = text.split("=", 1)
-    import json
-    try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value
 
 
 def profile(config: TrainConfig, repeats: int):
