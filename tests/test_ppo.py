@@ -72,8 +72,10 @@ def test_one_program_serves_every_seed_and_team_size_and_seeds_do_not_interact(s
     # the same seed gives the same result; reordering the seeds reorders the results (nothing
     # leaks between the vmapped runs); other seeds give other results
     perm = np.array([2, 0, 3, 1])
+    # counted around the call, not as 1: the one-seed test traces these jits at another batch size
+    compiled = segment(2)._cache_size(), programs(TINY)[1]._cache_size()
     state2, metrics2 = run_sweep(keys[perm], SIZES[perm])
-    assert segment(2)._cache_size() == 1 and programs(TINY)[1]._cache_size() == 1
+    assert (segment(2)._cache_size(), programs(TINY)[1]._cache_size()) == compiled  # nothing recompiled
     np.testing.assert_allclose(metrics2["episode_return"], np.asarray(metrics["episode_return"])[perm],
                                rtol=1e-5, atol=1e-4)
     p, p2 = jax.tree.leaves(state.params)[0], jax.tree.leaves(state2.params)[0]
