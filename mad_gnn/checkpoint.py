@@ -40,7 +40,7 @@ def write_config(run_dir: pathlib.Path, config: TrainConfig) -> None:
 
 # fields that runs saved before they existed had, with the value they had then
 LEGACY_VALUES = {"policy.graph": "ego", "policy.critic_time": False, "policy.critic_layer_norm": False,
-                 "entropy_bonus": "gaussian"}
+                 "entropy_bonus": "gaussian", "policy.mag_init_scale": 1.0, "policy.actor_layer_norm": False}
 
 
 def read_config(run_dir: pathlib.Path) -> TrainConfig:

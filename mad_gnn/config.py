@@ -52,14 +52,20 @@ class TrainConfig:
     clip_eps: float = 0.2
     ent_coef: float = 0.01
     # "gaussian": entropy of the pre-squash y (its gradient on log sigma is a constant +ent_coef);
-    # "action": entropy of u = u_base + M tanh(y) at the stored action, the original's (ppo.py)
+    # "action": entropy of u = u_base + M tanh(y) at the stored action, the original's, whose
+    # gradient is biased in M; "action_reparam": the same entropy, unbiased (ppo.py)
     entropy_bonus: str = "action"
     vf_coef: float = 1.0
     huber_delta: float = 10.0
     value_norm: bool = True
     value_norm_beta: float = 0.99999
     normalize_advantages: bool = True
-    shared_reward: bool = True  # every agent learns from the team reward (the paper); False: its own reward
+    # the paper's objective is the team reward R = sum_i r_i (what every metric reports). True credits
+    # every agent with R; False (default) credits agent i with its own term r_i in the policy gradient
+    # and the critic: the team credit adds the other agents' noise, and at 128 episodes per update
+    # its gradient along a known-good direction has a third of the signal-to-noise ratio
+    # (experiments/probe_gradient.py); at N=5 the team credit never rose above +50 by 280k steps
+    shared_reward: bool = False
     anneal_lr: bool = False
     seed: int = 0
     num_seeds: int = 1

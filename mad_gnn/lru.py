@@ -175,13 +175,17 @@ class StableSSM(nn.Module):
     r_min: float = 0.85
     r_max: float = 0.9
     max_phase: float = 2 * math.pi
+    # the output layers' (NN's last and F's) initial std relative to LeCun's: SSM(z) is linear in
+    # them, so the initial magnitude scales by exactly this factor (1: LeCun normal, flax's default)
+    out_scale: float = 1.0
 
     def setup(self):
         self.lru = LRU(self.state_dim, self.lru_out, self.r_min, self.r_max, self.max_phase)
         self.nn1 = nn.Dense(self.hidden, use_bias=False)
         self.nn2 = nn.Dense(self.hidden, use_bias=False)
-        self.nn3 = nn.Dense(self.out_dim, use_bias=False)
-        self.skip = nn.Dense(self.out_dim, use_bias=False)
+        out_init = nn.initializers.variance_scaling(self.out_scale ** 2, "fan_in", "truncated_normal")
+        self.nn3 = nn.Dense(self.out_dim, use_bias=False, kernel_init=out_init)
+        self.skip = nn.Dense(self.out_dim, use_bias=False, kernel_init=out_init)
 
     def _readout(self, y, z):
         h = nn.relu(self.nn2(nn.silu(self.nn1(y))))

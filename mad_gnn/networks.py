@@ -123,7 +123,8 @@ def direction_gnn(cfg, name=None) -> DirectionGNN:
 
 def stable_ssm(cfg, out_dim: int, name=None) -> StableSSM:
     return StableSSM(state_dim=cfg.lru_states, lru_out=cfg.lru_out, hidden=cfg.ssm_hidden, out_dim=out_dim,
-                     r_min=cfg.lru_r_min, r_max=cfg.lru_r_max, max_phase=cfg.lru_max_phase, name=name)
+                     r_min=cfg.lru_r_min, r_max=cfg.lru_r_max, max_phase=cfg.lru_max_phase,
+                     out_scale=cfg.mag_init_scale, name=name)
 
 
 def graph_embeddings(gnn: DirectionGNN, graph: str, obs) -> jax.Array:
@@ -170,7 +171,7 @@ class GNNDirection(nn.Module):
     def setup(self):
         cfg = self.cfg
         self.gnn = direction_gnn(cfg)
-        self.mlp = MLP(cfg.actor_mlp)
+        self.mlp = MLP(cfg.actor_mlp, layer_norm=cfg.actor_layer_norm)
         self.gru = nn.GRUCell(cfg.gru_hidden)
         self.mean = nn.Dense(ACTION_DIM, kernel_init=nn.initializers.orthogonal(cfg.mean_init_gain),
                              bias_init=nn.initializers.zeros)
@@ -198,7 +199,7 @@ class CentralizedDirection(nn.Module):
 
     def setup(self):
         cfg = self.cfg
-        self.mlp = MLP(cfg.actor_mlp)
+        self.mlp = MLP(cfg.actor_mlp, layer_norm=cfg.actor_layer_norm)
         self.gru = nn.GRUCell(cfg.gru_hidden)
         self.mean = nn.Dense(self.num_agents * ACTION_DIM, kernel_init=nn.initializers.orthogonal(cfg.mean_init_gain),
                              bias_init=nn.initializers.zeros)

@@ -67,7 +67,7 @@ from mad_gnn.networks import (ACTION_DIM, DIST_DIM, GRAPH_MODES, NODE_DIM, OBS_D
                               MLPCritic, PolicyCarry, StepOutput, safe_norm)
 
 __all__ = ["VARIANTS", "GRAPH_MODES", "PolicyConfig", "Policy", "PolicyCarry", "StepOutput", "Encoding",
-           "ActionRecord", "make_policy", "mad_log_prob", "gaussian_log_prob", "reconstruct_direction",
+           "ActionRecord", "make_policy", "mad_log_prob", "mad_action_entropy", "gaussian_log_prob", "reconstruct_direction",
            "safe_norm", "parameter_counts", "ACTION_DIM", "OBS_DIM", "NODE_DIM", "DIST_DIM"]
 
 VARIANTS = ("mad_gnn", "no_stability", "centralized_actor", "mlp_critic")
@@ -106,6 +106,10 @@ class PolicyConfig:
     gru_hidden: int = 64
     mean_init_gain: float = 0.01
     log_std_init: float = 0.0
+    # LayerNorm on the direction MLP's input and after each hidden layer (the original's MLPs): the
+    # GNN readout (scale ~5 at initialisation) otherwise swamps the agent's own observation, from
+    # which a good direction (toward the goal, against the velocity) is read
+    actor_layer_norm: bool = False
     # magnitude
     mag_gnn_features: Sequence[int] = (16, 16)
     mag_gnn_heads: int = 1
@@ -117,6 +121,13 @@ class PolicyConfig:
     lru_r_max: float = 0.9
     lru_max_phase: float = 2 * math.pi
     m_max: float = 2.0
+    # the initial magnitude's scale (the SSM's output layers' init std, relative to LeCun's); M at
+    # initialisation is exactly proportional to it (mad_gnn.lru.StableSSM.out_scale). At 1, M is
+    # 0.22 on average and decays within a few steps, so the direction has little authority and
+    # little learning signal; at 3 (0.57, nearer the original's initial M: its first return is -58,
+    # ours -24 at 3 and +31 at 1), N=5 with own-reward credit reached +179 by 192k env steps against
+    # the reference's +27 at 200k (experiments/RESULTS.md, "What made it learn")
+    mag_init_scale: float = 3.0
     # SSM outputs per agent, M = min(||s||_2, m_max); 1 is |s|. A 16-vector's norm is rarely near
     # zero, where log M (the PPO ratio's -m log M) is ill-conditioned: see the README, "Training".
     mag_out_dim: int = 16
@@ -170,6 +181,8 @@ class PolicyConfig:
         need(0.0 < self.lru_r_min < self.lru_r_max < 1.0, "lru_r_min", "must satisfy 0 < lru_r_min < lru_r_max < 1")
         need(self.lru_max_phase > 0, "lru_max_phase", "must be > 0")
         need(self.m_max > 0 and math.isfinite(self.m_max), "m_max", "must be finite and > 0")
+        need(self.mag_init_scale > 0 and math.isfinite(self.mag_init_scale), "mag_init_scale",
+             "must be finite and > 0")
         need(self.kp > 0 and math.isfinite(self.kp), "kp", "must be finite and > 0")
         need(0.0 < self.eps < 1.0, "eps", "must be in (0, 1)")
         need(0.0 < self.direction_clip < 1.0, "direction_clip", "must be in (0, 1)")
@@ -199,7 +212,9 @@ class ActionRecord:
 
     ``action`` u (A, 2); ``log_prob`` (A,); ``u_base`` (A, 2); ``magnitude`` M (A,); ``direction``
     D = tanh(y) (A, 2) (the Gaussian sample itself for ``no_stability``); ``entropy`` (A,) of the
-    Gaussian over y; ``mean`` mu (A, 2). Rows of padded agents are zero.
+    Gaussian over y; ``mean`` mu (A, 2); ``noise`` eps (A, 2), the standard normal draw behind
+    ``y = mu + sigma * eps`` (zero for deterministic actions), which reparameterised estimators
+    re-use under new parameters. Rows of padded agents are zero.
     """
 
     action: jax.Array
@@ -209,6 +224,7 @@ class ActionRecord:
     direction: jax.Array
     entropy: jax.Array
     mean: jax.Array
+    noise: jax.Array
 
 
 def reset_carry(carry: PolicyCarry, reset) -> PolicyCarry:
@@ -270,7 +286,25 @@ def mad_log_det_jacobian(direction, magnitude, eps: float = 1e-6, direction_clip
     return direction.shape[-1] * jnp.log(magnitude + eps) + jnp.sum(log1m_tanh_sq(y), axis=-1)
 
 
-ENTROPIES = ("gaussian", "action")
+def mad_action_entropy(mean, log_std, noise, magnitude, eps: float = 1e-6):
+    """Reparameterised one-sample estimate of the entropy of ``u = u_base + M tanh(y)``.
+
+    ``H(u) = H(y) + E_y[log |det du/dy|] = H(y) + m log M + E_eps[sum_k log(1 - tanh^2 y_k)]`` with
+    ``y = mean + exp(log_std) * noise``, ``noise ~ N(0, I)`` drawn once (at sampling) and held fixed.
+    Its value equals ``gaussian_entropy + mad_log_det_jacobian`` at the sample, and its gradient is
+    an unbiased estimate of ``grad H(u)``: exactly ``m / (M + eps)`` in M (``H`` depends on M only
+    through ``m log M``), and the saturation penalty of the tanh in ``mean`` and ``log_std``.
+    """
+    y = mean + jnp.exp(log_std) * noise
+    m = mean.shape[-1]
+    return (gaussian_entropy(log_std, mean.shape[:-1]) + m * jnp.log(magnitude + eps)
+            + jnp.sum(log1m_tanh_sq(y), axis=-1))
+
+
+# "gaussian": H(y); "action": H(y) + log|det du/dy| at the stored action, as the original implementation
+# (its gradient treats u as fixed, which biases it in M: m + 2 sum D^2 / (1 - D^2) per unit log M
+# instead of m, about 7 m at sigma = 1); "action_reparam": mad_action_entropy, unbiased
+ENTROPIES = ("gaussian", "action", "action_reparam")
 
 
 def reconstruct_direction(direction_old, magnitude_old, magnitude_new, u_base_old=None, u_base_new=None):
@@ -414,14 +448,17 @@ def make_policy(config: PolicyConfig, env_params) -> Policy:
     def entropy(out: StepOutput, record: ActionRecord, agent_mask, kind: str = "gaussian"):
         """Entropy bonus per agent: ``"gaussian"``, of the pre-squash ``y`` (constant in the state,
         its gradient on ``log sigma`` is constant); ``"action"``, of ``u`` at the stored action
-        (the Gaussian's plus ``mad_log_det_jacobian``), which saturating tanh lowers. They are the
-        same for ``no_stability``, whose action is ``y``."""
+        (the Gaussian's plus ``mad_log_det_jacobian``, the original implementation's, biased in M);
+        ``"action_reparam"``, of ``u`` by ``mad_action_entropy`` with the stored noise (unbiased).
+        All three are the same for ``no_stability``, whose action is ``y``."""
         if kind not in ENTROPIES:
             raise ValueError(f"entropy kind must be one of {ENTROPIES}, got {kind!r}")
         ent = gaussian_entropy(out.log_std, agent_mask.shape)
         if kind == "action" and config.is_mad:
             ent = ent + mad_log_det_jacobian(new_direction(out, record), out.magnitude, config.eps,
                                              config.direction_clip)
+        elif kind == "action_reparam" and config.is_mad:
+            ent = mad_action_entropy(out.mean, out.log_std, record.noise, out.magnitude, config.eps)
         return jnp.where(agent_mask, ent, 0.0)
 
     def act(params, carry, obs, key, deterministic: bool = False):
@@ -429,9 +466,10 @@ def make_policy(config: PolicyConfig, env_params) -> Policy:
         carry, out = step(params, carry, obs)
         mask = obs.agent_mask
         if deterministic:
-            y = out.mean
+            noise = jnp.zeros_like(out.mean)
         else:
-            y = out.mean + jnp.exp(out.log_std) * jax.random.normal(key, out.mean.shape, out.mean.dtype)
+            noise = jax.random.normal(key, out.mean.shape, out.mean.dtype)
+        y = out.mean + jnp.exp(out.log_std) * noise
         if config.is_mad:
             direction = jnp.tanh(y)
             action = out.u_base + out.magnitude[:, None] * direction
@@ -441,7 +479,7 @@ def make_policy(config: PolicyConfig, env_params) -> Policy:
         partial = ActionRecord(action=jnp.where(m, action, 0.0), log_prob=None, u_base=jnp.where(m, out.u_base, 0.0),
                                magnitude=jnp.where(mask, out.magnitude, 0.0), direction=jnp.where(m, direction, 0.0),
                                entropy=jnp.where(mask, gaussian_entropy(out.log_std, mask.shape), 0.0),
-                               mean=jnp.where(m, out.mean, 0.0))
+                               mean=jnp.where(m, out.mean, 0.0), noise=jnp.where(m, noise, 0.0))
         # the sampled log-prob goes through exactly the re-evaluation path (ratio 1 at equal params)
         record = partial.replace(log_prob=log_prob(out, partial, mask))
         return carry, record

@@ -19,7 +19,13 @@ pre-squash direction sample ``y``. Its gradient on the state-independent ``log s
 constant, so it widens sigma without limit. ``"action"``, the original implementation's bonus, is
 the entropy of ``u`` at the stored action: the Gaussian's plus the log-det-Jacobian
 ``m log M + sum log(1 - tanh^2 y)`` (``policy.mad_log_det_jacobian``), which limits itself
-(saturating tanh costs entropy) and also rewards a larger M.
+(saturating tanh costs entropy) and also rewards a larger M. Its gradient holds the stored u fixed
+while M moves, so the reconstructed direction moves too: per unit log M it is ``m + 2 sum D^2 /
+(1 - D^2)``, about 14 at sigma = 1 instead of the true ``m = 2``, and at ``ent_coef`` 0.01 it is
+~15 times the policy gradient's own signal on M (which is noise at 128 episodes), so M grows in
+every run whatever it does to the return. ``"action_reparam"`` (``policy.mad_action_entropy``) is
+the same quantity with ``y = mu + sigma eps`` re-drawn from the stored ``eps``: unbiased in value
+and gradient.
 """
 from __future__ import annotations
 

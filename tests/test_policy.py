@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from envs.navigation import EnvParams, reset, reset_to, step
-from mad_gnn.policy import (VARIANTS, PolicyConfig, gaussian_entropy, log1m_tanh_sq,
+from mad_gnn.policy import (VARIANTS, PolicyConfig, gaussian_entropy, log1m_tanh_sq, mad_action_entropy,
                             mad_log_det_jacobian, mad_log_prob, make_policy, parameter_counts, reconstruct_direction)
 
 # Tests run small programs: XLA's backend optimisation level 0 halves compile time.
@@ -203,6 +203,63 @@ def test_action_entropy_estimate_is_the_entropy_of_u():
     assert float(gaussian_entropy(jnp.asarray(log_std), ())) - hist_h > 1.0  # the Jacobian term matters here
 
 
+def _gauss_hermite_mean(f, mean, std, order=200):
+    """``E f(y)`` for ``y ~ N(mean, std^2)`` by Gauss-Hermite quadrature (float64, near exact)."""
+    x, w = np.polynomial.hermite_e.hermegauss(order)
+    return float(np.sum(w * f(mean + std * x)) / np.sqrt(2 * np.pi))
+
+
+def _log1m_tanh_sq_f64(y):
+    a = np.abs(y)
+    return 2 * (np.log(2) - a - np.log1p(np.exp(-2 * a)))
+
+
+def test_reparameterised_action_entropy_is_unbiased_in_value_and_gradient():
+    """``mad_action_entropy`` (the ``"action_reparam"`` bonus): its mean over the noise is H(u), and
+    the mean of its gradient is the gradient of H(u). The reference is exact: H(u) is a sum of 1-D
+    terms ``H(y_k) + log M + E log(1 - tanh^2 y_k)``, computed by quadrature in float64, and
+    differentiated by central differences. The tolerance is 4 standard errors of the estimator's own
+    per-sample gradients. The original's at-sample estimator (``"action"``) has the right value but
+    a gradient in log M of ``m + 2 sum E[sinh^2 y]`` instead of ``m``, which is checked too."""
+    mean, log_std, m_val = np.array([0.4, -1.5]), np.array([0.3, -0.2]), 0.6
+    n = 400_000
+    noise = jnp.asarray(np.random.default_rng(3).normal(size=(n, 2)), jnp.float32)
+
+    def exact_h(mu, ls, mag):
+        return sum(0.5 * np.log(2 * np.pi * np.e) + ls[k] + np.log(mag)
+                   + _gauss_hermite_mean(_log1m_tanh_sq_f64, mu[k], np.exp(ls[k]))
+                   for k in range(2))
+
+    def one(theta, eps):  # theta = (mean (2), log_std (2), log M); one noise draw eps (2,)
+        return mad_action_entropy(theta[:2], theta[2:4], eps, jnp.exp(theta[4]), eps=0.0)
+
+    theta = jnp.asarray(np.concatenate([mean, log_std, [np.log(m_val)]]), jnp.float32)
+    est = jax.vmap(one, in_axes=(None, 0))(theta, noise)
+    h = exact_h(mean, log_std, m_val)
+    assert abs(float(est.mean()) - h) < 4 * float(est.std()) / np.sqrt(n), (float(est.mean()), h)
+    grads = np.asarray(jax.vmap(jax.grad(one), in_axes=(None, 0))(theta, noise), np.float64)
+    d = 1e-5
+    for j in range(5):
+        e = np.zeros(5)
+        e[j] = d
+        tp, tm = np.asarray(theta, np.float64) + e, np.asarray(theta, np.float64) - e
+        fd = (exact_h(tp[:2], tp[2:4], np.exp(tp[4])) - exact_h(tm[:2], tm[2:4], np.exp(tm[4]))) / (2 * d)
+        se = grads[:, j].std() / np.sqrt(len(grads))
+        assert abs(grads[:, j].mean() - fd) < 4 * se + 1e-4, (j, grads[:, j].mean(), fd, se)
+    np.testing.assert_allclose(grads[:, 4], 2.0, rtol=1e-5)  # d H / d log M = m, for every sample
+    # the at-sample estimator moves the stored u's reconstructed direction with M: biased in log M
+    clip = PolicyConfig().direction_clip
+    d_old = jnp.tanh(jnp.asarray(mean, jnp.float32) + jnp.exp(jnp.asarray(log_std, jnp.float32)) * noise[:20_000])
+
+    def at_sample(log_m):  # the stored direction re-expressed under a magnitude exp(log_m)
+        return jnp.mean(mad_log_det_jacobian(d_old * m_val / jnp.exp(log_m), jnp.full((20_000,), jnp.exp(log_m)),
+                                             eps=0.0, direction_clip=clip))
+
+    old = float(jax.grad(at_sample)(jnp.float32(np.log(m_val))))
+    bias = sum(_gauss_hermite_mean(lambda y: 2 * np.sinh(y) ** 2, mean[k], np.exp(log_std[k])) for k in range(2))
+    assert old > 2.0 + 0.5 * bias and bias > 2.0, (old, bias)
+
+
 def test_policy_entropy_kinds(setups):
     """``evaluate_sequence(entropy_kind="action")`` is the Gaussian entropy plus the log-det term of
     the stored direction, consistent with the log-prob: log pi(u) = log N(y) - log|det|. For
@@ -220,11 +277,20 @@ def test_policy_entropy_kinds(setups):
     log_n = np.sum(-0.5 * ((y - np.asarray(r.mean)) / np.exp(log_std)) ** 2 - log_std - 0.5 * np.log(2 * np.pi), -1)
     np.testing.assert_allclose(np.asarray(lp)[mask], (log_n - np.asarray(log_det))[mask], rtol=1e-3, atol=1e-3)
     assert np.all(np.asarray(ent_u)[~mask] == 0)
+    # the reparameterised estimate has the same value at unchanged parameters (it differs in its gradient)
+    _, ent_r = fast_jit(functools.partial(s["policy"].evaluate_sequence, entropy_kind="action_reparam"))(
+        s["params"], s["obs"], r)
+    inside = mask & np.all(np.abs(np.asarray(r.direction)) < 1 - clip, -1)
+    np.testing.assert_allclose(np.asarray(ent_r)[inside], np.asarray(ent_u)[inside], rtol=1e-4, atol=1e-4)
+    assert np.all(np.asarray(ent_r)[~mask] == 0)
     n = setups["no_stability"]
     _, e1 = n["evaluate"](n["params"], n["obs"], n["recs"])
     _, e2 = fast_jit(functools.partial(n["policy"].evaluate_sequence, entropy_kind="action"))(
         n["params"], n["obs"], n["recs"])
     np.testing.assert_array_equal(e1, e2)
+    _, e3 = fast_jit(functools.partial(n["policy"].evaluate_sequence, entropy_kind="action_reparam"))(
+        n["params"], n["obs"], n["recs"])
+    np.testing.assert_array_equal(e1, e3)
     with pytest.raises(ValueError, match="entropy kind"):
         s["policy"].entropy(None, None, mask, "bogus")
 

@@ -247,20 +247,30 @@ def test_each_environment_gets_its_own_reset_and_disturbances(batch):
     assert np.all(w[~real] == 0.0)
 
 
-def test_team_reward_credit_and_advantage_normalisation_with_padded_agents(batch):
-    """Every real agent is credited with the team reward at every step (GAE in float64 from the
-    stored team reward and values); the normalisation's statistics and the value normaliser see
-    only real agents; padded slots get advantage 0."""
-    _, _, traj, (adv, targets, vn, v), _ = batch
+@pytest.mark.parametrize("shared", [False, True])
+def test_reward_credit_and_advantage_normalisation_with_padded_agents(batch, shared):
+    """Every real agent is credited at every step with its own reward (``shared_reward=False``, the
+    default) or with the team reward (GAE in float64 from the stored rewards and values); the
+    normalisation's statistics and the value normaliser see only real agents; padded slots get
+    advantage 0. Both credits run on the same rollout."""
+    trainer, state, traj, _, _ = batch
+    assert not TINY.shared_reward
+    if shared:
+        trainer = make_trainer(TINY.replace(shared_reward=True))
+    adv, targets, vn, v = jax.jit(trainer.advantages)(state.params, traj, state.value_norm)
     mask = np.asarray(traj.obs.agent_mask)
     assert (~mask).any() and mask.any()
-    r, val = np.asarray(traj.team_reward, np.float64), np.asarray(v, np.float64)
+    val = np.asarray(v, np.float64)
+    r = (np.asarray(traj.team_reward, np.float64)[..., None] * np.ones_like(val) if shared
+         else np.asarray(traj.agent_reward, np.float64))
+    if not shared:  # the own rewards are the team reward's terms
+        np.testing.assert_allclose(np.where(mask, r, 0).sum(-1), np.asarray(traj.team_reward), rtol=1e-5, atol=1e-4)
     T = r.shape[0]
     raw = np.zeros_like(val)
     acc = np.zeros_like(val[0])
     for t in reversed(range(T)):
         nv = val[t + 1] if t + 1 < T else 0.0
-        acc = r[t][:, None] + TINY.gamma * nv - val[t] + TINY.gamma * TINY.gae_lambda * acc
+        acc = r[t] + TINY.gamma * nv - val[t] + TINY.gamma * TINY.gae_lambda * acc
         raw[t] = acc
     np.testing.assert_allclose(np.asarray(targets)[mask], (raw + val)[mask], rtol=1e-4, atol=1e-3)
     a = np.asarray(adv)

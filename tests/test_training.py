@@ -75,7 +75,7 @@ def test_mad_updates_stay_proximal():
 
 @pytest.mark.slow
 def test_default_config_at_n5_keeps_up_with_the_original_implementation():
-    """The default configuration at N=5 with the shared team reward, 1 seed, 200k env steps (64
+    """The default configuration at N=5 (own-reward credit), 1 seed, 200k env steps (64
     updates; about 15 min on a 2-core CPU): the mean return of the updates within 8k steps of
     100k and of 200k is at least the original implementation's mean over its seeds there
     (../shared/reference/authors_learning_curves.csv: -43 and +27), and no update is non-finite.
