@@ -22,6 +22,11 @@ Order of operations in ``step`` (matching the original numpy implementation):
   2. v <- v (1 - damping) + force / mass * dt;  speed clipped to ``max_speed``;  p <- p + v dt;
   3. the disturbance ``w_t = std * N(0, I) * exp(-decay * t)`` is added to [p, v];
   4. rewards, collisions and observations are computed on the new state.
+
+Communication faults (``EnvParams.comm_radius``, ``link_drop_prob``) act on the graph the policy
+sees (``Observation.adj``), never on the physics: the paper's support matrix ``S_c`` changes
+(Theorem 2's ``Delta S``), the plant does not. Dropped links are drawn from a key derived from
+the key ``reset``/``step`` receive (``link_key``), so the functions stay pure.
 """
 from __future__ import annotations
 
@@ -55,6 +60,13 @@ class EnvParams:
     the *model* that the disturbance observer uses (paper, Theorem 1: ``w_t = x_t - f(x_{t-1},
     u_{t-1})``); ``None`` means "same as the simulated physics". Setting them apart from
     ``mass``/``damping``/``sensitivity`` simulates model mismatch.
+
+    The communication graph (``Observation.adj``, the paper's ``G_c``) links two active entities
+    closer than ``comm_radius`` (``edge_radius`` in run directories saved before the rename;
+    ``mad_gnn.checkpoint.read_config`` maps it). With ``link_drop_prob = p > 0`` every link is
+    dropped independently with probability p at every step (both directions together when
+    ``link_drop_symmetric``, else each direction on its own). Both options can differ between
+    training and evaluation: the policy's parameters do not depend on the graph.
     """
 
     max_agents: int = 5
@@ -75,7 +87,9 @@ class EnvParams:
     goal_reward: float = 5.0
     collision_penalty: float = 5.0
     episode_length: int = 25
-    edge_radius: float = 1.0
+    comm_radius: float = 1.0  # communication radius of G_c
+    link_drop_prob: float = 0.0  # probability that a link is down at a step
+    link_drop_symmetric: bool = True  # a dropped link is dropped in both directions
     disturbance_std: float = 0.1
     disturbance_decay: float = 0.1
     placement_candidates: int = 64  # bounded rejection sampling at reset
@@ -96,7 +110,7 @@ class EnvParams:
         need(self.episode_length >= 1, "episode_length", "must be >= 1")
         need(self.placement_candidates >= 1, "placement_candidates", "must be >= 1")
         positive = ("world_size", "agent_radius", "goal_radius", "obstacle_radius", "mass", "dt",
-                    "max_speed", "contact_margin", "edge_radius")
+                    "max_speed", "contact_margin", "comm_radius")
         for name in positive:
             v = getattr(self, name)
             need(isinstance(v, (int, float)) and np.isfinite(v) and v > 0, name, "must be a finite number > 0")
@@ -107,6 +121,10 @@ class EnvParams:
             need(isinstance(v, (int, float)) and np.isfinite(v) and v >= 0, name, "must be a finite number >= 0")
         need(self.damping <= 1, "damping", "must be in [0, 1]")
         need(0 < self.spawn_fraction <= 1, "spawn_fraction", "must be in (0, 1]")
+        p = self.link_drop_prob
+        need(isinstance(p, (int, float, np.floating)) and not isinstance(p, bool) and np.isfinite(p) and 0 <= p <= 1,
+             "link_drop_prob", "must be a number in [0, 1]")
+        need(isinstance(self.link_drop_symmetric, (bool, np.bool_)), "link_drop_symmetric", "must be a bool")
         for name in ("nominal_mass", "nominal_damping", "nominal_sensitivity"):
             v = getattr(self, name)
             need(v is None or (np.isfinite(v) and v >= 0 and (name != "nominal_mass" or v > 0)),
@@ -162,7 +180,7 @@ class Observation:
     entity_feats: jax.Array  # (E, 7) [v_j, p_j, g_j, type_j] in world frame, 0 for inactive entities
     entity_type: jax.Array  # (E,) int32
     edge_dist: jax.Array  # (E, E) pairwise distance on edges, 0 elsewhere
-    adj: jax.Array  # (E, E) bool, 0 < d < edge_radius between active entities
+    adj: jax.Array  # (E, E) bool, 0 < d < comm_radius between active entities, minus dropped links
     entity_mask: jax.Array  # (E,) bool
     agent_mask: jax.Array  # (A,) bool
     disturbance: jax.Array  # (A, 4) w_t = e_t - f_nom(e_{t-1}, u_{t-1}), w_0 = e_0
@@ -276,15 +294,17 @@ def reset(key: jax.Array, params: EnvParams, num_agents) -> tuple[EnvState, Obse
                        active, params.placement_candidates)
     goal_pos = _place(k_goal, A, inner, params.goal_radius, obstacle_pos, obs_r, obs_m,
                       active, params.placement_candidates)
-    return _initial_state(params, agent_pos, goal_pos, obstacle_pos, n)
+    return _initial_state(params, agent_pos, goal_pos, obstacle_pos, n, key)
 
 
-def reset_to(params: EnvParams, agent_pos, goal_pos, obstacle_pos, num_agents=None) -> tuple[EnvState, Observation]:
+def reset_to(params: EnvParams, agent_pos, goal_pos, obstacle_pos, num_agents=None,
+             key: jax.Array | None = None) -> tuple[EnvState, Observation]:
     """A state from given positions, with zero velocities.
 
     ``agent_pos`` and ``goal_pos`` are ``(N, 2)`` with N <= max_agents (padded here), or, when
     ``num_agents`` is given, already padded to ``(max_agents, 2)`` with ``num_agents`` as data.
-    ``obstacle_pos`` is ``(num_obstacles, 2)``.
+    ``obstacle_pos`` is ``(num_obstacles, 2)``. ``key`` draws the dropped links of the first
+    observation; it is needed only when ``params.link_drop_prob > 0``.
     """
     agent_pos, goal_pos, obstacle_pos = (jnp.asarray(x, _float_dtype()) for x in (agent_pos, goal_pos, obstacle_pos))
     A, M = params.max_agents, params.num_obstacles
@@ -306,17 +326,17 @@ def reset_to(params: EnvParams, agent_pos, goal_pos, obstacle_pos, num_agents=No
         raise ValueError(f"with num_agents given, agent_pos must be padded to ({A}, 2), got {agent_pos.shape}")
     n = _check_num_agents(num_agents, params)
     mask = (jnp.arange(A) < n)[:, None]
-    return _initial_state(params, agent_pos * mask, goal_pos * mask, obstacle_pos, n)
+    return _initial_state(params, agent_pos * mask, goal_pos * mask, obstacle_pos, n, key)
 
 
-def _initial_state(params, agent_pos, goal_pos, obstacle_pos, n):
+def _initial_state(params, agent_pos, goal_pos, obstacle_pos, n, key=None):
     A = params.max_agents
     vel = jnp.zeros_like(agent_pos)
     mask = (jnp.arange(A) < n)[:, None]
     w0 = jnp.concatenate([agent_pos - goal_pos, vel], axis=-1) * mask  # w_0 = e_0
     state = EnvState(agent_pos=agent_pos, agent_vel=vel, goal_pos=goal_pos, obstacle_pos=obstacle_pos,
                      num_agents=jnp.asarray(n, jnp.int32), t=jnp.zeros((), jnp.int32), disturbance=w0)
-    return state, observe(state, params)
+    return state, observe(state, params, _graph_key(key, params))
 
 
 # --------------------------------------------------------------------------------------------
@@ -338,11 +358,19 @@ def _contact_forces(params: EnvParams, agent_pos, obstacle_pos, agent_mask):
     return jnp.stack([(scale * dx).sum(axis=1), (scale * dy).sum(axis=1)], axis=-1)
 
 
-def physics(params: EnvParams, state: EnvState, action: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """The noise-free map ``(p, v), u -> (p', v')``: f in the paper's eq. (1)."""
+def physics(params: EnvParams, state: EnvState, action: jax.Array, mass=None, damping=None,
+            sensitivity=None) -> tuple[jax.Array, jax.Array]:
+    """The noise-free map ``(p, v), u -> (p', v')``: f in the paper's eq. (1).
+
+    ``mass``, ``damping``, ``sensitivity`` (may be traced) replace the values of ``params``: a
+    model ``f_nom`` whose constants are data, so a sweep over model mismatch is one program.
+    """
+    mass = params.mass if mass is None else mass
+    damping = params.damping if damping is None else damping
+    sensitivity = params.sensitivity if sensitivity is None else sensitivity
     mask = state.agent_mask
-    force = params.sensitivity * action + _contact_forces(params, state.agent_pos, state.obstacle_pos, mask)
-    vel = state.agent_vel * (1.0 - params.damping) + force / params.mass * params.dt
+    force = sensitivity * action + _contact_forces(params, state.agent_pos, state.obstacle_pos, mask)
+    vel = state.agent_vel * (1.0 - damping) + force / mass * params.dt
     speed = _safe_norm(vel)
     over = speed > params.max_speed
     vel = jnp.where(over[:, None], vel / jnp.where(over, speed, 1.0)[:, None] * params.max_speed, vel)
@@ -361,7 +389,9 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams, 
     """Advance one step: ``x_t = f(x_{t-1}, u_{t-1}) + w_t`` (paper, eq. 1).
 
     Args:
-      key: PRNG key for the disturbance (unused when ``disturbance`` is given).
+      key: PRNG key for the disturbance (unused when ``disturbance`` is given) and, when
+        ``params.link_drop_prob > 0``, for the dropped links (``link_key(key)``, a stream
+        independent of the disturbance's): pass a fresh key at every step.
       action: ``(max_agents, 2)`` control u, before the sensitivity factor. An agent whose
         action has a NaN or inf applies no force this step (so it cannot poison the others
         through contact forces) and is flagged in ``info.nonfinite_action``.
@@ -400,7 +430,7 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams, 
     rewards, info = _rewards(params, new_state)
     info = info.replace(nonfinite_action=nonfinite & mask)
     done = t >= params.episode_length
-    return new_state, observe(new_state, params), rewards, rewards.sum(), done, info
+    return new_state, observe(new_state, params, _graph_key(key, params)), rewards, rewards.sum(), done, info
 
 
 def _rewards(params: EnvParams, state: EnvState) -> tuple[jax.Array, StepInfo]:
@@ -438,17 +468,64 @@ def entity_arrays(state: EnvState, params: EnvParams):
     return pos, vel, goal, etype, emask
 
 
-def observe(state: EnvState, params: EnvParams) -> Observation:
-    """Observation of every agent, and the ego-independent graph of the environment."""
+# ``fold_in`` salt of the link-drop stream. A large constant: ``split(key, n)`` hashes small
+# counters, so ``fold_in(key, 3)`` would share a word with ``split(key, 3)[0]``.
+_LINK_SALT = 0x4C494E4B  # "LINK"
+
+
+def link_key(key: jax.Array) -> jax.Array:
+    """The key of the dropped links, derived from the key of ``reset``/``step``: the disturbance
+    and the placements are drawn from ``key`` exactly as without faults."""
+    return jax.random.fold_in(key, _LINK_SALT)
+
+
+def _graph_key(key, params: EnvParams):
+    return link_key(key) if key is not None and params.link_drop_prob > 0 else None
+
+
+def dropped_links(key: jax.Array, num_entities: int, prob, symmetric=True) -> jax.Array:
+    """``(E, E)`` bool, true where the link ``j -> i`` is down: each link independently with
+    probability ``prob``; with ``symmetric`` the pair ``i <-> j`` shares one draw. ``prob`` and
+    ``symmetric`` may be traced (a sweep over them is one program); ``prob = 1`` drops every link."""
+    u = jax.random.uniform(key, (num_entities, num_entities))  # in [0, 1): u < 0 never, u < 1 always
+    upper = jnp.triu(jnp.ones((num_entities, num_entities), bool), 1)
+    u = jnp.where(symmetric, jnp.where(upper, u, u.T), u)
+    return u < prob
+
+
+def communication_graph(pos: jax.Array, entity_mask: jax.Array, comm_radius, link_drop_prob=0.0, key=None,
+                        symmetric=True) -> tuple[jax.Array, jax.Array]:
+    """The communication graph ``G_c`` the policy sees: ``(adj, edge_dist)``, both ``(E, E)``.
+
+    ``adj[i, j]``: i hears j, i.e. two distinct active entities closer than ``comm_radius`` whose
+    link is not dropped (``dropped_links``); ``edge_dist`` is their distance on links, 0 elsewhere.
+    Every argument but ``pos``'s shape may be traced. A concrete ``link_drop_prob == 0`` draws
+    nothing, so the graph is bit for bit the fault-free one.
+    """
+    *_, dist = _pairwise(pos, pos)
+    adj = (dist > 0) & (dist < comm_radius) & entity_mask[:, None] & entity_mask[None, :]
+    if not (_is_concrete(link_drop_prob) and float(np.asarray(link_drop_prob)) == 0.0):
+        if key is None:
+            raise ValueError("a key is needed to drop links (link_drop_prob > 0): pass the key of reset/step")
+        adj = adj & ~dropped_links(key, pos.shape[0], link_drop_prob, symmetric)
+    return adj, jnp.where(adj, dist, 0.0)
+
+
+def observe(state: EnvState, params: EnvParams, key: jax.Array | None = None) -> Observation:
+    """Observation of every agent, and the ego-independent graph of the environment.
+
+    ``key`` draws the dropped links (``link_key`` of the reset/step key); only needed when
+    ``params.link_drop_prob > 0``.
+    """
     mask = state.agent_mask
     pos, vel, goal, etype, emask = entity_arrays(state, params)
     feats = jnp.concatenate([vel, pos, goal, etype.astype(pos.dtype)[:, None]], axis=-1)
-    *_, dist = _pairwise(pos, pos)
-    adj = (dist > 0) & (dist < params.edge_radius) & emask[:, None] & emask[None, :]
+    adj, edge_dist = communication_graph(pos, emask, params.comm_radius, params.link_drop_prob, key,
+                                         params.link_drop_symmetric)
     agent_obs = jnp.concatenate([state.agent_vel, state.agent_pos, state.goal_pos - state.agent_pos], -1)
     return Observation(
         agent_obs=jnp.where(mask[:, None], agent_obs, 0.0), entity_feats=jnp.where(emask[:, None], feats, 0.0),
-        entity_type=etype, edge_dist=jnp.where(adj, dist, 0.0), adj=adj, entity_mask=emask, agent_mask=mask,
+        entity_type=etype, edge_dist=edge_dist, adj=adj, entity_mask=emask, agent_mask=mask,
         disturbance=state.disturbance, t=state.t)
 
 

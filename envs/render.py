@@ -31,7 +31,7 @@ def draw_state(state: EnvState, params: EnvParams, ax=None, show_edges: bool = T
     if show_edges:
         pos = np.concatenate([a, g, o])
         d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
-        i, j = np.nonzero(np.triu((d > 0) & (d < params.edge_radius), 1))
+        i, j = np.nonzero(np.triu((d > 0) & (d < params.comm_radius), 1))
         # agent-to-anything edges only: these are the links an agent communicates over
         keep = i < n
         ax.add_collection(LineCollection(np.stack([pos[i[keep]], pos[j[keep]]], 1), colors="0.8", lw=0.5, zorder=0))

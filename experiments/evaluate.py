@@ -1,6 +1,7 @@
 """Evaluate a trained run on other team sizes, as one vmapped program.
 
-``python -m experiments.evaluate --run runs/<name> --n 5 7 10 20 50 --episodes 100``
+``python -m experiments.evaluate --run runs/<name> --n 5 7 10 20 50 --episodes 100
+[--env comm_radius=0.25 link_drop_prob=0.1]``
 
 Deterministic actions, disturbance on. Per N: mean and std of the team return per episode, the
 goal-reach rate and collisions per agent, for every seed of the run (and their mean and std).
@@ -17,7 +18,7 @@ import time
 import jax
 import numpy as np
 
-from experiments.bench_common import machine, print_table
+from experiments.bench_common import machine, parse_override, print_table
 from mad_gnn import checkpoint as ckpt
 from mad_gnn.evaluate import check_sizes, evaluate
 from mad_gnn.ppo import make_trainer
@@ -58,10 +59,14 @@ def main(argv=None):
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=1234, help="evaluation seed (independent of training seeds)")
     ap.add_argument("--chunk", type=int, default=64, help="episodes per vectorised chunk (memory bound)")
+    ap.add_argument("--env", nargs="+", default=[], metavar="FIELD=VALUE",
+                    help="scenario options at evaluation time (envs.navigation.EnvParams), e.g. comm_radius=0.25")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     try:
         config, state, step = load_run(args.run)
+        env_overrides = dict(parse_override(f"env.{o}") for o in args.env)
+        config = config.replace(**env_overrides) if env_overrides else config
         check_sizes(config, args.n)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -71,13 +76,15 @@ def main(argv=None):
     rows = [summarize_seeds(per_seed, n) for n in args.n]
     wall = time.perf_counter() - t0
     print(f"{args.run} ({config.variant}, trained at N={config.num_agents}, update {step}, {config.num_seeds} seed(s)); "
-          f"{args.episodes} episodes per N, deterministic, disturbance on; {wall:.0f} s")
+          f"{args.episodes} episodes per N, deterministic, disturbance on; {wall:.0f} s"
+          + (f"; scenario overrides {env_overrides}" if env_overrides else ""))
     print_table(rows, [("N", "N"), ("return_mean", "return"), ("return_std_episodes", "std (episodes)"),
                        ("return_std_seeds", "std (seeds)"), ("return_per_agent", "return/agent"),
                        ("goal_reach_rate", "goal reach"), ("collisions_per_agent", "collisions/agent")])
     out = pathlib.Path(args.out) if args.out else pathlib.Path(args.run) / "eval.json"
     out.write_text(json.dumps({"run": str(args.run), "variant": config.variant, "train_n": config.num_agents,
                                "update": step, "episodes": args.episodes, "seed": args.seed, "wall_s": wall,
+                               "env_overrides": env_overrides,
                                "machine": machine(), "rows": rows, "per_seed": [list(ps.values()) for ps in per_seed]},
                               indent=2))
     print(f"wrote {out}")

@@ -40,7 +40,9 @@ def write_config(run_dir: pathlib.Path, config: TrainConfig) -> None:
 
 # fields that runs saved before they existed had, with the value they had then
 LEGACY_VALUES = {"policy.graph": "ego", "policy.critic_time": False, "policy.critic_layer_norm": False,
-                 "entropy_bonus": "gaussian"}
+                 "entropy_bonus": "gaussian", "env.link_drop_prob": 0.0}
+# fields renamed since, old name -> new name (same group, same meaning)
+RENAMED_FIELDS = {"env.edge_radius": "env.comm_radius"}
 
 
 def read_config(run_dir: pathlib.Path) -> TrainConfig:
@@ -48,6 +50,14 @@ def read_config(run_dir: pathlib.Path) -> TrainConfig:
     if not path.exists():
         raise CheckpointError(f"{run_dir} is not a run directory: {path} is missing")
     saved = json.loads(path.read_text())
+    for old, new in RENAMED_FIELDS.items():
+        group, _, old_field = old.rpartition(".")
+        holder = saved.get(group) if group else saved
+        if isinstance(holder, dict) and old_field in holder:
+            new_field = new.rpartition(".")[2]
+            if new_field in holder:
+                raise CheckpointError(f"{path} has both {old!r} and its new name {new!r}")
+            holder[new_field] = holder.pop(old_field)
     # a field added after a run was saved takes the value that run had, not today's default: e.g.
     # the actor's parameters have the same shapes in both graph modes, so reading an ego-graph run
     # as "scene" would silently change its policy

@@ -100,7 +100,7 @@ def test_scene_mode_only_hears_the_communication_graph(scene_policy):
     """Two clusters farther apart than the communication radius: moving the far cluster's entities
     (within it) leaves the near agents' outputs unchanged, since no message crosses the gap."""
     _, params, outputs = scene_policy
-    env = dataclasses.replace(ENV, edge_radius=0.5)
+    env = dataclasses.replace(ENV, comm_radius=0.5)
     near = np.array([[-0.9, -0.9], [-0.8, -0.9]])
     far = np.array([[0.6, 0.6], [0.7, 0.5]])
     goals = np.concatenate([near + 0.05, far - 0.05])
