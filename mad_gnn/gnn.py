@@ -455,3 +455,55 @@ def magnitude_gnn_gain_bound(params, max_degree, self_loops: bool = True, heads:
         gamma = gamma * (root_c * agg + root)
         i += 1
     return gamma
+
+
+def _layer_norms(layer, heads: int):
+    """``(||W_h||_2 for every head, ||B||_2)`` of one ``ZeroPreservingAttention`` layer."""
+    wv = layer["value"]["kernel"]
+    f_in, hc = wv.shape
+    wv = wv.reshape(f_in, heads, hc // heads)
+    w = jnp.stack([spectral_norm(wv[:, h, :]) for h in range(heads)])
+    b = spectral_norm(layer["root"]["kernel"]) if "root" in layer else jnp.zeros(())
+    return w, b
+
+
+def magnitude_gnn_perturbation_terms(params, params_hat, max_degree, max_degree_hat=None, self_loops: bool = True,
+                                     heads: int = 1) -> dict:
+    """Lemma 1's constants for two ``MagnitudeGNN``s ``Phi`` (``params``) and ``Phi_hat`` (``params_hat``).
+
+    Paper, Lemma 1: ``||Phi(X) - Phi_hat(X)|| <= L_sigma^L ||X|| sum_i Delta_i prod_{j>i} rho_j
+    prod_{v<i} zeta_v`` with ``rho_j = ||S|| ||W^j|| + ||B^j||``, ``zeta_v = ||S_hat|| ||W_hat^v|| +
+    ||B_hat^v||`` and ``Delta_i = ||dS|| ||dW^i|| + ||dS|| ||W^i|| + ||dB^i|| + ||S|| ||dW^i||``.
+    Here ``||.||`` is the Frobenius norm on node features and the l2 operator norm on matrices
+    (``||S H W||_F <= ||S||_2 ||H||_F ||W||_2``, smaller than the paper's element-wise norms, so
+    still a bound); ``L_sigma = 1`` (ReLU between layers, none after the last); with several heads
+    every ``||W||`` term is the mean over heads (the layer averages them).
+
+    The support ``S`` is the attention matrix, which depends on the layer's input and on the graph,
+    so it cannot be held fixed: it is bounded for every graph of maximum degree ``max_degree``
+    (``||S||_2 <= sqrt(c)``, ``c = max_degree + 1`` with self loops, see ``magnitude_gnn_gain_bound``),
+    ``S_hat`` likewise with ``max_degree_hat`` (default the same), and ``||dS||_2 <= ||S||_2 +
+    ||S_hat||_2``. The bound therefore covers any change of topology between the two runs.
+
+    Returns ``{"rho", "zeta", "delta"}`` (one entry per layer), ``"lemma"`` (the sum above, the
+    factor of ``||X||``) and ``"gain_hat" = prod_v zeta_v`` (``gamma(Phi_hat)``, Corollary 1).
+    """
+    loops = 1.0 if self_loops else 0.0
+    s = jnp.sqrt(jnp.maximum(jnp.asarray(max_degree, jnp.float32) + loops, 0.0))
+    s_hat = s if max_degree_hat is None else jnp.sqrt(jnp.maximum(jnp.asarray(max_degree_hat, jnp.float32) + loops, 0.0))
+    d_s = s + s_hat
+    rho, zeta, delta = [], [], []
+    i = 0
+    while f"layers_{i}" in params:
+        layer, layer_hat = params[f"layers_{i}"], params_hat[f"layers_{i}"]
+        w, b = _layer_norms(layer, heads)
+        w_hat, b_hat = _layer_norms(layer_hat, heads)
+        diff = jax.tree_util.tree_map(lambda x, y: y - x, layer, layer_hat)
+        d_w, d_b = _layer_norms(diff, heads)
+        rho.append(s * jnp.mean(w) + b)
+        zeta.append(s_hat * jnp.mean(w_hat) + b_hat)
+        delta.append(jnp.mean(d_s * d_w + d_s * w + s * d_w) + d_b)
+        i += 1
+    lemma = sum(delta[i] * math.prod(rho[i + 1:]) * math.prod(zeta[:i]) for i in range(len(delta)))
+    return {"rho": jnp.stack(rho), "zeta": jnp.stack(zeta), "delta": jnp.stack(delta), "lemma": lemma,
+            "gain_hat": math.prod(zeta)}

@@ -240,3 +240,20 @@ def ssm_gain_bound(ssm_params) -> jax.Array:
     """Upper bound on the l2 gain of ``StableSSM``: ``gamma(NN) gamma(LRU) + ||F||_2``."""
     return nn_gain_bound(ssm_params) * lru_gain_bound(ssm_params["lru"]) + jnp.linalg.norm(
         ssm_params["skip"]["kernel"], 2)
+
+
+# max_x d/dx [x sigmoid(x)] = 1.09984 (at x = 2.3994): SiLU's Lipschitz constant, > 1, unlike its
+# gain (|SiLU(x)| <= |x|); a bound on the *difference* of two outputs needs it
+SILU_LIPSCHITZ = 1.0998394
+
+
+def ssm_lipschitz_bound(ssm_params) -> jax.Array:
+    """Upper bound on the incremental l2 gain of ``StableSSM``: ``||SSM(z) - SSM(z_hat)|| <= L ||z - z_hat||``.
+
+    ``L = ||W_3|| ||W_2|| Lip(SiLU) ||W_1|| gamma(LRU) + ||F||`` (ReLU is 1-Lipschitz; the LRU is
+    linear, so its gain is its incremental gain). This is the ``gamma(LRU)`` that Theorem 2 needs
+    in front of ``||Phi(w) - Phi_hat(w)||``; ``ssm_gain_bound`` (no SiLU factor) serves for
+    ``||SSM(z)||`` itself.
+    """
+    return SILU_LIPSCHITZ * nn_gain_bound(ssm_params) * lru_gain_bound(ssm_params["lru"]) + jnp.linalg.norm(
+        ssm_params["skip"]["kernel"], 2)
