@@ -28,6 +28,7 @@ help:
 	@echo "make paper-eval | paper-report | paper-stability | paper-gifs   one part of it, from the runs already trained"
 	@echo "make fig-stability [RUN_OURS=runs/<mad_gnn run>] [RUN_NOSTAB=runs/<no_stability run>]   paper Fig. 1"
 	@echo "make gifs RUN_DIR=runs/<name>   one deterministic episode per N as GIFs (ARGS='--n 5 20 --seed 0')"
+	@echo "make robustness [ROBUST_RUNS='runs/<mad_gnn run> runs/<no_stability run>']   Theorem 2 measured (issue 11)"
 
 # The environment is (re)built whenever pyproject.toml changes.
 $(STAMP): pyproject.toml
@@ -102,3 +103,12 @@ paper-stability: $(STAMP)
 
 paper-gifs: $(STAMP)
 	for v in mad_gnn no_stability; do $(RUN) -m experiments.gifs --run $(PAPER_RUNS)_$${v}_n5_s5 --n 5 20 --seed 0 || exit 1; done
+
+# Theorem 2 measured (issue 11): topology faults, weight perturbations, model mismatch, disturbance
+# scale, for untrained policies or the given runs; deterministic directions, then ours with the
+# adversarial direction (|D| = 1 away from the goal). Writes experiments/results/robustness*.{json,md,png}.
+ROBUST_RUNS ?=
+.PHONY: robustness
+robustness: $(STAMP)
+	$(RUN) -m experiments.robustness $(if $(ROBUST_RUNS),--run $(ROBUST_RUNS)) $(ARGS)
+	$(RUN) -m experiments.robustness --directions adversarial $(if $(ROBUST_RUNS),--run $(ROBUST_RUNS)) $(ARGS)

@@ -1,0 +1,382 @@
+"""Issue 11: communication faults as scenario options, the pieces of Theorem 2's bound, and a small
+version of every robustness experiment (``experiments/robustness.py``) asserting its properties."""
+import dataclasses
+import functools
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import navigation as nav
+from envs.navigation import EnvParams
+from experiments import robustness as rb
+from mad_gnn import checkpoint as ckpt
+from mad_gnn.config import TrainConfig
+from mad_gnn.gnn import MagnitudeGNN, magnitude_gnn_gain_bound, magnitude_gnn_perturbation_terms
+from mad_gnn.lru import StableSSM, ssm_lipschitz_bound
+from mad_gnn.policy import PolicyConfig, make_policy
+
+# Tests run small programs: XLA's backend optimisation level 0 halves compile time.
+fast_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
+ENV = EnvParams(max_agents=6, num_obstacles=2)
+
+
+def radius_graph(state, params):
+    """Today's rule, in numpy: active entities closer than the radius (and apart)."""
+    pos = np.concatenate([np.asarray(state.agent_pos), np.asarray(state.goal_pos), np.asarray(state.obstacle_pos)])
+    n, A = int(state.num_agents), params.max_agents
+    mask = np.r_[np.arange(A) < n, np.arange(A) < n, np.ones(params.num_obstacles, bool)]
+    d = np.sqrt(((pos[:, None] - pos[None]) ** 2).sum(-1))
+    adj = (d > 0) & (d < params.comm_radius) & mask[:, None] & mask[None, :]
+    return adj, d
+
+
+@functools.lru_cache(maxsize=None)
+def episode_fn(params, steps):
+    """One compiled program per scenario: reset and ``steps`` random-action steps."""
+    def run(key):
+        k0, key = jax.random.split(key)
+        first = nav.reset(k0, params, 4)
+
+        def body(c, k):
+            k_a, k_s = jax.random.split(k)
+            a = jax.random.uniform(k_a, (params.max_agents, 2), minval=-1, maxval=1)
+            state, obs, *_ = nav.step(k_s, c[0], a, params)
+            return (state, obs), (state, obs)
+
+        return first, jax.lax.scan(body, first, jax.random.split(key, steps))[1]
+    return fast_jit(run)
+
+
+def some_steps(params, seed=0, steps=3):
+    """``[(state, obs)]`` after reset and a few random steps; the keys depend only on ``seed``."""
+    first, traj = jax.device_get(episode_fn(params, steps)(jax.random.PRNGKey(seed)))
+    return [first] + [jax.tree.map(lambda x: x[t], traj) for t in range(steps)]
+
+
+# --------------------------------------------------------------------------------------------
+# the scenario options
+
+
+def test_zero_drop_is_todays_radius_graph_bit_for_bit():
+    faultless = some_steps(ENV)
+    zero = some_steps(dataclasses.replace(ENV, link_drop_prob=0.0, link_drop_symmetric=False))
+    for (s, o), (s0, o0) in zip(faultless, zero):
+        adj, d = radius_graph(s, ENV)
+        np.testing.assert_array_equal(np.asarray(o.adj), adj)
+        np.testing.assert_allclose(np.asarray(o.edge_dist), np.where(adj, d, 0.0), atol=1e-6)
+        jax.tree.map(np.testing.assert_array_equal, (s, o), (s0, o0))  # every output, bit for bit
+
+
+@pytest.mark.parametrize("radius", [0.25, 2.0])
+def test_radius_sets_the_graph(radius):
+    params = dataclasses.replace(ENV, comm_radius=radius)
+    for s, _ in some_steps(ENV):
+        np.testing.assert_array_equal(nav.observe(s, params).adj, radius_graph(s, params)[0])
+
+
+def test_drop_one_means_no_agent_hears_another():
+    params = dataclasses.replace(ENV, link_drop_prob=1.0)
+    for t, (s, o) in enumerate(some_steps(ENV)):
+        assert np.asarray(o.adj).any()  # there are links to drop
+        o = nav.observe(s, params, jax.random.PRNGKey(t))
+        assert not np.asarray(o.adj).any() and not np.asarray(o.edge_dist).any()
+
+
+def test_faults_change_the_graph_and_nothing_else():
+    """Same state, action and key: the physics, disturbance, rewards and features are those of the
+    fault-free scenario; the graph is a subgraph of the radius graph, and changes from step to step."""
+    params = dataclasses.replace(ENV, link_drop_prob=0.5)
+    faulty, clean = some_steps(params), some_steps(ENV)
+    kept = []
+    for (s, o), (s0, o0) in zip(faulty, clean):
+        jax.tree.map(np.testing.assert_array_equal, s, s0)
+        np.testing.assert_array_equal(o.entity_feats, o0.entity_feats)
+        np.testing.assert_array_equal(o.disturbance, o0.disturbance)
+        adj, adj0 = np.asarray(o.adj), np.asarray(o0.adj)
+        assert not (adj & ~adj0).any()
+        np.testing.assert_array_equal(adj, adj.T)  # symmetric by default
+        np.testing.assert_array_equal(np.asarray(o.edge_dist), np.where(adj, np.asarray(o0.edge_dist), 0.0))
+        kept.append(adj[adj0])
+    assert 0 < np.concatenate(kept).mean() < 1
+    assert len({a.tobytes() for a in kept}) > 1  # a fresh draw at every step
+
+
+def test_dropped_links_statistics():
+    """Independent per link at rate p; symmetric pairs share a draw; nested in p for one key."""
+    E, keys = 60, jax.random.split(jax.random.PRNGKey(0), 20)
+    off = ~np.eye(E, dtype=bool)
+    draw = jax.jit(jax.vmap(nav.dropped_links, (0, None, None, None)), static_argnums=1)
+    sym, asym = np.asarray(draw(keys, E, 0.3, True)), np.asarray(draw(keys, E, 0.3, False))
+    for d in (sym, asym):
+        assert abs(d[:, off].mean() - 0.3) < 0.01
+    assert (sym == sym.transpose(0, 2, 1)).all()
+    both = (asym & asym.transpose(0, 2, 1))[:, off].mean()
+    assert abs(both - 0.09) < 0.01  # the two directions are independent: p^2
+    low = np.asarray(draw(keys, E, 0.1, True))
+    assert not (low & ~sym).any()
+    assert not np.asarray(draw(keys, E, 0.0, False)).any() and np.asarray(draw(keys, E, 1.0, False)).all()
+
+
+@pytest.mark.parametrize("bad, field", [
+    (dict(link_drop_prob=-0.1), "link_drop_prob"), (dict(link_drop_prob=1.5), "link_drop_prob"),
+    (dict(link_drop_prob=float("nan")), "link_drop_prob"), (dict(link_drop_prob=True), "link_drop_prob"),
+    (dict(link_drop_prob="0.5"), "link_drop_prob"), (dict(link_drop_symmetric=1), "link_drop_symmetric"),
+    (dict(comm_radius=0.0), "comm_radius"), (dict(comm_radius=-1.0), "comm_radius"),
+    (dict(comm_radius=float("inf")), "comm_radius"),
+])
+def test_bad_fault_options_name_the_field(bad, field):
+    with pytest.raises(ValueError, match=f"EnvParams.{field}"):
+        EnvParams(**bad)
+
+
+def test_dropping_links_needs_a_key():
+    params = dataclasses.replace(ENV, link_drop_prob=0.5)
+    state, _ = some_steps(ENV)[0]
+    with pytest.raises(ValueError, match="key"):
+        nav.observe(state, params)
+    pos = np.zeros((3, 2)) + np.arange(3)[:, None] * 0.3
+    with pytest.raises(ValueError, match="key"):
+        nav.reset_to(params, pos, -pos, np.ones((2, 2)))
+    nav.reset_to(params, pos, -pos, np.ones((2, 2)), key=jax.random.PRNGKey(1))
+
+
+def test_runs_saved_with_edge_radius_read_as_comm_radius(tmp_path):
+    saved = TrainConfig().to_dict()
+    saved["env"]["edge_radius"] = saved["env"].pop("comm_radius") * 0.7
+    for name in ("link_drop_prob", "link_drop_symmetric"):
+        del saved["env"][name]
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    old = ckpt.read_config(tmp_path)
+    assert old.env.comm_radius == pytest.approx(0.7) and old.env.link_drop_prob == 0.0
+    saved["env"]["comm_radius"] = 1.0
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    with pytest.raises(ckpt.CheckpointError, match="edge_radius"):
+        ckpt.read_config(tmp_path)
+
+
+def test_the_experiments_data_path_equals_the_scenario_options():
+    """``robustness`` sweeps the faults and the model as data; they must be what ``EnvParams`` does."""
+    spec = rb.stack_specs([{"spec": dict(comm_radius=0.5, link_drop_prob=0.3, link_drop_symmetric=False,
+                                         eps_magnitude=0.0, eps_direction=0.0, model=(1.3, 0.8, 1.1), w_scale=1.0,
+                                         w_profile=0)}])
+    spec = jax.tree.map(lambda x: x[0], spec)
+    options = dataclasses.replace(ENV, comm_radius=0.5, link_drop_prob=0.3, link_drop_symmetric=False,
+                                  nominal_mass=1.3 * ENV.mass, nominal_damping=0.8 * ENV.damping,
+                                  nominal_sensitivity=1.1 * ENV.sensitivity)
+
+    @fast_jit
+    def both(key):
+        state, obs = nav.reset(key, ENV, 5)
+        _, obs_f = nav.reset(key, options, 5)
+        u, w = jnp.full((6, 2), 0.7), 0.01 * jnp.ones((6, 4))
+        new, obs_new, *_ = nav.step(key, state, u, ENV, disturbance=w)
+        new_f, obs_nf, *_ = nav.step(key, state, u, options, disturbance=w)
+        return (rb.perturbed_graph(obs, state, ENV, spec, key), obs_f, rb.perturbed_graph(obs_new, new, ENV, spec, key),
+                obs_nf, rb.observed_disturbance(ENV, state, u, new, w, spec.model), new_f.disturbance,
+                rb.observed_disturbance(ENV, state, u, new, w, jnp.ones(3)), new.disturbance)
+
+    got0, want0, got1, want1, w_got, w_want, exact, injected = both(jax.random.PRNGKey(5))
+    for got, want in ((got0, want0), (got1, want1)):
+        np.testing.assert_array_equal(got.adj, want.adj)
+        np.testing.assert_array_equal(got.edge_dist, want.edge_dist)
+    np.testing.assert_allclose(w_got, w_want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(exact, injected)  # the exact model: the injected w itself
+
+
+# --------------------------------------------------------------------------------------------
+# the pieces of Theorem 2's bound
+
+
+def _perturbed(params, eps, key):
+    def leaf(path, x):
+        names = [getattr(k, "key", None) for k in path]
+        if names[-2] in ("value", "root"):
+            return x + eps * jnp.linalg.norm(x, 2) * jax.random.normal(jax.random.fold_in(key, x.size), x.shape)
+        return x
+    return jax.tree_util.tree_map_with_path(leaf, params)
+
+
+def test_lemma1_bound_holds_when_weights_and_graph_both_change():
+    """Lemma 1: ``||Phi(X; G) - Phi_hat(X; G_hat)||_F <= lemma ||X||_F`` for graphs of the given maximum
+    degrees, whatever the attention does; ``prod zeta`` is ``gamma(Phi_hat)``; the bound grows with
+    the perturbation. Two heads and three layers: the general case of the formula."""
+    E, rng, heads = 14, np.random.default_rng(0), 2
+    gnn = MagnitudeGNN((8, 8, 4), heads=heads)
+    params = fast_jit(lambda k: gnn.init(k, jnp.zeros((E, 4)), jnp.ones((E, E), bool), jnp.ones(E, bool)))(
+        jax.random.PRNGKey(0))["params"]
+    params = jax.tree.map(lambda x: 3.0 * x, params)  # large weights: large attention changes
+    apply = fast_jit(lambda p, x, a: gnn.apply({"params": p}, x, a, jnp.ones(E, bool)))
+    terms_of = fast_jit(functools.partial(magnitude_gnn_perturbation_terms, heads=heads))
+    gain_of = fast_jit(functools.partial(magnitude_gnn_gain_bound, heads=heads))
+    ratios, lemmas = [], []
+    for trial, eps in enumerate([1e-3, 1.0, 1.0]):
+        hat = _perturbed(params, eps, jax.random.PRNGKey(trial))
+        adj, adj_hat = (np.triu(rng.random((E, E)) < q, 1) for q in (0.3, 0.6))
+        adj, adj_hat = adj | adj.T, adj_hat | adj_hat.T
+        if trial == 2:
+            adj_hat = adj  # the same graph: only the weights changed
+        deg, deg_hat = adj.sum(1).max(), adj_hat.sum(1).max()
+        terms = terms_of(params, hat, int(deg), int(deg_hat))
+        lemmas.append(float(terms_of(params, hat, 5, 5)["lemma"]))
+        np.testing.assert_allclose(terms["gain_hat"], gain_of(hat, int(deg_hat)), rtol=1e-5)
+        x = jnp.asarray(rng.normal(size=(8, E, 4)), jnp.float32)
+        out, out_hat = apply(params, x, jnp.asarray(adj)), apply(hat, x, jnp.asarray(adj_hat))
+        diff = np.linalg.norm(np.asarray(out - out_hat).reshape(8, -1), axis=-1)
+        ratios += list(diff / (float(terms["lemma"]) * np.linalg.norm(np.asarray(x).reshape(8, -1), axis=-1)))
+    print(f"measured / Lemma 1 bound: max {max(ratios):.3g}")
+    assert 0 < max(ratios) <= 1.0
+    zero = float(terms_of(params, params, 5, 5)["lemma"])  # the support may still change: not 0
+    assert zero < lemmas[0] < lemmas[1]
+
+
+def test_ssm_incremental_gain_bound_holds():
+    ssm = StableSSM(state_dim=16, lru_out=16, hidden=16, out_dim=3, r_min=0.9, r_max=0.99)
+    params = fast_jit(lambda k: ssm.init(k, jnp.zeros((10, 4, 6))))(jax.random.PRNGKey(0))["params"]
+    bound = float(fast_jit(ssm_lipschitz_bound)(params))
+    k1, k2 = jax.random.split(jax.random.PRNGKey(0))
+    z = 3.0 * jax.random.normal(k1, (6, 20, 4, 6))
+    dz = jnp.asarray([1.0, 0.1, 0.01] * 2)[:, None, None, None] * jax.random.normal(k2, z.shape)
+    run = fast_jit(jax.vmap(lambda z: ssm.apply({"params": params}, z)[1]))
+    ratio = jnp.linalg.norm((run(z + dz) - run(z)).reshape(6, -1), axis=-1) / jnp.linalg.norm(dz.reshape(6, -1), axis=-1)
+    assert 0 < float(ratio.max()) <= bound
+
+
+def test_plant_gain_is_the_linear_plants_l2_gain():
+    """``plant_gain`` is the H-infinity norm of the contact-free plant under ``u_base``: nav.physics
+    is that linear map away from contacts, random inputs stay below the gain, a sinusoid at the
+    peak reaches it."""
+    params, kp = EnvParams(max_agents=1, num_obstacles=0), 1.0
+    gamma = rb.plant_gain(params, kp)
+    k = params.sensitivity * params.dt / params.mass
+    a = np.array([[1 - k * kp * params.dt, (1 - params.damping) * params.dt], [-k * kp, 1 - params.damping]])
+    b = np.array([k * params.dt, k])
+    state, _ = nav.reset_to(params, np.array([[0.3, -0.2]]), np.array([[0.1, 0.1]]), np.zeros((0, 2)))
+    state = state.replace(agent_vel=jnp.array([[0.2, -0.1]]))
+    c = np.array([0.4, -0.3])
+    pos, vel = nav.physics(params, state, kp * (state.goal_pos - state.agent_pos) + c)
+    for axis in range(2):
+        e = np.array([state.agent_pos[0, axis] - state.goal_pos[0, axis], state.agent_vel[0, axis]])
+        np.testing.assert_allclose([pos[0, axis] - state.goal_pos[0, axis], vel[0, axis]], a @ e + b * c[axis],
+                                   rtol=1e-5, atol=1e-6)
+
+    def response(inputs):  # ||e||_2 / ||c||_2 of every row of inputs (K, T), from e = 0
+        x, energy = np.zeros((inputs.shape[0], 2)), 0.0
+        for t in range(inputs.shape[1]):
+            x = x @ a.T + inputs[:, t:t + 1] * b
+            energy = energy + np.sum(x * x, axis=-1)
+        return np.sqrt(energy / np.sum(inputs**2, axis=-1))
+
+    rng = np.random.default_rng(0)
+    assert response(rng.normal(size=(8, 400))).max() <= gamma
+    omegas = np.linspace(0, np.pi, 400)
+    assert response(np.cos(omegas[:, None] * np.arange(1500))).max() > 0.95 * gamma
+
+
+# --------------------------------------------------------------------------------------------
+# the experiments, small
+
+SMALL = EnvParams(max_agents=4, num_obstacles=2)
+STEPS, EPISODES = 100, 3
+# every property below holds for any parameter value and width; small widths keep the programs fast
+SMALL_POLICY = dict(gnn_hidden=8, msg_hidden=8, actor_mlp=(16,), gru_hidden=16, mag_gnn_features=(8, 8), lru_states=16,
+                    lru_out=16, ssm_hidden=16, mag_out_dim=4)
+
+
+def small_table(variant):
+    keep = {"nominal": None,
+            "topology": {"comm_radius": (0.25, 0.5, 2.0), "link_drop_prob": (0.1, 0.5, 1.0),
+                         "link_drop_prob_directed": (0.5,)},
+            "weights": {"magnitude_gnn": rb.EPSILONS},  # adversarial directions: the direction GNN is not read
+            "plant": {"mass": (-0.5, -0.1, 0.1, 0.5), "all": (-0.1, 0.1)},
+            "disturbance": {"scale": (3.0, 10.0), "profile": (2.0,)}}
+    rows = []
+    for r in rb.perturbation_table(SMALL, variant, "adversarial"):
+        sel = keep[r["group"]]
+        if sel is None or any(math.isclose(r["size"], s) for s in sel.get(r["param"], ())):
+            rows.append(r)
+    return rows
+
+
+@pytest.fixture(scope="module")
+def ours():
+    """Ours with adversarial directions (|D| = 1 away from the goal, the worst case Corollary 1
+    allows), every perturbation of ``small_table`` in one program."""
+    policy = make_policy(PolicyConfig(**SMALL_POLICY), SMALL)
+    actor = fast_jit(lambda k: policy.init(k)["actor"])(jax.random.PRNGKey(0))  # inlined: the critic is dropped
+    res = rb.measure(policy, actor, SMALL, [4], STEPS, EPISODES, jax.random.PRNGKey(1), "adversarial",
+                     small_table("mad_gnn"), jit=fast_jit)
+    return policy, actor, res
+
+
+def _rows(res, group=None, param=None):
+    return [r for r in res["rows"] if (group is None or r["group"] == group) and (param is None or r["param"] == param)]
+
+
+def test_ours_stays_stable_under_every_topology_fault(ours):
+    _, _, res = ours
+    for r in _rows(res, "topology") + _rows(res, "nominal"):
+        print(f"{r['label']}: ||x_T||/||x_0|| max {r['final_ratio_max']:.2g}, ||x||/||w|| max {r['l2_gain_max']:.3g}")
+        assert r["finite"] and r["converged_frac"] == 1.0, r["label"]
+        assert r["l2_gain_max"] < 20.0, r["label"]
+
+
+def test_corollary1_holds_under_faults_and_model_error(ours):
+    """``||u - u_base||_2 <= sqrt(2) gamma(M) ||w||_2`` with the w the policy saw, for every graph
+    (the bound covers every degree) and with model error in w."""
+    policy, actor, res = ours
+    gamma = float(policy.magnitude_gain_bound({"actor": actor}))
+    raw = res["raw"]
+    for i, r in enumerate(res["rows"][::1]):
+        if r["group"] == "weights":
+            continue  # other parameters, other bound
+        assert (raw["v_norm"][i] <= math.sqrt(2) * gamma * raw["w_seen_norm"][i]).all(), r["label"]
+
+
+def test_deviation_grows_with_the_perturbation(ours):
+    _, _, res = ours
+    sw = rb.sweeps(res["rows"], "mad_gnn", 4)
+    for name in ("radius shrinks", "link drops", "magnitude_gnn weights", "disturbance scale", "model mass under",
+                 "model mass over"):
+        devs = [d for _, d in sw[name]]
+        print(name, sw[name])
+        assert devs[0] == 0.0 and all(b > a for a, b in zip(devs, devs[1:])), name
+    mag = dict(sw["magnitude_gnn weights"])
+    assert mag[1e-2] > 3 * mag[1e-3]  # it vanishes with the perturbation (about linearly)
+
+
+def test_theorem2_bound_holds_and_grows_with_eps(ours):
+    _, _, res = ours
+    rows = sorted(_rows(res, "weights", "magnitude_gnn"), key=lambda r: r["size"])
+    for r in rows:
+        print(f"eps {r['size']:g}: ||x - x_hat|| {r['dev_mean']:.3g} <= bound {r['bound_x_mean']:.3g}; "
+              f"||v - v_hat|| {r['dev_v_mean']:.3g} <= {r['bound_v_mean']:.3g}")
+        assert r["bound_v_holds"] and r["bound_x_holds"]
+        assert r["bound_x_mean"] > r["bound_x_eps0_mean"]
+    bounds = [r["bound_x_mean"] for r in rows]
+    assert all(b > a for a, b in zip(bounds, bounds[1:]))
+
+
+def test_model_mismatch_enters_w_and_ours_converges_at_10_percent(ours):
+    _, _, res = ours
+    plant = _rows(res, "plant")
+    assert all(r["model_error_mean"] > 0 for r in plant)
+    assert all(r["model_error_mean"] == 0 for r in _rows(res, "topology"))  # exogenous w without mismatch
+    mass = {r["size"]: r["model_error_mean"] for r in plant if r["param"] == "mass"}
+    assert mass[0.5] > mass[0.1] and mass[-0.5] > mass[-0.1]
+    for r in plant:
+        if abs(r["size"]) <= 0.1 + 1e-9:
+            assert r["converged_frac"] == 1.0, r["label"]
+
+
+def test_disturbance_gain_stays_bounded(ours):
+    _, _, res = ours
+    for r in _rows(res, "disturbance"):
+        assert r["finite"] and r["l2_gain_max"] < 20.0, r["label"]
+        if r["param"] == "scale":
+            assert r["converged_frac"] == 1.0, r["label"]
+    persistent = [r for r in _rows(res, "disturbance") if r["size"] == 2.0 and r["param"] == "profile"][0]
+    assert persistent["converged_frac"] == 0.0  # a persistent w keeps the loop away from 0 (bounded, not converged)
