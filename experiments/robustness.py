@@ -557,13 +557,12 @@ def plot(rows: list[dict], ns: Sequence[int], variants: Sequence[str], path: pat
 
     fig, axes = plt.subplots(2, 3, figsize=(15, 8.5))
     styles = {n: ls for n, ls in zip(ns, ("-", "--", ":", "-."))}
-    floor = 1e-9  # deviations of exactly 0 (the nominal loop, no-stability under mismatch) on a log axis
 
     def line(ax, variant, n, pts, label=None, **kw):
+        pts = [(x, y) for x, y in pts if y > 0]  # the nominal loop's 0 has no place on a log axis
         if pts:
             x, y = zip(*pts)
-            ax.plot(x, np.maximum(y, floor), styles[n], color=kw.pop("color", COLOURS[variant]), marker="o", ms=3,
-                    label=label, **kw)
+            ax.plot(x, y, styles[n], color=kw.pop("color", COLOURS[variant]), marker="o", ms=3, label=label, **kw)
 
     for variant in variants:
         for n in ns:
@@ -607,7 +606,6 @@ def plot(rows: list[dict], ns: Sequence[int], variants: Sequence[str], path: pat
     axes[0, 0].set_xscale("log", base=2)
     axes[0, 2].set_xscale("log")
     axes[1, 1].set_xscale("log")
-    axes[1, 0].axhline(1e-2, color="0.5", lw=0.8)
     for ax in axes.flat:
         ax.legend(fontsize=6)
     fig.suptitle(title, fontsize=11)
