@@ -384,16 +384,22 @@ def measure(policy, actor, env: nav.EnvParams, ns: Sequence[int], steps: int, ep
         kp = base_gain(actor, policy.config)
         gamma_f = plant_gain(env, kp)
         weights = [i for i, r in enumerate(rows) if r["group"] == "weights" and r["param"] == "magnitude_gnn"]
-        unit = weight_directions(actor, jax.random.PRNGKey(WEIGHT_DIRECTION_SEED))
         deg = np.asarray(out["degree"]).max(axis=2)  # (C, B) the largest degree over the episode
         w_norm = l2(w_seen, (2, 3, 4))
+
+        @jit
+        def bounds_of(actor, eps, d0, d1, wn):  # per episode; with eps and with 0: the bound and its floor
+            unit = weight_directions(actor, jax.random.PRNGKey(WEIGHT_DIRECTION_SEED))
+            hat = perturb_weights(actor, unit, eps, 0.0)
+            one = lambda h: jax.vmap(lambda a, b, c: theorem2_bound(actor, h, a, b, c, gamma_f, policy.config))(d0, d1, wn)
+            return one(hat), one(actor)["x"]
+
         bound = {"gamma_f": gamma_f, "kp": kp, "rows": {}}
         for i in weights:
-            hat = perturb_weights(actor, unit, rows[i]["spec"]["eps_magnitude"], 0.0)
-            bounds = [jax.device_get(jax.vmap(lambda d0, d1, wn: theorem2_bound(actor, h, d0, d1, wn, gamma_f,
-                                                                                  policy.config))(
-                jnp.asarray(deg[0]), jnp.asarray(deg[i]), jnp.asarray(w_norm[i]))) for h in (hat, actor)]
-            bound["rows"][i] = {**bounds[0], "x_eps0": bounds[1]["x"]}  # the floor the bound keeps at eps = 0
+            b, floor = jax.device_get(bounds_of(actor, jnp.float32(rows[i]["spec"]["eps_magnitude"]),
+                                                jnp.asarray(deg[0]), jnp.asarray(deg[i]),
+                                                jnp.asarray(w_norm[i], jnp.float32)))
+            bound["rows"][i] = {**b, "x_eps0": floor}  # the floor the bound keeps at eps = 0
 
     summary = []
     for i, r in enumerate(rows):

@@ -36,10 +36,12 @@ def radius_graph(state, params):
 
 @functools.lru_cache(maxsize=None)
 def episode_fn(params, steps):
-    """One compiled program per scenario: reset and ``steps`` random-action steps."""
+    """One compiled program per scenario: a start of 4 agents in random places (``reset_to``: no
+    placement search to compile) and ``steps`` random-action steps."""
     def run(key):
         k0, key = jax.random.split(key)
-        first = nav.reset(k0, params, 4)
+        pos = jax.random.uniform(k0, (2 * 4 + params.num_obstacles, 2), minval=-0.9, maxval=0.9)
+        first = nav.reset_to(params, pos[:4], pos[4:8], pos[8:], key=k0)
 
         def body(c, k):
             k_a, k_s = jax.random.split(k)
@@ -254,10 +256,15 @@ def test_plant_gain_is_the_linear_plants_l2_gain():
     k = params.sensitivity * params.dt / params.mass
     a = np.array([[1 - k * kp * params.dt, (1 - params.damping) * params.dt], [-k * kp, 1 - params.damping]])
     b = np.array([k * params.dt, k])
-    state, _ = nav.reset_to(params, np.array([[0.3, -0.2]]), np.array([[0.1, 0.1]]), np.zeros((0, 2)))
-    state = state.replace(agent_vel=jnp.array([[0.2, -0.1]]))
     c = np.array([0.4, -0.3])
-    pos, vel = nav.physics(params, state, kp * (state.goal_pos - state.agent_pos) + c)
+
+    @fast_jit
+    def one_step():
+        state, _ = nav.reset_to(params, jnp.array([[0.3, -0.2]]), jnp.array([[0.1, 0.1]]), jnp.zeros((0, 2)))
+        state = state.replace(agent_vel=jnp.array([[0.2, -0.1]]))
+        return state, nav.physics(params, state, kp * (state.goal_pos - state.agent_pos) + c)
+
+    state, (pos, vel) = one_step()
     for axis in range(2):
         e = np.array([state.agent_pos[0, axis] - state.goal_pos[0, axis], state.agent_vel[0, axis]])
         np.testing.assert_allclose([pos[0, axis] - state.goal_pos[0, axis], vel[0, axis]], a @ e + b * c[axis],
@@ -330,7 +337,7 @@ def test_corollary1_holds_under_faults_and_model_error(ours):
     policy, actor, res = ours
     gamma = float(policy.magnitude_gain_bound({"actor": actor}))
     raw = res["raw"]
-    for i, r in enumerate(res["rows"][::1]):
+    for i, r in enumerate(res["rows"]):  # one team size: summary row i is perturbation i of the raw arrays
         if r["group"] == "weights":
             continue  # other parameters, other bound
         assert (raw["v_norm"][i] <= math.sqrt(2) * gamma * raw["w_seen_norm"][i]).all(), r["label"]
