@@ -5,9 +5,13 @@ along the seed axis. The host runs it in segments of ``checkpoint_every`` update
 orbax checkpoint after each, so a killed run resumes from its last complete segment and, on the
 same machine, continues bit-identically (the PRNG key is part of the checkpointed state).
 
-Multi-host: call ``jax.distributed.initialize()`` (coordinator address, process count and id,
-or the cluster's environment) before building the trainer; ``jax.devices()`` then spans every
-host, the seed axis is sharded across all of them, and every process runs this same script.
+Multi-process (several hosts, or processes on one): every process runs the same script after
+``mad_gnn.distributed.initialize`` (``--distributed`` on the command line). ``jax.devices()`` then
+spans every process, the seed axis is sharded over all of them (the seed count must be a
+multiple of the global device count), the processes first check that they agree on the run
+(config, run directory, checkpoints seen), metrics are gathered to the host and process 0 alone
+writes config.json, metrics.jsonl, plots and the progress bar; every process writes its own
+shards of each orbax checkpoint, so the run directory must be on a filesystem all hosts share.
 """
 from __future__ import annotations
 
@@ -24,6 +28,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from mad_gnn import checkpoint as ckpt
+from mad_gnn import distributed as dist
 from mad_gnn.config import TrainConfig
 from mad_gnn.ppo import make_trainer
 
@@ -121,8 +126,13 @@ def _tensorboard_writer(run_dir: pathlib.Path):
 
 
 def seed_sharding(num_seeds: int) -> Optional[NamedSharding]:
-    """Shard the leading seed axis over every device when it divides evenly (else None: one device)."""
+    """Shard the leading seed axis over every device when it divides evenly (else None: one device).
+    With several processes there is no one-device fallback: an uneven count raises ``ValueError``."""
     devices = jax.devices()
+    if jax.process_count() > 1 and num_seeds % len(devices):
+        raise ValueError(f"TrainConfig.num_seeds ({num_seeds}) must be a multiple of the global device count "
+                         f"({len(devices)} = {jax.process_count()} processes x {jax.local_device_count()} devices) "
+                         "in a multi-process run")
     if len(devices) <= 1 or num_seeds % len(devices):
         return None
     return NamedSharding(Mesh(np.array(devices), ("seeds",)), PartitionSpec("seeds"))
@@ -182,57 +192,96 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
 
     ``num_agents``: optional per-seed team sizes (data; default ``config.num_agents`` for all).
     ``stop_after_updates``: stop after this many updates in total (for tests of resume).
-    Returns ``(state, rows)``: the final vmapped ``RunnerState`` and all metrics rows.
+    Returns ``(state, rows)``: the final vmapped ``RunnerState`` and all metrics rows (with several
+    processes the state is a global array, of which each process holds its devices' seeds, and
+    every process returns all rows). A multi-process run whose processes disagree, or that loses
+    one of them, raises ``distributed.DistributedError``.
     """
     run_dir = pathlib.Path(run_dir)
     S = config.num_seeds
+    multi, primary = jax.process_count() > 1, dist.is_primary()
+    say = log if primary else (lambda _: None)
+    n = np.full((S,), config.num_agents, np.int32) if num_agents is None else np.asarray(num_agents, np.int32)
+    if n.shape != (S,) or int(n.max()) > config.env.max_agents or int(n.min()) < 1:
+        raise ValueError(f"num_agents must hold {S} team sizes in [1, env.max_agents={config.env.max_agents}], got {n}")
     existing = ckpt.latest_step(run_dir)
+    if multi:  # before anything is written or compiled: every process must be about to run the same thing
+        dist.check_agreement(
+            {**config.to_flat(), "run_dir": str(run_dir), "resume": resume, "num_agents": n.tolist(), "stop_after_updates": stop_after_updates, "latest checkpoint": existing},
+            hints={"latest checkpoint": "the run directory must be on a filesystem every host shares",
+                   "run_dir": "give every process the same --runs-dir and --name"})
     if existing is not None and not resume:
         raise ckpt.CheckpointError(f"{run_dir} already holds checkpoints (latest update {existing}); "
                                    "pass resume=True (--resume) to continue it, or choose another run name")
     if existing is not None:
         ckpt.check_compatible(ckpt.read_config(run_dir), config)
+    try:
+        sharding = seed_sharding(S)
+    except ValueError as e:
+        if multi:
+            raise dist.StartupError(str(e)) from None
+        raise
 
-    bar = Progress(config.num_updates, S, enabled=progress)
-    _ACTIVE_PROGRESS[0] = bar if progress else None
-    _, init, segment_fn = programs(config, progress)
-    keys = jax.random.split(jax.random.PRNGKey(config.seed), S)
-    n = jnp.full((S,), config.num_agents, jnp.int32) if num_agents is None else jnp.asarray(num_agents, jnp.int32)
-    if n.shape != (S,) or int(n.max()) > config.env.max_agents or int(n.min()) < 1:
-        raise ValueError(f"num_agents must hold {S} team sizes in [1, env.max_agents={config.env.max_agents}], got {n}")
+    # Only process 0 draws the bar. With several processes the program has no host callback (it
+    # would move every update's metrics to device 0 inside the program, across processes) and the
+    # bar moves once per segment, from the gathered metrics.
+    bar = Progress(config.num_updates, S, enabled=progress and primary)
+    _ACTIVE_PROGRESS[0] = bar if progress and not multi else None
+    _, init, segment_fn = programs(config, progress and not multi)
+    keys = np.asarray(jax.random.split(jax.random.PRNGKey(config.seed), S))
+    run_ids = np.arange(S)
+    if sharding is not None:  # each process places its own devices' seeds; init runs where they live
+        keys, n, run_ids = (dist.global_array(x, sharding) for x in (keys, n, run_ids))
     state = init(keys, n)
+    if sharding is not None:
+        state = jax.device_put(state, sharding)
+        say(f"seed axis sharded over {len(jax.devices())} devices"
+            + (f" in {jax.process_count()} processes" if multi else ""))
     rows: list[dict] = []
     start = 0
     if existing is not None:
-        start, state = ckpt.restore(run_dir, state)
+        start, state = ckpt.restore(run_dir, state)  # into the shardings of ``state``
         rows = [r for r in ckpt.read_metrics(run_dir) if r["update"] <= start]
-        ckpt.write_metrics(run_dir, rows)  # drop what a killed segment logged past its checkpoint
-        log(f"resumed {run_dir} from update {start}")
-    else:
+        if primary:
+            ckpt.write_metrics(run_dir, rows)  # drop what a killed segment logged past its checkpoint
+        say(f"resumed {run_dir} from update {start}")
+    elif primary:
         ckpt.write_config(run_dir, config)
         ckpt.write_metrics(run_dir, [])
-    sharding = seed_sharding(S)
-    if sharding is not None:
-        state = jax.device_put(state, sharding)
-        log(f"seed axis sharded over {len(jax.devices())} devices")
 
-    run_ids = jnp.arange(S)
     total = config.num_updates if stop_after_updates is None else min(config.num_updates, stop_after_updates)
-    writer = _tensorboard_writer(run_dir)
+    writer = _tensorboard_writer(run_dir) if primary else None
     bar.done = start
     t_start = time.perf_counter()
     u = start
     while u < total:
         length = min(config.checkpoint_every, total - u)
-        state, metrics = segment_fn(length)(state, run_ids)
-        jax.block_until_ready(state)
+        what = f"updates {u + 1}..{u + length}"
+        try:
+            state, metrics = segment_fn(length)(state, run_ids)
+            jax.block_until_ready(state)
+        except Exception as e:  # noqa: BLE001 - a dead peer fails the program's transfers
+            if multi:
+                raise dist.lost_contact(what, e) from e
+            raise
         u += length
+        if multi:
+            metrics = dist.gather(metrics, f"the gather of the metrics of {what}")
         new_rows = metrics_rows(metrics, S, time.perf_counter() - t_start)
+        if multi:
+            bar.done, bar.last_return = u, float(np.mean([r["episode_return"] for r in new_rows[-S:]]))
+            bar.render()
         if any(r["nonfinite"] for r in new_rows):
-            log(f"warning: non-finite loss or parameters in updates {u - length + 1}..{u}")
-        ckpt.append_metrics(run_dir, new_rows)
+            say(f"warning: non-finite loss or parameters in {what}")
+        if primary:
+            ckpt.append_metrics(run_dir, new_rows)
         rows += new_rows
-        ckpt.save(run_dir, u, state, keep=config.keep_checkpoints)
+        try:
+            ckpt.save(run_dir, u, state, keep=config.keep_checkpoints)
+        except Exception as e:  # noqa: BLE001 - orbax's barriers fail when a peer has died
+            if multi:
+                raise dist.lost_contact(f"the checkpoint of update {u}", e) from e
+            raise
         if writer is not None:
             for r in new_rows:
                 if r["seed"] == 0:
@@ -240,7 +289,8 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
                         if isinstance(v, (int, float)):
                             writer.add_scalar(k, v, r["env_steps"])
             writer.flush()
-        plot_learning_curve(rows, run_dir / "learning_curve.png", title=f"{config.variant}, N={config.num_agents}")
+        if primary:
+            plot_learning_curve(rows, run_dir / "learning_curve.png", title=f"{config.variant}, N={config.num_agents}")
     bar.render(final=True)
     return state, rows
 
