@@ -3,16 +3,25 @@
 Writes ``runs/<name>/``: config.json, metrics.jsonl, checkpoints/, learning_curve.png (and
 tensorboard/ if tensorboardX is installed). ``--resume`` continues a killed run from its last
 checkpoint. Every field of ``TrainConfig`` (and of its ``env.`` and ``policy.`` parts) is a flag.
+
+``--distributed`` (implied by ``JAX_COORDINATOR_ADDRESS``) runs one process of a multi-process
+run: the same command on every host, with the coordinator's address, the process count and
+this process's id from the flags, from ``JAX_COORDINATOR_ADDRESS``/``JAX_NUM_PROCESSES``/
+``JAX_PROCESS_ID``, or from the cluster (SLURM, Open MPI: JAX detects them). README, "Launching
+on a cluster".
 """
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
+import traceback
 
 import jax
 
 from mad_gnn.checkpoint import CheckpointError, read_config
+from mad_gnn import distributed as dist
 from mad_gnn.cli import add_config_flags, config_from_args
 from mad_gnn.config import TrainConfig
 from mad_gnn.run import train_run
@@ -38,6 +47,17 @@ def main(argv=None):
     ap.add_argument("--runs-dir", default="runs")
     ap.add_argument("--resume", action="store_true", help="continue runs/<name> from its last checkpoint")
     ap.add_argument("--no-progress", action="store_true")
+    group = ap.add_argument_group("multi-process runs (README, \"Launching on a cluster\")")
+    group.add_argument("--distributed", action="store_true",
+                       help="join a multi-process run via jax.distributed (implied by JAX_COORDINATOR_ADDRESS)")
+    group.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                       help="process 0's address and a free port (default $JAX_COORDINATOR_ADDRESS, else the cluster's)")
+    group.add_argument("--num-processes", type=int, default=None, help="default $JAX_NUM_PROCESSES, else the cluster's")
+    group.add_argument("--process-id", type=int, default=None, help="default $JAX_PROCESS_ID, else the cluster's")
+    group.add_argument("--init-timeout", type=int, default=300, metavar="S",
+                       help="seconds to wait for every process to connect (default 300)")
+    group.add_argument("--heartbeat-timeout", type=int, default=100, metavar="S",
+                       help="seconds without a heartbeat after which a process counts as dead (default 100)")
     add_config_flags(ap)
     args = ap.parse_args(argv)
     try:
@@ -52,22 +72,49 @@ def main(argv=None):
                 pass
     except ValueError as e:
         ap.error(str(e))
+    if args.distributed or args.coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS"):
+        try:  # before anything touches a JAX backend (the config above does not)
+            dist.initialize(args.coordinator, args.num_processes, args.process_id, timeout_s=args.init_timeout,
+                            heartbeat_s=args.heartbeat_timeout)
+        except dist.DistributedError as e:
+            fail(e)
     dev = jax.devices()[0]
-    print(f"run {run_dir}: {config.variant}, N={config.num_agents}, {config.num_seeds} seed(s), "
-          f"{config.num_updates} updates x {config.steps_per_update} env steps, on {len(jax.devices())} x "
-          f"{getattr(dev, 'device_kind', dev.platform)}", flush=True)
+    layout = f" in {jax.process_count()} processes" if jax.process_count() > 1 else ""
+    if dist.is_primary():
+        print(f"run {run_dir}: {config.variant}, N={config.num_agents}, {config.num_seeds} seed(s), "
+              f"{config.num_updates} updates x {config.steps_per_update} env steps, on {len(jax.devices())} x "
+              f"{getattr(dev, 'device_kind', dev.platform)}{layout}", flush=True)
     t0 = time.perf_counter()
     try:
         _, rows = train_run(config, run_dir, resume=args.resume, progress=not args.no_progress)
-    except CheckpointError as e:
+    except (dist.StartupError, CheckpointError) as e:
+        # raised by every process alike at start-up, so the normal exit's shutdown barrier passes
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except dist.DistributedError as e:
+        fail(e)
+    except Exception:  # noqa: BLE001 - one process's failure: leave at once, so that the others notice
+        if jax.process_count() == 1:
+            raise
+        traceback.print_exc()
+        fail(f"process {jax.process_index()} failed (traceback above)")
+    if not dist.is_primary():
+        return 0
     last = [r for r in rows if r["update"] == rows[-1]["update"]] if rows else []
     if last:
         mean = sum(r["episode_return"] for r in last) / len(last)
         print(f"done in {time.perf_counter() - t0:.0f} s: final episode return {mean:.2f} (mean over seeds); "
               f"see {run_dir}/learning_curve.png")
     return 0
+
+
+def fail(error):
+    """Report a multi-process failure and leave at once: a normal exit would run
+    ``jax.distributed.shutdown``, whose barrier waits (up to minutes) for processes that are gone
+    or stuck, and the others would only notice this one's end when that barrier gave up."""
+    print(f"error: {error}", file=sys.stderr, flush=True)
+    sys.stdout.flush()
+    os._exit(3)
 
 
 if __name__ == "__main__":
