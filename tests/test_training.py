@@ -79,8 +79,9 @@ def test_default_config_at_n5_keeps_up_with_the_original_implementation():
     updates; about 15 min on a 2-core CPU): the mean return of the updates within 8k steps of
     100k and of 200k is at least the original implementation's mean over its seeds there
     (../shared/reference/authors_learning_curves.csv: -43 and +27), and no update is non-finite.
-    This is issue 12's bar. With the defaults before the critic change it failed at 200k (-1;
-    RESULTS.md, the probes); the current defaults were at +31 at 157k, not yet run to 200k."""
+    This is issue 12's bar. With the session-2 defaults (team credit, initial magnitude 1x) the
+    CLI's seed 0 was at +30 and +28 there; with today's, +26 and +185 (RESULTS.md, "What made it
+    learn"). This test's own key has not been run with today's defaults."""
     from experiments.compare_reference import at, reference_curves
     from mad_gnn.config import TrainConfig
 
