@@ -83,20 +83,24 @@ gifs: $(STAMP)
 
 # experiments/RESULTS.md: `make paper` trains the paper's runs (resuming any already there) and
 # regenerates every figure and table; the smaller targets reuse the runs already trained.
-# PAPER_STEPS is env steps per seed (the paper's budget is 2000000; see RESULTS.md for what a CPU affords).
-PAPER_STEPS ?= 32000
-PAPER_RUNS  := runs/paper
+# PAPER_STEPS is env steps per seed (the paper's budget, 2M: about 5 h per variant of 5 vmapped seeds
+# on the 2-core CPU, so the sweep spans sessions: rerun `make paper-runs` to resume what is unfinished;
+# finished runs are left as they are). Keep PAPER_RUNS_DIR outside the checkout for long runs, e.g.
+# `make paper-runs PAPER_RUNS_DIR=~/runs`, and pass the same PAPER_RUNS_DIR to the other paper targets.
+PAPER_STEPS ?= 2000000
+PAPER_RUNS_DIR ?= runs
+PAPER_RUNS  := $(PAPER_RUNS_DIR)/paper
 .PHONY: paper paper-runs paper-eval paper-report paper-stability paper-gifs
 paper: paper-runs paper-eval paper-report paper-stability paper-gifs
 
 paper-runs: $(STAMP)
-	STEPS=$(PAPER_STEPS) PY=$(BIN)/python experiments/sweep_cpu.sh
+	STEPS=$(PAPER_STEPS) RUNS_DIR=$(PAPER_RUNS_DIR) PY=$(BIN)/python experiments/sweep_cpu.sh
 
 paper-eval: $(STAMP)
-	$(RUN) -m experiments.paper_eval $(ARGS)
+	$(RUN) -m experiments.paper_eval --runs $(foreach v,$(VARIANTS),$(PAPER_RUNS)_$(v)_n5_s5) $(ARGS)
 
 paper-report: $(STAMP)
-	$(RUN) -m experiments.paper_report
+	$(RUN) -m experiments.paper_report --runs-dir $(PAPER_RUNS_DIR)
 
 paper-stability: $(STAMP)
 	$(RUN) -m experiments.fig_stability --ours $(PAPER_RUNS)_mad_gnn_n5_s5 --no-stability $(PAPER_RUNS)_no_stability_n5_s5 --episodes 8
