@@ -64,7 +64,8 @@ class TrainConfig:
     # every agent with R; False (default) credits agent i with its own term r_i in the policy gradient
     # and the critic: the team credit adds the other agents' noise, and at 128 episodes per update
     # its gradient along a known-good direction has a third of the signal-to-noise ratio
-    # (experiments/probe_gradient.py); at N=5 the team credit never rose above +50 by 280k steps
+    # (experiments/probe_gradient.py). At N=5 no team-credit run rose above +60 within 290k env
+    # steps; own credit with policy.mag_init_scale 3 reached +242 at 256k (RESULTS.md)
     shared_reward: bool = False
     anneal_lr: bool = False
     seed: int = 0
