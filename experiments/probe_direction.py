@@ -91,6 +91,8 @@ def main(argv=None):
         config = TrainConfig(num_agents=args.n).replace(**overrides)
         policy = make_policy(actor_config(config), config.env)
         params, where = policy.init(jax.random.PRNGKey(0)), f"initial parameters (key 0) {overrides or ''}"
+    if not config.policy.is_mad:
+        ap.error(f"variant {config.variant!r} has no magnitude and base controller to keep")
     _, run = make_episode(config, args.n)
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
 
