@@ -47,17 +47,17 @@ def make_episode(config: TrainConfig, num_agents: int):
         def body(c, k):
             state, obs, carry = c
             k_act, k_env, k_pd = jax.random.split(k, 3)
-            carry, det = policy.act(params, carry, obs, k_act, deterministic=True)
-            _, sam = policy.act(params, carry, obs, k_act, deterministic=False)
-            own = jnp.where(stochastic, sam.direction, det.direction)
+            # one sampled step: its record holds the deterministic direction too, tanh(mean)
+            carry, rec = policy.act(params, carry, obs, k_act)
+            mode = jnp.tanh(rec.mean)
+            own = jnp.where(stochastic, rec.direction, mode)
             vel, rel = obs.agent_obs[:, 0:2], obs.agent_obs[:, 4:6]
             rule = jnp.tanh(a * rel - b * vel + sigma * jax.random.normal(k_pd, rel.shape))
             d = jnp.where(use_pd, rule, own) * obs.agent_mask[:, None]
-            u = det.u_base + det.magnitude[:, None] * d
-            cos = jnp.sum(jnp.tanh(det.mean) * rel, -1) / (
-                jnp.linalg.norm(jnp.tanh(det.mean), axis=-1) * jnp.linalg.norm(rel, axis=-1) + 1e-9)
+            u = rec.u_base + rec.magnitude[:, None] * d
+            cos = jnp.sum(mode * rel, -1) / (jnp.linalg.norm(mode, axis=-1) * jnp.linalg.norm(rel, axis=-1) + 1e-9)
             state, obs, _, team, _, info = nav.step(k_env, state, u, env_params)
-            return (state, obs, carry), (team, info.goal_reached, det.magnitude, cos)
+            return (state, obs, carry), (team, info.goal_reached, rec.magnitude, cos)
 
         carry0 = policy.initial_carry()
         keys = jax.random.split(k_steps, env_params.episode_length)

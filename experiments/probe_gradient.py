@@ -25,9 +25,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import envs.navigation as nav
 from experiments.bench_common import parse_override, write_json
 from mad_gnn.config import TrainConfig
+from mad_gnn.evaluate import make_rollout
 from mad_gnn.ppo import make_trainer
 
 GOOD_DIRECTIONS = {"toward the goal": (1.0, 0.0), "against the velocity": (0.0, 1.0), "PD 5 (g - p) - 2 v": (5.0, 2.0)}
@@ -84,25 +84,9 @@ def main(argv=None):
         stats[name] = {"mean": float(v.mean()), "std": float(v.std(ddof=1)), "snr": float(v.mean() / v.std(ddof=1))}
 
     if is_mad:  # the true d J / d log M by common random numbers
-        env_params, policy = config.env, trainer.policy
-
-        def episode(key, c):
-            p = scale_magnitude(params, c)
-            k_reset, k_steps = jax.random.split(key)
-            st, obs = nav.reset(k_reset, env_params, n)
-
-            def body(carry, k):
-                st, obs, pc = carry
-                k_act, k_env = jax.random.split(k)
-                pc, rec = policy.act(p, pc, obs, k_act)
-                st, obs, _, team, _, _ = nav.step(k_env, st, rec.action, env_params)
-                return (st, obs, pc), team
-
-            _, team = jax.lax.scan(body, (st, obs, policy.initial_carry()),
-                                   jax.random.split(k_steps, env_params.episode_length))
-            return team.sum()
-
-        ret = jax.jit(jax.vmap(episode, in_axes=(0, None)))
+        episode = make_rollout(config, config.env.max_agents, deterministic=False)
+        ret = jax.jit(jax.vmap(lambda k, c: episode(scale_magnitude(params, c), k, n)["team_return"],
+                               in_axes=(0, None)))
         fd_keys = jax.random.split(jax.random.PRNGKey(args.seed + 7), args.fd_episodes)
         h = 0.1
         diff = np.asarray(ret(fd_keys, h)) - np.asarray(ret(fd_keys, -h))
