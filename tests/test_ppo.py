@@ -253,11 +253,11 @@ def test_reward_credit_and_advantage_normalisation_with_padded_agents(batch, sha
     default) or with the team reward (GAE in float64 from the stored rewards and values); the
     normalisation's statistics and the value normaliser see only real agents; padded slots get
     advantage 0. Both credits run on the same rollout."""
-    trainer, state, traj, _, _ = batch
+    _, state, traj, (adv, targets, vn, v), _ = batch
     assert not TINY.shared_reward
-    if shared:
+    if shared:  # the fixture's advantages are the default (own) credit's
         trainer = make_trainer(TINY.replace(shared_reward=True))
-    adv, targets, vn, v = jax.jit(trainer.advantages)(state.params, traj, state.value_norm)
+        adv, targets, vn, v = jax.jit(trainer.advantages)(state.params, traj, state.value_norm)
     mask = np.asarray(traj.obs.agent_mask)
     assert (~mask).any() and mask.any()
     val = np.asarray(v, np.float64)
