@@ -76,8 +76,8 @@ class TrainConfig:
     def __post_init__(self):
         if isinstance(self.env, dict):
             object.__setattr__(self, "env", EnvParams(**self.env))
-        if isinstance(self.policy, dict):
-            object.__setattr__(self, "policy", PolicyConfig(**self.policy))
+        if isinstance(self.policy, dict):  # built with the run's variant (fields like no_stability_action depend on it)
+            object.__setattr__(self, "policy", PolicyConfig(**{**self.policy, "variant": self.variant}))
         # the policy's variant is the run's variant; one source of truth
         if self.policy.variant != self.variant:
             object.__setattr__(self, "policy", dataclasses.replace(self.policy, variant=self.variant))

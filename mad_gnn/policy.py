@@ -33,8 +33,10 @@ inverts tanh stably. The sampled log-probability is computed by the *same* funct
 
 Variants (``PolicyConfig.variant``):
   * ``"mad_gnn"``           -- ours: GNN direction, GNN+SSM magnitude, base controller, GNN critic.
-  * ``"no_stability"``      -- ablation 1 (= InforMARL): the direction network's Gaussian sample is
-                               the action; no base controller, no magnitude. GNN critic.
+  * ``"no_stability"``      -- ablation 1 (= InforMARL): no base controller, no magnitude. The action
+                               is the direction network's Gaussian sample ``u = y`` (the original
+                               code's, ``no_stability_action "gaussian"``), or ``u = tanh(y)`` (the
+                               paper's ``M_t = 1``, ``"tanh"``). GNN critic.
   * ``"centralized_actor"`` -- ablation 2: MAD with an MLP direction on the concatenated observations
                                of all agents and the SSM magnitude on their concatenated disturbances
                                (no GNN); base controller kept; only runs at its training N. GNN critic.
@@ -67,10 +69,11 @@ from mad_gnn.networks import (ACTION_DIM, DIST_DIM, GRAPH_MODES, NODE_DIM, OBS_D
                               MLPCritic, PolicyCarry, StepOutput, safe_norm)
 
 __all__ = ["VARIANTS", "GRAPH_MODES", "PolicyConfig", "Policy", "PolicyCarry", "StepOutput", "Encoding",
-           "ActionRecord", "make_policy", "mad_log_prob", "mad_action_entropy", "gaussian_log_prob", "reconstruct_direction",
+           "ActionRecord", "make_policy", "NO_STABILITY_ACTIONS", "tanh_log_prob", "mad_log_prob", "mad_action_entropy", "gaussian_log_prob", "reconstruct_direction",
            "safe_norm", "parameter_counts", "ACTION_DIM", "OBS_DIM", "NODE_DIM", "DIST_DIM"]
 
 VARIANTS = ("mad_gnn", "no_stability", "centralized_actor", "mlp_critic")
+NO_STABILITY_ACTIONS = ("gaussian", "tanh")
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
@@ -141,6 +144,10 @@ class PolicyConfig:
     # 3.8 and keeps an action that leaves the new support from dominating the ratio (the reference
     # clamps at 0.999 too)
     direction_clip: float = 1e-3
+    # the no_stability action: "gaussian" samples u = y unbounded, as the original implementation's
+    # code (and its InforMARL curves); "tanh" is u = tanh(y), the paper's reading of "M_t = 1" (the
+    # MAD policy with u_base = 0 and M = 1). Only variant "no_stability" reads it.
+    no_stability_action: str = "gaussian"
     # critic
     critic_mlp: Sequence[int] = (64, 64)
     # the critic also reads t / episode_length: an episode ends at a fixed t (a terminal step), so
@@ -186,12 +193,21 @@ class PolicyConfig:
         need(self.kp > 0 and math.isfinite(self.kp), "kp", "must be finite and > 0")
         need(0.0 < self.eps < 1.0, "eps", "must be in (0, 1)")
         need(0.0 < self.direction_clip < 1.0, "direction_clip", "must be in (0, 1)")
+        need(self.no_stability_action in NO_STABILITY_ACTIONS, "no_stability_action",
+             f"must be one of {NO_STABILITY_ACTIONS}")
+        need(self.no_stability_action == "gaussian" or self.variant == "no_stability", "no_stability_action",
+             "only applies to variant 'no_stability' (the MAD variants squash by construction)")
         need(self.num_agents is None or (isinstance(self.num_agents, int) and self.num_agents >= 1),
              "num_agents", "must be None or a positive int")
 
     @property
     def is_mad(self) -> bool:
         return self.variant != "no_stability"
+
+    @property
+    def squashed(self) -> bool:
+        """The action passes through tanh: every MAD variant, and no_stability with ``"tanh"``."""
+        return self.is_mad or self.no_stability_action == "tanh"
 
     @property
     def centralized_actor(self) -> bool:
@@ -211,7 +227,7 @@ class ActionRecord:
     """What a rollout stores per step (all per agent, one environment).
 
     ``action`` u (A, 2); ``log_prob`` (A,); ``u_base`` (A, 2); ``magnitude`` M (A,); ``direction``
-    D = tanh(y) (A, 2) (the Gaussian sample itself for ``no_stability``); ``entropy`` (A,) of the
+    D = tanh(y) (A, 2) (for ``no_stability``, the action itself: y or tanh(y)); ``entropy`` (A,) of the
     Gaussian over y; ``mean`` mu (A, 2); ``noise`` eps (A, 2), the standard normal draw behind
     ``y = mu + sigma * eps`` (zero for deterministic actions), which reparameterised estimators
     re-use under new parameters. Rows of padded agents are zero.
@@ -261,17 +277,22 @@ def stable_atanh(d):
     return 0.5 * (jnp.log1p(d) - jnp.log1p(-d))
 
 
+def tanh_log_prob(mean, log_std, direction, direction_clip: float = 1e-6):
+    """``log pi(D)`` of ``D = tanh(y)``, ``y ~ N(mean, sigma^2)``: ``log N(y) - sum log(1 - tanh^2 y)``
+    with ``y = atanh(clip(D))``; ``D`` is clipped to ``+-(1 - direction_clip)`` so saturated samples
+    stay finite."""
+    lim = 1.0 - direction_clip
+    y = stable_atanh(jnp.clip(direction, -lim, lim))
+    return gaussian_log_prob(y, mean, log_std) - jnp.sum(log1m_tanh_sq(y), axis=-1)
+
+
 def mad_log_prob(mean, log_std, direction, magnitude, eps: float = 1e-6, direction_clip: float = 1e-6):
     """``log pi(u)`` of a MAD action from its direction ``D`` and magnitude ``M`` (PPO section).
 
-    ``log N(y) - m log(M + eps) - sum log(1 - tanh^2 y)`` with ``y = atanh(clip(D))``;
-    ``D`` is clipped to ``+-(1 - direction_clip)`` so saturated samples stay finite.
+    ``log N(y) - m log(M + eps) - sum log(1 - tanh^2 y)`` with ``y = atanh(clip(D))``
+    (``tanh_log_prob`` less the log-scale of ``u = u_base + M D``).
     """
-    lim = 1.0 - direction_clip
-    y = stable_atanh(jnp.clip(direction, -lim, lim))
-    m = direction.shape[-1]
-    return (gaussian_log_prob(y, mean, log_std) - m * jnp.log(magnitude + eps)
-            - jnp.sum(log1m_tanh_sq(y), axis=-1))
+    return tanh_log_prob(mean, log_std, direction, direction_clip) - direction.shape[-1] * jnp.log(magnitude + eps)
 
 
 def mad_log_det_jacobian(direction, magnitude, eps: float = 1e-6, direction_clip: float = 1e-6):
@@ -441,6 +462,8 @@ def make_policy(config: PolicyConfig, env_params) -> Policy:
         if config.is_mad:
             lp = mad_log_prob(out.mean, out.log_std, new_direction(out, record), out.magnitude, config.eps,
                               config.direction_clip)
+        elif config.squashed:  # no_stability, u = tanh(y)
+            lp = tanh_log_prob(out.mean, out.log_std, record.direction, config.direction_clip)
         else:
             lp = gaussian_log_prob(record.action, out.mean, out.log_std)
         return lp if agent_mask is None else jnp.where(agent_mask, lp, 0.0)
@@ -450,7 +473,8 @@ def make_policy(config: PolicyConfig, env_params) -> Policy:
         its gradient on ``log sigma`` is constant); ``"action"``, of ``u`` at the stored action
         (the Gaussian's plus ``mad_log_det_jacobian``, the original implementation's, biased in M);
         ``"action_reparam"``, of ``u`` by ``mad_action_entropy`` with the stored noise (unbiased).
-        All three are the same for ``no_stability``, whose action is ``y``."""
+        All three are the same for ``no_stability`` with ``u = y``; with ``u = tanh(y)`` the last two
+        add the tanh's log-det-Jacobian (``M = 1``)."""
         if kind not in ENTROPIES:
             raise ValueError(f"entropy kind must be one of {ENTROPIES}, got {kind!r}")
         ent = gaussian_entropy(out.log_std, agent_mask.shape)
@@ -459,6 +483,12 @@ def make_policy(config: PolicyConfig, env_params) -> Policy:
                                              config.direction_clip)
         elif kind == "action_reparam" and config.is_mad:
             ent = mad_action_entropy(out.mean, out.log_std, record.noise, out.magnitude, config.eps)
+        elif kind == "action" and config.squashed:
+            lim = 1.0 - config.direction_clip
+            y = stable_atanh(jnp.clip(record.direction, -lim, lim))
+            ent = ent + jnp.sum(log1m_tanh_sq(y), axis=-1)
+        elif kind == "action_reparam" and config.squashed:
+            ent = ent + jnp.sum(log1m_tanh_sq(out.mean + jnp.exp(out.log_std) * record.noise), axis=-1)
         return jnp.where(agent_mask, ent, 0.0)
 
     def act(params, carry, obs, key, deterministic: bool = False):
@@ -473,6 +503,8 @@ def make_policy(config: PolicyConfig, env_params) -> Policy:
         if config.is_mad:
             direction = jnp.tanh(y)
             action = out.u_base + out.magnitude[:, None] * direction
+        elif config.squashed:
+            direction = action = jnp.tanh(y)
         else:
             direction = action = y
         m = mask[:, None]

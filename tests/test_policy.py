@@ -413,6 +413,42 @@ def test_no_stability_log_prob_is_the_gaussian(setups):
     assert np.abs(np.asarray(r.action)[mask]).max() > 1.0  # unbounded: not squashed
 
 
+def test_no_stability_tanh_action_is_the_papers_m_equals_one():
+    """``no_stability_action "tanh"``: u = tanh(y) with no base controller (the paper's M_t = 1).
+    Its sampled log-prob is distrax's change of variables through Tanh evaluated at u (float64
+    Gaussian, independent of our formula), its re-evaluation gives a ratio of 1, and its "action"
+    entropy adds exactly the tanh's log-det-Jacobian, log pi(u) = log N(y) - log|det|."""
+    cfg = PolicyConfig(variant="no_stability", no_stability_action="tanh")
+    policy = make_policy(cfg, ENV)
+    params = fast_jit(policy.init)(jax.random.PRNGKey(0))
+    # a wide Gaussian, so that some directions saturate
+    params["actor"]["direction"]["log_std"] = jnp.array([0.7, 0.4])
+    obs_seq, r = make_rollout(policy, ENV, ENV.max_agents - 1, horizon=12)(params, jax.random.PRNGKey(3))
+    mask = np.asarray(obs_seq.agent_mask)
+    u = np.asarray(r.action, np.float64)
+    assert np.all(np.abs(u) < 1) and np.abs(u[mask]).max() > 0.9
+    np.testing.assert_array_equal(r.action, r.direction)
+    np.testing.assert_array_equal(np.asarray(r.u_base), 0.0)
+    sd = np.exp(np.asarray(params["actor"]["direction"]["log_std"], np.float64))
+    with jax.enable_x64(True):
+        dist = distrax.Transformed(distrax.MultivariateNormalDiag(jnp.asarray(r.mean, jnp.float64), jnp.asarray(sd)),
+                                   distrax.Block(distrax.Tanh(), 1))
+        want = np.asarray(dist.log_prob(jnp.asarray(u)))
+    clip = cfg.direction_clip
+    inside = mask & np.all(np.abs(u) < 1 - clip, -1)  # the clip moves saturated samples, by design
+    np.testing.assert_allclose(np.asarray(r.log_prob)[inside], want[inside], rtol=1e-4, atol=1e-3)
+    lp, ent_y = fast_jit(policy.evaluate_sequence)(params, obs_seq, r)
+    np.testing.assert_allclose(np.asarray(lp)[mask], np.asarray(r.log_prob)[mask], atol=1e-4)
+    _, ent_u = fast_jit(functools.partial(policy.evaluate_sequence, entropy_kind="action"))(params, obs_seq, r)
+    log_det = mad_log_det_jacobian(r.direction, jnp.ones(mask.shape), eps=0.0, direction_clip=clip)
+    np.testing.assert_allclose(np.asarray(ent_u - ent_y)[mask], np.asarray(log_det)[mask], rtol=1e-4, atol=1e-4)
+    assert np.all(np.asarray(ent_u - ent_y)[mask] < 0)  # squashing can only lower the entropy
+    with pytest.raises(ValueError, match="no_stability_action"):
+        PolicyConfig(no_stability_action="tanh")  # a MAD variant squashes by construction
+    with pytest.raises(ValueError, match="no_stability_action"):
+        PolicyConfig(variant="no_stability", no_stability_action="clip")
+
+
 # --------------------------------------------------------------------------------------------
 # recurrence
 
