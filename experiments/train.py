@@ -72,7 +72,13 @@ def main(argv=None):
                 pass
     except ValueError as e:
         ap.error(str(e))
-    if args.distributed or args.coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS"):
+    distributed = args.distributed or args.coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS")
+    launched = dist.multi_process_launch(args.num_processes, args.process_id)
+    if launched and not distributed:
+        ap.error(f"this looks like one of several processes ({launched}) but --distributed is not set: each would "
+                 f"train alone into {run_dir} and overwrite the others' files; add --distributed (and "
+                 f"--coordinator HOST:PORT if the launcher is not one JAX detects)")
+    if distributed:
         try:  # before anything touches a JAX backend (the config above does not)
             dist.initialize(args.coordinator, args.num_processes, args.process_id, timeout_s=args.init_timeout,
                             heartbeat_s=args.heartbeat_timeout)

@@ -49,6 +49,31 @@ def env_int(name: str) -> Optional[int]:
         raise DistributedError(f"environment variable {name} must be an integer, got {value!r}") from None
 
 
+def multi_process_launch(num_processes: Optional[int] = None, process_id: Optional[int] = None,
+                         environ=os.environ) -> Optional[str]:
+    """Why this process looks like one of several launched together, or ``None``.
+
+    A launcher that starts N copies of a command (``srun``, ``mpirun``, a script that sets
+    ``JAX_NUM_PROCESSES``) without ``--distributed`` would run N independent trainings into the same
+    run directory, each overwriting the others' config, metrics and checkpoints; the command line
+    refuses that. Only a job step's task count is read (``SLURM_STEP_NUM_TASKS``, set by ``srun``):
+    ``SLURM_NTASKS`` is also set in a batch script that runs the command once.
+    """
+    reasons = []
+    if num_processes not in (None, 1):
+        reasons.append(f"--num-processes {num_processes}")
+    if process_id not in (None, 0):
+        reasons.append(f"--process-id {process_id}")
+    for name in (ENV_NUM_PROCESSES, "SLURM_STEP_NUM_TASKS", "OMPI_COMM_WORLD_SIZE", "PMI_SIZE"):
+        value = environ.get(name, "")
+        if value.strip().isdigit() and int(value) > 1:
+            reasons.append(f"{name}={value}")
+    value = environ.get(ENV_PROCESS_ID, "")
+    if value.strip().isdigit() and int(value) > 0:
+        reasons.append(f"{ENV_PROCESS_ID}={value}")
+    return ", ".join(reasons) or None
+
+
 def initialize(coordinator: Optional[str] = None, num_processes: Optional[int] = None,
                process_id: Optional[int] = None, timeout_s: int = 300, heartbeat_s: int = 100) -> None:
     """``jax.distributed.initialize`` with a deadline that names the problem.

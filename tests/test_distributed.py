@@ -17,6 +17,7 @@ import time
 
 import pytest
 
+from mad_gnn import distributed as dist
 from tests.tiny import TINY
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -165,6 +166,30 @@ def test_bad_layouts_fail_at_start_up_naming_the_problem(tmp_path):
         assert what in p.err.read_text() and "within 5 s" in p.err.read_text(), p.log()
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").rglob("checkpoints"))
 
+
+
+@pytest.mark.parametrize("flags, environ", [(["--num-processes", "2", "--process-id", "0"], {}),
+                                            ([], {"SLURM_STEP_NUM_TASKS": "4"}),
+                                            ([], {"JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "1"})])
+def test_a_multi_process_launch_without_distributed_is_refused_before_it_writes(tmp_path, monkeypatch, capsys,
+                                                                                flags, environ):
+    """N copies of the command without --distributed would each train into the same run directory;
+    the command line refuses at once, naming what it saw, and writes nothing."""
+    from experiments import train
+
+    for name in ("JAX_NUM_PROCESSES", "JAX_PROCESS_ID", "SLURM_STEP_NUM_TASKS", "OMPI_COMM_WORLD_SIZE", "PMI_SIZE",
+                 "JAX_COORDINATOR_ADDRESS"):
+        monkeypatch.delenv(name, raising=False)
+    for name, value in environ.items():
+        monkeypatch.setenv(name, value)
+    with pytest.raises(SystemExit) as e:
+        train.main([*TINY_FLAGS, "--runs-dir", str(tmp_path / "runs"), "--name", "x", *flags])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "--distributed is not set" in err and (flags[0] if flags else next(iter(environ))) in err
+    assert not (tmp_path / "runs").exists()
+    # a batch script's own environment (SLURM_NTASKS without a job step) is one process
+    assert dist.multi_process_launch(environ={"SLURM_NTASKS": "4"}) is None
 
 if __name__ == "__main__":
     sys.exit(pytest.main([__file__, "-q", "-p", "no:xdist"]))
