@@ -474,9 +474,10 @@ def magnitude_gnn_perturbation_terms(params, params_hat, max_degree, max_degree_
     Paper, Lemma 1: ``||Phi(X) - Phi_hat(X)|| <= L_sigma^L ||X|| sum_i Delta_i prod_{j>i} rho_j
     prod_{v<i} zeta_v`` with ``rho_j = ||S|| ||W^j|| + ||B^j||``, ``zeta_v = ||S_hat|| ||W_hat^v|| +
     ||B_hat^v||`` and ``Delta_i = ||dS|| ||dW^i|| + ||dS|| ||W^i|| + ||dB^i|| + ||S|| ||dW^i||``.
-    Here ``||.||`` is the Frobenius norm on node features and the l2 operator norm on matrices
-    (``||S H W||_F <= ||S||_2 ||H||_F ||W||_2``, smaller than the paper's element-wise norms, so
-    still a bound); ``L_sigma = 1`` (ReLU between layers, none after the last); with several heads
+    Here the bound is the l2 case: ``||.||`` is the Frobenius norm on node features and the spectral
+    norm on matrices. The paper's proof needs only submultiplicativity, and
+    ``||S H W||_F <= ||S||_2 ||H||_F ||W||_2`` supplies it at every step (the paper states the lemma
+    with element-wise p-norms); ``L_sigma = 1`` (ReLU between layers, none after the last); with several heads
     every ``||W||`` term is the mean over heads (the layer averages them).
 
     The support ``S`` is the attention matrix, which depends on the layer's input and on the graph,

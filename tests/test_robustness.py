@@ -4,6 +4,7 @@ import dataclasses
 import functools
 import json
 import math
+import zlib
 
 import jax
 import jax.numpy as jnp
@@ -197,7 +198,8 @@ def _perturbed(params, eps, key):
     def leaf(path, x):
         names = [getattr(k, "key", None) for k in path]
         if names[-2] in ("value", "root"):
-            return x + eps * jnp.linalg.norm(x, 2) * jax.random.normal(jax.random.fold_in(key, x.size), x.shape)
+            leaf_key = jax.random.fold_in(key, zlib.crc32(jax.tree_util.keystr(path).encode()))  # one per leaf
+            return x + eps * jnp.linalg.norm(x, 2) * jax.random.normal(leaf_key, x.shape)
         return x
     return jax.tree_util.tree_map_with_path(leaf, params)
 
@@ -233,6 +235,49 @@ def test_lemma1_bound_holds_when_weights_and_graph_both_change():
     assert 0 < max(ratios) <= 1.0
     zero = float(terms_of(params, params, 5, 5)["lemma"])  # the support may still change: not 0
     assert zero < lemmas[0] < lemmas[1]
+
+
+def test_lemma1_terms_are_the_papers_formula():
+    """``magnitude_gnn_perturbation_terms`` against Lemma 1 written out again in float64 numpy from the
+    paper: rho_j = ||S|| ||W^j|| + ||B^j||, zeta_v = ||S^|| ||W^^v|| + ||B^^v||, Delta_i = ||dS|| ||dW^i||
+    + ||dS|| ||W^i|| + ||dB^i|| + ||S|| ||dW^i||, bound = sum_i Delta_i prod_{j>i} rho_j prod_{v<i} zeta_v,
+    with ||S|| <= sqrt(degree + 1) (self loops), ||dS|| <= ||S|| + ||S^||, and every ||W|| the mean over
+    heads. The bound-holds test above cannot see a swapped or dropped term (the bound is loose); this can."""
+    E, heads, (deg, deg_hat) = 9, 2, (3, 6)
+    gnn = MagnitudeGNN((8, 6, 4), heads=heads)
+    params = fast_jit(lambda k: gnn.init(k, jnp.zeros((E, 5)), jnp.ones((E, E), bool), jnp.ones(E, bool)))(
+        jax.random.PRNGKey(4))["params"]
+    hat = jax.tree.map(lambda x, y: x + 0.3 * y, params,
+                       fast_jit(lambda k: gnn.init(k, jnp.zeros((E, 5)), jnp.ones((E, E), bool), jnp.ones(E, bool)))(
+                           jax.random.PRNGKey(5))["params"])  # every value, root (and attention) kernel moves
+    got = magnitude_gnn_perturbation_terms(params, hat, deg, deg_hat, heads=heads)
+
+    def norms(layer):
+        v = np.asarray(layer["value"]["kernel"], np.float64)
+        w = np.mean([np.linalg.norm(v.reshape(v.shape[0], heads, -1)[:, h, :], 2) for h in range(heads)])
+        return w, np.linalg.norm(np.asarray(layer["root"]["kernel"], np.float64), 2)
+
+    s, s_hat = np.sqrt(deg + 1.0), np.sqrt(deg_hat + 1.0)
+    d_s = s + s_hat
+    rho, zeta, delta = [], [], []
+    for i in range(3):
+        layer, layer_hat = params[f"layers_{i}"], hat[f"layers_{i}"]
+        (w, b), (w_hat, b_hat) = norms(layer), norms(layer_hat)
+        v, v_hat = (np.asarray(p["value"]["kernel"], np.float64) for p in (layer, layer_hat))
+        dv = (v_hat - v).reshape(v.shape[0], heads, -1)
+        d_w_heads = [np.linalg.norm(dv[:, h, :], 2) for h in range(heads)]
+        w_heads = [np.linalg.norm(v.reshape(v.shape[0], heads, -1)[:, h, :], 2) for h in range(heads)]
+        d_b = np.linalg.norm(np.asarray(layer_hat["root"]["kernel"], np.float64) - np.asarray(layer["root"]["kernel"]), 2)
+        rho.append(s * w + b)
+        zeta.append(s_hat * w_hat + b_hat)
+        delta.append(np.mean([d_s * dw + d_s * wh + s * dw for dw, wh in zip(d_w_heads, w_heads)]) + d_b)
+    lemma = sum(delta[i] * np.prod(rho[i + 1:]) * np.prod(zeta[:i]) for i in range(3))
+    np.testing.assert_allclose(got["rho"], rho, rtol=1e-5)
+    np.testing.assert_allclose(got["zeta"], zeta, rtol=1e-5)
+    np.testing.assert_allclose(got["delta"], delta, rtol=1e-5)
+    np.testing.assert_allclose(float(got["lemma"]), lemma, rtol=1e-5)
+    np.testing.assert_allclose(float(got["gain_hat"]), np.prod(zeta), rtol=1e-5)
+    assert not np.allclose(rho, zeta, rtol=1e-2)  # the two GNNs differ, so a swap of rho and zeta would show
 
 
 def test_ssm_incremental_gain_bound_holds():
