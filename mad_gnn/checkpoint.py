@@ -41,6 +41,7 @@ def write_config(run_dir: pathlib.Path, config: TrainConfig) -> None:
 # fields that runs saved before they existed had, with the value they had then
 LEGACY_VALUES = {"policy.graph": "ego", "policy.critic_time": False, "policy.critic_layer_norm": False,
                  "entropy_bonus": "gaussian", "policy.mag_init_scale": 1.0, "policy.actor_layer_norm": False,
+                 "policy.bound_mean": False, "policy.no_stability_action": "gaussian",
                  "env.link_drop_prob": 0.0}
 # fields renamed since, old name -> new name (same group, same meaning)
 RENAMED_FIELDS = {"env.edge_radius": "env.comm_radius"}

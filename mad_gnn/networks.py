@@ -142,6 +142,25 @@ def agent_readout(h: jax.Array, graph: str, num_agents: int) -> jax.Array:
     return h[..., :num_agents, :] if graph == "scene" else ego_readout(h)
 
 
+def bounded_mean(raw, cfg):
+    """The Gaussian mean of a squashed direction, ``c tanh(raw / c)`` with ``c = atanh(1 - direction_clip)``.
+
+    A re-evaluated direction is clipped to ``+-(1 - direction_clip)`` before atanh, so the stored
+    ``y`` of a saturated sample is at most ``c`` (3.8 at the default clip). A mean far beyond ``c``
+    puts that point deep in the Gaussian's tail, where ``log N(c; mu, sigma)`` moves by
+    ``(mu - c) / sigma^2`` per unit of ``mu``: at N=5 one seed of three drifted to means of 9 with
+    sigma 0.38, its stored log-probs fell to -93, its PPO ratios overflowed and its parameters
+    became NaN after 430k env steps (experiments/RESULTS.md). Bounded at ``c``, the mean cannot
+    leave the range the clip resolves, and nothing is lost: ``tanh(c) = 1 - direction_clip``.
+    Near zero it is the identity (to ``raw^3 / 3c^2``), so the small initial means are unchanged.
+    Off (``policy.bound_mean false``) and for the unsquashed ``no_stability`` action: ``raw``.
+    """
+    if not (cfg.bound_mean and cfg.squashed):
+        return raw
+    c = math.atanh(1.0 - cfg.direction_clip)
+    return c * jnp.tanh(raw / c)
+
+
 def safe_norm(s):
     """``||s||_2`` over the last axis with a zero (not NaN) gradient at ``s = 0``; ``|s|`` for one entry."""
     if s.shape[-1] == 1:
@@ -188,7 +207,7 @@ class GNNDirection(nn.Module):
         return self.gru(h, x)[0]
 
     def head(self, h):
-        return self.mean(h), self.log_std
+        return bounded_mean(self.mean(h), self.cfg), self.log_std
 
 
 class CentralizedDirection(nn.Module):
@@ -213,7 +232,7 @@ class CentralizedDirection(nn.Module):
         return self.gru(h, x)[0]
 
     def head(self, h):
-        return self.mean(h).reshape(self.num_agents, ACTION_DIM), self.log_std
+        return bounded_mean(self.mean(h).reshape(self.num_agents, ACTION_DIM), self.cfg), self.log_std
 
 
 # --------------------------------------------------------------------------------------------

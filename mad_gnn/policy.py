@@ -144,6 +144,10 @@ class PolicyConfig:
     # 3.8 and keeps an action that leaves the new support from dominating the ratio (the reference
     # clamps at 0.999 too)
     direction_clip: float = 1e-3
+    # bound the Gaussian mean of a squashed direction at atanh(1 - direction_clip) (3.8), the largest
+    # y the clip resolves: an unbounded mean drifted to 9 in one seed of three at N=5 and its PPO
+    # ratios overflowed (mad_gnn.networks.bounded_mean)
+    bound_mean: bool = True
     # the no_stability action: "gaussian" samples u = y unbounded, as the original implementation's
     # code (and its InforMARL curves); "tanh" is u = tanh(y), the paper's reading of "M_t = 1" (the
     # MAD policy with u_base = 0 and M = 1). Only variant "no_stability" reads it.

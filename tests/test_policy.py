@@ -413,6 +413,48 @@ def test_no_stability_log_prob_is_the_gaussian(setups):
     assert np.abs(np.asarray(r.action)[mask]).max() > 1.0  # unbounded: not squashed
 
 
+def test_bounded_mean_keeps_the_ratio_of_saturated_actions_finite():
+    """The tanh-inverse trap: a re-evaluated direction is clipped at 1 - direction_clip, i.e. y <= c =
+    atanh(1 - clip). With an unbounded mean far beyond c, a saturated sample's log-prob is the far
+    tail of the Gaussian at c, and a 1% change of the mean head moves it by nats (one training seed
+    diverged this way). ``bound_mean`` caps the mean at c: the same change then moves log pi by
+    less than PPO's clip range, and near zero the bounded mean is the raw one."""
+    c = np.arctanh(1 - PolicyConfig().direction_clip)
+    obs = reset(jax.random.PRNGKey(0), ENV, ENV.max_agents)[1]
+    keys = jax.random.split(jax.random.PRNGKey(1), 64)
+    moved = {}
+    for bound in (True, False):
+        policy = make_policy(PolicyConfig(bound_mean=bound), ENV)
+        params = fast_jit(policy.init)(jax.random.PRNGKey(0))
+        head = params["actor"]["direction"]["mean"]
+        params["actor"]["direction"]["mean"] = {**head, "kernel": head["kernel"] * 3000.0}  # raw means ~ 10
+        params["actor"]["direction"]["log_std"] = jnp.log(jnp.array([0.38, 0.38]))
+        nudged = jax.tree.map(lambda x: x, params)
+        nudged["actor"]["direction"]["mean"] = {**head, "kernel": head["kernel"] * 3000.0 * 1.01}
+        carry = policy.initial_carry()
+
+        @fast_jit
+        def log_ratio(params, nudged):
+            _, rec = jax.vmap(lambda k: policy.act(params, carry, obs, k))(keys)
+            out = policy.step(nudged, carry, obs)[1]
+            return rec, jax.vmap(lambda r: policy.log_prob(out, r, obs.agent_mask))(rec) - rec.log_prob
+
+        rec, lr = log_ratio(params, nudged)
+        saturated = np.asarray(jnp.any(jnp.abs(rec.direction) > 1 - PolicyConfig().direction_clip, -1))
+        assert saturated.sum() > 20
+        moved[bound] = float(jnp.abs(lr)[saturated].max())
+        if bound:
+            assert float(jnp.abs(rec.mean).max()) <= c + 1e-5
+        else:
+            assert float(jnp.abs(rec.mean).max()) > 2 * c
+    # bounded, a 1% change of the head moves no ratio out of PPO's clip range (log 1.2); unbounded by e^10
+    assert moved[True] < np.log(1.2) and moved[False] > 1.0, moved
+    raw = jnp.linspace(-0.1, 0.1, 11)
+    from mad_gnn.networks import bounded_mean
+    np.testing.assert_allclose(bounded_mean(raw, PolicyConfig()), raw, rtol=1e-3, atol=1e-7)
+    np.testing.assert_array_equal(bounded_mean(raw * 100, PolicyConfig(variant="no_stability")), raw * 100)
+
+
 def test_no_stability_tanh_action_is_the_papers_m_equals_one():
     """``no_stability_action "tanh"``: u = tanh(y) with no base controller (the paper's M_t = 1).
     Its sampled log-prob is distrax's change of variables through Tanh evaluated at u (float64

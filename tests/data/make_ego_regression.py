@@ -21,9 +21,10 @@ OUT = pathlib.Path(__file__).with_name("ego_regression.npz")
 
 def record(variant, jit=False):
     """The episode's outputs; recorded eagerly (``jit=False``), the test replays them jitted."""
-    # the defaults at 94bdf0d, where the outputs were recorded (K_p and the critic's input changed since)
+    # the defaults at 94bdf0d, where the outputs were recorded (K_p, the critic's input, the initial
+    # magnitude and the mean bound changed since)
     policy = make_policy(PolicyConfig(variant=variant, kp=0.5, critic_time=False, critic_layer_norm=False,
-                                       mag_init_scale=1.0), ENV)
+                                       mag_init_scale=1.0, bound_mean=False), ENV)
     params = policy.init(jax.random.PRNGKey(0))
     state, obs = reset(jax.random.PRNGKey(1), ENV, NUM_AGENTS)
     carry = policy.initial_carry()
