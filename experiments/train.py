@@ -24,7 +24,7 @@ from mad_gnn.checkpoint import CheckpointError, read_config
 from mad_gnn import distributed as dist
 from mad_gnn.cli import add_config_flags, config_from_args
 from mad_gnn.config import TrainConfig
-from mad_gnn.run import train_run
+from mad_gnn.run import NonFiniteError, train_run
 
 
 def build_config(args) -> TrainConfig:
@@ -47,6 +47,9 @@ def main(argv=None):
     ap.add_argument("--runs-dir", default="runs")
     ap.add_argument("--resume", action="store_true", help="continue runs/<name> from its last checkpoint")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--on-nonfinite", choices=["stop", "continue"], default="stop",
+                    help="when a seed's loss or parameters become NaN/inf: stop before checkpointing that state "
+                         "(default; the last checkpoint stays the last finite one), or warn and continue")
     group = ap.add_argument_group("multi-process runs (README, \"Launching on a cluster\")")
     group.add_argument("--distributed", action="store_true",
                        help="join a multi-process run via jax.distributed (implied by JAX_COORDINATOR_ADDRESS)")
@@ -92,8 +95,9 @@ def main(argv=None):
               f"{getattr(dev, 'device_kind', dev.platform)}{layout}", flush=True)
     t0 = time.perf_counter()
     try:
-        _, rows = train_run(config, run_dir, resume=args.resume, progress=not args.no_progress)
-    except (dist.StartupError, CheckpointError) as e:
+        _, rows = train_run(config, run_dir, resume=args.resume, progress=not args.no_progress,
+                            on_nonfinite=args.on_nonfinite)
+    except (dist.StartupError, CheckpointError, NonFiniteError) as e:
         # raised by every process alike at start-up, so the normal exit's shutdown barrier passes
         print(f"error: {e}", file=sys.stderr)
         return 2

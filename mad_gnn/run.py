@@ -185,19 +185,29 @@ def programs(config: TrainConfig, progress: bool = False):
     return _programs(_program_key(config), progress)
 
 
+class NonFiniteError(RuntimeError):
+    """A seed's loss or parameters became NaN/inf; the run stopped before checkpointing that state."""
+
+
 def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool = True,
               num_agents: Optional[np.ndarray] = None, log: Callable[[str], None] = print,
-              stop_after_updates: Optional[int] = None):
+              stop_after_updates: Optional[int] = None, on_nonfinite: str = "stop"):
     """Train ``config.num_seeds`` seeds (one program), checkpointing into ``run_dir``.
 
     ``num_agents``: optional per-seed team sizes (data; default ``config.num_agents`` for all).
     ``stop_after_updates``: stop after this many updates in total (for tests of resume).
+    ``on_nonfinite``: ``"stop"`` (default) raises ``NonFiniteError`` after a segment in which any seed's
+    loss or parameters became non-finite, having logged that segment's metrics but *not* saved its
+    state, so the last checkpoint is the last finite one (rotation would otherwise delete every
+    good checkpoint within ``keep_checkpoints`` segments); ``"continue"`` only warns.
     Returns ``(state, rows)``: the final vmapped ``RunnerState`` and all metrics rows (with several
     processes the state is a global array, of which each process holds its devices' seeds, and
     every process returns all rows). A multi-process run whose processes disagree, or that loses
     one of them, raises ``distributed.DistributedError``.
     """
     run_dir = pathlib.Path(run_dir)
+    if on_nonfinite not in ("stop", "continue"):
+        raise ValueError(f"on_nonfinite must be 'stop' or 'continue', got {on_nonfinite!r}")
     S = config.num_seeds
     multi, primary = jax.process_count() > 1, dist.is_primary()
     say = log if primary else (lambda _: None)
@@ -271,11 +281,18 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
         if multi:
             bar.done, bar.last_return = u, float(np.mean([r["episode_return"] for r in new_rows[-S:]]))
             bar.render()
-        if any(r["nonfinite"] for r in new_rows):
-            say(f"warning: non-finite loss or parameters in {what}")
+        bad = sorted({r["seed"] for r in new_rows if r["nonfinite"]})
+        if bad:
+            say(f"warning: non-finite loss or parameters in {what}, seed(s) {bad}")
         if primary:
             ckpt.append_metrics(run_dir, new_rows)
         rows += new_rows
+        if bad and on_nonfinite == "stop":
+            bar.render(final=True)
+            raise NonFiniteError(
+                f"seed(s) {bad} of {run_dir} became non-finite in {what}; their metrics are logged, the state was "
+                f"not saved, so the last checkpoint (update {u - length}) is the last finite one. Look at "
+                f"approx_kl and entropy before it; --on-nonfinite continue keeps the other seeds going")
         try:
             ckpt.save(run_dir, u, state, keep=config.keep_checkpoints)
         except Exception as e:  # noqa: BLE001 - orbax's barriers fail when a peer has died

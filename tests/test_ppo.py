@@ -3,6 +3,7 @@ N. The tests share one compiled program (tests/tiny.py), so they live in one mod
 import json
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 
@@ -115,6 +116,34 @@ def test_checkpoint_resume_is_bit_identical(tmp_path):
     assert strip(ckpt.read_metrics(tmp_path / "killed")) == strip(full_rows)
     assert (tmp_path / "full" / "learning_curve.png").stat().st_size > 1000
     assert json.loads((tmp_path / "full" / "config.json").read_text())["num_envs"] == 8
+
+
+def test_a_seed_that_turns_nonfinite_stops_the_run_before_its_state_is_saved(tmp_path):
+    """A seed whose parameters become NaN stops the run after that segment: its metrics are logged,
+    the state is not checkpointed, so the last checkpoint is the last finite one (rotation would
+    otherwise delete every good one); the other seeds stay finite (vmapped seeds do not interact).
+    ``on_nonfinite="continue"`` warns and goes on."""
+    from mad_gnn.run import NonFiniteError
+
+    config = TINY.replace(total_env_steps=8 * 25 * 4)
+    train_run(config, tmp_path / "run", progress=False, stop_after_updates=2, log=lambda s: None, num_agents=SIZES)
+    _, init, _ = programs(config)
+    _, state = ckpt.restore(tmp_path / "run", init(jax.random.split(jax.random.PRNGKey(0), 4), SIZES))
+    log_std = state.params["actor"]["direction"]["log_std"]
+    state.params["actor"]["direction"]["log_std"] = log_std.at[1].set(jnp.nan)  # seed 1 only
+    shutil.rmtree(tmp_path / "run" / "checkpoints")
+    ckpt.save(tmp_path / "run", 2, state)
+    warned = []
+    with pytest.raises(NonFiniteError, match=r"seed\(s\) \[1\].*updates 3\.\.4.*update 2"):
+        train_run(config, tmp_path / "run", resume=True, progress=False, log=warned.append, num_agents=SIZES)
+    assert ckpt.latest_step(tmp_path / "run") == 2
+    rows = [r for r in ckpt.read_metrics(tmp_path / "run") if r["update"] > 2]
+    assert {(r["update"], r["seed"]) for r in rows if r["nonfinite"]} == {(3, 1), (4, 1)}
+    assert all(np.isfinite(r["loss"]) for r in rows if r["seed"] != 1)
+    assert any("seed(s) [1]" in w for w in warned)
+    _, rows = train_run(config, tmp_path / "run", resume=True, progress=False, log=lambda s: None, num_agents=SIZES,
+                        on_nonfinite="continue")
+    assert ckpt.latest_step(tmp_path / "run") == 4 and rows[-1]["update"] == 4
 
 
 def test_checkpoint_refuses_an_incompatible_config(tmp_path):
