@@ -677,6 +677,13 @@ def main(argv=None):
                 variant, policy, params, env, info = trained(run_dir, A, args.run_seed)
                 if variant not in VARIANTS:
                     raise ValueError(f"{run_dir} is a {variant!r} run; this experiment compares {VARIANTS}")
+                # the nominal loop has no link drops and the exact model: a run trained otherwise
+                # would be measured against a baseline other than its own scenario
+                odd = {k: getattr(env, k) for k in ("link_drop_prob", "nominal_mass", "nominal_damping",
+                                                     "nominal_sensitivity") if getattr(env, k) not in (0.0, None)}
+                if odd:
+                    raise ValueError(f"{run_dir} was trained with {odd}; this experiment's nominal loop has no "
+                                     "link drops and the exact model, so it would not be that run's scenario")
                 policies[variant] = (policy, params["actor"], env, info)
         else:
             env = nav.EnvParams(max_agents=A)

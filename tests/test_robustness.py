@@ -4,6 +4,7 @@ import dataclasses
 import functools
 import json
 import math
+import pathlib
 import zlib
 
 import jax
@@ -159,6 +160,22 @@ def test_runs_saved_with_edge_radius_read_as_comm_radius(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps(saved))
     with pytest.raises(ckpt.CheckpointError, match="edge_radius"):
         ckpt.read_config(tmp_path)
+
+
+def test_a_run_trained_with_faults_is_refused_not_measured_against_another_baseline(tmp_path, capsys):
+    """The experiment's nominal loop has no link drops and the exact model; a run trained with link
+    drops is refused with its field named, and nothing is written."""
+    import shutil
+
+    shipped = pathlib.Path(__file__).parents[1] / "experiments" / "checkpoints" / "mad_gnn_n5"
+    run = tmp_path / "run"
+    shutil.copytree(shipped, run)
+    saved = json.loads((run / "config.json").read_text())
+    saved["env"]["link_drop_prob"] = 0.1
+    (run / "config.json").write_text(json.dumps(saved))
+    assert rb.main(["--run", str(run), "--out", str(tmp_path / "out"), "--ns", "5", "--episodes", "1"]) == 2
+    assert "link_drop_prob" in capsys.readouterr().err
+    assert not any((tmp_path / "out").glob("*.json"))
 
 
 def test_the_experiments_data_path_equals_the_scenario_options():
