@@ -143,7 +143,9 @@ class TrainConfig:
         env = d.pop("env", {})
         policy = d.pop("policy", {})
         policy = {k: tuple(v) if isinstance(v, list) else v for k, v in policy.items()}
-        return cls(env=EnvParams(**env), policy=PolicyConfig(**policy), **d)
+        # the policy is built with the run's variant: its own copy of it may be stale (a flat
+        # override of ``variant``), and fields such as no_stability_action are validated against it
+        return cls(env=EnvParams(**env), policy={**policy, "variant": d.get("variant", "mad_gnn")}, **d)
 
     def replace(self, **overrides) -> "TrainConfig":
         """``replace(lr=1e-3, **{"env.num_obstacles": 0, "policy.kp": 1.0})``."""

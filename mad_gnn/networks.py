@@ -153,6 +153,8 @@ def bounded_mean(raw, cfg):
     became NaN after 430k env steps (experiments/RESULTS.md). Bounded at ``c``, the mean cannot
     leave the range the clip resolves, and nothing is lost: ``tanh(c) = 1 - direction_clip``.
     Near zero it is the identity (to ``raw^3 / 3c^2``), so the small initial means are unchanged.
+    Past ``c`` its slope ``1 - tanh^2(raw / c)`` fades (0.07 at ``raw = 2c``): a mean pinned there
+    learns slowly back, which is the price of the bound; the direction it gives is saturated anyway.
     Off (``policy.bound_mean false``) and for the unsquashed ``no_stability`` action: ``raw``.
     """
     if not (cfg.bound_mean and cfg.squashed):

@@ -217,7 +217,7 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
     existing = ckpt.latest_step(run_dir)
     if multi:  # before anything is written or compiled: every process must be about to run the same thing
         dist.check_agreement(
-            {**config.to_flat(), "run_dir": str(run_dir), "resume": resume, "num_agents": n.tolist(), "stop_after_updates": stop_after_updates, "latest checkpoint": existing},
+            {**config.to_flat(), "run_dir": str(run_dir), "resume": resume, "num_agents": n.tolist(), "stop_after_updates": stop_after_updates, "latest checkpoint": existing, "on_nonfinite": on_nonfinite},
             hints={"latest checkpoint": "the run directory must be on a filesystem every host shares",
                    "run_dir": "give every process the same --runs-dir and --name"})
     if existing is not None and not resume:
@@ -289,10 +289,13 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
         rows += new_rows
         if bad and on_nonfinite == "stop":
             bar.render(final=True)
+            last = ckpt.latest_step(run_dir)
             raise NonFiniteError(
-                f"seed(s) {bad} of {run_dir} became non-finite in {what}; their metrics are logged, the state was "
-                f"not saved, so the last checkpoint (update {u - length}) is the last finite one. Look at "
-                f"approx_kl and entropy before it; --on-nonfinite continue keeps the other seeds going")
+                f"seed(s) {bad} of {run_dir} became non-finite in {what}; their metrics are logged and this "
+                f"segment's state was not saved, so the last checkpoint is "
+                f"{'none' if last is None else f'update {last}'}. Look at approx_kl and entropy before it. "
+                f"--on-nonfinite continue keeps the other seeds going, but then the non-finite state is "
+                f"checkpointed and rotates the older checkpoints away (keep_checkpoints)")
         try:
             ckpt.save(run_dir, u, state, keep=config.keep_checkpoints)
         except Exception as e:  # noqa: BLE001 - orbax's barriers fail when a peer has died

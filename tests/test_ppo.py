@@ -134,7 +134,7 @@ def test_a_seed_that_turns_nonfinite_stops_the_run_before_its_state_is_saved(tmp
     shutil.rmtree(tmp_path / "run" / "checkpoints")
     ckpt.save(tmp_path / "run", 2, state)
     warned = []
-    with pytest.raises(NonFiniteError, match=r"seed\(s\) \[1\].*updates 3\.\.4.*update 2"):
+    with pytest.raises(NonFiniteError, match=r"seed\(s\) \[1\].*updates 3\.\.4.*last checkpoint is update 2"):
         train_run(config, tmp_path / "run", resume=True, progress=False, log=warned.append, num_agents=SIZES)
     assert ckpt.latest_step(tmp_path / "run") == 2
     rows = [r for r in ckpt.read_metrics(tmp_path / "run") if r["update"] > 2]
@@ -184,6 +184,18 @@ def test_config_round_trips_through_json_and_flat_overrides():
     assert c.env.num_obstacles == 0 and c.policy.actor_mlp == (32, 32)
     with pytest.raises(ValueError, match="env.bogus"):
         c.replace(**{"env.bogus": 1})
+    # a policy field that depends on the variant, set together with it as flags are
+    import argparse
+    from mad_gnn.cli import add_config_flags, config_from_args
+
+    ap = argparse.ArgumentParser()
+    add_config_flags(ap)
+    args = ap.parse_args(["--variant", "no_stability", "--policy.no-stability-action", "tanh"])
+    tanh = config_from_args(args)
+    assert tanh.policy.variant == "no_stability" and tanh.policy.no_stability_action == "tanh"
+    assert TrainConfig.from_dict(json.loads(tanh.to_json())) == tanh
+    with pytest.raises(ValueError, match="no_stability_action"):
+        TrainConfig().replace(**{"policy.no_stability_action": "tanh"})
 
 
 def test_sharded_sweep_equals_unsharded(sweep):
