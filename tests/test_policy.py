@@ -453,6 +453,8 @@ def test_bounded_mean_keeps_the_ratio_of_saturated_actions_finite():
     from mad_gnn.networks import bounded_mean
     np.testing.assert_allclose(bounded_mean(raw, PolicyConfig()), raw, rtol=1e-3, atol=1e-7)
     np.testing.assert_array_equal(bounded_mean(raw * 100, PolicyConfig(variant="no_stability")), raw * 100)
+    tanh_cfg = PolicyConfig(variant="no_stability", no_stability_action="tanh")  # squashed too: bounded
+    assert float(jnp.abs(bounded_mean(raw * 1000, tanh_cfg)).max()) <= c + 1e-5
 
 
 def test_no_stability_tanh_action_is_the_papers_m_equals_one():
