@@ -482,17 +482,13 @@ def make_policy(config: PolicyConfig, env_params) -> Policy:
         if kind not in ENTROPIES:
             raise ValueError(f"entropy kind must be one of {ENTROPIES}, got {kind!r}")
         ent = gaussian_entropy(out.log_std, agent_mask.shape)
-        if kind == "action" and config.is_mad:
-            ent = ent + mad_log_det_jacobian(new_direction(out, record), out.magnitude, config.eps,
-                                             config.direction_clip)
-        elif kind == "action_reparam" and config.is_mad:
-            ent = mad_action_entropy(out.mean, out.log_std, record.noise, out.magnitude, config.eps)
-        elif kind == "action" and config.squashed:
-            lim = 1.0 - config.direction_clip
-            y = stable_atanh(jnp.clip(record.direction, -lim, lim))
-            ent = ent + jnp.sum(log1m_tanh_sq(y), axis=-1)
+        # u = tanh(y) is the MAD action with u_base = 0 and M = 1 exactly (out.magnitude is ones), so
+        # the same formulas apply, with no eps inside log M
+        eps = config.eps if config.is_mad else 0.0
+        if kind == "action" and config.squashed:
+            ent = ent + mad_log_det_jacobian(new_direction(out, record), out.magnitude, eps, config.direction_clip)
         elif kind == "action_reparam" and config.squashed:
-            ent = ent + jnp.sum(log1m_tanh_sq(out.mean + jnp.exp(out.log_std) * record.noise), axis=-1)
+            ent = mad_action_entropy(out.mean, out.log_std, record.noise, out.magnitude, eps)
         return jnp.where(agent_mask, ent, 0.0)
 
     def act(params, carry, obs, key, deterministic: bool = False):
