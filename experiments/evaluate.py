@@ -15,24 +15,11 @@ import pathlib
 import sys
 import time
 
-import jax
 import numpy as np
 
 from experiments.bench_common import machine, parse_override, print_table
-from mad_gnn import checkpoint as ckpt
 from mad_gnn.evaluate import check_sizes, evaluate
-from mad_gnn.ppo import make_trainer
-
-
-def load_run(run_dir):
-    """(config, vmapped RunnerState) of the latest checkpoint of a run directory."""
-    config = ckpt.read_config(run_dir)
-    trainer = make_trainer(config)
-    keys = jax.random.split(jax.random.PRNGKey(config.seed), config.num_seeds)
-    like = jax.eval_shape(jax.vmap(trainer.init), keys)
-    like = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), like)
-    step, state = ckpt.restore(run_dir, like)
-    return config, state, step
+from mad_gnn.run import load_run  # noqa: F401  (re-exported: the experiments load runs from here)
 
 
 def summarize_seeds(per_seed: list[dict], n: int) -> dict:

@@ -242,6 +242,8 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
     run_ids = np.arange(S)
     if sharding is not None:  # each process places its own devices' seeds; init runs where they live
         keys, n, run_ids = (dist.global_array(x, sharding) for x in (keys, n, run_ids))
+    else:  # device arrays, as a sweep calling ``programs`` passes them: numpy inputs compile the segment again
+        keys, n, run_ids = jnp.asarray(keys), jnp.asarray(n), jnp.asarray(run_ids, jnp.int32)
     state = init(keys, n)
     if sharding is not None:
         state = jax.device_put(state, sharding)
@@ -251,6 +253,8 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
     start = 0
     if existing is not None:
         start, state = ckpt.restore(run_dir, state)  # into the shardings of ``state``
+        if sharding is None:  # orbax returns committed arrays, for which the segment would compile again
+            state = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), state)
         rows = [r for r in ckpt.read_metrics(run_dir) if r["update"] <= start]
         if primary:
             ckpt.write_metrics(run_dir, rows)  # drop what a killed segment logged past its checkpoint
@@ -318,3 +322,38 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
 def params_of_seed(state, seed: int = 0):
     """The (actor and critic) parameters of one seed of a vmapped ``RunnerState``."""
     return jax.tree.map(lambda x: x[seed], state.params)
+
+
+def load_run(run_dir, step: Optional[int] = None):
+    """``(config, vmapped RunnerState, update)`` of a run directory's checkpoint at ``step`` (default:
+    the latest), on the host; the state's leaves have a leading axis of ``config.num_seeds``."""
+    config = ckpt.read_config(run_dir)
+    trainer = make_trainer(config)
+    keys = jax.random.split(jax.random.PRNGKey(config.seed), config.num_seeds)
+    like = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), jax.eval_shape(jax.vmap(trainer.init), keys))
+    step, state = ckpt.restore(run_dir, like, step)
+    return config, state, step
+
+
+def extract_seed(run_dir, seed: int, out_dir, step: Optional[int] = None) -> pathlib.Path:
+    """Write seed ``seed`` of a multi-seed run as a run directory of its own (``num_seeds`` 1): its
+    state at ``step`` (default: the latest checkpoint), its metrics up to there (as seed 0), the
+    config and the learning curve. The result evaluates, and resumes bit-identically to seed
+    ``seed``'s own stream, since the PRNG key is part of the state. ``out_dir`` must not exist yet
+    (nothing is ever overwritten); the config's ``num_agents`` is that seed's team size."""
+    run_dir, out_dir = pathlib.Path(run_dir), pathlib.Path(out_dir)
+    config, state, step = load_run(run_dir, step)
+    if not 0 <= seed < config.num_seeds:
+        raise ValueError(f"seed must be in [0, {config.num_seeds}) for {run_dir}, got {seed}")
+    if out_dir.exists():
+        raise ckpt.CheckpointError(f"{out_dir} exists already; choose a new directory (nothing is overwritten)")
+    one = jax.tree.map(lambda x: np.asarray(x)[seed:seed + 1], state)
+    n = int(one.num_agents[0])
+    config = config.replace(num_seeds=1, num_agents=n, keep_checkpoints=1)
+    rows = [{**r, "seed": 0} for r in ckpt.read_metrics(run_dir) if r["seed"] == seed and r["update"] <= step]
+    ckpt.write_config(out_dir, config)
+    ckpt.write_metrics(out_dir, rows)
+    ckpt.save(out_dir, step, one, keep=1)
+    plot_learning_curve(rows, out_dir / "learning_curve.png",
+                        title=f"{config.variant}, N={n}, seed {seed} of {run_dir.name}")
+    return out_dir

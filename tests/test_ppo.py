@@ -117,6 +117,26 @@ def test_checkpoint_resume_is_bit_identical(tmp_path):
     assert (tmp_path / "full" / "learning_curve.png").stat().st_size > 1000
     assert json.loads((tmp_path / "full" / "config.json").read_text())["num_envs"] == 8
 
+    # seed 1 of the 4, at update 2, as a run of its own (how the shipped policies are made): resumed
+    # to update 4 by the one-seed program, it lands where seed 1 of the full sweep did (to the
+    # batched-vs-unbatched rounding of test_one_seed_runs_unbatched_and_matches_its_seed_in_a_sweep):
+    # its key, optimiser and value normaliser came along
+    from mad_gnn.run import extract_seed, load_run
+    one = extract_seed(tmp_path / "full", 1, tmp_path / "seed1", step=2)
+    saved = ckpt.read_config(one)
+    assert saved == config.replace(num_seeds=1, num_agents=int(SIZES[1]), keep_checkpoints=1)
+    assert strip(ckpt.read_metrics(one)) == [{**r, "seed": 0} for r in strip(full_rows) if r["seed"] == 1 and r["update"] <= 2]
+    with pytest.raises(ckpt.CheckpointError, match="exists already"):
+        extract_seed(tmp_path / "full", 0, one)
+    with pytest.raises(ValueError, match=r"seed must be in \[0, 4\)"):
+        extract_seed(tmp_path / "full", 4, tmp_path / "seed4")
+    state1, rows1 = train_run(saved, one, resume=True, progress=False, log=lambda s: None)
+    assert load_run(one)[2] == 4 and [r["update"] for r in rows1] == [1, 2, 3, 4]
+    np.testing.assert_allclose([r["episode_return"] for r in rows1[2:]],
+                               [r["episode_return"] for r in full_rows if r["seed"] == 1][2:], rtol=1e-4, atol=1e-4)
+    for a, b in zip(jax.tree.leaves(jax.device_get(state1.params)), jax.tree.leaves(jax.device_get(full_state.params))):
+        assert np.abs(np.asarray(a)[0] - np.asarray(b)[1]).max() < 0.05 * TINY.lr
+
 
 def test_a_seed_that_turns_nonfinite_stops_the_run_before_its_state_is_saved(tmp_path):
     """A seed whose parameters become NaN stops the run after that segment: its metrics are logged,
