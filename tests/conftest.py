@@ -5,9 +5,12 @@ import pathlib
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # The suite runs small programs once each, so compilation dominates: XLA:CPU's backend
 # optimisation level 0 without LLVM's expensive passes compiles the PPO trainer in 22 s instead of
-# 44 s (its tiny runs take 1.1 s instead of 0.6 s). Subprocesses started by tests inherit this.
-# Numerics are those of any other XLA:CPU compilation; only the code is less optimised.
-_TEST_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+# 44 s (its tiny runs take 1.1 s instead of 0.6 s), and the older (non-MLIR) fusion emitters halve
+# that again (tests/tiny.py's 2-update segment: 19 s -> 10 s; 2,073 fusions -> 1,547). Subprocesses
+# started by tests inherit this. Numerics are those of any other XLA:CPU compilation, to float
+# rounding; only the code is less optimised.
+_TEST_FLAGS = ("--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true "
+               "--xla_cpu_use_fusion_emitters=false")
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _TEST_FLAGS).strip()
 import mad_gnn  # noqa: E402,F401  (sets the XLA:CPU flag before any test starts JAX)

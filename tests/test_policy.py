@@ -102,7 +102,9 @@ def test_record_shapes_and_action_construction(setups):
         assert np.isfinite(np.asarray(r.log_prob)).all()
         assert (np.asarray(r.action)[~mask] == 0).all() and (np.asarray(r.log_prob)[~mask] == 0).all()
         if variant == "no_stability":
-            np.testing.assert_array_equal(r.action, r.direction)
+            # u = y, unsquashed: two fusions of the same expression, equal to float32 rounding
+            np.testing.assert_allclose(r.action, r.direction, rtol=1e-6, atol=0)
+            assert np.abs(np.asarray(r.action)).max() > 1.5  # no tanh
             assert (np.asarray(r.u_base) == 0).all()
             continue
         np.testing.assert_allclose(r.action, r.u_base + r.magnitude[..., None] * r.direction, atol=1e-6)
@@ -503,8 +505,12 @@ def test_sequence_equals_stepwise_with_resets(setups):
     obs = s["obs"]
     assert int((np.asarray(obs.t) == 0).sum()) >= 3  # the rollout crosses episode boundaries
     explicit, _ = s["evaluate"](s["params"], obs, s["recs"], obs.t == 0)
-    # equal up to float32 rounding of the time-batched graph networks (a few ulps)
-    np.testing.assert_allclose(explicit, s["recs"].log_prob, rtol=1e-6, atol=1e-6)
+    # equal up to float32 rounding of the time-batched graph networks: a relative ~1e-6 in M moves
+    # the re-evaluated y = atanh(D M_old / M) by up to 1e-6 / (1 - D^2) (test_ppo's RATIO_ROUNDING)
+    d = np.asarray(s["recs"].direction, np.float64)
+    slope = np.max(1.0 / (1.0 - np.minimum(d ** 2, 1 - 1e-3)), axis=-1)
+    lp = np.asarray(s["recs"].log_prob, np.float64)
+    np.testing.assert_array_less(np.abs(np.asarray(explicit) - lp), 1e-6 * (1 + np.abs(lp)) * slope)
     # without the mid-sequence resets the result differs (the carry matters)
     no_reset = jnp.zeros(T, bool).at[0].set(True)
     other, _ = s["evaluate"](s["params"], obs, s["recs"], no_reset)
