@@ -52,7 +52,7 @@ bench-env: $(STAMP)
 	$(RUN) -m experiments.bench_env $(ARGS)
 
 clean:
-	rm -rf $(VENV) .pytest_cache .hypothesis
+	rm -rf $(VENV) .pytest_cache .hypothesis $(HOME)/.cache/mad_gnn/xla-tests
 
 bench-train: $(STAMP)
 	$(RUN) -m experiments.bench_train $(ARGS)

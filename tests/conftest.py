@@ -13,6 +13,12 @@ _TEST_FLAGS = ("--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_
                "--xla_cpu_use_fusion_emitters=false")
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _TEST_FLAGS).strip()
+# Reruns load what an earlier run compiled: JAX's persistent compilation cache, keyed by the
+# program, the flags and the jax version, kept outside the checkout (shared by the xdist workers
+# and the subprocesses the tests start). A fresh machine compiles everything once.
+# MAD_GNN_TEST_CACHE=0 turns it off; JAX_COMPILATION_CACHE_DIR picks another place.
+if os.environ.get("MAD_GNN_TEST_CACHE", "1") != "0":
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(pathlib.Path.home() / ".cache" / "mad_gnn" / "xla-tests"))
 import mad_gnn  # noqa: E402,F401  (sets the XLA:CPU flag before any test starts JAX)
 
 import numpy as np  # noqa: E402
