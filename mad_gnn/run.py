@@ -338,15 +338,17 @@ def load_run(run_dir, step: Optional[int] = None):
 def extract_seed(run_dir, seed: int, out_dir, step: Optional[int] = None) -> pathlib.Path:
     """Write seed ``seed`` of a multi-seed run as a run directory of its own (``num_seeds`` 1): its
     state at ``step`` (default: the latest checkpoint), its metrics up to there (as seed 0), the
-    config and the learning curve. The result evaluates, and resumes bit-identically to seed
-    ``seed``'s own stream, since the PRNG key is part of the state. ``out_dir`` must not exist yet
-    (nothing is ever overwritten); the config's ``num_agents`` is that seed's team size."""
+    config and the learning curve. The result evaluates, and a resume continues seed ``seed``'s
+    own stream (the PRNG key is part of the state), to the rounding by which the one-seed program
+    differs from the batched one. ``out_dir`` must not exist yet (nothing is ever overwritten);
+    the config's ``num_agents`` is that seed's team size."""
     run_dir, out_dir = pathlib.Path(run_dir), pathlib.Path(out_dir)
-    config, state, step = load_run(run_dir, step)
-    if not 0 <= seed < config.num_seeds:
-        raise ValueError(f"seed must be in [0, {config.num_seeds}) for {run_dir}, got {seed}")
+    num_seeds = ckpt.read_config(run_dir).num_seeds
+    if not 0 <= seed < num_seeds:
+        raise ValueError(f"seed must be in [0, {num_seeds}) for {run_dir}, got {seed}")
     if out_dir.exists():
         raise ckpt.CheckpointError(f"{out_dir} exists already; choose a new directory (nothing is overwritten)")
+    config, state, step = load_run(run_dir, step)
     one = jax.tree.map(lambda x: np.asarray(x)[seed:seed + 1], state)
     n = int(one.num_agents[0])
     config = config.replace(num_seeds=1, num_agents=n, keep_checkpoints=1)

@@ -100,9 +100,21 @@ def test_one_seed_runs_unbatched_and_matches_its_seed_in_a_sweep(sweep):
         assert np.abs(np.asarray(a)[0] - np.asarray(b)[0]).max() < 0.05 * TINY.lr
 
 
-def test_checkpoint_resume_is_bit_identical(tmp_path):
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    """4 updates of the 4 seeds of TINY, checkpointed every 2: ``(config, run_dir, state, rows)``."""
     config = tiny(total_env_steps=8 * 25 * 4)
-    full_state, full_rows = train_run(config, tmp_path / "full", progress=False, log=lambda s: None, num_agents=SIZES)
+    run_dir = tmp_path_factory.mktemp("full") / "full"
+    state, rows = train_run(config, run_dir, progress=False, log=lambda s: None, num_agents=SIZES)
+    return config, run_dir, state, rows
+
+
+def _strip(rows):
+    return [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]
+
+
+def test_checkpoint_resume_is_bit_identical(full_run, tmp_path):
+    config, full_dir, full_state, full_rows = full_run
     # a run "killed" after its first checkpoint, then resumed
     train_run(config, tmp_path / "killed", progress=False, stop_after_updates=2, log=lambda s: None, num_agents=SIZES)
     assert ckpt.latest_step(tmp_path / "killed") == 2
@@ -111,25 +123,29 @@ def test_checkpoint_resume_is_bit_identical(tmp_path):
     resumed_state, resumed_rows = train_run(config, tmp_path / "killed", resume=True, progress=False,
                                             log=lambda s: None, num_agents=SIZES)
     jax.tree.map(np.testing.assert_array_equal, jax.device_get(full_state), jax.device_get(resumed_state))
-    strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]  # noqa: E731
-    assert strip(resumed_rows) == strip(full_rows)
-    assert strip(ckpt.read_metrics(tmp_path / "killed")) == strip(full_rows)
-    assert (tmp_path / "full" / "learning_curve.png").stat().st_size > 1000
-    assert json.loads((tmp_path / "full" / "config.json").read_text())["num_envs"] == 8
+    assert _strip(resumed_rows) == _strip(full_rows)
+    assert _strip(ckpt.read_metrics(tmp_path / "killed")) == _strip(full_rows)
+    assert (full_dir / "learning_curve.png").stat().st_size > 1000
+    assert json.loads((full_dir / "config.json").read_text())["num_envs"] == 8
 
-    # seed 1 of the 4, at update 2, as a run of its own (how the shipped policies are made): resumed
-    # to update 4 by the one-seed program, it lands where seed 1 of the full sweep did (to the
-    # batched-vs-unbatched rounding of test_one_seed_runs_unbatched_and_matches_its_seed_in_a_sweep):
-    # its key, optimiser and value normaliser came along
+
+def test_one_seed_of_a_run_extracted_resumes_onto_that_seeds_own_stream(full_run, tmp_path):
+    """Seed 1 of the 4, at update 2, as a run of its own (how the shipped policies are made):
+    resumed to update 4 by the one-seed program, it lands where seed 1 of the full sweep did, to
+    the batched-vs-unbatched rounding of test_one_seed_runs_unbatched_and_matches_its_seed_in_a_sweep:
+    its key, optimiser state and value normaliser came along. Bad requests write nothing."""
     from mad_gnn.run import extract_seed, load_run
-    one = extract_seed(tmp_path / "full", 1, tmp_path / "seed1", step=2)
+    config, full_dir, full_state, full_rows = full_run
+    one = extract_seed(full_dir, 1, tmp_path / "seed1", step=2)
     saved = ckpt.read_config(one)
     assert saved == config.replace(num_seeds=1, num_agents=int(SIZES[1]), keep_checkpoints=1)
-    assert strip(ckpt.read_metrics(one)) == [{**r, "seed": 0} for r in strip(full_rows) if r["seed"] == 1 and r["update"] <= 2]
+    assert _strip(ckpt.read_metrics(one)) == [{**r, "seed": 0} for r in _strip(full_rows)
+                                             if r["seed"] == 1 and r["update"] <= 2]
     with pytest.raises(ckpt.CheckpointError, match="exists already"):
-        extract_seed(tmp_path / "full", 0, one)
+        extract_seed(full_dir, 0, one)
     with pytest.raises(ValueError, match=r"seed must be in \[0, 4\)"):
-        extract_seed(tmp_path / "full", 4, tmp_path / "seed4")
+        extract_seed(full_dir, 4, tmp_path / "seed4")
+    assert not (tmp_path / "seed4").exists()
     state1, rows1 = train_run(saved, one, resume=True, progress=False, log=lambda s: None)
     assert load_run(one)[2] == 4 and [r["update"] for r in rows1] == [1, 2, 3, 4]
     np.testing.assert_allclose([r["episode_return"] for r in rows1[2:]],
