@@ -64,13 +64,14 @@ def multi_process_launch(num_processes: Optional[int] = None, process_id: Option
         reasons.append(f"--num-processes {num_processes}")
     if process_id not in (None, 0):
         reasons.append(f"--process-id {process_id}")
-    for name in (ENV_NUM_PROCESSES, "SLURM_STEP_NUM_TASKS", "OMPI_COMM_WORLD_SIZE", "PMI_SIZE"):
-        value = environ.get(name, "")
-        if value.strip().isdigit() and int(value) > 1:
+    for name, one in ((ENV_NUM_PROCESSES, 1), ("SLURM_STEP_NUM_TASKS", 1), ("OMPI_COMM_WORLD_SIZE", 1),
+                      ("PMI_SIZE", 1), (ENV_PROCESS_ID, 0)):
+        value = environ.get(name, "").strip()
+        if value.isdigit() and int(value) > one:
             reasons.append(f"{name}={value}")
-    value = environ.get(ENV_PROCESS_ID, "")
-    if value.strip().isdigit() and int(value) > 0:
-        reasons.append(f"{ENV_PROCESS_ID}={value}")
+        elif value and not value.isdigit() and name in (ENV_NUM_PROCESSES, ENV_PROCESS_ID):
+            # JAX's own variables are only ever set to launch several processes: a typo must not pass
+            reasons.append(f"{name}={value!r}, which is not a whole number")
     return ", ".join(reasons) or None
 
 

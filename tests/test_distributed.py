@@ -170,7 +170,8 @@ def test_bad_layouts_fail_at_start_up_naming_the_problem(tmp_path):
 
 @pytest.mark.parametrize("flags, environ", [(["--num-processes", "2", "--process-id", "0"], {}),
                                             ([], {"SLURM_STEP_NUM_TASKS": "4"}),
-                                            ([], {"JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "1"})])
+                                            ([], {"JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "1"}),
+                                            ([], {"JAX_NUM_PROCESSES": "two"})])
 def test_a_multi_process_launch_without_distributed_is_refused_before_it_writes(tmp_path, monkeypatch, capsys,
                                                                                 flags, environ):
     """N copies of the command without --distributed would each train into the same run directory;
@@ -190,6 +191,8 @@ def test_a_multi_process_launch_without_distributed_is_refused_before_it_writes(
     assert not (tmp_path / "runs").exists()
     # a batch script's own environment (SLURM_NTASKS without a job step) is one process
     assert dist.multi_process_launch(environ={"SLURM_NTASKS": "4"}) is None
+    # a mistyped JAX variable is named, not read as one process
+    assert "JAX_PROCESS_ID='1st', which is not a whole number" in dist.multi_process_launch(environ={"JAX_PROCESS_ID": "1st"})
 
 if __name__ == "__main__":
     sys.exit(pytest.main([__file__, "-q", "-p", "no:xdist"]))
