@@ -179,9 +179,11 @@ def check_agreement(fields: dict[str, Any], hints: Optional[dict[str, str]] = No
     if jax.process_count() == 1:
         return
     if len(jax.devices()) != jax.process_count() * jax.local_device_count():
-        raise DistributedError(f"process {jax.process_index()} has {jax.local_device_count()} devices, but the "
-                               f"{jax.process_count()} processes have {len(jax.devices())} in all: every process "
-                               "needs the same number of devices")
+        # a start-up problem like the ones below (checked before any collective, which would hang on
+        # it); each process whose own count differs from the average raises, so the run never starts
+        raise StartupError(f"process {jax.process_index()} has {jax.local_device_count()} devices, but the "
+                           f"{jax.process_count()} processes have {len(jax.devices())} in all: every process "
+                           "needs the same number of devices")
     names = sorted(fields)
     schema = gather(np.array([len(names), _digest(names)], np.uint32), "the start-up check of the config")
     if len({tuple(row) for row in schema.tolist()}) > 1:
