@@ -15,7 +15,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import pathlib
 import threading
+import time
 from typing import Any, Optional
 
 import jax
@@ -200,6 +202,38 @@ def check_agreement(fields: dict[str, Any], hints: Optional[dict[str, str]] = No
             f"differ from process 0{(' (' + hints[k] + ')') if hints and k in hints else ''}"
             for k in differ)
         raise StartupError(f"the processes disagree on the run's configuration (compared by hash): {detail}")
+
+
+def check_shared_dir(path, wait_s: float = 10.0) -> None:
+    """Raise ``StartupError`` unless every process sees a file that process 0 writes into ``path``.
+
+    Process 0 alone writes config.json and metrics, and every process writes its own shards of
+    each checkpoint, so a run directory on a disk of each host's own would leave every host with
+    a part of the run: the checkpoint-agreement check would only find that at the first resume.
+    The probe is a fresh random name (no cached lookup can answer for it), looked for during
+    ``wait_s`` (network filesystems may show a new file late), then removed. ``path`` is created
+    on process 0 if missing."""
+    if jax.process_count() == 1:
+        return
+    path = pathlib.Path(path)
+    what = "the start-up check of the run directory"
+    nonce = gather(np.frombuffer(os.urandom(8), np.uint32), what)[0]
+    probe = path / f".shared-by-every-process-{int(nonce[0]):08x}{int(nonce[1]):08x}"
+    if is_primary():
+        path.mkdir(parents=True, exist_ok=True)
+        probe.write_text(f"written by process 0 to check that every process sees {path}\n")
+    gather(np.zeros(1, np.uint8), what)  # a barrier: the probe exists before anyone looks
+    deadline = time.monotonic() + wait_s
+    while not probe.exists() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    seen = gather(np.array([probe.exists()], np.uint8), what)[:, 0]
+    if is_primary():
+        probe.unlink(missing_ok=True)
+    blind = [i for i, v in enumerate(seen.tolist()) if not v]
+    if blind:
+        raise StartupError(f"process(es) {blind} do not see the file process 0 wrote into the run directory {path}: "
+                           "it must be on a filesystem every host shares (give every process the same --runs-dir "
+                           "on a shared disk; a relative path is relative to each process's own working directory)")
 
 
 def global_array(host: np.ndarray, sharding) -> jax.Array:

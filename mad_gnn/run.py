@@ -220,6 +220,7 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
             {**config.to_flat(), "run_dir": str(run_dir), "resume": resume, "num_agents": n.tolist(), "stop_after_updates": stop_after_updates, "latest checkpoint": existing, "on_nonfinite": on_nonfinite},
             hints={"latest checkpoint": "the run directory must be on a filesystem every host shares",
                    "run_dir": "give every process the same --runs-dir and --name"})
+        dist.check_shared_dir(run_dir)  # a fresh run too, before anything is written into it
     if existing is not None and not resume:
         raise ckpt.CheckpointError(f"{run_dir} already holds checkpoints (latest update {existing}); "
                                    "pass resume=True (--resume) to continue it, or choose another run name")

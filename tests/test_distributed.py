@@ -49,10 +49,10 @@ def environment(devices: int, cache) -> dict:
 class Proc:
     """One ``experiments.train`` process, its output in files (pipes could fill and block it)."""
 
-    def __init__(self, tmp, label, args, devices=2):
+    def __init__(self, tmp, label, args, devices=2, cwd=ROOT):
         self.out, self.err = tmp / f"{label}.out", tmp / f"{label}.err"
         with open(self.out, "w") as out, open(self.err, "w") as err:
-            self.p = subprocess.Popen([sys.executable, "-m", "experiments.train", *args], cwd=ROOT, stdout=out,
+            self.p = subprocess.Popen([sys.executable, "-m", "experiments.train", *args], cwd=cwd, stdout=out,
                                       stderr=err, env=environment(devices, tmp / "jax_cache"))
         self.t0 = time.monotonic()
 
@@ -68,14 +68,15 @@ class Proc:
         return f"--- stdout\n{self.out.read_text()[-3000:]}\n--- stderr\n{self.err.read_text()[-3000:]}"
 
 
-def pair(tmp, label, args, devices=2, per_process=None, **distributed):
-    """Two processes of one distributed run (``per_process[i]``: extra flags for process i)."""
+def pair(tmp, label, args, devices=2, per_process=None, cwds=(ROOT, ROOT), **distributed):
+    """Two processes of one distributed run (``per_process[i]``: extra flags for process i, ``cwds[i]``
+    its working directory)."""
     port = free_port()
     return [Proc(tmp, f"{label}{i}", [*args, "--distributed", "--coordinator", f"localhost:{port}",
                                       "--num-processes", "2", "--process-id", str(i),
                                       *(per_process[i] if per_process else []),
                                       *(x for k, v in distributed.items() for x in (f"--{k.replace('_', '-')}", str(v)))],
-                 devices)
+                 devices, cwds[i])
             for i in range(2)]
 
 
@@ -150,6 +151,13 @@ def test_bad_layouts_fail_at_start_up_naming_the_problem(tmp_path):
     base = [*TINY_FLAGS, "--runs-dir", str(tmp_path / "runs"), "--total-env-steps", str(STEPS)]
     uneven = pair(tmp_path, "uneven", [*base, "--name", "uneven", "--num-seeds", "6"])
     disagree = pair(tmp_path, "disagree", [*base, "--name", "disagree"], per_process=[[], ["--lr", "1e-3"]])
+    # the same --runs-dir on two disks: a relative path from two working directories (as two
+    # hosts, each with a disk of its own, would see one path)
+    homes = [tmp_path / "host0", tmp_path / "host1"]
+    for h in homes:
+        h.mkdir()
+    unshared = pair(tmp_path, "unshared", [*TINY_FLAGS, "--runs-dir", "runs", "--total-env-steps", str(STEPS),
+                                           "--name", "unshared"], cwds=homes)
     # one process of two, alone: process 1 finds no coordinator, process 0 waits for process 1
     alone = [Proc(tmp_path, f"alone{i}", [*base, "--name", f"alone{i}", "--distributed", "--coordinator",
                                           f"localhost:{free_port()}", "--num-processes", "2", "--process-id", str(i),
@@ -161,6 +169,12 @@ def test_bad_layouts_fail_at_start_up_naming_the_problem(tmp_path):
             in p.err.read_text(), p.log()
     for p in disagree:
         assert "disagree" in p.err.read_text() and "lr: this process" in p.err.read_text(), p.log()
+    for p in unshared:  # found before anything is written, on a fresh run, by both processes
+        assert p.wait() == 2, p.log()
+        assert "process(es) [1] do not see the file process 0 wrote into the run directory runs/unshared" \
+            in p.err.read_text(), p.log()
+    assert [p.name for p in (homes[0] / "runs" / "unshared").iterdir()] == []  # the probe is removed
+    assert not (homes[1] / "runs").exists()
     for p, what in zip(alone, ("could not reach the coordinator", "not every process connected")):
         assert p.wait() == 3, p.log()
         assert what in p.err.read_text() and "within 5 s" in p.err.read_text(), p.log()
