@@ -19,7 +19,7 @@ import numpy as np
 
 from experiments.bench_common import machine, parse_override, print_table
 from mad_gnn.evaluate import check_sizes, evaluate
-from mad_gnn.run import load_run  # noqa: F401  (re-exported: the experiments load runs from here)
+from mad_gnn.run import load_run
 
 
 def summarize_seeds(per_seed: list[dict], n: int) -> dict:

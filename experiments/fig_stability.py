@@ -126,7 +126,7 @@ def untrained(variant: str, env_params: nav.EnvParams, key: jax.Array):
 def trained(run_dir, max_agents: int, seed_index: int = 0):
     """(variant, policy, actor params, env params, info) of a run's latest checkpoint, re-padded to
     ``max_agents`` (loading and the acting config come from the evaluation code)."""
-    from experiments.evaluate import load_run
+    from mad_gnn.run import load_run
     from mad_gnn.evaluate import actor_config, check_sizes
 
     config, state, step = load_run(run_dir)

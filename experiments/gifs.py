@@ -54,7 +54,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="experiments/results")
     args = ap.parse_args(argv)
 
-    from experiments.evaluate import load_run
+    from mad_gnn.run import load_run
     from mad_gnn.evaluate import actor_config, check_sizes
     from mad_gnn.policy import make_policy
 

@@ -23,7 +23,8 @@ import time
 import jax
 
 from experiments.bench_common import RESULTS, machine
-from experiments.evaluate import load_run, summarize_seeds
+from experiments.evaluate import summarize_seeds
+from mad_gnn.run import load_run
 from mad_gnn.evaluate import evaluate
 from mad_gnn.ppo import make_trainer
 

@@ -21,7 +21,7 @@ import optax
 
 import mad_gnn  # noqa: F401
 from experiments.bench_common import parse_override
-from experiments.evaluate import load_run
+from mad_gnn.run import load_run
 from mad_gnn.config import TrainConfig
 from mad_gnn.ppo import ValueNorm, explained_variance, gae, make_trainer, masked_mean
 

@@ -25,7 +25,7 @@ import numpy as np
 
 import envs.navigation as nav
 from experiments.bench_common import parse_override, write_json
-from experiments.evaluate import load_run
+from mad_gnn.run import load_run
 from mad_gnn.config import TrainConfig
 from mad_gnn.evaluate import actor_config
 from mad_gnn.policy import make_policy

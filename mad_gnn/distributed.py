@@ -66,13 +66,15 @@ def multi_process_launch(num_processes: Optional[int] = None, process_id: Option
         reasons.append(f"--num-processes {num_processes}")
     if process_id not in (None, 0):
         reasons.append(f"--process-id {process_id}")
-    for name, one in ((ENV_NUM_PROCESSES, 1), ("SLURM_STEP_NUM_TASKS", 1), ("OMPI_COMM_WORLD_SIZE", 1),
-                      ("PMI_SIZE", 1), (ENV_PROCESS_ID, 0)):
+    # (variable, its value in a one-process launch, whether a value that is not a number is refused:
+    # JAX's own variables are only ever set to launch several processes, so a typo must not pass)
+    for name, single, strict in ((ENV_NUM_PROCESSES, 1, True), ("SLURM_STEP_NUM_TASKS", 1, False),
+                                 ("OMPI_COMM_WORLD_SIZE", 1, False), ("PMI_SIZE", 1, False),
+                                 (ENV_PROCESS_ID, 0, True)):
         value = environ.get(name, "").strip()
-        if value.isdigit() and int(value) > one:
+        if value.isdigit() and int(value) > single:
             reasons.append(f"{name}={value}")
-        elif value and not value.isdigit() and name in (ENV_NUM_PROCESSES, ENV_PROCESS_ID):
-            # JAX's own variables are only ever set to launch several processes: a typo must not pass
+        elif value and not value.isdigit() and strict:
             reasons.append(f"{name}={value!r}, which is not a whole number")
     return ", ".join(reasons) or None
 

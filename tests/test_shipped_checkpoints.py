@@ -7,7 +7,7 @@ import shutil
 import numpy as np
 import pytest
 
-from experiments.evaluate import load_run
+from mad_gnn.run import load_run
 from mad_gnn import checkpoint as ckpt
 from mad_gnn.config import TrainConfig
 from mad_gnn.evaluate import evaluate
