@@ -37,7 +37,11 @@ def reference_curves(variant: str, path=REFERENCE):
 
 def run_curve(run_dir):
     """(steps, mean return over seeds, wall seconds) per update of a run directory."""
-    rows = [json.loads(line) for line in open(pathlib.Path(run_dir).expanduser() / "metrics.jsonl") if line.strip()]
+    from mad_gnn.checkpoint import cumulative_wall_time, read_metrics
+
+    rows = cumulative_wall_time(read_metrics(pathlib.Path(run_dir).expanduser()))
+    if not rows:
+        raise FileNotFoundError(f"no metrics in {run_dir}")
     steps = sorted({r["env_steps"] for r in rows})
     ret = np.array([np.mean([r["episode_return"] for r in rows if r["env_steps"] == s]) for s in steps])
     wall = np.array([max(r["wall_time"] for r in rows if r["env_steps"] == s) for s in steps])

@@ -121,6 +121,25 @@ def read_metrics(run_dir: pathlib.Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
+def cumulative_wall_time(rows: list[dict]) -> list[dict]:
+    """``rows`` with ``wall_time`` counted across resumes: the seconds the run's processes spent
+    from their start to each update, the time between them left out. Logs written before session
+    6 restarted the clock at each resume; a drop in ``wall_time`` marks one, and the time of the
+    processes before it is added back (exact, unless a process ran shorter than the next one's
+    first segment, which then goes unnoticed)."""
+    out, offset, last_raw, last = [], 0.0, None, 0.0
+    for r in rows:
+        raw = r.get("wall_time")
+        if raw is None:
+            out.append(r)
+            continue
+        if last_raw is not None and raw < last_raw:
+            offset = last
+        last_raw, last = raw, raw + offset
+        out.append({**r, "wall_time": last})
+    return out
+
+
 def write_metrics(run_dir: pathlib.Path, rows: list[dict]) -> None:
     """Rewrite the metrics file atomically (used to drop rows past the checkpoint on resume)."""
     path = pathlib.Path(run_dir) / "metrics.jsonl"

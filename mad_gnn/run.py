@@ -256,7 +256,7 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
         start, state = ckpt.restore(run_dir, state)  # into the shardings of ``state``
         if sharding is None:  # orbax returns committed arrays, for which the segment would compile again
             state = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), state)
-        rows = [r for r in ckpt.read_metrics(run_dir) if r["update"] <= start]
+        rows = ckpt.cumulative_wall_time([r for r in ckpt.read_metrics(run_dir) if r["update"] <= start])
         if primary:
             ckpt.write_metrics(run_dir, rows)  # drop what a killed segment logged past its checkpoint
         say(f"resumed {run_dir} from update {start}")
@@ -267,7 +267,8 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
     total = config.num_updates if stop_after_updates is None else min(config.num_updates, stop_after_updates)
     writer = _tensorboard_writer(run_dir) if primary else None
     bar.done = start
-    t_start = time.perf_counter()
+    # wall_time counts on from the last logged update, so a resumed run's minutes to a return stay right
+    t_start = time.perf_counter() - (rows[-1].get("wall_time", 0.0) if rows else 0.0)
     u = start
     while u < total:
         length = min(config.checkpoint_every, total - u)

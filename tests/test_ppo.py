@@ -125,8 +125,18 @@ def test_checkpoint_resume_is_bit_identical(full_run, tmp_path):
     jax.tree.map(np.testing.assert_array_equal, jax.device_get(full_state), jax.device_get(resumed_state))
     assert _strip(resumed_rows) == _strip(full_rows)
     assert _strip(ckpt.read_metrics(tmp_path / "killed")) == _strip(full_rows)
+    # the resumed process's clock counts on from the killed one's: wall time never runs backwards
+    walls = [r["wall_time"] for r in ckpt.read_metrics(tmp_path / "killed")]
+    assert walls == sorted(walls) and walls[-1] > walls[len(walls) // 2 - 1] > 0
     assert (full_dir / "learning_curve.png").stat().st_size > 1000
     assert json.loads((full_dir / "config.json").read_text())["num_envs"] == 8
+
+
+def test_wall_time_of_logs_that_restarted_the_clock_at_each_resume_is_made_cumulative():
+    rows = [{"update": u, "seed": s, "wall_time": w} for u, w in [(1, 10.0), (2, 20.0), (3, 5.0), (4, 9.0), (5, 2.0)]
+            for s in range(2)]
+    assert [r["wall_time"] for r in ckpt.cumulative_wall_time(rows)][::2] == [10.0, 20.0, 25.0, 29.0, 31.0]
+    assert ckpt.cumulative_wall_time(ckpt.cumulative_wall_time(rows)) == ckpt.cumulative_wall_time(rows)
 
 
 def test_one_seed_of_a_run_extracted_resumes_onto_that_seeds_own_stream(full_run, tmp_path):
