@@ -87,9 +87,10 @@ gifs: $(STAMP)
 # on the 2-core CPU, so the sweep spans sessions: rerun `make paper-runs` to resume what is unfinished;
 # finished runs are left as they are). Keep PAPER_RUNS_DIR outside the checkout for long runs, e.g.
 # `make paper-runs PAPER_RUNS_DIR=~/runs`, and pass the same PAPER_RUNS_DIR to the other paper targets.
+# Where a variant has no run there (a fresh clone), they use the checkpoint shipped for it in
+# experiments/checkpoints/<variant>_n5 and the curves in experiments/results/paper_curves.json.
 PAPER_STEPS ?= 2000000
 PAPER_RUNS_DIR ?= runs
-PAPER_RUNS  := $(PAPER_RUNS_DIR)/paper
 .PHONY: paper paper-runs paper-eval paper-report paper-stability paper-gifs
 paper: paper-runs paper-eval paper-report paper-stability paper-gifs
 
@@ -97,16 +98,16 @@ paper-runs: $(STAMP)
 	STEPS=$(PAPER_STEPS) RUNS_DIR=$(PAPER_RUNS_DIR) PY=$(BIN)/python experiments/sweep_cpu.sh
 
 paper-eval: $(STAMP)
-	$(RUN) -m experiments.paper_eval --runs $(foreach v,$(VARIANTS),$(PAPER_RUNS)_$(v)_n5_s5) $(ARGS)
+	$(RUN) -m experiments.paper_eval --runs-dir $(PAPER_RUNS_DIR) $(ARGS)
 
 paper-report: $(STAMP)
 	$(RUN) -m experiments.paper_report --runs-dir $(PAPER_RUNS_DIR)
 
 paper-stability: $(STAMP)
-	$(RUN) -m experiments.fig_stability --ours $(PAPER_RUNS)_mad_gnn_n5_s5 --no-stability $(PAPER_RUNS)_no_stability_n5_s5 --episodes 8
+	$(RUN) -m experiments.fig_stability --runs-dir $(PAPER_RUNS_DIR) --episodes 8
 
 paper-gifs: $(STAMP)
-	for v in mad_gnn no_stability; do $(RUN) -m experiments.gifs --run $(PAPER_RUNS)_$${v}_n5_s5 --n 5 20 --seed 0 || exit 1; done
+	for v in mad_gnn no_stability; do $(RUN) -m experiments.gifs --variant $$v --runs-dir $(PAPER_RUNS_DIR) --n 5 20 --seed 0 || exit 1; done
 
 # Theorem 2 measured (issue 11): topology faults, weight perturbations, model mismatch, disturbance
 # scale, for untrained policies or the given runs; deterministic directions, then ours with the

@@ -1,7 +1,10 @@
 """The paper's stability figure (Fig. 1, ``fig:stability_comp``): ||x_t|| over time for N = 1..10.
 
-``python -m experiments.fig_stability [--ours RUN_DIR] [--no-stability RUN_DIR] [--steps 100]
-[--episodes 8] [--out experiments/results]``
+``python -m experiments.fig_stability [--ours RUN_DIR] [--no-stability RUN_DIR] [--runs-dir DIR]
+[--steps 100] [--episodes 8] [--out experiments/results]``
+
+``--runs-dir`` (``make paper-stability``) takes each trained policy not given by its own flag from
+the paper run there, or from the checkpoint the repository ships for it (``experiments.paper``).
 
 For every team size N the closed loop runs ``--steps`` steps with the environment's decaying
 disturbance on (``nav.step`` with ``disturbance=None`` samples ``w_t = std N(0, I) exp(-decay t)``,
@@ -204,12 +207,19 @@ def main(argv=None) -> int:
     ap.add_argument("--ours", default=None, help="run directory of a trained mad_gnn policy")
     ap.add_argument("--no-stability", dest="no_stability", default=None,
                     help="run directory of a trained no_stability policy")
+    ap.add_argument("--runs-dir", default=None,
+                    help="take the runs not given above from the paper runs here, else the shipped checkpoints")
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--episodes", type=int, default=8, help="episodes per N (the curve is their mean)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the episodes and of the untrained parameters")
     ap.add_argument("--run-seed", type=int, default=0, help="which seed of a multi-seed run to load")
     ap.add_argument("--out", default="experiments/results")
     args = ap.parse_args(argv)
+    if args.runs_dir is not None:
+        from experiments.paper import resolve
+
+        args.ours = args.ours or resolve(args.runs_dir, "mad_gnn")
+        args.no_stability = args.no_stability or resolve(args.runs_dir, "no_stability")
     ns = list(NS)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,10 @@
 """GIFs of one deterministic episode per team size for a trained run (companion of Fig. 1).
 
-``python -m experiments.gifs --run RUN_DIR [--n 5 20] [--seed 0] [--steps T] [--out experiments/results]``
+``python -m experiments.gifs (--run RUN_DIR | --variant V [--runs-dir DIR]) [--n 5 20] [--seed 0] [--steps T]
+[--out experiments/results]``
+
+``--variant`` (``make paper-gifs``) takes the paper run of that variant in ``--runs-dir``, or the
+checkpoint the repository ships for it (``experiments.paper``).
 
 Writes ``<out>/episode_<variant>_n<N>.gif`` (``envs.render.save_gif``), the initial state
 included. Actions are deterministic (``y = mu``) and the disturbance is on, as in evaluation.
@@ -46,7 +50,10 @@ def write_episode_gif(policy, params, env_params, num_agents: int, steps: int, k
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--run", required=True, help="run directory (runs/<name>)")
+    which = ap.add_mutually_exclusive_group(required=True)
+    which.add_argument("--run", help="run directory (runs/<name>)")
+    which.add_argument("--variant", help="the paper run of this variant (see --runs-dir)")
+    ap.add_argument("--runs-dir", default="runs", help="where make paper-runs trains (with --variant)")
     ap.add_argument("--n", type=int, nargs="+", default=[5, 20])
     ap.add_argument("--seed", type=int, default=0, help="episode seed (same seed, same episode across runs)")
     ap.add_argument("--steps", type=int, default=None, help="steps per episode (default: the run's episode length)")
@@ -59,6 +66,12 @@ def main(argv=None) -> int:
     from mad_gnn.policy import make_policy
 
     try:
+        if args.variant:
+            from experiments.paper import resolve
+
+            args.run = resolve(args.runs_dir, args.variant)
+            if args.run is None:
+                return 0
         config, state, step = load_run(args.run)
         check_sizes(config, args.n)
         if not 0 <= args.run_seed < config.num_seeds:

@@ -1,13 +1,18 @@
 """Evaluate the paper's runs (Table 1 and the transfer study) and write one JSON per run.
 
-``python -m experiments.paper_eval [--runs runs/paper_mad_gnn_n5_s5 ...] [--sizes 5 7 10 20 50 100]``
+``python -m experiments.paper_eval [--runs-dir runs | --runs RUN_DIR ...] [--sizes 5 7 10 20 50 100]``
+
+With ``--runs-dir`` (``make paper-eval``) each variant's run is ``<runs-dir>/paper_<variant>_n5_s5``,
+or, where that has no checkpoint, the checkpoint shipped in ``experiments/checkpoints/<variant>_n5``
+(one seed; ``experiments.paper``), so a fresh clone evaluates what the repository ships.
 
 Every run is trained at N=5. Each team size is evaluated with deterministic actions and the
 disturbance on (``mad_gnn.evaluate.evaluate``: all seeds of a run in one vmapped program), on the
-same evaluation episodes for every variant (``--seed``). Large teams are expensive on a CPU, so
-the number of episodes per size (per training seed) is ``--episodes`` up to N=10 and falls for
-larger N (``--episodes-large``, ``--episodes-100``); the JSON records what was used. Measured on
-2 CPU cores: an N=100 episode takes about 30 s (per-ego graphs of 203 nodes), an N=50 one 4 s. The centralized actor
+same evaluation episodes for every variant (``--seed``). The number of episodes per size (per
+training seed) is ``--episodes`` up to N=10, ``--episodes-large`` for 10 < N < 100 and
+``--episodes-100`` from N=100 (all 100 by default); the JSON records what was used. Measured on 2
+CPU cores (``make bench-eval``, the scene graph): 100 episodes at N=100 take about 30 s per seed,
+at N=50 9 s, and each team size compiles its own program in about 10 s. The centralized actor
 only runs at its training N (Table 1's N/A). The same variant at its initialisation (the run's
 own seeds, update 0) is evaluated at N <= 10 too, as the "before" of each row. Writes
 ``experiments/results/eval_<variant>.json``.
@@ -24,12 +29,11 @@ import jax
 
 from experiments.bench_common import RESULTS, machine
 from experiments.evaluate import summarize_seeds
+from experiments.paper import SHIPPED, VARIANTS, resolve
 from mad_gnn.run import load_run
 from mad_gnn.evaluate import evaluate
 from mad_gnn.ppo import make_trainer
 
-VARIANTS = ("mad_gnn", "no_stability", "centralized_actor", "mlp_critic")
-DEFAULT_RUNS = [f"runs/paper_{v}_n5_s5" for v in VARIANTS]
 
 
 def episodes_for(n: int, args) -> int:
@@ -64,7 +68,8 @@ def evaluate_run(run_dir: str, sizes, args) -> dict:
               flush=True)
     rows.sort(key=lambda r: r["N"])
     untrained_rows = evaluate_untrained(config, small, args)
-    return {"run": run_dir, "variant": config.variant, "train_n": config.num_agents, "update": step,
+    shipped = pathlib.Path(run_dir).resolve().parent == SHIPPED
+    return {"run": str(run_dir), "source": "shipped" if shipped else "run", "variant": config.variant, "train_n": config.num_agents, "update": step,
             "env_steps": step * config.steps_per_update, "num_seeds": config.num_seeds, "eval_seed": args.seed,
             "deterministic": True, "disturbance": True, "wall_s": timing, "machine": machine(), "rows": rows,
             "untrained_rows": untrained_rows}
@@ -72,11 +77,13 @@ def evaluate_run(run_dir: str, sizes, args) -> dict:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--runs", nargs="+", default=DEFAULT_RUNS)
+    which = ap.add_mutually_exclusive_group()
+    which.add_argument("--runs-dir", default="runs", help="where make paper-runs trains (default: runs)")
+    which.add_argument("--runs", nargs="+", default=None, help="run directories to evaluate instead")
     ap.add_argument("--sizes", type=int, nargs="+", default=[5, 7, 10, 20, 50, 100])
     ap.add_argument("--episodes", type=int, default=100, help="episodes per N for N <= 10 (Table 1: 100)")
-    ap.add_argument("--episodes-large", type=int, default=10, help="episodes per N for 10 < N < 100")
-    ap.add_argument("--episodes-100", type=int, default=1, help="episodes per N for N >= 100")
+    ap.add_argument("--episodes-large", type=int, default=100, help="episodes per N for 10 < N < 100")
+    ap.add_argument("--episodes-100", type=int, default=100, help="episodes per N for N >= 100")
     ap.add_argument("--seed", type=int, default=1234, help="evaluation seed (independent of training seeds)")
     ap.add_argument("--chunk", type=int, default=20, help="episodes per vectorised chunk (memory bound)")
     ap.add_argument("--out", default=str(RESULTS))
@@ -84,7 +91,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    for run in args.runs:
+    runs = args.runs or [r for v in VARIANTS if (r := resolve(args.runs_dir, v)) is not None]
+    for run in runs:
         if not (pathlib.Path(run) / "checkpoints").exists():
             print(f"skip {run}: no checkpoints (train it first: experiments/sweep_cpu.sh)", file=sys.stderr)
             continue

@@ -1,10 +1,14 @@
-"""Figures and tables of the paper from finished runs and evaluations (cheap: no training, no rollouts).
+"""Figures and tables of the paper from the runs and evaluations (cheap: no training, no rollouts).
 
-``python -m experiments.paper_report [--out experiments/results]`` reads
-``runs/paper_<variant>_n5_s5/metrics.jsonl`` (training curves, paper Fig. 2) and
-``experiments/results/eval_<variant>.json`` (from ``experiments.paper_eval``: Table 1 and the
-transfer study), and writes ``fig_training.png``, ``fig_transfer.png`` and ``tables.md`` (the
-ablation table beside the paper's numbers, the transfer table and the training summary).
+``python -m experiments.paper_report [--runs-dir runs] [--out experiments/results]`` reads
+``<runs-dir>/paper_<variant>_n5_s5/metrics.jsonl`` (training curves, paper Fig. 2) and
+``<out>/eval_<variant>.json`` (from ``experiments.paper_eval``: Table 1 and the transfer study),
+and writes ``fig_training.png`` (each variant's mean ± std over seeds, the original
+implementation's curves beside it), ``fig_transfer.png`` and ``tables.md``: Table 1 with the
+paper's protocol (training seed 0) and with ours (mean ± std over seeds), issue 12's bar for
+each, goal reach and collisions, and the training summary. The curves it reads are kept compact
+in ``<out>/paper_curves.json``, which stands in for a variant's run where there is none (a fresh
+clone), so that Fig. 2 is drawn without the runs (``experiments.paper``).
 """
 from __future__ import annotations
 
@@ -16,23 +20,16 @@ import sys
 import numpy as np
 
 from experiments.bench_common import RESULTS
-
-VARIANTS = ("mad_gnn", "no_stability", "centralized_actor", "mlp_critic")
-LABELS = {"mad_gnn": "ours (MAD-GNN)", "no_stability": "no stability", "centralized_actor": "centralized actor",
-          "mlp_critic": "MLP critic"}
-COLORS = {"mad_gnn": "tab:blue", "no_stability": "tab:red", "centralized_actor": "tab:green", "mlp_critic": "tab:orange"}
-# Table 1 of the paper (mean team return per episode, 100 evaluation seeds, trained at N=5)
-PAPER_TABLE1 = {"mad_gnn": {5: 274.086, 7: 371.189, 10: 502.914},
-                "no_stability": {5: 203.512, 7: 267.172, 10: 351.562},
-                "centralized_actor": {5: 168.535},
-                "mlp_critic": {5: 149.961, 7: 191.009, 10: 246.010}}
+from experiments.paper import (COLORS, LABELS, PAPER_TABLE1, REFERENCE_LABELS, REFERENCE_VARIANT,
+                              VARIANTS, compact_curve,
+                              expand_curve, read_curves, run_name, write_curves)
 
 
 def read_metrics(run_dir: pathlib.Path) -> list[dict]:
-    path = run_dir / "metrics.jsonl"
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    """A run's metric rows, ``wall_time`` counted across its resumes."""
+    from mad_gnn.checkpoint import cumulative_wall_time, read_metrics as read
+
+    return cumulative_wall_time(read(run_dir))
 
 
 def curve(rows: list[dict], key: str = "episode_return"):
@@ -54,35 +51,65 @@ def smooth(x: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
-def plot_training(runs: dict, path: pathlib.Path, window: int) -> dict:
+def reference_band(variant: str):
+    """(env_steps, mean, std) over the original implementation's seeds, or ``None`` without it."""
+    from experiments.compare_reference import reference_curves
+
+    ref = REFERENCE_VARIANT.get(variant)
+    if ref is None:
+        return None
+    try:
+        seeds = list(reference_curves(ref).values())
+    except FileNotFoundError as e:
+        print(f"note: {e}; Fig. 2 is drawn without it")
+        return None
+    n = min(len(s) for s, _ in seeds)  # the seeds log the same updates (625 x 3,200 steps)
+    steps, vals = seeds[0][0][:n], np.stack([r[:n] for _, r in seeds])
+    return steps, vals.mean(0), vals.std(0)
+
+
+def plot_training(runs: dict, path: pathlib.Path, window: int, sources: dict | None = None) -> dict:
+    """Paper Fig. 2: each variant's mean ± std over its seeds, and the original implementation's
+    curves (mean ± std over its 3 seeds, dashed) where ``../shared/reference`` has them."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     summary = {}
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    if not any(runs.values()):
+        print(f"no training curves (no runs, no paper_curves.json): {path} is left as it is")
+        return summary
+    fig, ax = plt.subplots(figsize=(7.0, 4.4))
     for v, rows in runs.items():
         if not rows:
             continue
         steps, mean, std = curve(rows)
         m, s = smooth(mean, window), smooth(std, window)
-        ax.plot(steps, m, color=COLORS[v], label=LABELS[v])
-        ax.fill_between(steps, m - s, m + s, color=COLORS[v], alpha=0.2)
-        last = rows[-1]["update"]
-        final = [r for r in rows if r["update"] > last - window]  # the last ``window`` updates
         seeds = sorted({r["seed"] for r in rows})
+        ax.plot(steps, m, color=COLORS[v], label=f"{LABELS[v]} ({len(seeds)} seeds)")
+        ax.fill_between(steps, m - s, m + s, color=COLORS[v], alpha=0.2)
+        band = reference_band(v)
+        if band is not None:
+            rs, rm, rsd = band
+            rm, rsd = smooth(rm, window), smooth(rsd, window)
+            ax.plot(rs, rm, color=COLORS[v], ls="--", lw=1.2, label=f"original implementation, {REFERENCE_LABELS[v]} (3 seeds)")
+            ax.fill_between(rs, rm - rsd, rm + rsd, color=COLORS[v], alpha=0.08)
+        last = max(r["update"] for r in rows)
+        final = [r for r in rows if r["update"] > last - window]  # the last ``window`` updates
         per_seed = [np.mean([r["episode_return"] for r in final if r["seed"] == sd]) for sd in seeds]
         summary[v] = {"updates": last, "env_steps": int(steps[-1]), "seeds": len(seeds),
-                      "final_return_mean": float(np.mean([r["episode_return"] for r in final])),
+                      "final_return_mean": float(np.mean(per_seed)),
                       "final_return_std_seeds": float(np.std(per_seed)),
                       "first_return_mean": float(mean[0]),
-                      "wall_s": float(max(r["wall_time"] for r in rows))}
+                      "nonfinite_seeds": int(sum(not np.isfinite(x) for x in per_seed)),
+                      "wall_s": float(max(r["wall_time"] for r in rows)),
+                      "source": (sources or {}).get(v)}
     ax.set_xlabel("env steps")
     ax.set_ylabel("team return per episode (training batch)")
     ax.set_title(f"N=5: mean ± std over seeds ({window}-update moving average)")
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -116,23 +143,64 @@ def fmt(x, digits=2):
     return "N/A" if x is None else f"{x:.{digits}f}"
 
 
+def _evaluated(ev: dict) -> str:
+    steps = ev.get("env_steps")
+    return (f"{ev.get('num_seeds', '?')} seed(s), {steps / 1e6:.2f}M steps" if steps else "") + \
+        (", shipped checkpoint" if ev.get("source") == "shipped" else "")
+
+
+def the_bar(evals: dict, key) -> list[str]:
+    """Issue 12's bar for Table 1: ours at or above the paper's number and above every ablation,
+    per column; ``key(row)`` picks the protocol's number."""
+    ours = {r["N"]: r for r in (evals.get("mad_gnn") or {}).get("rows", [])}
+    lines = []
+    for n in (5, 7, 10):
+        if n not in ours:
+            continue
+        mine = key(ours[n])
+        others = {v: key(r) for v in VARIANTS[1:] for r in (evals.get(v) or {}).get("rows", []) if r["N"] == n}
+        beaten = [LABELS[v] for v, x in others.items() if x >= mine]
+        verdict = "meets" if mine >= PAPER_TABLE1["mad_gnn"][n] and not beaten else "falls short of"
+        lines.append(f"- N={n}: ours {mine:.1f} {verdict} the bar (the paper's {PAPER_TABLE1['mad_gnn'][n]:.1f}"
+                     + (f"; at or above ours: {', '.join(beaten)}" if beaten else "")
+                     + f"; ablations evaluated: {len(others)} of {len(VARIANTS) - 1})")
+    return lines
+
+
 def tables(evals: dict, training: dict) -> str:
+    """Table 1 twice (the paper's protocol: seed 0 of each variant; ours: mean ± std over the
+    training seeds), the bar of issue 12, goal reach and collisions, and the training summary."""
+    def seed0(r):
+        return r["per_seed_return"][0] if r.get("per_seed_return") else r["return_mean"]
+
     lines = ["## Table 1: mean team return per episode (trained at N=5; ours vs the paper)", "",
-             "Ours: mean over training seeds of each seed's mean over the evaluation episodes, ± std across "
-             "training seeds. Deterministic actions, disturbance on.", "",
-             "| variant | N=5 | N=7 | N=10 | paper N=5 | paper N=7 | paper N=10 |", "|---|---|---|---|---|---|---|"]
+             "Deterministic actions, disturbance on, 100 evaluation episodes per N (the same for every variant).",
+             "", "The paper's protocol: one trained model per variant (training seed 0).", "",
+             "| variant | N=5 | N=7 | N=10 | paper N=5 | paper N=7 | paper N=10 | evaluated |",
+             "|---|---|---|---|---|---|---|---|"]
+    for v in VARIANTS:
+        ev = evals.get(v)
+        by = {r["N"]: r for r in ev["rows"]} if ev else {}
+        cells = [f"{seed0(by[n]):.2f}" if n in by else "N/A" for n in (5, 7, 10)]
+        paper = [fmt(PAPER_TABLE1[v].get(n), 3) for n in (5, 7, 10)]
+        lines.append(f"| {LABELS[v]} | " + " | ".join(cells + paper) + f" | {_evaluated(ev) if ev else ''} |")
+    lines += [""] + the_bar(evals, seed0)
+    lines += ["", "Ours: the mean over training seeds of each seed's mean return, ± the std across training seeds.", "",
+              "| variant | N=5 | N=7 | N=10 | paper N=5 | paper N=7 | paper N=10 | evaluated |",
+              "|---|---|---|---|---|---|---|---|"]
     for v in VARIANTS:
         ev = evals.get(v)
         by = {r["N"]: r for r in ev["rows"]} if ev else {}
         cells = [f"{by[n]['return_mean']:.2f} ± {by[n]['return_std_seeds']:.2f}" if n in by else "N/A"
                  for n in (5, 7, 10)]
         paper = [fmt(PAPER_TABLE1[v].get(n), 3) for n in (5, 7, 10)]
-        lines.append(f"| {LABELS[v]} | " + " | ".join(cells + paper) + " |")
+        lines.append(f"| {LABELS[v]} | " + " | ".join(cells + paper) + f" | {_evaluated(ev) if ev else ''} |")
         if ev and ev.get("untrained_rows"):
             ub = {r["N"]: r for r in ev["untrained_rows"]}
             cells = [f"{ub[n]['return_mean']:.2f} ± {ub[n]['return_std_seeds']:.2f}" if n in ub else "N/A"
                      for n in (5, 7, 10)]
-            lines.append(f"| {LABELS[v]}, untrained | " + " | ".join(cells + ["", "", ""]) + " |")
+            lines.append(f"| {LABELS[v]}, untrained | " + " | ".join(cells + ["", "", "", ""]) + " |")
+    lines += [""] + the_bar(evals, lambda r: r["return_mean"])
     lines += ["", "## Goal reach and collisions", "",
               "| variant | N | episodes | seeds | return | std (seeds) | std (episodes) | return/agent | goal reach | collisions/agent |",
               "|---|---|---|---|---|---|---|---|---|---|"]
@@ -142,14 +210,35 @@ def tables(evals: dict, training: dict) -> str:
                          f"{r['return_std_seeds']:.2f} | {r['return_std_episodes']:.2f} | {r['return_per_agent']:.3f} | "
                          f"{r['goal_reach_rate']:.3f} | {r['collisions_per_agent']:.3f} |")
     lines += ["", "## Training summary", "",
-              "| variant | seeds | updates | env steps | first-update return | final return (last updates) | std (seeds) | wall time |",
-              "|---|---|---|---|---|---|---|---|"]
+              "| variant | seeds | updates | env steps | first-update return | final return (last updates) | std (seeds) | wall time | curves from |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for v in VARIANTS:
         t = training.get(v)
         if t:
             lines.append(f"| {LABELS[v]} | {t['seeds']} | {t['updates']} | {t['env_steps']:,} | {t['first_return_mean']:.2f} | "
-                         f"{t['final_return_mean']:.2f} | {t['final_return_std_seeds']:.2f} | {t['wall_s'] / 60:.1f} min |")
+                         f"{t['final_return_mean']:.2f} | {t['final_return_std_seeds']:.2f} | {t['wall_s'] / 60:.1f} min | "
+                         f"{t.get('source') or ''} |")
     return "\n".join(lines) + "\n"
+
+
+def training_rows(runs_dir: pathlib.Path, out: pathlib.Path) -> tuple[dict, dict]:
+    """{variant: metric rows} and {variant: where they came from}: each paper run's metrics.jsonl
+    (its compact curve is then merged into ``out/paper_curves.json``), else that file's curve."""
+    runs, sources, fresh = {}, {}, {}
+    shipped = read_curves(out / "paper_curves.json")
+    for v in VARIANTS:
+        run = runs_dir / run_name(v)
+        rows = read_metrics(run)
+        if rows:
+            runs[v], sources[v] = rows, str(run)
+            fresh[v] = compact_curve(rows, str(run))
+        elif v in shipped:
+            runs[v], sources[v] = expand_curve(shipped[v]), f"{out.name}/paper_curves.json ({shipped[v]['source']})"
+            print(f"{v}: no metrics in {run}; Fig. 2 uses the shipped curve of {shipped[v]['source']}")
+    if fresh:
+        write_curves(fresh, out / "paper_curves.json")
+        print(f"wrote {out / 'paper_curves.json'} (the curves of {', '.join(fresh)})")
+    return runs, sources
 
 
 def main(argv=None):
@@ -160,8 +249,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    runs = {v: read_metrics(pathlib.Path(args.runs_dir) / f"paper_{v}_n5_s5") for v in VARIANTS}
-    training = plot_training(runs, out / "fig_training.png", args.window)
+    runs, sources = training_rows(pathlib.Path(args.runs_dir).expanduser(), out)
+    training = plot_training(runs, out / "fig_training.png", args.window, sources)
     evals = {}
     for v in VARIANTS:
         p = out / f"eval_{v}.json"
@@ -173,7 +262,8 @@ def main(argv=None):
     (out / "tables.md").write_text(text)
     (out / "training.json").write_text(json.dumps(training, indent=2))
     print(text)
-    print(f"wrote {out}/fig_training.png, fig_transfer.png, tables.md, training.json")
+    wrote = ["fig_training.png"] + (["fig_transfer.png"] if evals else []) + ["tables.md", "training.json"]
+    print(f"wrote {', '.join(str(out / w) for w in wrote)}")
     return 0
 
 

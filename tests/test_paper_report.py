@@ -1,5 +1,6 @@
 """The paper's report: curves over seeds, the ablation table beside the paper's numbers (no training)."""
 import numpy as np
+import pytest
 
 from experiments.evaluate import summarize_seeds
 from experiments.paper_report import PAPER_TABLE1, curve, smooth, tables
@@ -24,7 +25,75 @@ def test_summary_spreads_over_training_seeds_and_table_marks_na():
     row = summarize_seeds(per_seed, 5)
     assert row["return_mean"] == 15.0 and row["return_std_seeds"] == 5.0 and row["return_per_agent"] == 3.0
     text = tables({"centralized_actor": {"rows": [row]}}, {})
-    line = next(ln for ln in text.splitlines() if ln.startswith("| centralized actor |"))
-    cells = [c.strip() for c in line.strip("|").split("|")]
+    protocol, ours = [[c.strip() for c in ln.strip("|").split("|")] for ln in text.splitlines()
+                      if ln.startswith("| centralized actor |")][:2]  # Table 1 twice, then goal reach
+    assert protocol[1] == "10.00" and protocol[2] == protocol[3] == "N/A"  # training seed 0
+    cells = ours
     assert cells[1] == "15.00 ± 5.00" and cells[2] == cells[3] == "N/A"
     assert cells[4] == f"{PAPER_TABLE1['centralized_actor'][5]:.3f}" and cells[5] == "N/A"
+
+
+def _rows(updates, seeds, start=0.0):
+    return [{"update": u, "seed": s, "env_steps": 3200 * u, "wall_time": 10.0 * u + s,
+             "episode_return": start + u + 0.5 * s, "goal_reach_rate": 0.1 * s} for u in updates for s in range(seeds)]
+
+
+def test_compact_curves_keep_what_fig2_draws():
+    from experiments.paper import compact_curve, expand_curve
+    rows = _rows([1, 2, 3], 2) + [{**_rows([4], 1)[0]}]  # update 4 has one seed only: a segment in flight
+    c = compact_curve(rows, "somewhere")
+    assert c["update"] == [1, 2, 3] and c["seeds"] == 2 and c["wall_time"] == [11.0, 21.0, 31.0]
+    back = expand_curve(c)
+    for key in ("episode_return", "goal_reach_rate"):
+        got, want = curve(back, key), curve([r for r in rows if r["update"] <= 3], key)
+        for g, w in zip(got, want):
+            np.testing.assert_allclose(g, w, rtol=1e-3)
+
+
+def test_paper_targets_fall_back_to_what_the_repository_ships(tmp_path, capsys):
+    """A variant without a paper run resolves to its shipped checkpoint; Fig. 2 is drawn from the
+    compact curves that an earlier report kept; a run with metrics replaces them."""
+    import json
+
+    from experiments import paper, paper_report
+    empty = tmp_path / "no_runs"
+    assert paper.resolve(empty, "mad_gnn", log=lambda _: None) == paper.SHIPPED / "mad_gnn_n5"
+    assert paper.resolve(empty, "centralized_actor", log=lambda _: None) is None
+    with pytest.raises(ValueError, match="variant must be one of"):
+        paper.resolve(empty, "mad")
+    run = tmp_path / "runs" / "paper_mad_gnn_n5_s5"
+    (run / "checkpoints" / "5").mkdir(parents=True)
+    assert paper.resolve(tmp_path / "runs", "mad_gnn") == run
+
+    out = tmp_path / "results"
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in _rows(range(1, 11), 3)))
+    assert paper_report.main(["--runs-dir", str(tmp_path / "runs"), "--out", str(out)]) == 0
+    kept = json.loads((out / "paper_curves.json").read_text())
+    assert list(kept) == ["mad_gnn"] and kept["mad_gnn"]["update"] == list(range(1, 11))
+    first = json.loads((out / "training.json").read_text())["mad_gnn"]
+    capsys.readouterr()
+    assert paper_report.main(["--runs-dir", str(empty), "--out", str(out)]) == 0
+    assert "uses the shipped curve" in capsys.readouterr().out
+    again = json.loads((out / "training.json").read_text())["mad_gnn"]
+    assert again["updates"] == first["updates"] == 10 and again["seeds"] == 3
+    assert again["final_return_mean"] == pytest.approx(first["final_return_mean"], rel=1e-3)
+    assert (out / "fig_training.png").stat().st_size > 0
+
+
+def test_table1_is_reported_with_both_protocols_and_the_bar():
+    """The paper's protocol reads training seed 0; ours the mean over seeds. The bar: ours at or
+    above the paper's number and above every ablation evaluated."""
+    def row(n, per_seed):
+        return summarize_seeds([{n: {"episodes": 100, "return_mean": m, "return_std": 1.0, "goal_reach_rate": 1.0,
+                                     "collisions_per_agent": 0.5}} for m in per_seed], n)
+
+    evals = {"mad_gnn": {"rows": [row(5, [300.0, 250.0]), row(7, [300.0, 320.0])], "num_seeds": 2, "env_steps": 2e6},
+             "no_stability": {"rows": [row(5, [200.0, 260.0]), row(7, [380.0, 300.0])], "source": "shipped"}}
+    text = tables(evals, {})
+    protocol, ours = text.split("Ours: the mean")[0], text.split("Ours: the mean")[1].split("## Goal")[0]
+    assert "| ours (MAD-GNN) | 300.00 | 300.00 | N/A |" in protocol
+    assert "- N=5: ours 300.0 meets the bar" in protocol
+    assert "- N=7: ours 300.0 falls short of the bar" in protocol and "at or above ours: no stability" in protocol
+    assert "| ours (MAD-GNN) | 275.00 ± 25.00 | 310.00 ± 10.00 | N/A |" in ours
+    assert "- N=5: ours 275.0 meets the bar" in ours and "- N=7: ours 310.0 falls short" in ours
+    assert "shipped checkpoint" in protocol

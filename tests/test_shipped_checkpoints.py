@@ -17,8 +17,12 @@ SHIPPED = sorted(p for p in (pathlib.Path(__file__).parents[1] / "experiments" /
                  if (p / "config.json").exists())
 
 
-def test_there_is_a_shipped_policy():
-    assert [p.name for p in SHIPPED] == ["mad_gnn_n5"]
+def test_there_is_a_shipped_policy_and_each_folder_is_named_for_its_variant():
+    """The folders ``experiments.paper.resolve`` falls back to: ``<variant>_n<N>``."""
+    assert [p.name for p in SHIPPED] == ["mad_gnn_n5", "no_stability_n5"]
+    for p in SHIPPED:
+        config = ckpt.read_config(p)
+        assert p.name == f"{config.variant}_n{config.num_agents}" and config.num_seeds == 1
 
 
 @pytest.mark.parametrize("run_dir", SHIPPED, ids=lambda p: p.name)
@@ -27,7 +31,7 @@ def test_shipped_checkpoint_round_trips_and_acts(run_dir):
     assert TrainConfig.from_dict(json.loads(config.to_json())) == config
     assert TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text())) == config
     _, state, step = load_run(run_dir)
-    assert step == config.num_updates
+    assert 0 < step <= config.num_updates  # an interim policy stops short of its run's budget (README)
     per_seed = evaluate(config, state.params, [config.num_agents], episodes=2, stacked=True)
     for r in per_seed:
         assert np.isfinite(r[config.num_agents]["return_mean"])
