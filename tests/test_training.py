@@ -7,7 +7,7 @@ import pytest
 
 from envs.navigation import EnvParams
 from mad_gnn.ppo import make_train, make_trainer
-from tests.tiny import RATIO_ROUNDING, tiny
+from tests.tiny import RATIO_ROUNDING, RUN_LONG, tiny
 
 
 @pytest.mark.slow
@@ -16,7 +16,7 @@ def test_ppo_learns_on_a_tiny_problem():
     whose untrained policy starts far from the goal-seeking base controller, so learning shows)."""
     config = tiny(variant="no_stability", num_agents=2, env=EnvParams(max_agents=2, num_obstacles=0), num_envs=32,
                   num_minibatches=4, update_epochs=10, total_env_steps=32 * 25 * 30)
-    _, metrics = jax.jit(make_train(config))(jax.random.PRNGKey(0))
+    _, metrics = jax.jit(make_train(config), compiler_options=RUN_LONG)(jax.random.PRNGKey(0))
     ret = np.asarray(metrics["episode_return"])
     first, last = ret[:5].mean(), ret[-5:].mean()
     assert last > first + 15, (first, last)  # observed: about -60 -> -25
@@ -25,15 +25,17 @@ def test_ppo_learns_on_a_tiny_problem():
 
 def test_ppo_learns_the_mad_policy_on_a_tiny_problem():
     """MAD-GNN improves on its base controller at N=1 without obstacles, with the default
-    configuration: the direction learns to add ``M tanh(y)`` toward the goal (observed: first 5
-    updates +10, last 5 +25; goal reach 0.57 -> 0.83); the critic learns to predict returns on
-    episodes it has not trained on (explained variance on each update's fresh episodes, observed
-    0.02 over the first 5 updates, 0.34 over the last 10); and every update stays proximal
-    (approx KL < 0.05; the ill-conditioned scalar log M gave 0.9-2.6, see the slow
-    ``test_mad_updates_stay_proximal``). The fast proxy of the slow N=5 test below."""
+    configuration: the direction learns to add ``M tanh(y)`` toward the goal (observed with today's
+    defaults: first 5 updates -1, last 5 +43; goal reach 0.26 -> 0.96); the critic learns to
+    predict returns on episodes it has not trained on (explained variance on each update's fresh
+    episodes, observed 0.11 over the first 5 updates, 0.63 over the last 10); and every update
+    stays proximal (observed approx KL <= 0.025; the ill-conditioned scalar log M gave 0.9-2.6, see
+    the slow ``test_mad_updates_stay_proximal``). Compiled at full optimisation (``RUN_LONG``; at
+    conftest's level 0 the numbers are -1, +41, 0.94, 0.57, 0.022). The fast proxy of the slow N=5
+    test below."""
     config = tiny(num_agents=1, env=EnvParams(max_agents=1, num_obstacles=0), num_envs=32, update_epochs=4,
                   num_minibatches=2, total_env_steps=32 * 25 * 40)
-    _, metrics = jax.jit(make_train(config))(jax.random.PRNGKey(0))
+    _, metrics = jax.jit(make_train(config), compiler_options=RUN_LONG)(jax.random.PRNGKey(0))
     ret = np.asarray(metrics["episode_return"])
     first, last = ret[:5].mean(), ret[-5:].mean()
     assert last > first + 10, (first, last)
@@ -86,7 +88,7 @@ def test_default_config_at_n5_keeps_up_with_the_original_implementation():
     from mad_gnn.config import TrainConfig
 
     config = TrainConfig(num_agents=5, total_env_steps=64 * 3200)
-    _, m = jax.jit(make_train(config))(jax.random.PRNGKey(0))
+    _, m = jax.jit(make_train(config), compiler_options=RUN_LONG)(jax.random.PRNGKey(0))
     steps, ret = np.asarray(m["env_steps"]), np.asarray(m["episode_return"])
     assert not np.any(np.asarray(m["nonfinite"]))
     ref = reference_curves("mad_gnn")

@@ -17,6 +17,9 @@ def tiny(**kw):
 
 
 TINY = tiny()
+# For the few programs that run for long (the learning tests): XLA:CPU's full optimisation, which
+# compiles the 40-update trainer in 30 s instead of conftest's 22 s and runs it in 8 s instead of 26 s
+RUN_LONG = {"xla_backend_optimization_level": 2, "xla_llvm_disable_expensive_passes": False}
 RATIO_ROUNDING = 1e-3  # |ratio - 1| at the first minibatch: float32 rounding (test_first_ratios_are_one...)
 SIZES = jnp.array([1, 2, 3, 2], jnp.int32)
 
