@@ -1,0 +1,84 @@
+"""How much authority the learned part of a trained MAD policy has over an episode.
+
+``python -m experiments.probe_magnitude --run experiments/checkpoints/mad_gnn_n5 [--n 5] [--episodes 100]``
+
+Rolls out the run's seed ``--run-seed`` deterministically (disturbance on, as in evaluation) and
+prints, per time step, the mean over episodes and active agents of the magnitude ``M_t``, of the
+learned correction ``||u_t - u_base,t|| = M_t ||tanh(y_t)||``, of the base action ``||u_base,t||``
+and of the action ``||u_t||`` (a no-stability run has no base action and no magnitude: its
+``||u||`` is the comparison). Eq. (policy_param): ``u - u_base = |M(w)| tanh(y)``, and M is a
+finite-gain operator of ``w``, so the correction fades as the disturbance does; this measures how
+fast. Writes ``--json`` if given.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import sys
+
+import mad_gnn  # noqa: F401  (sets the XLA:CPU flag before JAX starts its backend)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from envs import navigation as nav  # noqa: E402
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--n", type=int, default=5)
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=1234)
+    ap.add_argument("--run-seed", type=int, default=0)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+
+    from mad_gnn.evaluate import actor_config
+    from mad_gnn.policy import make_policy
+    from mad_gnn.run import load_run
+
+    config, state, step = load_run(args.run)
+    env = dataclasses.replace(config.env, max_agents=max(args.n, config.env.max_agents))
+    policy = make_policy(actor_config(config), env)
+    actor = {"actor": jax.tree.map(lambda x: x[args.run_seed], state.params["actor"])}
+    T = env.episode_length
+
+    def episode(key):
+        k_reset, k_dist, k_act = jax.random.split(key, 3)
+        s, obs = nav.reset(k_reset, env, args.n)
+        active = jnp.arange(env.max_agents) < args.n
+
+        def body(c, ks):
+            s, obs, carry = c
+            carry, rec = policy.act(actor, carry, obs, ks[0], deterministic=True)
+            s2, obs2, *_ = nav.step(ks[1], s, rec.action, env)
+            mean = lambda x: jnp.sum(jnp.where(active, x, 0.0)) / args.n  # noqa: E731
+            out = (mean(rec.magnitude), mean(jnp.linalg.norm(rec.action - rec.u_base, axis=-1)),
+                   mean(jnp.linalg.norm(rec.u_base, axis=-1)), mean(jnp.linalg.norm(rec.action, axis=-1)))
+            return (s2, obs2, carry), out
+
+        ks = jnp.stack([jax.random.split(k_act, T), jax.random.split(k_dist, T)], axis=1)
+        _, out = jax.lax.scan(body, (s, obs, policy.initial_carry()), ks)
+        return out
+
+    keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
+    mag, corr, base, u = (np.asarray(x).mean(0) for x in jax.jit(jax.vmap(episode))(keys))
+    print(f"{args.run} ({config.variant}, update {step}, seed {args.run_seed}), N={args.n}, "
+          f"{args.episodes} deterministic episodes, disturbance on")
+    print("| t | M | ||u - u_base|| | ||u_base|| | ||u|| |\n|---|---|---|---|---|")
+    for t in range(T):
+        print(f"| {t} | {mag[t]:.3f} | {corr[t]:.3f} | {base[t]:.3f} | {u[t]:.3f} |")
+    if args.json:
+        pathlib.Path(args.json).write_text(json.dumps(
+            {"run": str(args.run), "update": step, "n": args.n, "episodes": args.episodes,
+             "magnitude": mag.tolist(), "correction": corr.tolist(), "u_base": base.tolist(), "u": u.tolist()},
+            indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
