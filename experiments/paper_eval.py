@@ -35,7 +35,6 @@ from mad_gnn.evaluate import evaluate
 from mad_gnn.ppo import make_trainer
 
 
-
 def episodes_for(n: int, args) -> int:
     if n <= 10:
         return args.episodes
@@ -69,8 +68,8 @@ def evaluate_run(run_dir: str, sizes, args) -> dict:
     rows.sort(key=lambda r: r["N"])
     untrained_rows = evaluate_untrained(config, small, args)
     shipped = pathlib.Path(run_dir).resolve().parent == SHIPPED
-    return {"run": str(run_dir), "source": "shipped" if shipped else "run", "variant": config.variant, "train_n": config.num_agents, "update": step,
-            "env_steps": step * config.steps_per_update, "num_seeds": config.num_seeds, "eval_seed": args.seed,
+    return {"run": str(run_dir), "source": "shipped" if shipped else "run", "variant": config.variant,
+            "train_n": config.num_agents, "update": step, "env_steps": step * config.steps_per_update, "num_seeds": config.num_seeds, "eval_seed": args.seed,
             "deterministic": True, "disturbance": True, "wall_s": timing, "machine": machine(), "rows": rows,
             "untrained_rows": untrained_rows}
 

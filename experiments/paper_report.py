@@ -20,9 +20,8 @@ import sys
 import numpy as np
 
 from experiments.bench_common import RESULTS
-from experiments.paper import (COLORS, LABELS, PAPER_TABLE1, REFERENCE_LABELS, REFERENCE_VARIANT,
-                              VARIANTS, compact_curve,
-                              expand_curve, read_curves, run_name, write_curves)
+from experiments.paper import (COLORS, LABELS, PAPER_TABLE1, REFERENCE_LABELS, REFERENCE_VARIANT, VARIANTS,
+                               compact_curve, expand_curve, read_curves, run_name, write_curves)
 
 
 def read_metrics(run_dir: pathlib.Path) -> list[dict]:
@@ -52,7 +51,7 @@ def smooth(x: np.ndarray, k: int) -> np.ndarray:
 
 
 def reference_band(variant: str):
-    """(env_steps, mean, std) over the original implementation's seeds, or ``None`` without it."""
+    """(env_steps, mean, std, seeds) over the original implementation's seeds, or ``None`` without it."""
     from experiments.compare_reference import reference_curves
 
     ref = REFERENCE_VARIANT.get(variant)
@@ -65,7 +64,7 @@ def reference_band(variant: str):
         return None
     n = min(len(s) for s, _ in seeds)  # the seeds log the same updates (625 x 3,200 steps)
     steps, vals = seeds[0][0][:n], np.stack([r[:n] for _, r in seeds])
-    return steps, vals.mean(0), vals.std(0)
+    return steps, vals.mean(0), vals.std(0), len(seeds)
 
 
 def plot_training(runs: dict, path: pathlib.Path, window: int, sources: dict | None = None) -> dict:
@@ -91,9 +90,10 @@ def plot_training(runs: dict, path: pathlib.Path, window: int, sources: dict | N
         ax.fill_between(steps, m - s, m + s, color=COLORS[v], alpha=0.2)
         band = reference_band(v)
         if band is not None:
-            rs, rm, rsd = band
+            rs, rm, rsd, ref_seeds = band
             rm, rsd = smooth(rm, window), smooth(rsd, window)
-            ax.plot(rs, rm, color=COLORS[v], ls="--", lw=1.2, label=f"original implementation, {REFERENCE_LABELS[v]} (3 seeds)")
+            ax.plot(rs, rm, color=COLORS[v], ls="--", lw=1.2,
+                    label=f"original implementation, {REFERENCE_LABELS[v]} ({ref_seeds} seeds)")
             ax.fill_between(rs, rm - rsd, rm + rsd, color=COLORS[v], alpha=0.08)
         last = max(r["update"] for r in rows)
         final = [r for r in rows if r["update"] > last - window]  # the last ``window`` updates
