@@ -26,6 +26,7 @@ help:
 	@echo "make test-slow     the slow tests excluded from the default suite"
 	@echo "make paper         train the paper runs (PAPER_STEPS=) and regenerate experiments/RESULTS.md figures and tables"
 	@echo "make paper-eval | paper-report | paper-stability | paper-gifs   one part of it, from the runs already trained"
+	@echo "make paper-ship    seed 0 of each finished paper run becomes its checkpoint in experiments/checkpoints/"
 	@echo "make fig-stability [RUN_OURS=runs/<mad_gnn run>] [RUN_NOSTAB=runs/<no_stability run>]   paper Fig. 1"
 	@echo "make gifs RUN_DIR=runs/<name>   one deterministic episode per N as GIFs (ARGS='--n 5 20 --seed 0')"
 	@echo "make robustness [ROBUST_RUNS='runs/<mad_gnn run> runs/<no_stability run>']   Theorem 2 measured (issue 11)"
@@ -91,7 +92,7 @@ gifs: $(STAMP)
 # experiments/checkpoints/<variant>_n5 and the curves in experiments/results/paper_curves.json.
 PAPER_STEPS ?= 2000000
 PAPER_RUNS_DIR ?= runs
-.PHONY: paper paper-runs paper-eval paper-report paper-stability paper-gifs
+.PHONY: paper paper-runs paper-eval paper-report paper-stability paper-gifs paper-ship
 paper: paper-runs paper-eval paper-report paper-stability paper-gifs
 
 paper-runs: $(STAMP)
@@ -105,6 +106,10 @@ paper-report: $(STAMP)
 
 paper-stability: $(STAMP)
 	$(RUN) -m experiments.fig_stability --runs-dir $(PAPER_RUNS_DIR) --episodes 8
+
+# seed 0 of each finished paper run replaces its checkpoint in experiments/checkpoints/ (ARGS=--partial: unfinished too)
+paper-ship: $(STAMP)
+	$(RUN) -m experiments.paper ship --runs-dir $(PAPER_RUNS_DIR) $(ARGS)
 
 paper-gifs: $(STAMP)
 	for v in mad_gnn no_stability; do $(RUN) -m experiments.gifs --variant $$v --runs-dir $(PAPER_RUNS_DIR) --n 5 20 --seed 0 || exit 1; done

@@ -11,12 +11,18 @@ sweep still under way), fall back to what the repository ships:
   ``experiments.paper_report`` whenever it reads a run) for Fig. 2.
 
 Each fallback is said on stdout, so a table is never silently made from the wrong source.
+
+``python -m experiments.paper ship --runs-dir ~/runs`` (``make paper-ship``) replaces each
+shipped checkpoint by seed 0 of its finished paper run (``--partial``: of a run still under way).
 """
 from __future__ import annotations
 
+import argparse
 import json
 import pathlib
-from typing import Callable
+import shutil
+import sys
+from typing import Callable, Sequence
 
 EXPERIMENTS = pathlib.Path(__file__).resolve().parent
 SHIPPED = EXPERIMENTS / "checkpoints"
@@ -100,3 +106,59 @@ def write_curves(curves: dict, path: pathlib.Path = CURVES) -> None:
     merged = {**read_curves(path), **curves}
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps({v: merged[v] for v in VARIANTS if v in merged}, separators=(",", ":")) + "\n")
+
+
+# ------------------------------------------------------------------------------------------------
+# shipping: seed 0 of each finished paper run becomes experiments/checkpoints/<variant>_n5
+
+
+def ship(runs_dir, variants: Sequence[str] = VARIANTS, shipped: pathlib.Path = SHIPPED, partial: bool = False,
+         log: Callable[[str], None] = print) -> list[pathlib.Path]:
+    """Replace ``shipped/<variant>_n5`` by seed 0 of ``runs_dir/paper_<variant>_n5_s5`` (its latest
+    checkpoint, metrics and config, ``mad_gnn.run.extract_seed``), for each variant whose run has
+    finished its budget (or has any checkpoint, with ``partial``). The new folder is written beside
+    the old one and swapped in only when complete, so a failure leaves the shipped one as it was.
+    Returns the folders replaced."""
+    from mad_gnn import checkpoint as ckpt
+    from mad_gnn.run import extract_seed
+
+    done = []
+    for v in variants:
+        if v not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {v!r}")
+        run = pathlib.Path(runs_dir).expanduser() / run_name(v)
+        if not has_checkpoint(run):
+            log(f"{v}: no checkpoint in {run}; nothing shipped")
+            continue
+        step, budget = ckpt.latest_step(run), ckpt.read_config(run).num_updates
+        if step < budget and not partial:
+            log(f"{v}: {run} is at update {step} of {budget}; not shipped (--partial ships it as it is)")
+            continue
+        target, new, old = (shipped / f"{prefix}{v}_n5{suffix}" for prefix, suffix in
+                            (("", ""), (".", ".new"), (".", ".old")))
+        for stale in (new, old):
+            shutil.rmtree(stale, ignore_errors=True)
+        extract_seed(run, 0, new)
+        if target.exists():
+            target.rename(old)
+        new.rename(target)
+        shutil.rmtree(old, ignore_errors=True)
+        log(f"{v}: shipped seed 0 of {run} at update {step} of {budget} as {target}")
+        done.append(target)
+    return done
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="command", required=True)
+    sp = sub.add_parser("ship", help="seed 0 of each finished paper run becomes its shipped checkpoint")
+    sp.add_argument("--runs-dir", default="runs")
+    sp.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    sp.add_argument("--partial", action="store_true", help="also ship runs that have not finished their budget")
+    args = ap.parse_args(argv)
+    ship(args.runs_dir, args.variants, partial=args.partial)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -164,6 +164,31 @@ def test_one_seed_of_a_run_extracted_resumes_onto_that_seeds_own_stream(full_run
         assert np.abs(np.asarray(a)[0] - np.asarray(b)[1]).max() < 0.05 * TINY.lr
 
 
+def test_paper_ship_replaces_a_shipped_checkpoint_by_seed_0_of_a_finished_run_only(full_run, tmp_path):
+    """``experiments.paper.ship``: a finished paper run's seed 0 replaces the shipped folder; an
+    unfinished one is left alone (the shipped folder untouched) unless ``partial``."""
+    from experiments import paper
+    config, full_dir, _, _ = full_run
+    runs, shipped = tmp_path / "runs", tmp_path / "shipped"
+    shutil.copytree(full_dir, runs / "paper_mad_gnn_n5_s5")
+    shutil.copytree(full_dir, runs / "paper_mlp_critic_n5_s5")  # a mad_gnn run under another name: only copied
+    shutil.rmtree(runs / "paper_mlp_critic_n5_s5" / "checkpoints" / "4")  # at update 2 of 4
+    (shipped / "mad_gnn_n5").mkdir(parents=True)
+    (shipped / "mad_gnn_n5" / "old").write_text("the policy shipped before")
+    (shipped / "mlp_critic_n5").mkdir()
+    (shipped / "mlp_critic_n5" / "old").write_text("the policy shipped before")
+    said = []
+    done = paper.ship(runs, ["mad_gnn", "mlp_critic", "no_stability"], shipped=shipped, log=said.append)
+    assert done == [shipped / "mad_gnn_n5"] and sorted(p.name for p in shipped.iterdir()) == ["mad_gnn_n5", "mlp_critic_n5"]
+    assert not (shipped / "mad_gnn_n5" / "old").exists() and (shipped / "mlp_critic_n5" / "old").exists()
+    assert ckpt.read_config(shipped / "mad_gnn_n5") == config.replace(num_seeds=1, num_agents=int(SIZES[0]),
+                                                                     keep_checkpoints=1)
+    assert ckpt.latest_step(shipped / "mad_gnn_n5") == 4
+    assert any("update 2 of 4; not shipped" in s for s in said) and any("no_stability: no checkpoint" in s for s in said)
+    assert paper.ship(runs, ["mlp_critic"], shipped=shipped, partial=True, log=said.append) == [shipped / "mlp_critic_n5"]
+    assert ckpt.latest_step(shipped / "mlp_critic_n5") == 2 and not (shipped / "mlp_critic_n5" / "old").exists()
+
+
 def test_a_seed_that_turns_nonfinite_stops_the_run_before_its_state_is_saved(tmp_path):
     """A seed whose parameters become NaN stops the run after that segment: its metrics are logged,
     the state is not checkpointed, so the last checkpoint is the last finite one (rotation would
