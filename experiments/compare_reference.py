@@ -37,9 +37,9 @@ def reference_curves(variant: str, path=REFERENCE):
 
 def run_curve(run_dir):
     """(steps, mean return over seeds, wall seconds) per update of a run directory."""
-    from mad_gnn.checkpoint import cumulative_wall_time, read_metrics
+    from mad_gnn.checkpoint import read_metrics  # wall_time counted across resumes
 
-    rows = cumulative_wall_time(read_metrics(pathlib.Path(run_dir).expanduser()))
+    rows = read_metrics(pathlib.Path(run_dir).expanduser())
     if not rows:
         raise FileNotFoundError(f"no metrics in {run_dir}")
     steps = sorted({r["env_steps"] for r in rows})

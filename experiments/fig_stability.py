@@ -57,9 +57,9 @@ NS = tuple(range(1, 11))
 # the computation (pure)
 
 
-def rollout_states(policy, actor, env: nav.EnvParams, key: jax.Array, num_agents, steps: int,
-                   deterministic: bool):
-    """The ``EnvState`` trajectory ``(steps + 1, ...)`` of one episode, t = 0 first (pure, jittable).
+def rollout(policy, actor, env: nav.EnvParams, key: jax.Array, num_agents, steps: int, deterministic: bool):
+    """One episode (pure, jittable): the ``EnvState`` trajectory ``(steps + 1, ...)``, t = 0 first,
+    and the policy's ``ActionRecord`` of each step ``(steps, ...)``.
 
     ``key`` is split into separate reset, disturbance and action streams, so that two policies
     given the same key see the same start and the same disturbance (``nav.step`` samples w_t).
@@ -72,11 +72,17 @@ def rollout_states(policy, actor, env: nav.EnvParams, key: jax.Array, num_agents
         k_a, k_w = ks
         carry, rec = policy.act(actor, carry, obs, k_a, deterministic=deterministic)
         state, obs, *_ = nav.step(k_w, state, rec.action, env)  # disturbance=None: w_t is sampled
-        return (state, obs, carry), state
+        return (state, obs, carry), (state, rec)
 
     xs = (jax.random.split(k_act, steps), jax.random.split(k_dist, steps))
-    _, traj = jax.lax.scan(body, (state, obs, policy.initial_carry()), xs)
-    return jax.tree.map(lambda s0, s: jnp.concatenate([s0[None], s]), state, traj)
+    _, (traj, records) = jax.lax.scan(body, (state, obs, policy.initial_carry()), xs)
+    return jax.tree.map(lambda s0, s: jnp.concatenate([s0[None], s]), state, traj), records
+
+
+def rollout_states(policy, actor, env: nav.EnvParams, key: jax.Array, num_agents, steps: int,
+                   deterministic: bool):
+    """The ``EnvState`` trajectory ``(steps + 1, ...)`` of one episode of ``rollout``."""
+    return rollout(policy, actor, env, key, num_agents, steps, deterministic)[0]
 
 
 def stability_norms(policy, params, env_params: nav.EnvParams, ns: Sequence[int], steps: int, episodes: int,

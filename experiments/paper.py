@@ -26,7 +26,6 @@ from typing import Callable, Sequence
 
 EXPERIMENTS = pathlib.Path(__file__).resolve().parent
 SHIPPED = EXPERIMENTS / "checkpoints"
-CURVES = EXPERIMENTS / "results" / "paper_curves.json"
 
 VARIANTS = ("mad_gnn", "no_stability", "centralized_actor", "mlp_critic")
 LABELS = {"mad_gnn": "ours (MAD-GNN)", "no_stability": "no stability", "centralized_actor": "centralized actor",
@@ -97,12 +96,12 @@ def expand_curve(curve: dict) -> list[dict]:
     return rows
 
 
-def read_curves(path: pathlib.Path = CURVES) -> dict:
+def read_curves(path: pathlib.Path) -> dict:
     return json.loads(path.read_text()) if path.exists() else {}
 
 
-def write_curves(curves: dict, path: pathlib.Path = CURVES) -> None:
-    """Merge ``curves`` ({variant: compact curve}) into the shipped file; other variants stay."""
+def write_curves(curves: dict, path: pathlib.Path) -> None:
+    """Merge ``curves`` ({variant: compact curve}) into the file at ``path``; other variants stay."""
     merged = {**read_curves(path), **curves}
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps({v: merged[v] for v in VARIANTS if v in merged}, separators=(",", ":")) + "\n")

@@ -29,7 +29,7 @@ import jax
 
 from experiments.bench_common import RESULTS, machine
 from experiments.evaluate import summarize_seeds
-from experiments.paper import SHIPPED, VARIANTS, resolve
+from experiments.paper import SHIPPED, VARIANTS, has_checkpoint, resolve
 from mad_gnn.run import load_run
 from mad_gnn.evaluate import evaluate
 from mad_gnn.ppo import make_trainer
@@ -92,7 +92,7 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     runs = args.runs or [r for v in VARIANTS if (r := resolve(args.runs_dir, v)) is not None]
     for run in runs:
-        if not (pathlib.Path(run) / "checkpoints").exists():
+        if not has_checkpoint(pathlib.Path(run)):
             print(f"skip {run}: no checkpoints (train it first: experiments/sweep_cpu.sh)", file=sys.stderr)
             continue
         if args.only_untrained:  # add the untrained rows to an existing evaluation

@@ -20,15 +20,9 @@ import sys
 import numpy as np
 
 from experiments.bench_common import RESULTS
+from mad_gnn.checkpoint import read_metrics
 from experiments.paper import (COLORS, LABELS, PAPER_TABLE1, REFERENCE_LABELS, REFERENCE_VARIANT, VARIANTS,
                                compact_curve, expand_curve, read_curves, run_name, write_curves)
-
-
-def read_metrics(run_dir: pathlib.Path) -> list[dict]:
-    """A run's metric rows, ``wall_time`` counted across its resumes."""
-    from mad_gnn.checkpoint import cumulative_wall_time, read_metrics as read
-
-    return cumulative_wall_time(read(run_dir))
 
 
 def curve(rows: list[dict], key: str = "episode_return"):
@@ -167,6 +161,28 @@ def the_bar(evals: dict, key) -> list[str]:
     return lines
 
 
+TABLE1_HEADER = ["| variant | N=5 | N=7 | N=10 | paper N=5 | paper N=7 | paper N=10 | evaluated |",
+                 "|---|---|---|---|---|---|---|---|"]
+
+
+def _table1(evals: dict, cell, untrained: bool) -> list[str]:
+    """Table 1's rows, one per variant (``cell(row)`` formats a variant's number at one N), the
+    paper's numbers and where ours came from; with ``untrained``, each variant's update-0 row below it."""
+    def cells(rows):
+        by = {r["N"]: r for r in rows}
+        return [cell(by[n]) if n in by else "N/A" for n in (5, 7, 10)]
+
+    lines = []
+    for v in VARIANTS:
+        ev = evals.get(v)
+        paper = [fmt(PAPER_TABLE1[v].get(n), 3) for n in (5, 7, 10)]
+        lines.append(f"| {LABELS[v]} | " + " | ".join(cells(ev["rows"] if ev else []) + paper)
+                     + f" | {_evaluated(ev) if ev else ''} |")
+        if untrained and ev and ev.get("untrained_rows"):
+            lines.append(f"| {LABELS[v]}, untrained | " + " | ".join(cells(ev["untrained_rows"]) + [""] * 4) + " |")
+    return lines
+
+
 def tables(evals: dict, training: dict) -> str:
     """Table 1 twice (the paper's protocol: seed 0 of each variant; ours: mean ± std over the
     training seeds), the bar of issue 12, goal reach and collisions, and the training summary."""
@@ -175,31 +191,12 @@ def tables(evals: dict, training: dict) -> str:
 
     lines = ["## Table 1: mean team return per episode (trained at N=5; ours vs the paper)", "",
              "Deterministic actions, disturbance on, 100 evaluation episodes per N (the same for every variant).",
-             "", "The paper's protocol: one trained model per variant (training seed 0).", "",
-             "| variant | N=5 | N=7 | N=10 | paper N=5 | paper N=7 | paper N=10 | evaluated |",
-             "|---|---|---|---|---|---|---|---|"]
-    for v in VARIANTS:
-        ev = evals.get(v)
-        by = {r["N"]: r for r in ev["rows"]} if ev else {}
-        cells = [f"{seed0(by[n]):.2f}" if n in by else "N/A" for n in (5, 7, 10)]
-        paper = [fmt(PAPER_TABLE1[v].get(n), 3) for n in (5, 7, 10)]
-        lines.append(f"| {LABELS[v]} | " + " | ".join(cells + paper) + f" | {_evaluated(ev) if ev else ''} |")
+             "", "The paper's protocol: one trained model per variant (training seed 0).", "", *TABLE1_HEADER]
+    lines += _table1(evals, lambda r: f"{seed0(r):.2f}", untrained=False)
     lines += [""] + the_bar(evals, seed0)
     lines += ["", "Ours: the mean over training seeds of each seed's mean return, ± the std across training seeds.", "",
-              "| variant | N=5 | N=7 | N=10 | paper N=5 | paper N=7 | paper N=10 | evaluated |",
-              "|---|---|---|---|---|---|---|---|"]
-    for v in VARIANTS:
-        ev = evals.get(v)
-        by = {r["N"]: r for r in ev["rows"]} if ev else {}
-        cells = [f"{by[n]['return_mean']:.2f} ± {by[n]['return_std_seeds']:.2f}" if n in by else "N/A"
-                 for n in (5, 7, 10)]
-        paper = [fmt(PAPER_TABLE1[v].get(n), 3) for n in (5, 7, 10)]
-        lines.append(f"| {LABELS[v]} | " + " | ".join(cells + paper) + f" | {_evaluated(ev) if ev else ''} |")
-        if ev and ev.get("untrained_rows"):
-            ub = {r["N"]: r for r in ev["untrained_rows"]}
-            cells = [f"{ub[n]['return_mean']:.2f} ± {ub[n]['return_std_seeds']:.2f}" if n in ub else "N/A"
-                     for n in (5, 7, 10)]
-            lines.append(f"| {LABELS[v]}, untrained | " + " | ".join(cells + ["", "", "", ""]) + " |")
+              *TABLE1_HEADER]
+    lines += _table1(evals, lambda r: f"{r['return_mean']:.2f} ± {r['return_std_seeds']:.2f}", untrained=True)
     lines += [""] + the_bar(evals, lambda r: r["return_mean"])
     lines += ["", "## Goal reach and collisions", "",
               "| variant | N | episodes | seeds | return | std (seeds) | std (episodes) | return/agent | goal reach | collisions/agent |",

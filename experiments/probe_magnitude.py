@@ -24,7 +24,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from envs import navigation as nav  # noqa: E402
+from experiments.fig_stability import rollout  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -47,23 +47,12 @@ def main(argv=None) -> int:
     actor = {"actor": jax.tree.map(lambda x: x[args.run_seed], state.params["actor"])}
     T = env.episode_length
 
-    def episode(key):
-        k_reset, k_dist, k_act = jax.random.split(key, 3)
-        s, obs = nav.reset(k_reset, env, args.n)
+    def episode(key):  # the episodes of the stability figure and the GIFs, keyed the same way
+        _, rec = rollout(policy, actor, env, key, args.n, T, deterministic=True)
         active = jnp.arange(env.max_agents) < args.n
-
-        def body(c, ks):
-            s, obs, carry = c
-            carry, rec = policy.act(actor, carry, obs, ks[0], deterministic=True)
-            s2, obs2, *_ = nav.step(ks[1], s, rec.action, env)
-            mean = lambda x: jnp.sum(jnp.where(active, x, 0.0)) / args.n  # noqa: E731
-            out = (mean(rec.magnitude), mean(jnp.linalg.norm(rec.action - rec.u_base, axis=-1)),
-                   mean(jnp.linalg.norm(rec.u_base, axis=-1)), mean(jnp.linalg.norm(rec.action, axis=-1)))
-            return (s2, obs2, carry), out
-
-        ks = jnp.stack([jax.random.split(k_act, T), jax.random.split(k_dist, T)], axis=1)
-        _, out = jax.lax.scan(body, (s, obs, policy.initial_carry()), ks)
-        return out
+        mean = lambda x: jnp.sum(jnp.where(active, x, 0.0), axis=-1) / args.n  # noqa: E731  (over agents, per t)
+        return (mean(rec.magnitude), mean(jnp.linalg.norm(rec.action - rec.u_base, axis=-1)),
+                mean(jnp.linalg.norm(rec.u_base, axis=-1)), mean(jnp.linalg.norm(rec.action, axis=-1)))
 
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
     mag, corr, base, u = (np.asarray(x).mean(0) for x in jax.jit(jax.vmap(episode))(keys))

@@ -115,10 +115,11 @@ def restore(run_dir: pathlib.Path, like: Any, step: int | None = None) -> tuple[
 
 
 def read_metrics(run_dir: pathlib.Path) -> list[dict]:
+    """A run's metric rows, in the order logged, ``wall_time`` counted across its resumes."""
     path = pathlib.Path(run_dir) / "metrics.jsonl"
     if not path.exists():
         return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return cumulative_wall_time([json.loads(line) for line in path.read_text().splitlines() if line.strip()])
 
 
 def cumulative_wall_time(rows: list[dict]) -> list[dict]:

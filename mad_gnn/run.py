@@ -256,7 +256,7 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
         start, state = ckpt.restore(run_dir, state)  # into the shardings of ``state``
         if sharding is None:  # orbax returns committed arrays, for which the segment would compile again
             state = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), state)
-        rows = ckpt.cumulative_wall_time([r for r in ckpt.read_metrics(run_dir) if r["update"] <= start])
+        rows = [r for r in ckpt.read_metrics(run_dir) if r["update"] <= start]
         if primary:
             ckpt.write_metrics(run_dir, rows)  # drop what a killed segment logged past its checkpoint
         say(f"resumed {run_dir} from update {start}")
@@ -354,8 +354,7 @@ def extract_seed(run_dir, seed: int, out_dir, step: Optional[int] = None) -> pat
     one = jax.tree.map(lambda x: np.asarray(x)[seed:seed + 1], state)
     n = int(one.num_agents[0])
     config = config.replace(num_seeds=1, num_agents=n, keep_checkpoints=1)
-    rows = [{**r, "seed": 0} for r in ckpt.cumulative_wall_time(ckpt.read_metrics(run_dir))
-            if r["seed"] == seed and r["update"] <= step]
+    rows = [{**r, "seed": 0} for r in ckpt.read_metrics(run_dir) if r["seed"] == seed and r["update"] <= step]
     ckpt.write_config(out_dir, config)
     ckpt.write_metrics(out_dir, rows)
     ckpt.save(out_dir, step, one, keep=1)

@@ -125,8 +125,9 @@ def test_checkpoint_resume_is_bit_identical(full_run, tmp_path):
     jax.tree.map(np.testing.assert_array_equal, jax.device_get(full_state), jax.device_get(resumed_state))
     assert _strip(resumed_rows) == _strip(full_rows)
     assert _strip(ckpt.read_metrics(tmp_path / "killed")) == _strip(full_rows)
-    # the resumed process's clock counts on from the killed one's: wall time never runs backwards
-    walls = [r["wall_time"] for r in ckpt.read_metrics(tmp_path / "killed")]
+    # the resumed process's clock counts on from the killed one's: wall time never runs backwards in
+    # the file itself (read raw: ckpt.read_metrics would repair a log that restarted its clock)
+    walls = [json.loads(line)["wall_time"] for line in (tmp_path / "killed" / "metrics.jsonl").read_text().splitlines()]
     assert walls == sorted(walls) and walls[-1] > walls[len(walls) // 2 - 1] > 0
     assert (full_dir / "learning_curve.png").stat().st_size > 1000
     assert json.loads((full_dir / "config.json").read_text())["num_envs"] == 8
