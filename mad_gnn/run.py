@@ -158,7 +158,7 @@ def _program_key(config: TrainConfig) -> TrainConfig:
 
 
 @functools.lru_cache(maxsize=8)
-def _programs(key: TrainConfig, progress: bool):
+def _programs(key: TrainConfig, progress: bool, compiler_options: tuple):
     trainer = make_trainer(key, callback=_progress_dispatch if progress else None)
     init = jax.jit(jax.vmap(trainer.init))
 
@@ -172,17 +172,22 @@ def _programs(key: TrainConfig, progress: bool):
             out = trainer.run(jax.tree.map(lambda x: x[0], s), length, rid[0])
             return jax.tree.map(lambda x: x[None], out)
 
-        return jax.jit(lambda s, rid: one(s, rid) if rid.shape[0] == 1 else many(s, rid))
+        return jax.jit(lambda s, rid: one(s, rid) if rid.shape[0] == 1 else many(s, rid),
+                       compiler_options=dict(compiler_options) or None)
 
     return trainer, init, segment
 
 
-def programs(config: TrainConfig, progress: bool = False):
+def programs(config: TrainConfig, progress: bool = False, compiler_options: Optional[dict] = None):
     """The compiled pieces ``train_run`` uses, cached per program: ``(trainer, init, segment)`` with
     ``init = jit(vmap(trainer.init))`` over ``(keys, num_agents)`` and ``segment(length) =
     jit(vmap(run length updates))`` over ``(states, run_ids)`` (unbatched inside for one seed). Sweeps, tests and resumes that
-    share a config (up to the budget, seed and seed count) share one compilation."""
-    return _programs(_program_key(config), progress)
+    share a config (up to the budget, seed and seed count) share one compilation.
+    ``compiler_options``: XLA options for the segment program (``jax.jit(compiler_options=...)``),
+    e.g. full optimisation for a run inside a process whose ``XLA_FLAGS`` favour compile time (the
+    tests); part of the cache key."""
+    options = tuple(sorted((compiler_options or {}).items()))
+    return _programs(_program_key(config), progress, options)
 
 
 class NonFiniteError(RuntimeError):
@@ -191,7 +196,8 @@ class NonFiniteError(RuntimeError):
 
 def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool = True,
               num_agents: Optional[np.ndarray] = None, log: Callable[[str], None] = print,
-              stop_after_updates: Optional[int] = None, on_nonfinite: str = "stop"):
+              stop_after_updates: Optional[int] = None, on_nonfinite: str = "stop",
+              compiler_options: Optional[dict] = None):
     """Train ``config.num_seeds`` seeds (one program), checkpointing into ``run_dir``.
 
     ``num_agents``: optional per-seed team sizes (data; default ``config.num_agents`` for all).
@@ -200,6 +206,7 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
     loss or parameters became non-finite, having logged that segment's metrics but *not* saved its
     state, so the last checkpoint is the last finite one (rotation would otherwise delete every
     good checkpoint within ``keep_checkpoints`` segments); ``"continue"`` only warns.
+    ``compiler_options``: passed to ``programs`` for the segment program.
     Returns ``(state, rows)``: the final vmapped ``RunnerState`` and all metrics rows (with several
     processes the state is a global array, of which each process holds its devices' seeds, and
     every process returns all rows). A multi-process run whose processes disagree, or that loses
@@ -238,7 +245,7 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
     # bar moves once per segment, from the gathered metrics.
     bar = Progress(config.num_updates, S, enabled=progress and primary)
     _ACTIVE_PROGRESS[0] = bar if progress and not multi else None
-    _, init, segment_fn = programs(config, progress and not multi)
+    _, init, segment_fn = programs(config, progress and not multi, compiler_options)
     keys = np.asarray(jax.random.split(jax.random.PRNGKey(config.seed), S))
     run_ids = np.arange(S)
     if sharding is not None:  # each process places its own devices' seeds; init runs where they live

@@ -1,6 +1,7 @@
 """Run by test_ppo.test_sharded_sweep_equals_unsharded in a subprocess (the device count is fixed
-at JAX start-up): 2 updates of the tests' 4-seed sweep (tests/tiny.py) in its shared program, with the seed axis
-sharded over every device, printed as JSON."""
+at JAX start-up): 2 updates of the tests' 4-seed sweep (tests/tiny.py), with the seed axis sharded over
+every device, printed as JSON. It runs one segment, so it compiles at conftest's level 0 (faster to
+compile) rather than at the sweep's ``RUN_LONG``."""
 import json
 
 import jax

@@ -164,7 +164,7 @@ def test_critic_time_input_is_the_only_difference(variant):
     values = {}
     for timed in (False, True):
         pol = make_policy(PolicyConfig(variant=variant, critic_time=timed), ENV)
-        params = jax.jit(pol.init)(jax.random.PRNGKey(6))
+        params = {"critic": jax.jit(pol.critic_module.init)(jax.random.PRNGKey(6), observe(state, ENV))["params"]}
         value = jax.jit(lambda s, t: pol.value(params, observe(s, ENV).replace(t=t)))
         values[timed] = [np.asarray(value(state, jnp.asarray(t, jnp.int32))) for t in (0, 12, 24)]
     np.testing.assert_array_equal(values[False][0], values[False][2])

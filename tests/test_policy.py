@@ -415,7 +415,7 @@ def test_no_stability_log_prob_is_the_gaussian(setups):
     assert np.abs(np.asarray(r.action)[mask]).max() > 1.0  # unbounded: not squashed
 
 
-def test_bounded_mean_keeps_the_ratio_of_saturated_actions_finite():
+def test_bounded_mean_keeps_the_ratio_of_saturated_actions_finite(setups):
     """The tanh-inverse trap: a re-evaluated direction is clipped at 1 - direction_clip, i.e. y <= c =
     atanh(1 - clip). With an unbounded mean far beyond c, a saturated sample's log-prob is the far
     tail of the Gaussian at c, and a 1% change of the mean head moves it by nats (one training seed
@@ -425,9 +425,10 @@ def test_bounded_mean_keeps_the_ratio_of_saturated_actions_finite():
     obs = reset(jax.random.PRNGKey(0), ENV, ENV.max_agents)[1]
     keys = jax.random.split(jax.random.PRNGKey(1), 64)
     moved = {}
+    assert setups["mad_gnn"]["policy"].config == PolicyConfig(bound_mean=True)
     for bound in (True, False):
         policy = make_policy(PolicyConfig(bound_mean=bound), ENV)
-        params = fast_jit(policy.init)(jax.random.PRNGKey(0))
+        params = jax.tree.map(lambda x: x, setups["mad_gnn"]["params"])  # the bound adds no parameter
         head = params["actor"]["direction"]["mean"]
         params["actor"]["direction"]["mean"] = {**head, "kernel": head["kernel"] * 3000.0}  # raw means ~ 10
         params["actor"]["direction"]["log_std"] = jnp.log(jnp.array([0.38, 0.38]))
@@ -699,8 +700,8 @@ def test_magnitude_is_the_saturated_norm_of_the_ssm_output(k):
     params = policy.init(jax.random.PRNGKey(0))
     _, obs = reset(jax.random.PRNGKey(1), env, 3)
     carry = policy.initial_carry()
-    _, s = policy.magnitude_unsaturated(params, carry.lru, obs)
-    _, out = policy.step(params, carry, obs)
+    _, s = fast_jit(policy.magnitude_unsaturated)(params, carry.lru, obs)  # jitted: op by op is slower
+    _, out = fast_jit(policy.step)(params, carry, obs)
     assert s.shape == (3, k)
     want = np.minimum(np.linalg.norm(np.asarray(s, np.float64), axis=-1), 2.0)
     np.testing.assert_allclose(out.magnitude, want, rtol=1e-5)

@@ -16,9 +16,8 @@ from envs.navigation import EnvParams
 from mad_gnn import checkpoint as ckpt
 from mad_gnn.config import TrainConfig
 from mad_gnn.ppo import gae, make_trainer
-from mad_gnn.run import programs, train_run
 from tests.sharding_check import summary
-from tests.tiny import RATIO_ROUNDING, SIZES, TINY, run_sweep, tiny
+from tests.tiny import RATIO_ROUNDING, SIZES, TINY, run_sweep, tiny, tiny_programs, train_tiny
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -67,16 +66,16 @@ def test_first_ratios_are_one_and_nothing_is_nan(sweep):
 
 def test_one_program_serves_every_seed_and_team_size_and_seeds_do_not_interact(sweep):
     keys, (state, metrics) = sweep
-    _, _, segment = programs(TINY)
+    _, _, segment = tiny_programs(TINY)
     np.testing.assert_array_equal(state.num_agents, SIZES)
     assert metrics["episode_return"].shape == (4, 2)
     # the same seed gives the same result; reordering the seeds reorders the results (nothing
     # leaks between the vmapped runs); other seeds give other results
     perm = np.array([2, 0, 3, 1])
     # counted around the call, not as 1: the one-seed test traces these jits at another batch size
-    compiled = segment(2)._cache_size(), programs(TINY)[1]._cache_size()
+    compiled = segment(2)._cache_size(), tiny_programs(TINY)[1]._cache_size()
     state2, metrics2 = run_sweep(keys[perm], SIZES[perm])
-    assert (segment(2)._cache_size(), programs(TINY)[1]._cache_size()) == compiled  # nothing recompiled
+    assert (segment(2)._cache_size(), tiny_programs(TINY)[1]._cache_size()) == compiled  # nothing recompiled
     np.testing.assert_allclose(metrics2["episode_return"], np.asarray(metrics["episode_return"])[perm],
                                rtol=1e-5, atol=1e-4)
     p, p2 = jax.tree.leaves(state.params)[0], jax.tree.leaves(state2.params)[0]
@@ -105,7 +104,7 @@ def full_run(tmp_path_factory):
     """4 updates of the 4 seeds of TINY, checkpointed every 2: ``(config, run_dir, state, rows)``."""
     config = tiny(total_env_steps=8 * 25 * 4)
     run_dir = tmp_path_factory.mktemp("full") / "full"
-    state, rows = train_run(config, run_dir, progress=False, log=lambda s: None, num_agents=SIZES)
+    state, rows = train_tiny(config, run_dir, num_agents=SIZES)
     return config, run_dir, state, rows
 
 
@@ -116,12 +115,11 @@ def _strip(rows):
 def test_checkpoint_resume_is_bit_identical(full_run, tmp_path):
     config, full_dir, full_state, full_rows = full_run
     # a run "killed" after its first checkpoint, then resumed
-    train_run(config, tmp_path / "killed", progress=False, stop_after_updates=2, log=lambda s: None, num_agents=SIZES)
+    train_tiny(config, tmp_path / "killed", stop_after_updates=2, num_agents=SIZES)
     assert ckpt.latest_step(tmp_path / "killed") == 2
     with open(tmp_path / "killed" / "metrics.jsonl", "a") as f:  # a half-finished segment's log line
         f.write(json.dumps({"update": 3, "seed": 0}) + "\n")
-    resumed_state, resumed_rows = train_run(config, tmp_path / "killed", resume=True, progress=False,
-                                            log=lambda s: None, num_agents=SIZES)
+    resumed_state, resumed_rows = train_tiny(config, tmp_path / "killed", resume=True, num_agents=SIZES)
     jax.tree.map(np.testing.assert_array_equal, jax.device_get(full_state), jax.device_get(resumed_state))
     assert _strip(resumed_rows) == _strip(full_rows)
     assert _strip(ckpt.read_metrics(tmp_path / "killed")) == _strip(full_rows)
@@ -157,7 +155,7 @@ def test_one_seed_of_a_run_extracted_resumes_onto_that_seeds_own_stream(full_run
     with pytest.raises(ValueError, match=r"seed must be in \[0, 4\)"):
         extract_seed(full_dir, 4, tmp_path / "seed4")
     assert not (tmp_path / "seed4").exists()
-    state1, rows1 = train_run(saved, one, resume=True, progress=False, log=lambda s: None)
+    state1, rows1 = train_tiny(saved, one, resume=True)
     assert load_run(one)[2] == 4 and [r["update"] for r in rows1] == [1, 2, 3, 4]
     np.testing.assert_allclose([r["episode_return"] for r in rows1[2:]],
                                [r["episode_return"] for r in full_rows if r["seed"] == 1][2:], rtol=1e-4, atol=1e-4)
@@ -198,8 +196,8 @@ def test_a_seed_that_turns_nonfinite_stops_the_run_before_its_state_is_saved(tmp
     from mad_gnn.run import NonFiniteError
 
     config = TINY.replace(total_env_steps=8 * 25 * 4)
-    train_run(config, tmp_path / "run", progress=False, stop_after_updates=2, log=lambda s: None, num_agents=SIZES)
-    _, init, _ = programs(config)
+    train_tiny(config, tmp_path / "run", stop_after_updates=2, num_agents=SIZES)
+    _, init, _ = tiny_programs(config)
     _, state = ckpt.restore(tmp_path / "run", init(jax.random.split(jax.random.PRNGKey(0), 4), SIZES))
     log_std = state.params["actor"]["direction"]["log_std"]
     state.params["actor"]["direction"]["log_std"] = log_std.at[1].set(jnp.nan)  # seed 1 only
@@ -207,32 +205,30 @@ def test_a_seed_that_turns_nonfinite_stops_the_run_before_its_state_is_saved(tmp
     ckpt.save(tmp_path / "run", 2, state)
     warned = []
     with pytest.raises(NonFiniteError, match=r"seed\(s\) \[1\].*updates 3\.\.4.*last checkpoint is update 2"):
-        train_run(config, tmp_path / "run", resume=True, progress=False, log=warned.append, num_agents=SIZES)
+        train_tiny(config, tmp_path / "run", resume=True, log=warned.append, num_agents=SIZES)
     assert ckpt.latest_step(tmp_path / "run") == 2
     rows = [r for r in ckpt.read_metrics(tmp_path / "run") if r["update"] > 2]
     assert {(r["update"], r["seed"]) for r in rows if r["nonfinite"]} == {(3, 1), (4, 1)}
     assert all(np.isfinite(r["loss"]) for r in rows if r["seed"] != 1)
     assert any("seed(s) [1]" in w for w in warned)
-    _, rows = train_run(config, tmp_path / "run", resume=True, progress=False, log=lambda s: None, num_agents=SIZES,
-                        on_nonfinite="continue")
+    _, rows = train_tiny(config, tmp_path / "run", resume=True, num_agents=SIZES, on_nonfinite="continue")
     assert ckpt.latest_step(tmp_path / "run") == 4 and rows[-1]["update"] == 4
 
 
 def test_checkpoint_refuses_an_incompatible_config(tmp_path):
     config = TINY
-    train_run(config, tmp_path / "run", progress=False, log=lambda s: None)
+    train_tiny(config, tmp_path / "run")
     before = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "run").rglob("*") if p.is_file()}
     with pytest.raises(ckpt.CheckpointError, match="already holds checkpoints"):
-        train_run(config, tmp_path / "run", progress=False, log=lambda s: None)
+        train_tiny(config, tmp_path / "run")
     with pytest.raises(ckpt.CheckpointError, match="policy.gru_hidden"):
-        train_run(config.replace(**{"policy.gru_hidden": 32}), tmp_path / "run", resume=True, progress=False)
+        train_tiny(config.replace(**{"policy.gru_hidden": 32}), tmp_path / "run", resume=True)
     with pytest.raises(ckpt.CheckpointError, match="variant"):
-        train_run(config.replace(variant="no_stability"), tmp_path / "run", resume=True, progress=False)
+        train_tiny(config.replace(variant="no_stability"), tmp_path / "run", resume=True)
     # nothing was overwritten by the refused runs
     assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "run").rglob("*") if p.is_file()} == before
     # a longer budget is fine: resuming just continues
-    _, rows = train_run(config.replace(total_env_steps=8 * 25 * 4), tmp_path / "run", resume=True,
-                        progress=False, log=lambda s: None)
+    _, rows = train_tiny(config.replace(total_env_steps=8 * 25 * 4), tmp_path / "run", resume=True)
     assert rows[-1]["update"] == 4
 
 
@@ -273,7 +269,8 @@ def test_config_round_trips_through_json_and_flat_overrides():
 def test_sharded_sweep_equals_unsharded(sweep):
     """With 4 (virtual CPU) devices the seed axis is sharded, one seed per device; the same
     program runs unsharded here. They agree to float32 rounding, not bit for bit: the partitioned
-    program runs a batch of 1 per device and XLA:CPU picks kernels (so summation order) by shape.
+    program runs a batch of 1 per device and XLA:CPU picks kernels (so summation order) by shape
+    (and the subprocess compiles at conftest's level 0, which it runs once, the sweep at RUN_LONG).
     Measured over the first 2,000 parameters of each seed: the largest difference is 8.5e-5 lr
     (one Adam step is about lr), the median 0; two seeds' keys swapped give a median of 320 lr and
     move 98% of the coordinates by more than 0.1 lr. The bounds below sit 600x above the first and

@@ -52,7 +52,7 @@ def test_magnitude_lr_scale_zero_freezes_the_magnitude_and_target_kl_stops_early
     config = tiny(update_epochs=2, num_minibatches=2, total_env_steps=8 * 25, magnitude_lr_scale=0.0,
                   target_kl=1e-9)
     trainer = make_trainer(config)
-    s0 = trainer.init(jax.random.PRNGKey(0))
+    s0 = jax.jit(trainer.init)(jax.random.PRNGKey(0))  # jitted: op by op is slower
     s1, m = jax.jit(trainer.update)(s0)
     assert int(m["grad_steps"]) == 1
     for a, b in zip(jax.tree.leaves(s0.params["actor"]["magnitude"]), jax.tree.leaves(s1.params["actor"]["magnitude"])):

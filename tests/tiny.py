@@ -3,7 +3,7 @@ import jax.numpy as jnp
 
 from envs.navigation import EnvParams
 from mad_gnn.config import TrainConfig
-from mad_gnn.run import programs
+from mad_gnn.run import programs, train_run
 
 
 def tiny(**kw):
@@ -17,15 +17,26 @@ def tiny(**kw):
 
 
 TINY = tiny()
-# For the few programs that run for long (the learning tests): XLA:CPU's full optimisation, which
-# compiles the 40-update trainer in 30 s instead of conftest's 22 s and runs it in 8 s instead of 26 s
+# For the programs that run for long: XLA:CPU's full optimisation instead of conftest's level 0. The
+# 40-update learning trainer compiles in 30 s instead of 22 s and runs in 8 s instead of 26 s; the
+# tiny segment, which test_ppo runs about 12 times, in 18 s instead of 12 s and 0.83 s instead of 2.5 s.
 RUN_LONG = {"xla_backend_optimization_level": 2, "xla_llvm_disable_expensive_passes": False}
 RATIO_ROUNDING = 1e-3  # |ratio - 1| at the first minibatch: float32 rounding (test_first_ratios_are_one...)
 SIZES = jnp.array([1, 2, 3, 2], jnp.int32)
 
 
+def tiny_programs(config=TINY):
+    """``programs(config)`` as the PPO tests compile it (``RUN_LONG``), shared by all of them."""
+    return programs(config, compiler_options=RUN_LONG)
+
+
+def train_tiny(config, run_dir, **kw):
+    """``train_run`` in the PPO tests' shared program (``tiny_programs``), quietly."""
+    return train_run(config, run_dir, progress=False, compiler_options=RUN_LONG, **{"log": lambda s: None, **kw})
+
+
 def run_sweep(keys, sizes=SIZES, config=TINY):
     """(state, metrics) of 2 updates of ``len(keys)`` seeds in the shared compiled program."""
-    _, init, segment = programs(config)
+    _, init, segment = tiny_programs(config)
     state = init(keys, sizes)
     return segment(2)(state, jnp.arange(len(keys)))
