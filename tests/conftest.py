@@ -45,12 +45,12 @@ def reference_episodes():
 # xdist (``--dist loadfile --no-loadscope-reorder``, pyproject.toml) hands the test files to the
 # two workers in collection order as each frees up. Longest first keeps their ends together
 # (LPT scheduling): xdist's own reorder, by number of tests, put the 2-test, 70-s test_training
-# last. The costs are summed test times of a cold run (seconds, session 6); a file not listed
+# last. The costs are summed test times of a cold run (seconds, session 7); a file not listed
 # goes after them, in the order pytest collects it.
-COLD_SECONDS = {"test_ppo.py": 165, "test_policy.py": 97, "test_stability.py": 92, "test_networks.py": 85,
-                "test_training.py": 69, "test_env.py": 40, "test_experiments_stability.py": 24,
-                "test_env_conformance.py": 24, "test_robustness.py": 23, "test_gnn.py": 22,
-                "test_distributed.py": 22, "test_lru.py": 10, "test_shipped_checkpoints.py": 8, "test_render.py": 6}
+COLD_SECONDS = {"test_ppo.py": 169, "test_policy.py": 102, "test_stability.py": 92, "test_training.py": 77,
+                "test_networks.py": 70, "test_env.py": 46, "test_robustness.py": 25, "test_gnn.py": 22,
+                "test_distributed.py": 20, "test_experiments_stability.py": 19, "test_env_conformance.py": 17,
+                "test_lru.py": 9, "test_shipped_checkpoints.py": 9, "test_render.py": 3}
 
 
 def pytest_collection_modifyitems(session, config, items):
