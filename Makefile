@@ -92,11 +92,13 @@ gifs: $(STAMP)
 # experiments/checkpoints/<variant>_n5 and the curves in experiments/results/paper_curves.json.
 PAPER_STEPS ?= 2000000
 PAPER_RUNS_DIR ?= runs
+# runs trained at once, each on its own cores (experiments/sweep_cpu.sh); 2 on the 2-core CPU trains 1.67x faster
+PAPER_LANES ?= 1
 .PHONY: paper paper-runs paper-eval paper-report paper-stability paper-gifs paper-ship
 paper: paper-runs paper-eval paper-report paper-stability paper-gifs
 
 paper-runs: $(STAMP)
-	STEPS=$(PAPER_STEPS) RUNS_DIR=$(PAPER_RUNS_DIR) PY=$(BIN)/python experiments/sweep_cpu.sh
+	STEPS=$(PAPER_STEPS) RUNS_DIR=$(PAPER_RUNS_DIR) LANES=$(PAPER_LANES) PY=$(BIN)/python experiments/sweep_cpu.sh
 
 paper-eval: $(STAMP)
 	$(RUN) -m experiments.paper_eval --runs-dir $(PAPER_RUNS_DIR) $(ARGS)

@@ -5,6 +5,14 @@
 # from its last checkpoint (a finished run is resumed at its end, which trains nothing). Runs go to
 # RUNS_DIR/paper_<variant>_n5_s5 (keep RUNS_DIR outside the checkout for long runs).
 # On a GPU: JAX_PLATFORMS=cuda experiments/sweep_cpu.sh.
+#
+# LANES=k trains k runs at once, each lane pinned to its own nproc/k cores (taskset). Each lane
+# goes through the variants in order and takes every one that no other process holds: a run
+# directory is trained by one process at a time (flock on RUNS_DIR/.paper_<variant>_n5_s5.lock), so
+# the lanes share the work, and a second sweep started by mistake skips what the first is training.
+# On the 2-core CPU two one-core lanes train 1.67x as many updates per hour as one lane on both
+# cores (42.5 s per update each, against 35.6 s alone; the update scales poorly to two threads).
+#
 # A seed that turns NaN would stop its run, and every rerun would stop at the same point (resumes
 # are bit-identical), so the sweep goes on with the other seeds (--on-nonfinite continue); the
 # diverged seed shows in metrics.jsonl as rows with "nonfinite": true.
@@ -14,9 +22,44 @@ ENVS=${ENVS:-128}
 MINIBATCHES=${MINIBATCHES:-8}
 RUNS_DIR=${RUNS_DIR:-runs}
 PY=${PY:-.venv/bin/python}
-for v in ${VARIANTS:-mad_gnn no_stability mlp_critic centralized_actor}; do
-  name=paper_${v}_n5_s5
+LANES=${LANES:-1}
+VARIANTS=${VARIANTS:-mad_gnn no_stability mlp_critic centralized_actor}
+mkdir -p "$RUNS_DIR"
+
+if ! [[ "$LANES" =~ ^[1-9][0-9]*$ ]]; then
+  echo "LANES must be a positive integer, got '$LANES'" >&2
+  exit 2
+fi
+if [ "$LANES" -gt 1 ]; then
+  cores=$(nproc)
+  per=$((cores / LANES))
+  if [ "$per" -lt 1 ]; then
+    echo "LANES=$LANES is more than the $cores cores of this machine" >&2
+    exit 2
+  fi
+  pids=()
+  for ((i = 0; i < LANES; i++)); do
+    LANES=1 taskset -c "$((i * per))-$((i * per + per - 1))" "$0" &
+    pids+=($!)
+    sleep 1  # lane i takes its first variant before lane i+1 looks
+  done
+  status=0
+  for p in "${pids[@]}"; do wait "$p" || status=$?; done
+  exit $status
+fi
+
+train() {  # one variant's run: started, resumed, or skipped if another process holds it
+  local name=paper_${1}_n5_s5
+  if ! flock -n 9; then
+    echo "$name: another process is training it; skipped"
+    return 0
+  fi
+  local resume
   resume=$([ -d "$RUNS_DIR/$name/checkpoints" ] && echo --resume || true)
-  JAX_PLATFORMS=${JAX_PLATFORMS:-cpu} $PY -m experiments.train --n 5 --seeds 5 --variant $v --name $name --runs-dir "$RUNS_DIR" \
-    --num-envs $ENVS --num-minibatches $MINIBATCHES --total-env-steps $STEPS --checkpoint-every 5 --no-progress --on-nonfinite continue $resume
+  JAX_PLATFORMS=${JAX_PLATFORMS:-cpu} $PY -m experiments.train --n 5 --seeds 5 --variant "$1" --name "$name" --runs-dir "$RUNS_DIR" \
+    --num-envs "$ENVS" --num-minibatches "$MINIBATCHES" --total-env-steps "$STEPS" --checkpoint-every 5 --no-progress --on-nonfinite continue $resume
+}
+
+for v in $VARIANTS; do
+  train "$v" 9>"$RUNS_DIR/.paper_${v}_n5_s5.lock"
 done

@@ -1,0 +1,59 @@
+"""experiments/sweep_cpu.sh (``make paper-runs``): lanes share the variants, one process per run
+directory, resumes. The trainer is replaced by a stub that records its arguments and CPU affinity."""
+import fcntl
+import os
+import pathlib
+import subprocess
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SWEEP = ROOT / "experiments" / "sweep_cpu.sh"
+STUB = """#!/usr/bin/env bash
+# stands in for `python -m experiments.train ...`: records the call, "trains" for a moment
+name=""; prev=""
+for a in "$@"; do [ "$prev" = "--name" ] && name=$a; prev=$a; done
+echo "$name $(taskset -cp $$ | sed 's/.*: //') $*" >> "{log}"
+sleep 1
+mkdir -p "{runs}/$name/checkpoints"
+"""
+
+
+def sweep(tmp_path, **env):
+    runs, log = tmp_path / "runs", tmp_path / "calls.log"
+    stub = tmp_path / "python"
+    stub.write_text(STUB.format(log=log, runs=runs))
+    stub.chmod(0o755)
+    res = subprocess.run([str(SWEEP)], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "PY": str(stub), "RUNS_DIR": str(runs), **env})
+    calls = [line.split(" ", 2) for line in log.read_text().splitlines()] if log.exists() else []
+    return res, calls
+
+
+def test_two_lanes_share_the_variants_each_on_its_own_cores_and_a_rerun_resumes(tmp_path):
+    res, calls = sweep(tmp_path, LANES="2")
+    if os.cpu_count() < 2:  # a one-core machine refuses two lanes, naming the problem
+        assert res.returncode == 2 and "more than the 1 cores" in res.stderr
+        return
+    assert res.returncode == 0, res.stderr
+    names = [c[0] for c in calls]
+    assert sorted(names) == sorted(f"paper_{v}_n5_s5" for v in ("mad_gnn", "no_stability", "mlp_critic",
+                                                                "centralized_actor"))  # each once
+    assert len({c[1] for c in calls}) == 2  # two disjoint core sets
+    assert not any("--resume" in c[2] for c in calls)
+    assert all("--total-env-steps 2000000" in c[2] and "--seeds 5" in c[2] for c in calls)
+    res, again = sweep(tmp_path, LANES="2")
+    assert res.returncode == 0 and len(again) == 8 and all("--resume" in c[2] for c in again[4:])
+
+
+def test_a_run_held_by_another_process_is_skipped(tmp_path):
+    (tmp_path / "runs").mkdir()
+    with open(tmp_path / "runs" / ".paper_no_stability_n5_s5.lock", "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a running sweep holds it
+        res, calls = sweep(tmp_path, VARIANTS="mad_gnn no_stability")
+    assert res.returncode == 0, res.stderr
+    assert [c[0] for c in calls] == ["paper_mad_gnn_n5_s5"]
+    assert "paper_no_stability_n5_s5: another process is training it; skipped" in res.stdout
+
+
+def test_bad_lanes_are_refused(tmp_path):
+    res, calls = sweep(tmp_path, LANES="two")
+    assert res.returncode == 2 and "LANES must be a positive integer, got 'two'" in res.stderr and calls == []
