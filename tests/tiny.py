@@ -8,8 +8,9 @@ from mad_gnn.run import programs, train_run
 
 def tiny(**kw):
     """The mechanics tests' problem: 4 seeds of up to 3 agents, 8 episodes per update, 2 x 2 gradient
-    steps. The mechanics tests (test_ppo, sharding_check) all run the one compiled program
-    ``programs(TINY).segment(2)`` (2 updates), with the team sizes as data."""
+    steps. The mechanics tests of test_ppo all run the one compiled program
+    ``tiny_programs(TINY).segment(2)`` (2 updates), with the team sizes as data (sharding_check
+    compiles the same config for 4 devices in a process of its own)."""
     base = dict(num_agents=2, env=EnvParams(max_agents=3, num_obstacles=1), num_envs=8, num_minibatches=2,
                 update_epochs=2, total_env_steps=8 * 25 * 2, checkpoint_every=2, num_seeds=4)
     base.update(kw)
