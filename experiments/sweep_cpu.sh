@@ -41,7 +41,7 @@ if [ "$LANES" -gt 1 ]; then
   for ((i = 0; i < LANES; i++)); do
     LANES=1 taskset -c "$((i * per))-$((i * per + per - 1))" "$0" &
     pids+=($!)
-    sleep 1  # lane i takes its first variant before lane i+1 looks
+    sleep "${LANE_STAGGER:-1}"  # lane i takes its first variant before lane i+1 looks
   done
   status=0
   for p in "${pids[@]}"; do wait "$p" || status=$?; done

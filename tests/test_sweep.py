@@ -12,7 +12,7 @@ STUB = """#!/usr/bin/env bash
 name=""; prev=""
 for a in "$@"; do [ "$prev" = "--name" ] && name=$a; prev=$a; done
 echo "$name $(taskset -cp $$ | sed 's/.*: //') $*" >> "{log}"
-sleep 1
+sleep 1.5  # lanes start 0.5 s apart (LANE_STAGGER): each then finds the other's run still held
 mkdir -p "{runs}/$name/checkpoints"
 """
 
@@ -23,12 +23,12 @@ def sweep(tmp_path, **env):
     stub.write_text(STUB.format(log=log, runs=runs))
     stub.chmod(0o755)
     res = subprocess.run([str(SWEEP)], cwd=ROOT, capture_output=True, text=True, timeout=120,
-                         env={**os.environ, "PY": str(stub), "RUNS_DIR": str(runs), **env})
+                         env={**os.environ, "PY": str(stub), "RUNS_DIR": str(runs), "LANE_STAGGER": "0.5", **env})
     calls = [line.split(" ", 2) for line in log.read_text().splitlines()] if log.exists() else []
     return res, calls
 
 
-def test_two_lanes_share_the_variants_each_on_its_own_cores_and_a_rerun_resumes(tmp_path):
+def test_two_lanes_share_the_variants_each_on_its_own_cores(tmp_path):
     res, calls = sweep(tmp_path, LANES="2")
     if os.cpu_count() < 2:  # a one-core machine refuses two lanes, naming the problem
         assert res.returncode == 2 and "more than the 1 cores" in res.stderr
@@ -40,11 +40,9 @@ def test_two_lanes_share_the_variants_each_on_its_own_cores_and_a_rerun_resumes(
     assert len({c[1] for c in calls}) == 2  # two disjoint core sets
     assert not any("--resume" in c[2] for c in calls)
     assert all("--total-env-steps 2000000" in c[2] and "--seeds 5" in c[2] for c in calls)
-    res, again = sweep(tmp_path, LANES="2")
-    assert res.returncode == 0 and len(again) == 8 and all("--resume" in c[2] for c in again[4:])
 
 
-def test_a_run_held_by_another_process_is_skipped(tmp_path):
+def test_a_run_held_by_another_process_is_skipped_and_a_rerun_resumes_what_has_checkpoints(tmp_path):
     (tmp_path / "runs").mkdir()
     with open(tmp_path / "runs" / ".paper_no_stability_n5_s5.lock", "w") as held:
         fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a running sweep holds it
@@ -52,6 +50,10 @@ def test_a_run_held_by_another_process_is_skipped(tmp_path):
     assert res.returncode == 0, res.stderr
     assert [c[0] for c in calls] == ["paper_mad_gnn_n5_s5"]
     assert "paper_no_stability_n5_s5: another process is training it; skipped" in res.stdout
+    res, calls = sweep(tmp_path, VARIANTS="mad_gnn no_stability")  # the lock is free again
+    assert res.returncode == 0, res.stderr
+    assert [(c[0], "--resume" in c[2]) for c in calls[1:]] == [("paper_mad_gnn_n5_s5", True),
+                                                               ("paper_no_stability_n5_s5", False)]
 
 
 def test_bad_lanes_are_refused(tmp_path):
