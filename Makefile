@@ -94,7 +94,7 @@ PAPER_STEPS ?= 2000000
 PAPER_RUNS_DIR ?= runs
 # runs trained at once, each on its own cores (experiments/sweep_cpu.sh); 2 on the 2-core CPU trains 1.67x faster
 PAPER_LANES ?= 1
-.PHONY: paper paper-runs paper-eval paper-report paper-stability paper-gifs paper-ship
+.PHONY: paper paper-runs paper-eval paper-report paper-stability paper-gifs paper-ship paper-status
 paper: paper-runs paper-eval paper-report paper-stability paper-gifs
 
 paper-runs: $(STAMP)
@@ -112,6 +112,9 @@ paper-stability: $(STAMP)
 # seed 0 of each finished paper run replaces its checkpoint in experiments/checkpoints/ (ARGS=--partial: unfinished too)
 paper-ship: $(STAMP)
 	$(RUN) -m experiments.paper ship --runs-dir $(PAPER_RUNS_DIR) $(ARGS)
+
+paper-status: $(STAMP)
+	$(RUN) -m experiments.paper status --runs-dir $(PAPER_RUNS_DIR)
 
 paper-gifs: $(STAMP)
 	for v in mad_gnn no_stability; do $(RUN) -m experiments.gifs --variant $$v --runs-dir $(PAPER_RUNS_DIR) --n 5 20 --seed 0 || exit 1; done

@@ -14,11 +14,14 @@ Each fallback is said on stdout, so a table is never silently made from the wron
 
 ``python -m experiments.paper ship --runs-dir ~/runs`` (``make paper-ship``) replaces each
 shipped checkpoint by seed 0 of its finished paper run (``--partial``: of a run still under way).
+``python -m experiments.paper status --runs-dir ~/runs`` (``make paper-status``) prints how far
+each paper run is, its return beside the reference's, its pace, and whether it is training now.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import shutil
 import sys
@@ -147,6 +150,89 @@ def ship(runs_dir, variants: Sequence[str] = VARIANTS, shipped: pathlib.Path = S
     return done
 
 
+# ------------------------------------------------------------------------------------------------
+# status: how far the sweep is
+
+
+def lock_path(runs_dir, variant: str) -> pathlib.Path:
+    """The lock ``experiments/sweep_cpu.sh`` holds while it trains ``variant``'s run."""
+    return pathlib.Path(runs_dir).expanduser() / f".{run_name(variant)}.lock"
+
+
+def is_held(path: pathlib.Path, locks: pathlib.Path = pathlib.Path("/proc/locks")) -> bool | None:
+    """Whether a process holds a ``flock`` on ``path``: read from ``/proc/locks`` (Linux), without
+    taking the lock, which a sweep starting at that moment would then see as held and skip.
+    ``None`` where that cannot be told (another OS)."""
+    if not path.exists():
+        return False
+    try:
+        st, table = path.stat(), locks.read_text()
+    except OSError:
+        return None
+    want = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}"
+    return any(len(f) >= 6 and f[1] == "FLOCK" and f[5] == want for f in (line.split() for line in table.splitlines()))
+
+
+def status(runs_dir, variants: Sequence[str] = VARIANTS, window: int = 10) -> list[dict]:
+    """One dict per variant: updates done of the budget, the latest checkpoint, the mean (and range)
+    over seeds of the last update's return, the reference's mean at the same env steps (where the
+    original implementation logged that variant), non-finite seed-updates, seconds per update (the
+    median over the last ``window`` checkpoint segments, so one paused segment does not count),
+    whether it trains now, and the hours left at that pace."""
+    import numpy as np
+
+    from experiments.compare_reference import at, reference_curves
+    from mad_gnn import checkpoint as ckpt
+
+    out = []
+    for v in variants:
+        run = pathlib.Path(runs_dir).expanduser() / run_name(v)
+        row = {"variant": v, "run": str(run), "training": is_held(lock_path(runs_dir, v))}
+        rows = ckpt.read_metrics(run) if (run / "metrics.jsonl").exists() else []
+        if not rows:
+            out.append({**row, "update": 0})
+            continue
+        budget = ckpt.read_config(run).num_updates
+        last = max(r["update"] for r in rows)
+        final = [r for r in rows if r["update"] == last]
+        returns = [r["episode_return"] for r in final]
+        ends = sorted({r["wall_time"]: r["update"] for r in rows}.items())  # one wall time per segment
+        rates = [(w1 - w0) / (u1 - u0) for (w0, u0), (w1, u1) in zip(ends, ends[1:]) if u1 > u0][-window:]
+        pace = float(np.median(rates)) if rates else None
+        steps = final[0]["env_steps"]
+        ref = None
+        if v in REFERENCE_VARIANT:
+            try:
+                ref = float(np.mean([at(s, r, steps) for s, r in reference_curves(REFERENCE_VARIANT[v]).values()]))
+            except FileNotFoundError:
+                pass
+        out.append({**row, "update": last, "budget": budget, "checkpoint": ckpt.latest_step(run), "env_steps": steps,
+                    "return_mean": float(np.mean(returns)), "return_min": min(returns), "return_max": max(returns),
+                    "reference": ref, "nonfinite": sum(bool(r.get("nonfinite")) for r in rows),
+                    "s_per_update": pace,
+                    "hours_left": None if pace is None else (budget - last) * pace / 3600})
+    return out
+
+
+def format_status(rows: list[dict]) -> str:
+    lines = ["| variant | update | env steps | return, mean over seeds (range) | reference | s / update | "
+             "training now | hours left at this pace |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        now = {True: "yes", False: "no", None: "?"}[r["training"]]
+        if not r["update"]:
+            lines.append(f"| {r['variant']} | not started | | | | | {now} | |")
+            continue
+        ref = "" if r["reference"] is None else f"{r['reference']:+.0f}"
+        pace = "" if r["s_per_update"] is None else f"{r['s_per_update']:.0f}"
+        left = "done" if r["update"] >= r["budget"] else ("" if r["hours_left"] is None else f"{r['hours_left']:.1f}")
+        bad = f", {r['nonfinite']} non-finite seed-updates" if r["nonfinite"] else ""
+        saved = "no checkpoint" if r["checkpoint"] is None else f"checkpoint {r['checkpoint']}"
+        lines.append(f"| {r['variant']} | {r['update']} / {r['budget']} ({saved}) | "
+                     f"{r['env_steps'] / 1e6:.2f}M | {r['return_mean']:+.1f} ({r['return_min']:+.0f} to "
+                     f"{r['return_max']:+.0f}){bad} | {ref} | {pace} | {now} | {left} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -154,8 +240,14 @@ def main(argv=None) -> int:
     sp.add_argument("--runs-dir", default="runs")
     sp.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     sp.add_argument("--partial", action="store_true", help="also ship runs that have not finished their budget")
+    st = sub.add_parser("status", help="how far each paper run is, and whether it trains now")
+    st.add_argument("--runs-dir", default="runs")
+    st.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     args = ap.parse_args(argv)
-    ship(args.runs_dir, args.variants, partial=args.partial)
+    if args.command == "ship":
+        ship(args.runs_dir, args.variants, partial=args.partial)
+    else:
+        print(format_status(status(args.runs_dir, args.variants)))
     return 0
 
 

@@ -97,3 +97,39 @@ def test_table1_is_reported_with_both_protocols_and_the_bar():
     assert "| ours (MAD-GNN) | 275.00 ± 25.00 | 310.00 ± 10.00 | N/A |" in ours
     assert "- N=5: ours 275.0 meets the bar" in ours and "- N=7: ours 310.0 falls short" in ours
     assert "shipped checkpoint" in protocol
+
+
+def test_paper_status_reports_progress_pace_reference_and_whether_a_run_trains_now(tmp_path):
+    """``python -m experiments.paper status``: updates of the budget, the mean and range over seeds,
+    the reference at the same steps, the median pace over segments (a paused segment does not
+    count), and "training now" read from the sweep's lock without taking it."""
+    import fcntl
+    import json
+
+    from experiments import paper
+    from experiments.compare_reference import at, reference_curves
+    from mad_gnn import checkpoint as ckpt
+    from tests.tiny import tiny
+
+    run = tmp_path / paper.run_name("mad_gnn")
+    config = tiny(total_env_steps=8 * 25 * 10, num_seeds=2)  # 10 updates
+    ckpt.write_config(run, config)
+    walls = {2: 20.0, 4: 40.0, 6: 400.0, 8: 420.0}  # segments of 2 updates, 10 s each; one paused 360 s
+    rows = [{"update": u, "seed": s, "env_steps": 200 * u, "episode_return": 10.0 * u + s,
+             "wall_time": walls[u + u % 2], "nonfinite": u == 7 and s == 1} for u in range(1, 9) for s in range(2)]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    got = {r["variant"]: r for r in paper.status(tmp_path, ["mad_gnn", "no_stability"])}
+    mad = got["mad_gnn"]
+    assert (mad["update"], mad["budget"], mad["env_steps"]) == (8, 10, 1600)
+    assert (mad["return_mean"], mad["return_min"], mad["return_max"]) == (80.5, 80.0, 81.0)
+    assert mad["s_per_update"] == 10.0 and mad["hours_left"] == 2 * 10.0 / 3600 and mad["nonfinite"] == 1
+    want = np.mean([at(s, r, 1600) for s, r in reference_curves("mad_gnn").values()])
+    assert mad["reference"] == pytest.approx(want)
+    assert mad["training"] is False and got["no_stability"] == {**got["no_stability"], "update": 0, "training": False}
+    with open(paper.lock_path(tmp_path, "mad_gnn"), "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as experiments/sweep_cpu.sh holds it
+        assert paper.status(tmp_path, ["mad_gnn"])[0]["training"] is True
+    assert paper.status(tmp_path, ["mad_gnn"])[0]["training"] is False
+    text = paper.format_status(list(got.values()))
+    assert "| mad_gnn | 8 / 10 (no checkpoint) | 0.00M |" in text
+    assert "+80.5 (+80 to +81), 1 non-finite seed-updates" in text and "| no_stability | not started |" in text
