@@ -173,6 +173,24 @@ def is_held(path: pathlib.Path, locks: pathlib.Path = pathlib.Path("/proc/locks"
     return any(len(f) >= 6 and f[1] == "FLOCK" and f[5] == want for f in (line.split() for line in table.splitlines()))
 
 
+def unfinished(runs_dir, variants: Sequence[str], total_env_steps: int) -> list[str]:
+    """The variants, in order, whose paper run has no checkpoint at ``total_env_steps`` yet (the
+    sweep's budget, which a resume applies over the saved one). ``experiments/sweep_cpu.sh`` trains
+    these alone: a finished run is not started again (its resume would compile for nothing), and
+    no more lanes start than there are runs left. Reads config.json as JSON, so the sweep's call
+    does not import JAX."""
+    left = []
+    for v in variants:
+        run = pathlib.Path(runs_dir).expanduser() / run_name(v)
+        saved = [int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit()] if has_checkpoint(run) else []
+        if saved:
+            config = json.loads((run / "config.json").read_text())
+            steps_per_update = config["num_envs"] * config["env"]["episode_length"]  # TrainConfig.steps_per_update
+        if not saved or max(saved) * steps_per_update < total_env_steps:
+            left.append(v)
+    return left
+
+
 def status(runs_dir, variants: Sequence[str] = VARIANTS, window: int = 10) -> list[dict]:
     """One dict per variant: updates done of the budget, the latest checkpoint, the mean (and range)
     over seeds of the last update's return, the reference's mean at the same env steps (where the
@@ -243,9 +261,15 @@ def main(argv=None) -> int:
     st = sub.add_parser("status", help="how far each paper run is, and whether it trains now")
     st.add_argument("--runs-dir", default="runs")
     st.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    td = sub.add_parser("todo", help="the variants whose paper run has not reached --total-env-steps (for sweep_cpu.sh)")
+    td.add_argument("--runs-dir", default="runs")
+    td.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    td.add_argument("--total-env-steps", type=int, required=True)
     args = ap.parse_args(argv)
     if args.command == "ship":
         ship(args.runs_dir, args.variants, partial=args.partial)
+    elif args.command == "todo":
+        print(" ".join(unfinished(args.runs_dir, args.variants, args.total_env_steps)))
     else:
         print(format_status(status(args.runs_dir, args.variants)))
     return 0

@@ -2,14 +2,16 @@
 # The paper's runs (issue 12 section 2): 4 variants x 5 seeds at N=5, one vmapped program per
 # variant, with the defaults (128 episodes per update, 4 epochs x 8 minibatches) and STEPS env
 # steps per seed (default the paper's 2M). Resumable: rerun it to continue every unfinished run
-# from its last checkpoint (a finished run is resumed at its end, which trains nothing). Runs go to
+# from its last checkpoint. Runs go to
 # RUNS_DIR/paper_<variant>_n5_s5 (keep RUNS_DIR outside the checkout for long runs).
 # On a GPU: JAX_PLATFORMS=cuda experiments/sweep_cpu.sh.
 #
-# LANES=k trains k runs at once, each lane pinned to its own nproc/k cores (taskset). Each lane
-# goes through the variants in order and takes every one that no other process holds: a run
-# directory is trained by one process at a time (flock on RUNS_DIR/.paper_<variant>_n5_s5.lock), so
-# the lanes share the work, and a second sweep started by mistake skips what the first is training.
+# Runs that have their STEPS already are left alone (`python -m experiments.paper todo`).
+# LANES=k trains k runs at once, each lane pinned to its own nproc/k cores (taskset); never more
+# lanes than runs left, so the last run gets every core. Each lane goes through the variants in
+# order and takes every one that no other process holds: a run directory is trained by one
+# process at a time (flock on RUNS_DIR/.paper_<variant>_n5_s5.lock), so the lanes share the work,
+# and a second sweep started by mistake skips what the first is training.
 # On the 2-core CPU two one-core lanes train 1.67x as many updates per hour as one lane on both
 # cores (42.5 s per update each, against 35.6 s alone; the update scales poorly to two threads).
 #
@@ -29,6 +31,17 @@ mkdir -p "$RUNS_DIR"
 if ! [[ "$LANES" =~ ^[1-9][0-9]*$ ]]; then
   echo "LANES must be a positive integer, got '$LANES'" >&2
   exit 2
+fi
+if [ -z "${SWEEP_LANE:-}" ]; then  # the top-level call: only what is unfinished, at most one lane per run
+  VARIANTS=$($PY -m experiments.paper todo --runs-dir "$RUNS_DIR" --total-env-steps "$STEPS" --variants $VARIANTS)
+  if [ -z "$VARIANTS" ]; then
+    echo "every paper run in $RUNS_DIR has its $STEPS env steps"
+    exit 0
+  fi
+  left=$(wc -w <<< "$VARIANTS")
+  [ "$LANES" -gt "$left" ] && LANES=$left
+  echo "to train: $VARIANTS ($LANES lane(s))"
+  export VARIANTS SWEEP_LANE=1
 fi
 if [ "$LANES" -gt 1 ]; then
   cores=$(nproc)

@@ -4,11 +4,13 @@ import fcntl
 import os
 import pathlib
 import subprocess
+import sys
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SWEEP = ROOT / "experiments" / "sweep_cpu.sh"
 STUB = """#!/usr/bin/env bash
 # stands in for `python -m experiments.train ...`: records the call, "trains" for a moment
+[ "$2" = "experiments.paper" ] && exec "{python}" "$@"  # the sweep's bookkeeping runs for real
 name=""; prev=""
 for a in "$@"; do [ "$prev" = "--name" ] && name=$a; prev=$a; done
 echo "$name $(taskset -cp $$ | sed 's/.*: //') $*" >> "{log}"
@@ -20,7 +22,7 @@ mkdir -p "{runs}/$name/checkpoints"
 def sweep(tmp_path, **env):
     runs, log = tmp_path / "runs", tmp_path / "calls.log"
     stub = tmp_path / "python"
-    stub.write_text(STUB.format(log=log, runs=runs))
+    stub.write_text(STUB.format(log=log, runs=runs, python=sys.executable))
     stub.chmod(0o755)
     res = subprocess.run([str(SWEEP)], cwd=ROOT, capture_output=True, text=True, timeout=120,
                          env={**os.environ, "PY": str(stub), "RUNS_DIR": str(runs), "LANE_STAGGER": "0.5", **env})
@@ -59,3 +61,24 @@ def test_a_run_held_by_another_process_is_skipped_and_a_rerun_resumes_what_has_c
 def test_bad_lanes_are_refused(tmp_path):
     res, calls = sweep(tmp_path, LANES="two")
     assert res.returncode == 2 and "LANES must be a positive integer, got 'two'" in res.stderr and calls == []
+
+
+def test_finished_runs_are_left_alone_and_no_lane_starts_without_a_run(tmp_path):
+    """A run with a checkpoint at the sweep's budget is not started again; with one run left, one
+    lane trains it on every core."""
+    from mad_gnn import checkpoint as ckpt
+    from mad_gnn.config import TrainConfig
+
+    runs = tmp_path / "runs"
+    for v, step in (("mad_gnn", 625), ("no_stability", 10)):  # 625 updates of 3,200 steps: 2M
+        ckpt.write_config(runs / f"paper_{v}_n5_s5", TrainConfig(variant=v, num_agents=5, num_seeds=5))
+        (runs / f"paper_{v}_n5_s5" / "checkpoints" / str(step)).mkdir(parents=True)
+    res, calls = sweep(tmp_path, LANES="2", VARIANTS="mad_gnn no_stability")
+    assert res.returncode == 0, res.stderr
+    assert "to train: no_stability (1 lane(s))" in res.stdout
+    assert [(c[0], "--resume" in c[2]) for c in calls] == [("paper_no_stability_n5_s5", True)]
+    assert calls[0][1] == subprocess.run(["taskset", "-cp", str(os.getpid())], capture_output=True,
+                                         text=True).stdout.split(": ")[1].strip()  # not pinned: every core
+    (runs / "paper_no_stability_n5_s5" / "checkpoints" / "625").mkdir()
+    res, again = sweep(tmp_path, LANES="2", VARIANTS="mad_gnn no_stability")
+    assert res.returncode == 0 and again == calls and "every paper run" in res.stdout
