@@ -19,47 +19,6 @@
 # are bit-identical), so the sweep goes on with the other seeds (--on-nonfinite continue); the
 # diverged seed shows in metrics.jsonl as rows with "nonfinite": true.
 set -euo pipefail
-STEPS=${STEPS:-2000000}
-ENVS=${ENVS:-128}
-MINIBATCHES=${MINIBATCHES:-8}
-RUNS_DIR=${RUNS_DIR:-runs}
-PY=${PY:-.venv/bin/python}
-LANES=${LANES:-1}
-VARIANTS=${VARIANTS:-mad_gnn no_stability mlp_critic centralized_actor}
-mkdir -p "$RUNS_DIR"
-
-if ! [[ "$LANES" =~ ^[1-9][0-9]*$ ]]; then
-  echo "LANES must be a positive integer, got '$LANES'" >&2
-  exit 2
-fi
-if [ -z "${SWEEP_LANE:-}" ]; then  # the top-level call: only what is unfinished, at most one lane per run
-  VARIANTS=$($PY -m experiments.paper todo --runs-dir "$RUNS_DIR" --total-env-steps "$STEPS" --variants $VARIANTS)
-  if [ -z "$VARIANTS" ]; then
-    echo "every paper run in $RUNS_DIR has its $STEPS env steps"
-    exit 0
-  fi
-  left=$(wc -w <<< "$VARIANTS")
-  [ "$LANES" -gt "$left" ] && LANES=$left
-  echo "to train: $VARIANTS ($LANES lane(s))"
-  export VARIANTS SWEEP_LANE=1
-fi
-if [ "$LANES" -gt 1 ]; then
-  cores=$(nproc)
-  per=$((cores / LANES))
-  if [ "$per" -lt 1 ]; then
-    echo "LANES=$LANES is more than the $cores cores of this machine" >&2
-    exit 2
-  fi
-  pids=()
-  for ((i = 0; i < LANES; i++)); do
-    LANES=1 taskset -c "$((i * per))-$((i * per + per - 1))" "$0" &
-    pids+=($!)
-    sleep "${LANE_STAGGER:-1}"  # lane i takes its first variant before lane i+1 looks
-  done
-  status=0
-  for p in "${pids[@]}"; do wait "$p" || status=$?; done
-  exit $status
-fi
 
 train() {  # one variant's run: started, resumed, or skipped if another process holds it
   local name=paper_${1}_n5_s5
@@ -73,6 +32,55 @@ train() {  # one variant's run: started, resumed, or skipped if another process 
     --num-envs "$ENVS" --num-minibatches "$MINIBATCHES" --total-env-steps "$STEPS" --checkpoint-every 5 --no-progress --on-nonfinite continue $resume
 }
 
-for v in $VARIANTS; do
-  train "$v" 9>"$RUNS_DIR/.paper_${v}_n5_s5.lock"
-done
+# Everything runs inside main, which bash parses whole before it starts: a running sweep is not
+# thrown off when this file is edited (bash reads a script as it goes).
+main() {
+  STEPS=${STEPS:-2000000}
+  ENVS=${ENVS:-128}
+  MINIBATCHES=${MINIBATCHES:-8}
+  RUNS_DIR=${RUNS_DIR:-runs}
+  PY=${PY:-.venv/bin/python}
+  LANES=${LANES:-1}
+  VARIANTS=${VARIANTS:-mad_gnn no_stability mlp_critic centralized_actor}
+  mkdir -p "$RUNS_DIR"
+
+  if ! [[ "$LANES" =~ ^[1-9][0-9]*$ ]]; then
+    echo "LANES must be a positive integer, got '$LANES'" >&2
+    exit 2
+  fi
+  if [ -z "${SWEEP_LANE:-}" ]; then  # the top-level call: only what is unfinished, at most one lane per run
+    VARIANTS=$($PY -m experiments.paper todo --runs-dir "$RUNS_DIR" --total-env-steps "$STEPS" --variants $VARIANTS)
+    if [ -z "$VARIANTS" ]; then
+      echo "every paper run in $RUNS_DIR has its $STEPS env steps"
+      exit 0
+    fi
+    left=$(wc -w <<< "$VARIANTS")
+    [ "$LANES" -gt "$left" ] && LANES=$left
+    echo "to train: $VARIANTS ($LANES lane(s))"
+    export VARIANTS SWEEP_LANE=1
+  fi
+  if [ "$LANES" -gt 1 ]; then
+    cores=$(nproc)
+    per=$((cores / LANES))
+    if [ "$per" -lt 1 ]; then
+      echo "LANES=$LANES is more than the $cores cores of this machine" >&2
+      exit 2
+    fi
+    pids=()
+    for ((i = 0; i < LANES; i++)); do
+      LANES=1 taskset -c "$((i * per))-$((i * per + per - 1))" "$0" &
+      pids+=($!)
+      sleep "${LANE_STAGGER:-1}"  # lane i takes its first variant before lane i+1 looks
+    done
+    status=0
+    for p in "${pids[@]}"; do wait "$p" || status=$?; done
+    exit $status
+  fi
+
+  for v in $VARIANTS; do
+    train "$v" 9>"$RUNS_DIR/.paper_${v}_n5_s5.lock"
+  done
+}
+
+main "$@"
+exit
