@@ -268,10 +268,10 @@ def test_config_round_trips_through_json_and_flat_overrides():
 
 def test_sharded_sweep_equals_unsharded(sweep):
     """With 4 (virtual CPU) devices the seed axis is sharded, one seed per device; the same
-    program runs unsharded here. They agree to float32 rounding, not bit for bit: the partitioned
+    trainer runs unsharded here. They agree to float32 rounding, not bit for bit: the partitioned
     program runs a batch of 1 per device and XLA:CPU picks kernels (so summation order) by shape
     (and the subprocess compiles at conftest's level 0, which it runs once, the sweep at RUN_LONG).
-    Measured over the first 2,000 parameters of each seed: the largest difference is 8.5e-5 lr
+    Measured over the first 2,000 parameters of each seed, both at level 0: the largest difference is 8.5e-5 lr
     (one Adam step is about lr), the median 0; two seeds' keys swapped give a median of 320 lr and
     move 98% of the coordinates by more than 0.1 lr. The bounds below sit 600x above the first and
     far below the second."""
