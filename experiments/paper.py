@@ -48,9 +48,15 @@ def run_name(variant: str) -> str:
     return f"paper_{variant}_n5_s5"
 
 
-def has_checkpoint(run_dir: pathlib.Path) -> bool:
+def saved_steps(run_dir: pathlib.Path) -> list[int]:
+    """The updates of a run's complete checkpoints (orbax names each by its step once it is
+    written), read from the directory, without opening orbax."""
     ckpts = run_dir / "checkpoints"
-    return ckpts.is_dir() and any(p.name.isdigit() for p in ckpts.iterdir())
+    return sorted(int(p.name) for p in ckpts.iterdir() if p.name.isdigit()) if ckpts.is_dir() else []
+
+
+def has_checkpoint(run_dir: pathlib.Path) -> bool:
+    return bool(saved_steps(run_dir))
 
 
 def resolve(runs_dir, variant: str, log: Callable[[str], None] = print) -> pathlib.Path | None:
@@ -182,11 +188,11 @@ def unfinished(runs_dir, variants: Sequence[str], total_env_steps: int) -> list[
     left = []
     for v in variants:
         run = pathlib.Path(runs_dir).expanduser() / run_name(v)
-        saved = [int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit()] if has_checkpoint(run) else []
+        saved = saved_steps(run)
         if saved:
             config = json.loads((run / "config.json").read_text())
             steps_per_update = config["num_envs"] * config["env"]["episode_length"]  # TrainConfig.steps_per_update
-        if not saved or max(saved) * steps_per_update < total_env_steps:
+        if not saved or saved[-1] * steps_per_update < total_env_steps:
             left.append(v)
     return left
 

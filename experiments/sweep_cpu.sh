@@ -2,8 +2,8 @@
 # The paper's runs (issue 12 section 2): 4 variants x 5 seeds at N=5, one vmapped program per
 # variant, with the defaults (128 episodes per update, 4 epochs x 8 minibatches) and STEPS env
 # steps per seed (default the paper's 2M). Resumable: rerun it to continue every unfinished run
-# from its last checkpoint. Runs go to
-# RUNS_DIR/paper_<variant>_n5_s5 (keep RUNS_DIR outside the checkout for long runs).
+# from its last checkpoint. Runs go to RUNS_DIR/paper_<variant>_n5_s5 (keep RUNS_DIR outside
+# the checkout for long runs).
 # On a GPU: JAX_PLATFORMS=cuda experiments/sweep_cpu.sh.
 #
 # Runs that have their STEPS already are left alone (`python -m experiments.paper todo`).

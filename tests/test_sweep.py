@@ -45,8 +45,10 @@ def test_two_lanes_share_the_variants_each_on_its_own_cores(tmp_path):
 
 
 def test_a_run_held_by_another_process_is_skipped_and_a_rerun_resumes_what_has_checkpoints(tmp_path):
+    from experiments.paper import lock_path
+
     (tmp_path / "runs").mkdir()
-    with open(tmp_path / "runs" / ".paper_no_stability_n5_s5.lock", "w") as held:
+    with open(lock_path(tmp_path / "runs", "no_stability"), "w") as held:  # the lock paper.status reads
         fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a running sweep holds it
         res, calls = sweep(tmp_path, VARIANTS="mad_gnn no_stability")
     assert res.returncode == 0, res.stderr
