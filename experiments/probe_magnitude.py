@@ -8,7 +8,12 @@ learned correction ``||u_t - u_base,t|| = M_t ||tanh(y_t)||``, of the base actio
 and of the action ``||u_t||`` (a no-stability run has no base action and no magnitude: its
 ``||u||`` is the comparison). Eq. (policy_param): ``u - u_base = |M(w)| tanh(y)``, and M is a
 finite-gain operator of ``w``, so the correction fades as the disturbance does; this measures how
-fast. Writes ``--json`` if given.
+fast.
+
+It also prints where the return is earned: per step, the team reward, the share of agents at
+their goals and their mean distance to them after the step. Two runs evaluated with the same
+``--seed`` see the same starts and disturbances, so the difference of their reward columns is the
+difference of their returns, step by step. Writes ``--json`` if given.
 """
 from __future__ import annotations
 
@@ -48,23 +53,29 @@ def main(argv=None) -> int:
     T = env.episode_length
 
     def episode(key):  # the episodes of the stability figure and the GIFs, keyed the same way
-        _, rec = rollout(policy, actor, env, key, args.n, T, deterministic=True)
+        states, rec, reward = rollout(policy, actor, env, key, args.n, T, deterministic=True)
         active = jnp.arange(env.max_agents) < args.n
         mean = lambda x: jnp.sum(jnp.where(active, x, 0.0), axis=-1) / args.n  # noqa: E731  (over agents, per t)
+        dist = jnp.linalg.norm(states.agent_pos[1:] - states.goal_pos[1:], axis=-1)  # after each step, as rewarded
         return (mean(rec.magnitude), mean(jnp.linalg.norm(rec.action - rec.u_base, axis=-1)),
-                mean(jnp.linalg.norm(rec.u_base, axis=-1)), mean(jnp.linalg.norm(rec.action, axis=-1)))
+                mean(jnp.linalg.norm(rec.u_base, axis=-1)), mean(jnp.linalg.norm(rec.action, axis=-1)),
+                reward, mean(dist < env.goal_threshold), mean(dist))
 
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
-    mag, corr, base, u = (np.asarray(x).mean(0) for x in jax.jit(jax.vmap(episode))(keys))
+    mag, corr, base, u, reward, reached, dist = (np.asarray(x).mean(0) for x in jax.jit(jax.vmap(episode))(keys))
     print(f"{args.run} ({config.variant}, update {step}, seed {args.run_seed}), N={args.n}, "
-          f"{args.episodes} deterministic episodes, disturbance on")
-    print("| t | M | ||u - u_base|| | ||u_base|| | ||u|| |\n|---|---|---|---|---|")
+          f"{args.episodes} deterministic episodes, disturbance on; return {reward.sum():.2f}")
+    print("| t | M | ||u - u_base|| | ||u_base|| | ||u|| | team reward | at goal | distance to goal |\n"
+          "|---|---|---|---|---|---|---|---|")
     for t in range(T):
-        print(f"| {t} | {mag[t]:.3f} | {corr[t]:.3f} | {base[t]:.3f} | {u[t]:.3f} |")
+        print(f"| {t} | {mag[t]:.3f} | {corr[t]:.3f} | {base[t]:.3f} | {u[t]:.3f} | {reward[t]:.2f} | "
+              f"{reached[t]:.3f} | {dist[t]:.3f} |")
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(
-            {"run": str(args.run), "update": step, "n": args.n, "episodes": args.episodes,
-             "magnitude": mag.tolist(), "correction": corr.tolist(), "u_base": base.tolist(), "u": u.tolist()},
+            {"run": str(args.run), "update": step, "n": args.n, "episodes": args.episodes, "seed": args.seed,
+             "run_seed": args.run_seed, "return": float(reward.sum()),
+             "magnitude": mag.tolist(), "correction": corr.tolist(), "u_base": base.tolist(), "u": u.tolist(),
+             "team_reward": reward.tolist(), "at_goal": reached.tolist(), "goal_distance": dist.tolist()},
             indent=2))
     return 0
 
