@@ -1,10 +1,10 @@
 """Training curves beside the original implementation's (``../shared/reference/authors_learning_curves.csv``).
 
-``python -m experiments.compare_reference --run ~/runs/<name> [--run ...] [--variant mad_gnn] [--out fig.png]``
+``python -m experiments.compare_reference --run ~/runs/<name> [--run ...] [--variant mad_gnn [--variant ...]] [--out fig.png]``
 
 For each run: the mean episode return (over its seeds) at the reference's checkpoints (the mean
 of the updates within +-8k env steps of each point, as the reference's README), beside the
-reference's mean over its seeds, and the wall-clock minutes this run took to reach each point
+reference's mean over its seeds (one row per ``--variant``: MAD's, InforMARL's or both), and the wall-clock minutes this run took to reach each point
 and to first reach a return of +150 and +220 (its metrics' ``wall_time``). Draws both curves
 against env steps. Prints a table; writes ``--json`` if given.
 """
@@ -56,17 +56,22 @@ def at(steps, values, point):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", action="append", required=True, help="a run directory (repeatable)")
-    ap.add_argument("--variant", default="mad_gnn", choices=["mad_gnn", "no_stability"])
+    ap.add_argument("--variant", action="append", choices=["mad_gnn", "no_stability"],
+                    help="whose reference curve to draw (repeatable; default mad_gnn)")
     ap.add_argument("--out", default=None, help="figure path (PNG)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    ref = reference_curves(args.variant)
-    ref_at = {p: float(np.mean([at(s, r, p) for s, r in ref.values()])) for p in POINTS}
-    result = {"variant": args.variant, "reference": ref_at, "runs": {}}
+    variants = list(dict.fromkeys(args.variant or ["mad_gnn"]))
+    refs = {v: reference_curves(v) for v in variants}
+    refs_at = {v: {p: float(np.mean([at(s, r, p) for s, r in ref.values()])) for p in POINTS} for v, ref in refs.items()}
+    # "variant"/"reference": the first one, as the JSON had before references became repeatable
+    result = {"variant": variants[0], "reference": refs_at[variants[0]], "references": refs_at, "runs": {}}
     header = "| run | " + " | ".join(f"{p // 1000}k" for p in POINTS) + " | min to +150 | min to +220 |"
     print(header)
     print("|" + "---|" * (len(POINTS) + 3))
-    print("| reference | " + " | ".join(f"{ref_at[p]:+.0f}" for p in POINTS) + " | | |")
+    for v, ref_at in refs_at.items():
+        name = "reference" if len(variants) == 1 else f"reference {v}"
+        print(f"| {name} | " + " | ".join(f"{ref_at[p]:+.0f}" for p in POINTS) + " | | |")
     for run in args.run:
         steps, ret, wall = run_curve(run)
         vals = {p: at(steps, ret, p) for p in POINTS}
@@ -87,14 +92,16 @@ def main(argv=None):
         import matplotlib.pyplot as plt
 
         fig, ax = plt.subplots(figsize=(7, 4))
-        for i, (s, r) in enumerate(ref.values()):
-            ax.plot(s, r, color="0.6", lw=0.8, label="reference seeds" if i == 0 else None)
+        for (v, ref), style in zip(refs.items(), ("-", "--")):
+            for i, (s, r) in enumerate(ref.values()):
+                ax.plot(s, r, color="0.6", lw=0.8, ls=style,
+                        label=(f"reference {v} seeds" if len(refs) > 1 else "reference seeds") if i == 0 else None)
         for run in args.run:
             steps, ret, _ = run_curve(run)
             ax.plot(steps, ret, lw=1.5, label=pathlib.Path(run).name)
         ax.set_xlabel("env steps")
         ax.set_ylabel("mean episode return")
-        ax.set_title(f"{args.variant}: this project against the original implementation")
+        ax.set_title(f"{', '.join(variants)}: this project against the original implementation")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
         fig.tight_layout()
