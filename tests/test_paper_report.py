@@ -133,3 +133,31 @@ def test_paper_status_reports_progress_pace_reference_and_whether_a_run_trains_n
     text = paper.format_status(list(got.values()))
     assert "| mad_gnn | 8 / 10 (no checkpoint) | 0.00M |" in text
     assert "+80.5 (+80 to +81), 1 non-finite seed-updates" in text and "| no_stability | not started |" in text
+
+
+def test_compare_reference_reports_each_reference_and_the_minutes_to_a_return(tmp_path):
+    """``python -m experiments.compare_reference --variant mad_gnn --variant no_stability``: one
+    reference row per variant (the mean over the original's seeds at each point), the run's mean
+    over its seeds at the same points (±8k steps), and the wall minutes to first reach +150/+220."""
+    import json
+
+    from experiments import compare_reference as cr
+
+    run = tmp_path / "run"
+    run.mkdir()
+    # 2 seeds, an update every 4k steps up to 208k; the seed mean rises by 1 per 1k steps from -50
+    rows = [{"update": u, "seed": s, "env_steps": 4000 * u, "episode_return": 4.0 * u - 50 + (2 * s - 1),
+             "wall_time": 60.0 * u} for u in range(1, 53) for s in range(2)]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    out = tmp_path / "cmp.json"
+    cr.main(["--run", str(run), "--variant", "mad_gnn", "--variant", "no_stability", "--json", str(out)])
+    got = json.loads(out.read_text())
+    for v in ("mad_gnn", "no_stability"):
+        want = np.mean([cr.at(s, r, 200_000) for s, r in cr.reference_curves(v).values()])
+        assert got["references"][v]["200000"] == pytest.approx(want)
+    assert got["variant"] == "mad_gnn" and got["reference"] == got["references"]["mad_gnn"]
+    assert got["references"]["mad_gnn"]["100000"] != got["references"]["no_stability"]["100000"]
+    r = got["runs"][str(run)]
+    assert r["at"]["100000"] == pytest.approx(50.0)  # updates 23..27 (92k..108k): mean return 4*25 - 50
+    assert np.isnan(r["at"]["300000"]) and r["final_steps"] == 208_000
+    assert r["minutes_to"] == {"150.0": 50.0, "220.0": None}  # 4u - 50 >= 150 first at u = 50, 60 s each
