@@ -72,8 +72,8 @@ def main(argv=None):
     for v, ref_at in refs_at.items():
         name = "reference" if len(variants) == 1 else f"reference {v}"
         print(f"| {name} | " + " | ".join(f"{ref_at[p]:+.0f}" for p in POINTS) + " | | |")
-    for run in args.run:
-        steps, ret, wall = run_curve(run)
+    curves = {run: run_curve(run) for run in args.run}  # each run's metrics read once, for the table and the figure
+    for run, (steps, ret, wall) in curves.items():
         vals = {p: at(steps, ret, p) for p in POINTS}
         reach = {}
         for level in LEVELS:
@@ -96,8 +96,7 @@ def main(argv=None):
             for i, (s, r) in enumerate(ref.values()):
                 ax.plot(s, r, color="0.6", lw=0.8, ls=style,
                         label=(f"reference {v} seeds" if len(refs) > 1 else "reference seeds") if i == 0 else None)
-        for run in args.run:
-            steps, ret, _ = run_curve(run)
+        for run, (steps, ret, _) in curves.items():
             ax.plot(steps, ret, lw=1.5, label=pathlib.Path(run).name)
         ax.set_xlabel("env steps")
         ax.set_ylabel("mean episode return")

@@ -59,8 +59,8 @@ NS = tuple(range(1, 11))
 
 def rollout(policy, actor, env: nav.EnvParams, key: jax.Array, num_agents, steps: int, deterministic: bool):
     """One episode (pure, jittable): the ``EnvState`` trajectory ``(steps + 1, ...)``, t = 0 first,
-    the policy's ``ActionRecord`` of each step ``(steps, ...)`` and the team reward of each step
-    ``(steps,)``.
+    the policy's ``ActionRecord`` of each step ``(steps, ...)``, the team reward of each step
+    ``(steps,)`` and the environment's ``StepInfo`` of each step ``(steps, ...)``.
 
     ``key`` is split into separate reset, disturbance and action streams, so that two policies
     given the same key see the same start and the same disturbance (``nav.step`` samples w_t).
@@ -72,12 +72,12 @@ def rollout(policy, actor, env: nav.EnvParams, key: jax.Array, num_agents, steps
         state, obs, carry = c
         k_a, k_w = ks
         carry, rec = policy.act(actor, carry, obs, k_a, deterministic=deterministic)
-        state, obs, _, team_reward, *_ = nav.step(k_w, state, rec.action, env)  # disturbance=None: w_t is sampled
-        return (state, obs, carry), (state, rec, team_reward)
+        state, obs, _, team_reward, _, info = nav.step(k_w, state, rec.action, env)  # disturbance=None: w_t is sampled
+        return (state, obs, carry), (state, rec, team_reward, info)
 
     xs = (jax.random.split(k_act, steps), jax.random.split(k_dist, steps))
-    _, (traj, records, rewards) = jax.lax.scan(body, (state, obs, policy.initial_carry()), xs)
-    return jax.tree.map(lambda s0, s: jnp.concatenate([s0[None], s]), state, traj), records, rewards
+    _, (traj, records, rewards, infos) = jax.lax.scan(body, (state, obs, policy.initial_carry()), xs)
+    return jax.tree.map(lambda s0, s: jnp.concatenate([s0[None], s]), state, traj), records, rewards, infos
 
 
 def rollout_states(policy, actor, env: nav.EnvParams, key: jax.Array, num_agents, steps: int,

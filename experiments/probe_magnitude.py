@@ -53,13 +53,13 @@ def main(argv=None) -> int:
     T = env.episode_length
 
     def episode(key):  # the episodes of the stability figure and the GIFs, keyed the same way
-        states, rec, reward = rollout(policy, actor, env, key, args.n, T, deterministic=True)
+        states, rec, reward, info = rollout(policy, actor, env, key, args.n, T, deterministic=True)
         active = jnp.arange(env.max_agents) < args.n
         mean = lambda x: jnp.sum(jnp.where(active, x, 0.0), axis=-1) / args.n  # noqa: E731  (over agents, per t)
         dist = jnp.linalg.norm(states.agent_pos[1:] - states.goal_pos[1:], axis=-1)  # after each step, as rewarded
         return (mean(rec.magnitude), mean(jnp.linalg.norm(rec.action - rec.u_base, axis=-1)),
                 mean(jnp.linalg.norm(rec.u_base, axis=-1)), mean(jnp.linalg.norm(rec.action, axis=-1)),
-                reward, mean(dist < env.goal_threshold), mean(dist))
+                reward, mean(info.goal_reached), mean(dist))
 
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
     mag, corr, base, u, reward, reached, dist = (np.asarray(x).mean(0) for x in jax.jit(jax.vmap(episode))(keys))
