@@ -144,20 +144,37 @@ def _evaluated(ev: dict) -> str:
 
 
 def the_bar(evals: dict, key) -> list[str]:
-    """Issue 12's bar for Table 1: ours at or above the paper's number and above every ablation,
-    per column; ``key(row)`` picks the protocol's number."""
-    ours = {r["N"]: r for r in (evals.get("mad_gnn") or {}).get("rows", [])}
+    """Issue 12's bar for Table 1, per column: ours at or above the paper's number and above every
+    ablation; ``key(row)`` picks the protocol's number. Each line names every ablation's number and
+    budget, and calls the verdict provisional while an ablation is missing or was evaluated on
+    fewer env steps than ours (a run still under way)."""
+    ours_ev = evals.get("mad_gnn") or {}
+    ours = {r["N"]: r for r in ours_ev.get("rows", [])}
+    full = ours_ev.get("env_steps") or 0
     lines = []
     for n in (5, 7, 10):
         if n not in ours:
             continue
-        mine = key(ours[n])
-        others = {v: key(r) for v in VARIANTS[1:] for r in (evals.get(v) or {}).get("rows", []) if r["N"] == n}
-        beaten = [LABELS[v] for v, x in others.items() if x >= mine]
-        verdict = "meets" if mine >= PAPER_TABLE1["mad_gnn"][n] and not beaten else "falls short of"
-        lines.append(f"- N={n}: ours {mine:.1f} {verdict} the bar (the paper's {PAPER_TABLE1['mad_gnn'][n]:.1f}"
-                     + (f"; at or above ours: {', '.join(beaten)}" if beaten else "")
-                     + f"; ablations evaluated: {len(others)} of {len(VARIANTS) - 1})")
+        mine, paper = key(ours[n]), PAPER_TABLE1["mad_gnn"][n]
+        parts = [f"the paper's {paper:.1f}: {'below' if paper <= mine else 'above'} ours"]
+        beaten, short = [], []
+        for v in VARIANTS[1:]:
+            ev = evals.get(v) or {}
+            row = next((r for r in ev.get("rows", []) if r["N"] == n), None)
+            if row is None:
+                if PAPER_TABLE1[v].get(n) is not None:  # N/A in the paper too (a fixed-size actor): no entry
+                    short.append(f"{LABELS[v]} not evaluated")
+                continue
+            x, steps = key(row), ev.get("env_steps") or 0
+            if x >= mine:
+                beaten.append(LABELS[v])
+            parts.append(f"{LABELS[v]} {x:.1f}" + (f" at {steps / 1e6:.2f}M steps" if steps else "")
+                         + (": at or above ours" if x >= mine else ": below ours"))
+            if steps < full:
+                short.append(f"{LABELS[v]} at {steps / 1e6:.2f}M")
+        verdict = "meets" if mine >= paper and not beaten else "falls short of"
+        lines.append(f"- N={n}: ours {mine:.1f} {verdict} the bar ({'; '.join(parts)})"
+                     + (f"; provisional: {', '.join(short)} of ours' {full / 1e6:.2f}M steps" if short else ""))
     return lines
 
 

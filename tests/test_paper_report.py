@@ -93,10 +93,18 @@ def test_table1_is_reported_with_both_protocols_and_the_bar():
     protocol, ours = text.split("Ours: the mean")[0], text.split("Ours: the mean")[1].split("## Goal")[0]
     assert "| ours (MAD-GNN) | 300.00 | 300.00 | N/A |" in protocol
     assert "- N=5: ours 300.0 meets the bar" in protocol
-    assert "- N=7: ours 300.0 falls short of the bar" in protocol and "at or above ours: no stability" in protocol
+    assert "- N=7: ours 300.0 falls short of the bar" in protocol and "no stability 380.0: at or above ours" in protocol
+    # a bar judged against ablations that are missing or short of ours' budget says so
+    assert "provisional: no stability at 0.00M, centralized actor not evaluated, MLP critic not evaluated" in protocol
+    n7 = next(ln for ln in protocol.splitlines() if ln.startswith("- N=7"))
+    assert "centralized actor" not in n7  # N/A in the paper: its actor is sized for N=5
     assert "| ours (MAD-GNN) | 275.00 ± 25.00 | 310.00 ± 10.00 | N/A |" in ours
     assert "- N=5: ours 275.0 meets the bar" in ours and "- N=7: ours 310.0 falls short" in ours
     assert "shipped checkpoint" in protocol
+    full = {v: {"rows": [row(5, [100.0, 100.0])], "env_steps": 2e6} for v in ("no_stability", "centralized_actor", "mlp_critic")}
+    bar = tables({"mad_gnn": evals["mad_gnn"], **full}, {}).split("Ours: the mean")[0]
+    line = next(ln for ln in bar.splitlines() if ln.startswith("- N=5"))
+    assert "meets the bar" in line and "MLP critic 100.0 at 2.00M steps: below ours" in line and "provisional" not in line
 
 
 def test_paper_status_reports_progress_pace_reference_and_whether_a_run_trains_now(tmp_path):
