@@ -5,7 +5,9 @@
 Rolls out the run's seed ``--run-seed`` deterministically (disturbance on, as in evaluation) and
 prints, per time step, the mean over episodes and active agents of the magnitude ``M_t``, of the
 learned correction ``||u_t - u_base,t|| = M_t ||tanh(y_t)||``, of the base action ``||u_base,t||``
-and of the action ``||u_t||`` (a no-stability run has no base action and no magnitude: its
+of the action ``||u_t||``, of the direction ``||D_t|| = ||tanh(y_t)||`` and of the share of agents
+whose direction is saturated (``max_k |D_k| > 0.95``: only there does M bound what the policy
+chose) (a no-stability run has no base action and no magnitude: its
 ``||u||`` is the comparison). Eq. (policy_param): ``u - u_base = |M(w)| tanh(y)``, and M is a
 finite-gain operator of ``w``, so the correction fades as the disturbance does; this measures how
 fast.
@@ -30,6 +32,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from experiments.fig_stability import rollout  # noqa: E402
+
+SATURATED = 0.95  # |tanh(y_k)| above this: y_k > 1.83, where the direction has no room left
 
 
 def main(argv=None) -> int:
@@ -59,22 +63,24 @@ def main(argv=None) -> int:
         dist = jnp.linalg.norm(states.agent_pos[1:] - states.goal_pos[1:], axis=-1)  # after each step, as rewarded
         return (mean(rec.magnitude), mean(jnp.linalg.norm(rec.action - rec.u_base, axis=-1)),
                 mean(jnp.linalg.norm(rec.u_base, axis=-1)), mean(jnp.linalg.norm(rec.action, axis=-1)),
+                mean(jnp.linalg.norm(rec.direction, axis=-1)), mean(jnp.max(jnp.abs(rec.direction), axis=-1) > SATURATED),
                 reward, mean(info.goal_reached), mean(dist))
 
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
-    mag, corr, base, u, reward, reached, dist = (np.asarray(x).mean(0) for x in jax.jit(jax.vmap(episode))(keys))
+    mag, corr, base, u, d_norm, d_sat, reward, reached, dist = (np.asarray(x).mean(0) for x in jax.jit(jax.vmap(episode))(keys))
     print(f"{args.run} ({config.variant}, update {step}, seed {args.run_seed}), N={args.n}, "
           f"{args.episodes} deterministic episodes, disturbance on; return {reward.sum():.2f}")
-    print("| t | M | ||u - u_base|| | ||u_base|| | ||u|| | team reward | at goal | distance to goal |\n"
-          "|---|---|---|---|---|---|---|---|")
+    print("| t | M | ||u - u_base|| | ||u_base|| | ||u|| | ||D|| | D saturated | team reward | at goal | distance to goal |\n"
+          "|---|---|---|---|---|---|---|---|---|---|")
     for t in range(T):
-        print(f"| {t} | {mag[t]:.3f} | {corr[t]:.3f} | {base[t]:.3f} | {u[t]:.3f} | {reward[t]:.2f} | "
-              f"{reached[t]:.3f} | {dist[t]:.3f} |")
+        print(f"| {t} | {mag[t]:.3f} | {corr[t]:.3f} | {base[t]:.3f} | {u[t]:.3f} | {d_norm[t]:.3f} | {d_sat[t]:.3f} | "
+              f"{reward[t]:.2f} | {reached[t]:.3f} | {dist[t]:.3f} |")
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(
             {"run": str(args.run), "update": step, "n": args.n, "episodes": args.episodes, "seed": args.seed,
              "run_seed": args.run_seed, "return": float(reward.sum()),
              "magnitude": mag.tolist(), "correction": corr.tolist(), "u_base": base.tolist(), "u": u.tolist(),
+             "direction_norm": d_norm.tolist(), "direction_saturated": d_sat.tolist(),
              "team_reward": reward.tolist(), "at_goal": reached.tolist(), "goal_distance": dist.tolist()},
             indent=2))
     return 0
