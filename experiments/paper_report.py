@@ -137,9 +137,13 @@ def fmt(x, digits=2):
     return "N/A" if x is None else f"{x:.{digits}f}"
 
 
+def _millions(steps) -> str:
+    return f"{steps / 1e6:.2f}M"
+
+
 def _evaluated(ev: dict) -> str:
     steps = ev.get("env_steps")
-    return (f"{ev.get('num_seeds', '?')} seed(s), {steps / 1e6:.2f}M steps" if steps else "") + \
+    return (f"{ev.get('num_seeds', '?')} seed(s), {_millions(steps)} steps" if steps else "") + \
         (", shipped checkpoint" if ev.get("source") == "shipped" else "")
 
 
@@ -166,15 +170,16 @@ def the_bar(evals: dict, key) -> list[str]:
                     short.append(f"{LABELS[v]} not evaluated")
                 continue
             x, steps = key(row), ev.get("env_steps") or 0
-            if x >= mine:
+            above = x >= mine
+            if above:
                 beaten.append(LABELS[v])
-            parts.append(f"{LABELS[v]} {x:.1f}" + (f" at {steps / 1e6:.2f}M steps" if steps else "")
-                         + (": at or above ours" if x >= mine else ": below ours"))
+            parts.append(f"{LABELS[v]} {x:.1f}" + (f" at {_millions(steps)} steps" if steps else "")
+                         + (": at or above ours" if above else ": below ours"))
             if steps < full:
-                short.append(f"{LABELS[v]} at {steps / 1e6:.2f}M")
+                short.append(f"{LABELS[v]} at {_millions(steps)}")
         verdict = "meets" if mine >= paper and not beaten else "falls short of"
         lines.append(f"- N={n}: ours {mine:.1f} {verdict} the bar ({'; '.join(parts)})"
-                     + (f"; provisional: {', '.join(short)} of ours' {full / 1e6:.2f}M steps" if short else ""))
+                     + (f"; provisional: {', '.join(short)} of ours' {_millions(full)} steps" if short else ""))
     return lines
 
 
