@@ -26,6 +26,7 @@ help:
 	@echo "make test-slow     the slow tests excluded from the default suite"
 	@echo "make paper         train the paper runs (PAPER_STEPS=) and regenerate experiments/RESULTS.md figures and tables"
 	@echo "make paper-eval | paper-report | paper-stability | paper-gifs   one part of it, from the runs already trained"
+	@echo "make paper-park    keep each paper run under way in experiments/parked/ (commit it: it outlives the machine)"
 	@echo "make paper-ship    seed 0 of each finished paper run becomes its checkpoint in experiments/checkpoints/"
 	@echo "make fig-stability [RUN_OURS=runs/<mad_gnn run>] [RUN_NOSTAB=runs/<no_stability run>]   paper Fig. 1"
 	@echo "make gifs RUN_DIR=runs/<name>   one deterministic episode per N as GIFs (ARGS='--n 5 20 --seed 0')"
@@ -94,11 +95,19 @@ PAPER_STEPS ?= 2000000
 PAPER_RUNS_DIR ?= runs
 # runs trained at once, each on its own cores (experiments/sweep_cpu.sh); 2 on the 2-core CPU trains 1.67x faster
 PAPER_LANES ?= 1
-.PHONY: paper paper-runs paper-eval paper-report paper-stability paper-gifs paper-ship paper-status
+# A run under way outlives the machine only if parked: `make paper-park PAPER_RUNS_DIR=~/runs` copies
+# each paper run's latest checkpoint into experiments/parked/ (commit it); `make paper-runs` puts back
+# every parked run that is ahead of its copy in PAPER_RUNS_DIR, then resumes it. Variants whose
+# finished run is shipped in experiments/checkpoints/ are not trained again (RETRAIN=1 trains them).
+RETRAIN ?=
+.PHONY: paper paper-runs paper-eval paper-report paper-stability paper-gifs paper-ship paper-status paper-park
 paper: paper-runs paper-eval paper-report paper-stability paper-gifs
 
 paper-runs: $(STAMP)
-	STEPS=$(PAPER_STEPS) RUNS_DIR=$(PAPER_RUNS_DIR) LANES=$(PAPER_LANES) PY=$(BIN)/python experiments/sweep_cpu.sh
+	STEPS=$(PAPER_STEPS) RUNS_DIR=$(PAPER_RUNS_DIR) LANES=$(PAPER_LANES) RETRAIN=$(RETRAIN) PY=$(BIN)/python experiments/sweep_cpu.sh
+
+paper-park: $(STAMP)
+	$(RUN) -m experiments.paper park --runs-dir $(PAPER_RUNS_DIR)
 
 paper-eval: $(STAMP)
 	$(RUN) -m experiments.paper_eval --runs-dir $(PAPER_RUNS_DIR) $(ARGS)

@@ -16,6 +16,15 @@ Each fallback is said on stdout, so a table is never silently made from the wron
 shipped checkpoint by seed 0 of its finished paper run (``--partial``: of a run still under way).
 ``python -m experiments.paper status --runs-dir ~/runs`` (``make paper-status``) prints how far
 each paper run is, its return beside the reference's, its pace, and whether it is training now.
+
+The sweep spans sessions, and a session's machine may come back without its home directory (it
+did on 2026-12-17: two runs of ~16 lane-hours were lost). So a run under way is also kept in the
+repository: ``python -m experiments.paper park --runs-dir ~/runs`` (``make paper-park``) copies
+each paper run's latest complete checkpoint, its config and its metrics up to that checkpoint
+into ``experiments/parked/<run>/`` (about 4 MB per run: commit it), and ``make paper-runs``
+first puts back (``unpark``) every parked run that is ahead of the one in its runs directory,
+then resumes it. A variant whose finished run is shipped (``experiments/checkpoints/<variant>_n5``
+at its budget) counts as done, so a fresh clone does not train it again (``RETRAIN=1`` does).
 """
 from __future__ import annotations
 
@@ -29,6 +38,7 @@ from typing import Callable, Sequence
 
 EXPERIMENTS = pathlib.Path(__file__).resolve().parent
 SHIPPED = EXPERIMENTS / "checkpoints"
+PARKED = EXPERIMENTS / "parked"
 
 VARIANTS = ("mad_gnn", "no_stability", "centralized_actor", "mlp_critic")
 LABELS = {"mad_gnn": "ours (MAD-GNN)", "no_stability": "no stability", "centralized_actor": "centralized actor",
@@ -179,22 +189,104 @@ def is_held(path: pathlib.Path, locks: pathlib.Path = pathlib.Path("/proc/locks"
     return any(len(f) >= 6 and f[1] == "FLOCK" and f[5] == want for f in (line.split() for line in table.splitlines()))
 
 
-def unfinished(runs_dir, variants: Sequence[str], total_env_steps: int) -> list[str]:
+def _reached(run: pathlib.Path, total_env_steps: int) -> bool:
+    """Whether ``run`` has a complete checkpoint at ``total_env_steps``. Reads config.json as JSON,
+    so the sweep's bookkeeping does not import JAX."""
+    saved = saved_steps(run)
+    if not saved:
+        return False
+    config = json.loads((run / "config.json").read_text())
+    steps_per_update = config["num_envs"] * config["env"]["episode_length"]  # TrainConfig.steps_per_update
+    return saved[-1] * steps_per_update >= total_env_steps
+
+
+def unfinished(runs_dir, variants: Sequence[str], total_env_steps: int, shipped: pathlib.Path | None = SHIPPED,
+               log: Callable[[str], None] = lambda m: print(m, file=sys.stderr)) -> list[str]:
     """The variants, in order, whose paper run has no checkpoint at ``total_env_steps`` yet (the
     sweep's budget, which a resume applies over the saved one). ``experiments/sweep_cpu.sh`` trains
     these alone: a finished run is not started again (its resume would compile for nothing), and
-    no more lanes start than there are runs left. Reads config.json as JSON, so the sweep's call
-    does not import JAX."""
+    no more lanes start than there are runs left. A variant with no run in ``runs_dir`` whose
+    shipped checkpoint (``shipped/<variant>_n5``) is at the budget is finished too: its run was
+    trained and shipped in an earlier session (``shipped=None`` trains it again)."""
     left = []
     for v in variants:
         run = pathlib.Path(runs_dir).expanduser() / run_name(v)
-        saved = saved_steps(run)
-        if saved:
-            config = json.loads((run / "config.json").read_text())
-            steps_per_update = config["num_envs"] * config["env"]["episode_length"]  # TrainConfig.steps_per_update
-        if not saved or saved[-1] * steps_per_update < total_env_steps:
-            left.append(v)
+        if _reached(run, total_env_steps):
+            continue
+        ship = None if shipped is None else pathlib.Path(shipped) / f"{v}_n5"
+        if not saved_steps(run) and ship is not None and _reached(ship, total_env_steps):
+            log(f"{v}: finished and shipped as {ship}; not trained again (RETRAIN=1 trains it)")
+            continue
+        left.append(v)
     return left
+
+
+# ------------------------------------------------------------------------------------------------
+# parking: a run under way kept in the repository, so that it survives a machine laid anew
+
+
+def _copy_run(run: pathlib.Path, step: int, out: pathlib.Path) -> None:
+    """``run``'s config, its metrics up to update ``step`` and its checkpoint ``step``, as a run
+    directory at ``out``, written beside it and swapped in whole (a failure leaves ``out`` as it
+    was). The rows past the checkpoint are dropped, as a resume would drop them."""
+    new, old = out.with_name(f".{out.name}.new"), out.with_name(f".{out.name}.old")
+    for stale in (new, old):
+        shutil.rmtree(stale, ignore_errors=True)
+    (new / "checkpoints").mkdir(parents=True)
+    shutil.copy2(run / "config.json", new / "config.json")
+    if (run / "metrics.jsonl").exists():
+        rows = [line for line in (run / "metrics.jsonl").read_text().splitlines()
+                if line.strip() and json.loads(line)["update"] <= step]
+        (new / "metrics.jsonl").write_text("".join(line + "\n" for line in rows))
+    shutil.copytree(run / "checkpoints" / str(step), new / "checkpoints" / str(step))
+    if out.exists():
+        out.rename(old)
+    new.rename(out)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def park(runs_dir, variants: Sequence[str] = VARIANTS, parked: pathlib.Path = PARKED,
+         log: Callable[[str], None] = print) -> list[pathlib.Path]:
+    """Copy each paper run of ``runs_dir`` that is ahead of its parked copy into ``parked/<run>``:
+    its latest complete checkpoint, config and metrics. Safe while the run trains: orbax renames
+    a checkpoint into place only once complete, and the next one is minutes away. Returns the
+    folders written."""
+    done = []
+    for v in variants:
+        run, out = pathlib.Path(runs_dir).expanduser() / run_name(v), pathlib.Path(parked) / run_name(v)
+        saved, have = saved_steps(run), saved_steps(out)
+        if not saved:
+            continue
+        if have and have[-1] >= saved[-1]:
+            log(f"{v}: parked at update {have[-1]} already (the run is at {saved[-1]})")
+            continue
+        _copy_run(run, saved[-1], out)
+        log(f"{v}: parked {run} at update {saved[-1]} as {out}")
+        done.append(out)
+    return done
+
+
+def unpark(runs_dir, variants: Sequence[str] = VARIANTS, parked: pathlib.Path = PARKED,
+           log: Callable[[str], None] = print) -> list[pathlib.Path]:
+    """Put back into ``runs_dir`` each parked run that is ahead of the one there (or where there is
+    none), so that the sweep resumes it. A run that a process holds (it trains) is left alone, and
+    so is one at or past its parked update: nothing newer is ever overwritten. Returns the run
+    directories written."""
+    done = []
+    for v in variants:
+        src, run = pathlib.Path(parked) / run_name(v), pathlib.Path(runs_dir).expanduser() / run_name(v)
+        have, there = saved_steps(src), saved_steps(run)
+        if not have or (there and there[-1] >= have[-1]):
+            continue
+        if is_held(lock_path(runs_dir, v)):
+            log(f"{v}: {run} is being trained; the parked copy (update {have[-1]}) is not put back")
+            continue
+        run.parent.mkdir(parents=True, exist_ok=True)
+        _copy_run(src, have[-1], run)
+        log(f"{v}: put back the parked run at update {have[-1]} as {run}"
+            + (f" (it was at update {there[-1]})" if there else ""))
+        done.append(run)
+    return done
 
 
 def status(runs_dir, variants: Sequence[str] = VARIANTS, window: int = 10) -> list[dict]:
@@ -271,11 +363,20 @@ def main(argv=None) -> int:
     td.add_argument("--runs-dir", default="runs")
     td.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     td.add_argument("--total-env-steps", type=int, required=True)
+    td.add_argument("--shipped", default=str(SHIPPED), help="where finished runs are shipped ('' : train them again)")
+    for name, fn in (("park", "copy each paper run's latest checkpoint into --parked (commit it)"),
+                     ("unpark", "put back each parked run that is ahead of the one in --runs-dir")):
+        pk = sub.add_parser(name, help=fn)
+        pk.add_argument("--runs-dir", default="runs")
+        pk.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+        pk.add_argument("--parked", default=str(PARKED))
     args = ap.parse_args(argv)
     if args.command == "ship":
         ship(args.runs_dir, args.variants, partial=args.partial)
     elif args.command == "todo":
-        print(" ".join(unfinished(args.runs_dir, args.variants, args.total_env_steps)))
+        print(" ".join(unfinished(args.runs_dir, args.variants, args.total_env_steps, args.shipped or None)))
+    elif args.command in ("park", "unpark"):
+        (park if args.command == "park" else unpark)(args.runs_dir, args.variants, pathlib.Path(args.parked))
     else:
         print(format_status(status(args.runs_dir, args.variants)))
     return 0

@@ -6,7 +6,11 @@
 # the checkout for long runs).
 # On a GPU: JAX_PLATFORMS=cuda experiments/sweep_cpu.sh.
 #
-# Runs that have their STEPS already are left alone (`python -m experiments.paper todo`).
+# Runs that have their STEPS already are left alone (`python -m experiments.paper todo`), and so
+# are variants whose finished run is shipped in experiments/checkpoints/ (RETRAIN=1 trains them).
+# First, every run parked in experiments/parked/ (`make paper-park`, committed so that it outlives
+# the machine) that is ahead of its copy in RUNS_DIR is put back there, and resumed
+# (`python -m experiments.paper unpark`; PARKED= another folder).
 # LANES=k trains k runs at once, each lane pinned to its own nproc/k cores (taskset); never more
 # lanes than runs left, so the last run gets every core. Each lane goes through the variants in
 # order and takes every one that no other process holds: a run directory is trained by one
@@ -49,9 +53,12 @@ main() {
     exit 2
   fi
   if [ -z "${SWEEP_LANE:-}" ]; then  # the top-level call: only what is unfinished, at most one lane per run
-    VARIANTS=$($PY -m experiments.paper todo --runs-dir "$RUNS_DIR" --total-env-steps "$STEPS" --variants $VARIANTS)
+    $PY -m experiments.paper unpark --runs-dir "$RUNS_DIR" --variants $VARIANTS ${PARKED:+--parked "$PARKED"}
+    shipped=$([ -n "${RETRAIN:-}" ] && echo "" || echo "${SHIPPED:-experiments/checkpoints}")
+    VARIANTS=$($PY -m experiments.paper todo --runs-dir "$RUNS_DIR" --total-env-steps "$STEPS" --variants $VARIANTS \
+      --shipped "$shipped")
     if [ -z "$VARIANTS" ]; then
-      echo "every paper run in $RUNS_DIR has its $STEPS env steps"
+      echo "every paper run has its $STEPS env steps (in $RUNS_DIR, or shipped)"
       exit 0
     fi
     left=$(wc -w <<< "$VARIANTS")

@@ -131,6 +131,30 @@ def test_checkpoint_resume_is_bit_identical(full_run, tmp_path):
     assert json.loads((full_dir / "config.json").read_text())["num_envs"] == 8
 
 
+def test_a_parked_run_put_back_on_a_new_machine_resumes_bit_identically(full_run, tmp_path):
+    """``experiments.paper park`` / ``unpark``: a run under way, kept in the repository and put back
+    into an empty runs directory (a machine laid anew), resumes to the state and the metrics of
+    the run that was never interrupted."""
+    from experiments import paper
+
+    config, _, full_state, full_rows = full_run
+    runs, parked, fresh = tmp_path / "runs", tmp_path / "parked", tmp_path / "fresh"
+    run = runs / paper.run_name(config.variant)
+    train_tiny(config, run, stop_after_updates=2, num_agents=SIZES)
+    with open(run / "metrics.jsonl", "a") as f:  # a half-finished segment's log line, past the checkpoint
+        f.write(json.dumps({"update": 3, "seed": 0}) + "\n")
+    assert paper.park(runs, parked=parked, log=lambda _: None) == [parked / run.name]
+    assert paper.saved_steps(parked / run.name) == [2]
+    assert max(json.loads(line)["update"] for line in (parked / run.name / "metrics.jsonl").open()) == 2
+    assert paper.unpark(fresh, parked=parked, log=lambda _: None) == [fresh / run.name]
+    state, rows = train_tiny(config, fresh / run.name, resume=True, num_agents=SIZES)
+    jax.tree.map(np.testing.assert_array_equal, jax.device_get(full_state), jax.device_get(state))
+    assert _strip(rows) == _strip(full_rows)
+    # the resumed run is now ahead of its parked copy: putting back again changes nothing
+    assert paper.unpark(fresh, parked=parked, log=lambda _: None) == []
+    assert paper.saved_steps(fresh / run.name)[-1] == 4
+
+
 def test_wall_time_of_logs_that_restarted_the_clock_at_each_resume_is_made_cumulative():
     rows = [{"update": u, "seed": s, "wall_time": w} for u, w in [(1, 10.0), (2, 20.0), (3, 5.0), (4, 9.0), (5, 2.0)]
             for s in range(2)]

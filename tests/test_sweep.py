@@ -3,6 +3,7 @@ directory, resumes. The trainer is replaced by a stub that records its arguments
 import fcntl
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 
@@ -24,8 +25,10 @@ def sweep(tmp_path, **env):
     stub = tmp_path / "python"
     stub.write_text(STUB.format(log=log, runs=runs, python=sys.executable))
     stub.chmod(0o755)
+    # nothing shipped and nothing parked unless a test puts it there (the repository's own are real runs)
     res = subprocess.run([str(SWEEP)], cwd=ROOT, capture_output=True, text=True, timeout=120,
-                         env={**os.environ, "PY": str(stub), "RUNS_DIR": str(runs), "LANE_STAGGER": "0.5", **env})
+                         env={**os.environ, "PY": str(stub), "RUNS_DIR": str(runs), "LANE_STAGGER": "0.5",
+                              "SHIPPED": str(tmp_path / "shipped"), "PARKED": str(tmp_path / "parked"), **env})
     calls = [line.split(" ", 2) for line in log.read_text().splitlines()] if log.exists() else []
     return res, calls
 
@@ -84,3 +87,70 @@ def test_finished_runs_are_left_alone_and_no_lane_starts_without_a_run(tmp_path)
     (runs / "paper_no_stability_n5_s5" / "checkpoints" / "625").mkdir()
     res, again = sweep(tmp_path, LANES="2", VARIANTS="mad_gnn no_stability")
     assert res.returncode == 0 and again == calls and "every paper run" in res.stdout
+
+
+def _fake_run(run_dir, variant, step, rows=0):
+    """A run directory as the bookkeeping sees it: config, ``rows`` metric lines, checkpoint ``step``."""
+    from mad_gnn import checkpoint as ckpt
+    from mad_gnn.config import TrainConfig
+
+    ckpt.write_config(run_dir, TrainConfig(variant=variant, num_agents=5, num_seeds=5))
+    (run_dir / "checkpoints" / str(step)).mkdir(parents=True)
+    (run_dir / "checkpoints" / str(step) / "state").write_text(f"{variant} at {step}")
+    (run_dir / "metrics.jsonl").write_text("".join(f'{{"update": {u}, "seed": 0}}\n' for u in range(1, rows + 1)))
+
+
+def test_a_variant_shipped_at_its_budget_is_not_trained_again_unless_asked(tmp_path):
+    """On a fresh clone (no runs) a variant whose finished run is shipped is done; RETRAIN=1 trains it."""
+    _fake_run(tmp_path / "shipped" / "mad_gnn_n5", "mad_gnn", 625)
+    _fake_run(tmp_path / "shipped" / "no_stability_n5", "no_stability", 300)  # shipped part-way: not done
+    res, calls = sweep(tmp_path, VARIANTS="mad_gnn no_stability")
+    assert res.returncode == 0, res.stderr
+    assert [c[0] for c in calls] == ["paper_no_stability_n5_s5"]
+    assert "mad_gnn: finished and shipped as" in res.stderr
+    res, calls = sweep(tmp_path, VARIANTS="mad_gnn", RETRAIN="1")
+    assert res.returncode == 0, res.stderr
+    assert [(c[0], "--resume" in c[2]) for c in calls[1:]] == [("paper_mad_gnn_n5_s5", False)]
+
+
+def test_parked_runs_are_put_back_and_resumed_and_never_overwrite_a_newer_run(tmp_path):
+    """A parked run (``make paper-park``, committed) outlives the machine: the sweep puts it back into
+    an empty runs directory and resumes it. Where the runs directory is ahead, it stays as it is;
+    where it is behind, the parked copy replaces it."""
+    from experiments import paper
+
+    runs, parked = tmp_path / "runs", tmp_path / "parked"
+    _fake_run(runs / "paper_mad_gnn_n5_s5", "mad_gnn", 40, rows=42)  # 2 rows past its checkpoint
+    _fake_run(runs / "paper_no_stability_n5_s5", "no_stability", 30)
+    assert paper.park(runs, parked=parked, log=lambda _: None) == [parked / "paper_mad_gnn_n5_s5",
+                                                                    parked / "paper_no_stability_n5_s5"]
+    assert paper.park(runs, parked=parked, log=lambda _: None) == []  # nothing newer to park
+    assert (parked / "paper_mad_gnn_n5_s5" / "metrics.jsonl").read_text().count("\n") == 40
+    assert (parked / "paper_mad_gnn_n5_s5" / "checkpoints" / "40" / "state").read_text() == "mad_gnn at 40"
+
+    shutil.rmtree(runs / "paper_mad_gnn_n5_s5")  # the machine lost this run
+    shutil.rmtree(runs / "paper_no_stability_n5_s5")
+    _fake_run(runs / "paper_no_stability_n5_s5", "no_stability", 35)  # and trained this one on, past the parked 30
+    _fake_run(parked / "paper_mlp_critic_n5_s5", "mlp_critic", 20)
+    _fake_run(runs / "paper_mlp_critic_n5_s5", "mlp_critic", 10)  # behind its parked copy
+    res, calls = sweep(tmp_path, VARIANTS="mad_gnn no_stability mlp_critic")
+    assert res.returncode == 0, res.stderr
+    assert [(c[0], "--resume" in c[2]) for c in calls] == [("paper_mad_gnn_n5_s5", True),
+                                                           ("paper_no_stability_n5_s5", True),
+                                                           ("paper_mlp_critic_n5_s5", True)]
+    assert paper.saved_steps(runs / "paper_mad_gnn_n5_s5") == [40]
+    assert paper.saved_steps(runs / "paper_no_stability_n5_s5") == [35]
+    assert paper.saved_steps(runs / "paper_mlp_critic_n5_s5") == [20]
+    assert "put back the parked run at update 20" in res.stdout and "(it was at update 10)" in res.stdout
+
+
+def test_a_parked_run_is_not_put_back_over_a_run_in_training(tmp_path):
+    from experiments import paper
+
+    runs, parked = tmp_path / "runs", tmp_path / "parked"
+    _fake_run(parked / "paper_mad_gnn_n5_s5", "mad_gnn", 40)
+    _fake_run(runs / "paper_mad_gnn_n5_s5", "mad_gnn", 35)
+    with open(paper.lock_path(runs, "mad_gnn"), "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert paper.unpark(runs, parked=parked, log=lambda _: None) == []
+    assert paper.saved_steps(runs / "paper_mad_gnn_n5_s5") == [35]
