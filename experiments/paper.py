@@ -289,12 +289,15 @@ def unpark(runs_dir, variants: Sequence[str] = VARIANTS, parked: pathlib.Path = 
     return done
 
 
-def status(runs_dir, variants: Sequence[str] = VARIANTS, window: int = 10) -> list[dict]:
+def status(runs_dir, variants: Sequence[str] = VARIANTS, window: int = 10,
+           parked: pathlib.Path = PARKED, shipped: pathlib.Path = SHIPPED) -> list[dict]:
     """One dict per variant: updates done of the budget, the latest checkpoint, the mean (and range)
     over seeds of the last update's return, the reference's mean at the same env steps (where the
     original implementation logged that variant), non-finite seed-updates, seconds per update (the
     median over the last ``window`` checkpoint segments, so one paused segment does not count),
-    whether it trains now, and the hours left at that pace."""
+    whether it trains now, the hours left at that pace, and the updates of its parked copy in
+    ``parked`` and of its shipped checkpoint in ``shipped`` (``None``: none), which are what
+    survive the machine."""
     import numpy as np
 
     from experiments.compare_reference import at, reference_curves
@@ -303,7 +306,10 @@ def status(runs_dir, variants: Sequence[str] = VARIANTS, window: int = 10) -> li
     out = []
     for v in variants:
         run = pathlib.Path(runs_dir).expanduser() / run_name(v)
-        row = {"variant": v, "run": str(run), "training": is_held(lock_path(runs_dir, v))}
+        kept = saved_steps(pathlib.Path(parked) / run_name(v))
+        ship = saved_steps(pathlib.Path(shipped) / f"{v}_n5")
+        row = {"variant": v, "run": str(run), "training": is_held(lock_path(runs_dir, v)),
+               "parked": kept[-1] if kept else None, "shipped": ship[-1] if ship else None}
         rows = ckpt.read_metrics(run) if (run / "metrics.jsonl").exists() else []
         if not rows:
             out.append({**row, "update": 0})
@@ -332,11 +338,13 @@ def status(runs_dir, variants: Sequence[str] = VARIANTS, window: int = 10) -> li
 
 def format_status(rows: list[dict]) -> str:
     lines = ["| variant | update | env steps | return, mean over seeds (range) | reference | s / update | "
-             "training now | hours left at this pace |", "|---|---|---|---|---|---|---|---|"]
+             "training now | hours left at this pace | parked (in the repository) |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         now = {True: "yes", False: "no", None: "?"}[r["training"]]
+        kept = "no" if r.get("parked") is None else f"update {r['parked']}"
         if not r["update"]:
-            lines.append(f"| {r['variant']} | not started | | | | | {now} | |")
+            where = "no run here" + ("" if r.get("shipped") is None else f"; shipped at update {r['shipped']}")
+            lines.append(f"| {r['variant']} | {where} | | | | | {now} | | {kept} |")
             continue
         ref = "" if r["reference"] is None else f"{r['reference']:+.0f}"
         pace = "" if r["s_per_update"] is None else f"{r['s_per_update']:.0f}"
@@ -345,7 +353,7 @@ def format_status(rows: list[dict]) -> str:
         saved = "no checkpoint" if r["checkpoint"] is None else f"checkpoint {r['checkpoint']}"
         lines.append(f"| {r['variant']} | {r['update']} / {r['budget']} ({saved}) | "
                      f"{r['env_steps'] / 1e6:.2f}M | {r['return_mean']:+.1f} ({r['return_min']:+.0f} to "
-                     f"{r['return_max']:+.0f}){bad} | {ref} | {pace} | {now} | {left} |")
+                     f"{r['return_max']:+.0f}){bad} | {ref} | {pace} | {now} | {left} | {kept} |")
     return "\n".join(lines)
 
 
@@ -359,6 +367,7 @@ def main(argv=None) -> int:
     st = sub.add_parser("status", help="how far each paper run is, and whether it trains now")
     st.add_argument("--runs-dir", default="runs")
     st.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    st.add_argument("--parked", default=str(PARKED))
     td = sub.add_parser("todo", help="the variants whose paper run has not reached --total-env-steps (for sweep_cpu.sh)")
     td.add_argument("--runs-dir", default="runs")
     td.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
@@ -378,7 +387,7 @@ def main(argv=None) -> int:
     elif args.command in ("park", "unpark"):
         (park if args.command == "park" else unpark)(args.runs_dir, args.variants, pathlib.Path(args.parked))
     else:
-        print(format_status(status(args.runs_dir, args.variants)))
+        print(format_status(status(args.runs_dir, args.variants, parked=pathlib.Path(args.parked))))
     return 0
 
 

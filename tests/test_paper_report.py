@@ -126,21 +126,27 @@ def test_paper_status_reports_progress_pace_reference_and_whether_a_run_trains_n
     rows = [{"update": u, "seed": s, "env_steps": 200 * u, "episode_return": 10.0 * u + s,
              "wall_time": walls[u + u % 2], "nonfinite": u == 7 and s == 1} for u in range(1, 9) for s in range(2)]
     (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
-    got = {r["variant"]: r for r in paper.status(tmp_path, ["mad_gnn", "no_stability"])}
+    parked = tmp_path / "parked" / paper.run_name("no_stability") / "checkpoints" / "40"
+    parked.mkdir(parents=True)  # what survives the machine: a parked copy, here of a run not in tmp_path
+    (tmp_path / "shipped" / "no_stability_n5" / "checkpoints" / "625").mkdir(parents=True)
+    got = {r["variant"]: r for r in paper.status(tmp_path, ["mad_gnn", "no_stability"], parked=tmp_path / "parked",
+                                                 shipped=tmp_path / "shipped")}
     mad = got["mad_gnn"]
     assert (mad["update"], mad["budget"], mad["env_steps"]) == (8, 10, 1600)
     assert (mad["return_mean"], mad["return_min"], mad["return_max"]) == (80.5, 80.0, 81.0)
     assert mad["s_per_update"] == 10.0 and mad["hours_left"] == 2 * 10.0 / 3600 and mad["nonfinite"] == 1
     want = np.mean([at(s, r, 1600) for s, r in reference_curves("mad_gnn").values()])
     assert mad["reference"] == pytest.approx(want)
-    assert mad["training"] is False and got["no_stability"] == {**got["no_stability"], "update": 0, "training": False}
+    assert mad["training"] is False and mad["parked"] is None
+    assert got["no_stability"] == {**got["no_stability"], "update": 0, "training": False, "parked": 40, "shipped": 625}
     with open(paper.lock_path(tmp_path, "mad_gnn"), "w") as held:
         fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as experiments/sweep_cpu.sh holds it
         assert paper.status(tmp_path, ["mad_gnn"])[0]["training"] is True
     assert paper.status(tmp_path, ["mad_gnn"])[0]["training"] is False
     text = paper.format_status(list(got.values()))
     assert "| mad_gnn | 8 / 10 (no checkpoint) | 0.00M |" in text
-    assert "+80.5 (+80 to +81), 1 non-finite seed-updates" in text and "| no_stability | not started |" in text
+    assert "+80.5 (+80 to +81), 1 non-finite seed-updates" in text and "| no_stability | no run here; shipped at update 625 |" in text
+    assert text.splitlines()[2].endswith("| no |") and text.splitlines()[3].endswith("| update 40 |")
 
 
 def test_compare_reference_reports_each_reference_and_the_minutes_to_a_return(tmp_path):
