@@ -15,7 +15,10 @@ CPU cores (``make bench-eval``, the scene graph): 100 episodes at N=100 take abo
 at N=50 9 s, and each team size compiles its own program in about 10 s. The centralized actor
 only runs at its training N (Table 1's N/A). The same variant at its initialisation (the run's
 own seeds, update 0) is evaluated at N <= 10 too, as the "before" of each row. Writes
-``experiments/results/eval_<variant>.json``.
+``experiments/results/eval_<variant>.json``, except where that holds the evaluation of all the
+seeds of a paper run and this one is of its shipped seed alone (a fresh clone's ``make
+paper-eval``): then it goes to ``eval_<variant>_shipped.json``, and Table 1's mean over training
+seeds is kept.
 """
 from __future__ import annotations
 
@@ -74,6 +77,20 @@ def evaluate_run(run_dir: str, sizes, args) -> dict:
             "untrained_rows": untrained_rows}
 
 
+def target(out: pathlib.Path, res: dict) -> pathlib.Path:
+    """Where evaluation ``res`` goes: ``eval_<variant>.json``, unless that file evaluates more seeds
+    of a run than ``res`` does of a shipped checkpoint; a one-seed evaluation never replaces the
+    5-seed one that Table 1's mean over training seeds is read from."""
+    path = out / f"eval_{res['variant']}.json"
+    if res["source"] == "shipped" and path.exists():
+        kept = json.loads(path.read_text())
+        if kept.get("source") == "run" and kept.get("num_seeds", 1) > res["num_seeds"]:
+            print(f"{path} evaluates {kept['num_seeds']} seeds of {kept['run']} (update {kept['update']}); kept. "
+                  f"The shipped checkpoint's evaluation goes beside it")
+            return out / f"eval_{res['variant']}_shipped.json"
+    return path
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     which = ap.add_mutually_exclusive_group()
@@ -105,7 +122,7 @@ def main(argv=None):
             print(f"wrote {path} (untrained rows)")
             continue
         res = evaluate_run(run, args.sizes, args)
-        path = out / f"eval_{res['variant']}.json"
+        path = target(out, res)
         path.write_text(json.dumps(res, indent=2))
         print(f"wrote {path}")
     return 0
