@@ -54,7 +54,7 @@ main() {
   fi
   if [ -z "${SWEEP_LANE:-}" ]; then  # the top-level call: only what is unfinished, at most one lane per run
     $PY -m experiments.paper unpark --runs-dir "$RUNS_DIR" --variants $VARIANTS ${PARKED:+--parked "$PARKED"}
-    shipped=$([ -n "${RETRAIN:-}" ] && echo "" || echo "${SHIPPED:-experiments/checkpoints}")
+    shipped=$([ -n "${RETRAIN:-}" ] && echo "" || echo "${SHIPPED:-$(cd "$(dirname "$0")" && pwd)/checkpoints}")
     VARIANTS=$($PY -m experiments.paper todo --runs-dir "$RUNS_DIR" --total-env-steps "$STEPS" --variants $VARIANTS \
       --shipped "$shipped")
     if [ -z "$VARIANTS" ]; then
