@@ -130,6 +130,19 @@ def write_curves(curves: dict, path: pathlib.Path) -> None:
 # shipping: seed 0 of each finished paper run becomes experiments/checkpoints/<variant>_n5
 
 
+def swap_in(target: pathlib.Path, write: Callable[[pathlib.Path], object]) -> None:
+    """Replace the folder ``target`` by what ``write(new)`` puts in a fresh folder ``new`` beside it,
+    swapped in only once written: a failure leaves ``target`` as it was."""
+    new, old = target.with_name(f".{target.name}.new"), target.with_name(f".{target.name}.old")
+    for stale in (new, old):
+        shutil.rmtree(stale, ignore_errors=True)
+    write(new)
+    if target.exists():
+        target.rename(old)
+    new.rename(target)
+    shutil.rmtree(old, ignore_errors=True)
+
+
 def ship(runs_dir, variants: Sequence[str] = VARIANTS, shipped: pathlib.Path = SHIPPED, partial: bool = False,
          log: Callable[[str], None] = print) -> list[pathlib.Path]:
     """Replace ``shipped/<variant>_n5`` by seed 0 of ``runs_dir/paper_<variant>_n5_s5`` (its latest
@@ -152,15 +165,8 @@ def ship(runs_dir, variants: Sequence[str] = VARIANTS, shipped: pathlib.Path = S
         if step < budget and not partial:
             log(f"{v}: {run} is at update {step} of {budget}; not shipped (--partial ships it as it is)")
             continue
-        target, new, old = (shipped / f"{prefix}{v}_n5{suffix}" for prefix, suffix in
-                            (("", ""), (".", ".new"), (".", ".old")))
-        for stale in (new, old):
-            shutil.rmtree(stale, ignore_errors=True)
-        extract_seed(run, 0, new)
-        if target.exists():
-            target.rename(old)
-        new.rename(target)
-        shutil.rmtree(old, ignore_errors=True)
+        target = shipped / f"{v}_n5"
+        swap_in(target, lambda new: extract_seed(run, 0, new))
         log(f"{v}: shipped seed 0 of {run} at update {step} of {budget} as {target}")
         done.append(target)
     return done
@@ -227,22 +233,18 @@ def unfinished(runs_dir, variants: Sequence[str], total_env_steps: int, shipped:
 
 def _copy_run(run: pathlib.Path, step: int, out: pathlib.Path) -> None:
     """``run``'s config, its metrics up to update ``step`` and its checkpoint ``step``, as a run
-    directory at ``out``, written beside it and swapped in whole (a failure leaves ``out`` as it
-    was). The rows past the checkpoint are dropped, as a resume would drop them."""
-    new, old = out.with_name(f".{out.name}.new"), out.with_name(f".{out.name}.old")
-    for stale in (new, old):
-        shutil.rmtree(stale, ignore_errors=True)
-    (new / "checkpoints").mkdir(parents=True)
-    shutil.copy2(run / "config.json", new / "config.json")
-    if (run / "metrics.jsonl").exists():
-        rows = [line for line in (run / "metrics.jsonl").read_text().splitlines()
-                if line.strip() and json.loads(line)["update"] <= step]
-        (new / "metrics.jsonl").write_text("".join(line + "\n" for line in rows))
-    shutil.copytree(run / "checkpoints" / str(step), new / "checkpoints" / str(step))
-    if out.exists():
-        out.rename(old)
-    new.rename(out)
-    shutil.rmtree(old, ignore_errors=True)
+    directory at ``out``, swapped in whole (``swap_in``). The rows past the checkpoint are dropped,
+    as a resume would drop them."""
+    def write(new: pathlib.Path) -> None:
+        (new / "checkpoints").mkdir(parents=True)
+        shutil.copy2(run / "config.json", new / "config.json")
+        if (run / "metrics.jsonl").exists():
+            rows = [line for line in (run / "metrics.jsonl").read_text().splitlines()
+                    if line.strip() and json.loads(line)["update"] <= step]
+            (new / "metrics.jsonl").write_text("".join(line + "\n" for line in rows))
+        shutil.copytree(run / "checkpoints" / str(step), new / "checkpoints" / str(step))
+
+    swap_in(out, write)
 
 
 def park(runs_dir, variants: Sequence[str] = VARIANTS, parked: pathlib.Path = PARKED,

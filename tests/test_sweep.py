@@ -71,13 +71,9 @@ def test_bad_lanes_are_refused(tmp_path):
 def test_finished_runs_are_left_alone_and_no_lane_starts_without_a_run(tmp_path):
     """A run with a checkpoint at the sweep's budget is not started again; with one run left, one
     lane trains it on every core."""
-    from mad_gnn import checkpoint as ckpt
-    from mad_gnn.config import TrainConfig
-
     runs = tmp_path / "runs"
     for v, step in (("mad_gnn", 625), ("no_stability", 10)):  # 625 updates of 3,200 steps: 2M
-        ckpt.write_config(runs / f"paper_{v}_n5_s5", TrainConfig(variant=v, num_agents=5, num_seeds=5))
-        (runs / f"paper_{v}_n5_s5" / "checkpoints" / str(step)).mkdir(parents=True)
+        _fake_run(runs / f"paper_{v}_n5_s5", v, step)
     res, calls = sweep(tmp_path, LANES="2", VARIANTS="mad_gnn no_stability")
     assert res.returncode == 0, res.stderr
     assert "to train: no_stability (1 lane(s))" in res.stdout
