@@ -58,7 +58,9 @@ def test_paper_targets_fall_back_to_what_the_repository_ships(tmp_path, capsys):
     from experiments import paper, paper_report
     empty = tmp_path / "no_runs"
     assert paper.resolve(empty, "mad_gnn", log=lambda _: None) == paper.SHIPPED / "mad_gnn_n5"
-    assert paper.resolve(empty, "mlp_critic", log=lambda _: None) is None  # not shipped yet
+    with pytest.MonkeyPatch.context() as mp:  # every variant is shipped: a clone without one
+        mp.setattr(paper, "SHIPPED", tmp_path / "nothing_shipped")
+        assert paper.resolve(empty, "mlp_critic", log=lambda _: None) is None
     with pytest.raises(ValueError, match="variant must be one of"):
         paper.resolve(empty, "mad")
     run = tmp_path / "runs" / "paper_mad_gnn_n5_s5"

@@ -19,7 +19,7 @@ SHIPPED = sorted(p for p in (pathlib.Path(__file__).parents[1] / "experiments" /
 
 def test_there_is_a_shipped_policy_and_each_folder_is_named_for_its_variant():
     """The folders ``experiments.paper.resolve`` falls back to: ``<variant>_n<N>``."""
-    assert [p.name for p in SHIPPED] == ["centralized_actor_n5", "mad_gnn_n5", "no_stability_n5"]
+    assert [p.name for p in SHIPPED] == ["centralized_actor_n5", "mad_gnn_n5", "mlp_critic_n5", "no_stability_n5"]
     for p in SHIPPED:
         config = ckpt.read_config(p)
         assert p.name == f"{config.variant}_n{config.num_agents}" and config.num_seeds == 1
