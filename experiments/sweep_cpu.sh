@@ -30,6 +30,11 @@ train() {  # one variant's run: started, resumed, or skipped if another process 
     echo "$name: another process is training it; skipped"
     return 0
   fi
+  # a lane reaches a variant that another lane finished since the sweep's start: not resumed for nothing
+  if [ -z "$($PY -m experiments.paper todo --runs-dir "$RUNS_DIR" --total-env-steps "$STEPS" --variants "$1" --shipped "")" ]; then
+    echo "$name: has its $STEPS env steps already; skipped"
+    return 0
+  fi
   local resume
   resume=$([ -d "$RUNS_DIR/$name/checkpoints" ] && echo --resume || true)
   JAX_PLATFORMS=${JAX_PLATFORMS:-cpu} $PY -m experiments.train --n 5 --seeds 5 --variant "$1" --name "$name" --runs-dir "$RUNS_DIR" \

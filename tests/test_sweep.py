@@ -150,3 +150,12 @@ def test_a_parked_run_is_not_put_back_over_a_run_in_training(tmp_path):
         fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
         assert paper.unpark(runs, parked=parked, log=lambda _: None) == []
     assert paper.saved_steps(runs / "paper_mad_gnn_n5_s5") == [35]
+
+
+def test_a_lane_skips_a_run_another_lane_finished_after_the_sweep_started(tmp_path):
+    """The lanes get the list of unfinished variants at the start; one finished since is not resumed."""
+    _fake_run(tmp_path / "runs" / "paper_mad_gnn_n5_s5", "mad_gnn", 625)
+    res, calls = sweep(tmp_path, SWEEP_LANE="1", VARIANTS="mad_gnn no_stability")  # a lane, as the top level starts it
+    assert res.returncode == 0, res.stderr
+    assert [c[0] for c in calls] == ["paper_no_stability_n5_s5"]
+    assert "paper_mad_gnn_n5_s5: has its 2000000 env steps already; skipped" in res.stdout
