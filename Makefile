@@ -106,8 +106,10 @@ paper: paper-runs paper-eval paper-report paper-stability paper-gifs
 paper-runs: $(STAMP)
 	STEPS=$(PAPER_STEPS) RUNS_DIR=$(PAPER_RUNS_DIR) LANES=$(PAPER_LANES) RETRAIN=$(RETRAIN) PY=$(BIN)/python experiments/sweep_cpu.sh
 
+# ARGS="--runs <name> ..." parks other runs of PAPER_RUNS_DIR too (probes); `python -m experiments.paper
+# unpark --runs-dir ~/runs --runs <name>` puts them back
 paper-park: $(STAMP)
-	$(RUN) -m experiments.paper park --runs-dir $(PAPER_RUNS_DIR)
+	$(RUN) -m experiments.paper park --runs-dir $(PAPER_RUNS_DIR) $(ARGS)
 
 paper-eval: $(STAMP)
 	$(RUN) -m experiments.paper_eval --runs-dir $(PAPER_RUNS_DIR) $(ARGS)

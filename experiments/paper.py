@@ -247,15 +247,23 @@ def _copy_run(run: pathlib.Path, step: int, out: pathlib.Path) -> None:
     swap_in(out, write)
 
 
+def _named(variants: Sequence[str], runs: Sequence[str]) -> list[tuple[str, str]]:
+    """(label, run directory name) for each paper variant, then for each other run (a probe) by name."""
+    for r in runs:
+        if not r or "/" in r or r.startswith("."):
+            raise ValueError(f"--runs: {r!r} is not a run directory's name in --runs-dir")
+    return [(v, run_name(v)) for v in variants] + [(r, r) for r in runs]
+
+
 def park(runs_dir, variants: Sequence[str] = VARIANTS, parked: pathlib.Path = PARKED,
-         log: Callable[[str], None] = print) -> list[pathlib.Path]:
-    """Copy each paper run of ``runs_dir`` that is ahead of its parked copy into ``parked/<run>``:
-    its latest complete checkpoint, config and metrics. Safe while the run trains: orbax renames
-    a checkpoint into place only once complete, and the next one is minutes away. Returns the
-    folders written."""
+         log: Callable[[str], None] = print, runs: Sequence[str] = ()) -> list[pathlib.Path]:
+    """Copy each paper run of ``runs_dir`` (and each other run named in ``runs``) that is ahead of
+    its parked copy into ``parked/<run>``: its latest complete checkpoint, config and metrics. Safe
+    while the run trains: orbax renames a checkpoint into place only once complete, and the next
+    one is minutes away. Returns the folders written."""
     done = []
-    for v in variants:
-        run, out = pathlib.Path(runs_dir).expanduser() / run_name(v), pathlib.Path(parked) / run_name(v)
+    for v, name in _named(variants, runs):
+        run, out = pathlib.Path(runs_dir).expanduser() / name, pathlib.Path(parked) / name
         saved, have = saved_steps(run), saved_steps(out)
         if not saved:
             continue
@@ -269,18 +277,18 @@ def park(runs_dir, variants: Sequence[str] = VARIANTS, parked: pathlib.Path = PA
 
 
 def unpark(runs_dir, variants: Sequence[str] = VARIANTS, parked: pathlib.Path = PARKED,
-           log: Callable[[str], None] = print) -> list[pathlib.Path]:
+           log: Callable[[str], None] = print, runs: Sequence[str] = ()) -> list[pathlib.Path]:
     """Put back into ``runs_dir`` each parked run that is ahead of the one there (or where there is
     none), so that the sweep resumes it. A run that a process holds (it trains) is left alone, and
     so is one at or past its parked update: nothing newer is ever overwritten. Returns the run
-    directories written."""
+    directories written. ``runs``: other runs (probes) to put back, by name."""
     done = []
-    for v in variants:
-        src, run = pathlib.Path(parked) / run_name(v), pathlib.Path(runs_dir).expanduser() / run_name(v)
+    for v, name in _named(variants, runs):
+        src, run = pathlib.Path(parked) / name, pathlib.Path(runs_dir).expanduser() / name
         have, there = saved_steps(src), saved_steps(run)
         if not have or (there and there[-1] >= have[-1]):
             continue
-        if is_held(lock_path(runs_dir, v)):
+        if is_held(run.parent / f".{name}.lock"):
             log(f"{v}: {run} is being trained; the parked copy (update {have[-1]}) is not put back")
             continue
         run.parent.mkdir(parents=True, exist_ok=True)
@@ -381,13 +389,19 @@ def main(argv=None) -> int:
         pk.add_argument("--runs-dir", default="runs")
         pk.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
         pk.add_argument("--parked", default=str(PARKED))
+        pk.add_argument("--runs", nargs="+", default=[], metavar="NAME",
+                        help="other runs in --runs-dir (probes), by directory name, as well as the paper's")
     args = ap.parse_args(argv)
     if args.command == "ship":
         ship(args.runs_dir, args.variants, partial=args.partial)
     elif args.command == "todo":
         print(" ".join(unfinished(args.runs_dir, args.variants, args.total_env_steps, args.shipped or None)))
     elif args.command in ("park", "unpark"):
-        (park if args.command == "park" else unpark)(args.runs_dir, args.variants, pathlib.Path(args.parked))
+        try:
+            (park if args.command == "park" else unpark)(args.runs_dir, args.variants, pathlib.Path(args.parked),
+                                                         runs=args.runs)
+        except ValueError as e:
+            ap.error(str(e))
     else:
         print(format_status(status(args.runs_dir, args.variants, parked=pathlib.Path(args.parked))))
     return 0

@@ -151,6 +151,37 @@ def test_paper_status_reports_progress_pace_reference_and_whether_a_run_trains_n
     assert text.splitlines()[2].endswith("| no |") and text.splitlines()[3].endswith("| update 40 |")
 
 
+def test_a_probe_run_is_parked_and_put_back_by_name_beside_the_paper_runs(tmp_path):
+    """``paper park --runs NAME`` keeps a run that is not one of the paper's (a probe) in the
+    repository too; ``unpark --runs NAME`` puts it back, never over a newer copy. A name that is not
+    a run directory's is refused before anything is written."""
+    import json
+
+    from experiments import paper
+
+    runs, parked, fresh = tmp_path / "runs", tmp_path / "parked", tmp_path / "fresh"
+    probe = runs / "p_probe"
+    for step in (5, 10):
+        (probe / "checkpoints" / str(step)).mkdir(parents=True)
+        (probe / "checkpoints" / str(step) / "state").write_text(str(step))
+    (probe / "config.json").write_text("{}")
+    (probe / "metrics.jsonl").write_text("".join(json.dumps({"update": u}) + "\n" for u in range(1, 13)))
+    quiet = lambda _: None  # noqa: E731
+    assert paper.park(runs, parked=parked, log=quiet) == []  # the paper's runs alone: the probe is not one
+    assert paper.park(runs, parked=parked, log=quiet, runs=["p_probe"]) == [parked / "p_probe"]
+    assert paper.saved_steps(parked / "p_probe") == [10]
+    assert [json.loads(r)["update"] for r in (parked / "p_probe" / "metrics.jsonl").open()] == list(range(1, 11))
+    assert paper.unpark(fresh, parked=parked, log=quiet, runs=["p_probe"]) == [fresh / "p_probe"]
+    assert (fresh / "p_probe" / "checkpoints" / "10" / "state").read_text() == "10"
+    (fresh / "p_probe" / "checkpoints" / "15").mkdir()  # it trains on past its parked copy
+    assert paper.unpark(fresh, parked=parked, log=quiet, runs=["p_probe"]) == []
+    assert paper.saved_steps(fresh / "p_probe") == [10, 15]
+    for bad in ("../p_probe", ".hidden", ""):
+        with pytest.raises(ValueError, match="--runs"):
+            paper.park(runs, parked=parked, log=quiet, runs=[bad])
+    assert sorted(p.name for p in parked.iterdir()) == ["p_probe"]
+
+
 def test_compare_reference_reports_each_reference_and_the_minutes_to_a_return(tmp_path):
     """``python -m experiments.compare_reference --variant mad_gnn --variant no_stability``: one
     reference row per variant (the mean over the original's seeds at each point), the run's mean
