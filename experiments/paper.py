@@ -255,17 +255,35 @@ def _named(variants: Sequence[str], runs: Sequence[str]) -> list[tuple[str, str]
     return [(v, run_name(v)) for v in variants] + [(r, r) for r in runs]
 
 
+def _settled(run: pathlib.Path, variant: str, step: int, shipped: pathlib.Path, results: pathlib.Path) -> bool:
+    """Whether a paper run needs no parking: it is at its budget (``step``), its seed 0 is shipped at
+    that update, and ``results/eval_<variant>.json`` evaluates that run's update with all its seeds.
+    Such a run is kept by the repository already; parking it again would only add 4 MB to the history."""
+    config = json.loads((run / "config.json").read_text())
+    budget = config["total_env_steps"] // (config["num_envs"] * config["env"]["episode_length"])
+    ev = results / f"eval_{variant}.json"
+    if step < budget or saved_steps(shipped / f"{variant}_n5")[-1:] != [step] or not ev.exists():
+        return False
+    ev = json.loads(ev.read_text())
+    return ev.get("source") == "run" and ev.get("update") == step and ev.get("num_seeds") == config["num_seeds"]
+
+
 def park(runs_dir, variants: Sequence[str] = VARIANTS, parked: pathlib.Path = PARKED,
-         log: Callable[[str], None] = print, runs: Sequence[str] = ()) -> list[pathlib.Path]:
+         log: Callable[[str], None] = print, runs: Sequence[str] = (), shipped: pathlib.Path = SHIPPED,
+         results: pathlib.Path = EXPERIMENTS / "results") -> list[pathlib.Path]:
     """Copy each paper run of ``runs_dir`` (and each other run named in ``runs``) that is ahead of
     its parked copy into ``parked/<run>``: its latest complete checkpoint, config and metrics. Safe
     while the run trains: orbax renames a checkpoint into place only once complete, and the next
-    one is minutes away. Returns the folders written."""
+    one is minutes away. A paper run that is finished, shipped and evaluated (``_settled``) is not
+    parked. Returns the folders written."""
     done = []
     for v, name in _named(variants, runs):
         run, out = pathlib.Path(runs_dir).expanduser() / name, pathlib.Path(parked) / name
         saved, have = saved_steps(run), saved_steps(out)
         if not saved:
+            continue
+        if v in VARIANTS and _settled(run, v, saved[-1], pathlib.Path(shipped), pathlib.Path(results)):
+            log(f"{v}: finished, shipped and evaluated at update {saved[-1]}; not parked")
             continue
         if have and have[-1] >= saved[-1]:
             log(f"{v}: parked at update {have[-1]} already (the run is at {saved[-1]})")

@@ -1,4 +1,6 @@
 """The paper's report: curves over seeds, the ablation table beside the paper's numbers (no training)."""
+import shutil
+
 import numpy as np
 import pytest
 
@@ -180,6 +182,32 @@ def test_a_probe_run_is_parked_and_put_back_by_name_beside_the_paper_runs(tmp_pa
         with pytest.raises(ValueError, match="--runs"):
             paper.park(runs, parked=parked, log=quiet, runs=[bad])
     assert sorted(p.name for p in parked.iterdir()) == ["p_probe"]
+
+
+def test_park_leaves_a_run_that_is_finished_shipped_and_evaluated(tmp_path):
+    """A finished paper run is parked while its evaluation is still to come (the next machine may
+    lose it), and not once its seed 0 is shipped and its 5-seed evaluation written."""
+    import json
+
+    from experiments import paper
+
+    runs, parked, shipped, results = (tmp_path / d for d in ("runs", "parked", "shipped", "results"))
+    run = runs / paper.run_name("mad_gnn")
+    (run / "checkpoints" / "10").mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"total_env_steps": 200, "num_envs": 2, "num_seeds": 2,
+                                                 "env": {"episode_length": 10}}))  # budget: 10 updates
+    (shipped / "mad_gnn_n5" / "checkpoints" / "10").mkdir(parents=True)
+    results.mkdir()
+    park = lambda: paper.park(runs, ["mad_gnn"], parked, log=lambda _: None, shipped=shipped, results=results)  # noqa: E731
+    for evaluated in ({"source": "run", "update": 5, "num_seeds": 2},  # an earlier update's
+                      {"source": "shipped", "update": 10, "num_seeds": 1}):  # seed 0 alone
+        (results / "eval_mad_gnn.json").write_text(json.dumps(evaluated))
+        assert park() == [parked / run.name]
+        shutil.rmtree(parked)
+    (results / "eval_mad_gnn.json").write_text(json.dumps({"source": "run", "update": 10, "num_seeds": 2}))
+    assert park() == []
+    shutil.rmtree(shipped / "mad_gnn_n5" / "checkpoints" / "10")  # not shipped: parked after all
+    assert park() == [parked / run.name]
 
 
 def test_compare_reference_reports_each_reference_and_the_minutes_to_a_return(tmp_path):

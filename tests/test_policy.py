@@ -374,7 +374,8 @@ def test_reevaluation_under_new_parameters_matches_direct_formula(setups):
     out = fast_jit(outputs)(new)
     u = np.asarray(recs.action, np.float64)
     m_new = np.asarray(out.magnitude, np.float64)
-    d = (u - np.asarray(recs.u_base, np.float64)) / m_new[..., None]
+    with np.errstate(divide="ignore", invalid="ignore"):  # padded agents have M = 0; masked out below
+        d = (u - np.asarray(recs.u_base, np.float64)) / m_new[..., None]
     lim = 1 - policy.config.direction_clip  # the deployed clip, as the policy applies it
     y = np.arctanh(np.clip(d, -lim, lim))
     sd = np.exp(np.asarray(out.log_std, np.float64))[:, None, :]
