@@ -14,6 +14,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from experiments.bench_common import machine, print_table, time_median, write_json
 from mad_gnn.config import TrainConfig
@@ -53,9 +54,10 @@ def main(argv=None):
                 state = init(jax.random.split(jax.random.PRNGKey(0), s), jnp.full((s,), n, jnp.int32))
                 rids = jnp.arange(s)
                 t0 = time.perf_counter()
-                compiled = segment(args.updates).lower(state, rids).compile()  # compile time apart from run time
+                active = np.int32(args.updates)  # all of them, as `make train` runs every full segment
+                compiled = segment(args.updates).lower(state, rids, active).compile()  # compile time apart from run time
                 compile_s = time.perf_counter() - t0
-                _, med, runs = time_median(lambda st: compiled(st, rids)[1]["episode_return"], state,
+                _, med, runs = time_median(lambda st: compiled(st, rids, active)[1]["episode_return"], state,
                                            repeats=args.repeats)
                 steps = s * args.updates * config.steps_per_update
                 rows.append({"graph": graph, "N": n, "seeds": s, "env_steps_per_s": steps / med,

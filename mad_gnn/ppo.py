@@ -323,10 +323,22 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Tr
                              update=runner.update + 1)
         return new, metrics
 
-    def run(runner: RunnerState, num_updates: int, run_id=0):
-        def body(r, _):
-            return update(r, run_id)
-        return jax.lax.scan(body, runner, None, length=num_updates)
+    def run(runner: RunnerState, num_updates: int, run_id=0, active=None):
+        """``num_updates`` (static) updates in one ``lax.scan``. With ``active`` (a traced int), only
+        the first ``active`` of them update; the rest pass the state through (``lax.cond`` runs one
+        branch: they cost nothing) with zero metrics. So one compiled program serves a segment of
+        any length up to ``num_updates``, e.g. a run's last one when its budget is not a multiple
+        of ``checkpoint_every``."""
+        if active is None:
+            return jax.lax.scan(lambda r, _: update(r, run_id), runner, None, length=num_updates)
+
+        def skip(r):
+            shapes = jax.eval_shape(update, r, run_id)[1]
+            return r, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+
+        def body(r, i):
+            return jax.lax.cond(i < active, lambda r: update(r, run_id), skip, r)
+        return jax.lax.scan(body, runner, jnp.arange(num_updates))
 
     return Trainer(config=config, policy=policy, init=init, rollout=rollout, advantages=advantages,
                    schedule=schedule, loss=loss_fn, update=update, run=run)

@@ -76,10 +76,11 @@ class Progress:
         self.stream.flush()
 
 
-def metrics_rows(metrics: dict, num_seeds: int, wall_time: float) -> list[dict]:
-    """Stacked metrics (seeds, updates) -> one JSON-able dict per update and seed."""
+def metrics_rows(metrics: dict, num_seeds: int, wall_time: float, updates: Optional[int] = None) -> list[dict]:
+    """Stacked metrics (seeds, updates) -> one JSON-able dict per update and seed, for the first
+    ``updates`` updates (default all: the rest of a shorter segment's are the skipped ones)."""
     host = jax.device_get(metrics)
-    n = np.asarray(host["update"]).shape[1]
+    n = np.asarray(host["update"]).shape[1] if updates is None else updates
     rows = []
     for i in range(n):
         for s in range(num_seeds):
@@ -164,15 +165,17 @@ def _programs(key: TrainConfig, progress: bool, compiler_options: tuple):
 
     @functools.lru_cache(maxsize=4)
     def segment(length: int):
-        many = jax.vmap(lambda s, rid: trainer.run(s, length, rid))
+        def many(s, rid, active):
+            return jax.vmap(lambda s, rid: trainer.run(s, length, rid, active))(s, rid)
 
-        def one(s, rid):
+        def one(s, rid, active):
             # a single seed runs unbatched: XLA:CPU runs the vmapped program with a batch of 1
             # about 1.2x slower (its kernels are chosen by shape; experiments/bench_train.py)
-            out = trainer.run(jax.tree.map(lambda x: x[0], s), length, rid[0])
+            out = trainer.run(jax.tree.map(lambda x: x[0], s), length, rid[0], active)
             return jax.tree.map(lambda x: x[None], out)
 
-        return jax.jit(lambda s, rid: one(s, rid) if rid.shape[0] == 1 else many(s, rid),
+        # ``active`` (<= length) of the ``length`` updates run: a shorter last segment reuses the program
+        return jax.jit(lambda s, rid, active: (one if rid.shape[0] == 1 else many)(s, rid, jnp.asarray(active, jnp.int32)),
                        compiler_options=dict(compiler_options) or None)
 
     return trainer, init, segment
@@ -181,7 +184,8 @@ def _programs(key: TrainConfig, progress: bool, compiler_options: tuple):
 def programs(config: TrainConfig, progress: bool = False, compiler_options: Optional[dict] = None):
     """The compiled pieces ``train_run`` uses, cached per program: ``(trainer, init, segment)`` with
     ``init = jit(vmap(trainer.init))`` over ``(keys, num_agents)`` and ``segment(length) =
-    jit(vmap(run length updates))`` over ``(states, run_ids)`` (unbatched inside for one seed). Sweeps, tests and resumes that
+    jit(vmap(run length updates))`` over ``(states, run_ids, active)``, of which the first
+    ``active`` update (unbatched inside for one seed; the metrics of the rest are zeros). Sweeps, tests and resumes that
     share a config (up to the budget, seed and seed count) share one compilation.
     ``compiler_options``: XLA options for the segment program (``jax.jit(compiler_options=...)``),
     e.g. full optimisation for a run inside a process whose ``XLA_FLAGS`` favour compile time (the
@@ -280,8 +284,8 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
     while u < total:
         length = min(config.checkpoint_every, total - u)
         what = f"updates {u + 1}..{u + length}"
-        try:
-            state, metrics = segment_fn(length)(state, run_ids)
+        try:  # one program for every segment: the last, shorter one runs `length` of its updates
+            state, metrics = segment_fn(config.checkpoint_every)(state, run_ids, np.int32(length))
             jax.block_until_ready(state)
         except Exception as e:  # noqa: BLE001 - a dead peer fails the program's transfers
             if multi:
@@ -290,7 +294,7 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
         u += length
         if multi:
             metrics = dist.gather(metrics, f"the gather of the metrics of {what}")
-        new_rows = metrics_rows(metrics, S, time.perf_counter() - t_start)
+        new_rows = metrics_rows(metrics, S, time.perf_counter() - t_start, updates=length)
         if multi:
             bar.done, bar.last_return = u, float(np.mean([r["episode_return"] for r in new_rows[-S:]]))
             bar.render()

@@ -25,7 +25,8 @@ def main():
     sharding = seed_sharding(4)
     if sharding is not None:
         state = jax.device_put(state, sharding)
-    state, metrics = segment(2)(state, jax.device_put(np.arange(4), sharding) if sharding is not None else np.arange(4))
+    state, metrics = segment(2)(state, jax.device_put(np.arange(4), sharding) if sharding is not None else np.arange(4),
+                                np.int32(2))
     print(json.dumps({"devices": jax.device_count(), "sharding": str(jax.tree.leaves(state.params)[0].sharding),
                       **summary(state, metrics)}))
 

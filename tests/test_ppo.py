@@ -131,6 +131,20 @@ def test_checkpoint_resume_is_bit_identical(full_run, tmp_path):
     assert json.loads((full_dir / "config.json").read_text())["num_envs"] == 8
 
 
+def test_a_shorter_last_segment_runs_in_the_same_compiled_program(full_run, tmp_path):
+    """A budget that is not a multiple of ``checkpoint_every`` (3 updates in segments of 2) runs its
+    last segment of 1 update in the program of 2 (``active`` is data), so nothing compiles again,
+    and its updates are the first 3 of the 4-update run."""
+    config, _, _, full_rows = full_run
+    segment = tiny_programs(TINY)[2]
+    before = segment.cache_info().currsize, segment(2)._cache_size()
+    state, rows = train_tiny(config.replace(total_env_steps=8 * 25 * 3), tmp_path / "ragged", num_agents=SIZES)
+    assert (segment.cache_info().currsize, segment(2)._cache_size()) == before
+    assert ckpt.latest_step(tmp_path / "ragged") == 3 and int(np.asarray(state.update).max()) == 3
+    assert _strip(rows) == _strip(full_rows)[:3 * 4]  # 3 updates x 4 seeds, bit for bit
+    assert [r["update"] for r in ckpt.read_metrics(tmp_path / "ragged")] == [u for u in (1, 2, 3) for _ in range(4)]
+
+
 def test_a_parked_run_put_back_on_a_new_machine_resumes_bit_identically(full_run, tmp_path):
     """``experiments.paper park`` / ``unpark``: a run under way, kept in the repository and put back
     into an empty runs directory (a machine laid anew), resumes to the state and the metrics of

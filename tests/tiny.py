@@ -1,5 +1,6 @@
 """The PPO tests' shared problem: 4 seeds of up to 3 agents in one compiled program."""
 import jax.numpy as jnp
+import numpy as np
 
 from envs.navigation import EnvParams
 from mad_gnn.config import TrainConfig
@@ -9,7 +10,7 @@ from mad_gnn.run import programs, train_run
 def tiny(**kw):
     """The mechanics tests' problem: 4 seeds of up to 3 agents, 8 episodes per update, 2 x 2 gradient
     steps. The mechanics tests of test_ppo all run the one compiled program
-    ``tiny_programs(TINY).segment(2)`` (2 updates), with the team sizes as data (sharding_check
+    ``tiny_programs(TINY).segment(2)`` (2 updates, or fewer: its ``active`` is data), with the team sizes as data (sharding_check
     compiles the same config for 4 devices in a process of its own)."""
     base = dict(num_agents=2, env=EnvParams(max_agents=3, num_obstacles=1), num_envs=8, num_minibatches=2,
                 update_epochs=2, total_env_steps=8 * 25 * 2, checkpoint_every=2, num_seeds=4)
@@ -40,4 +41,4 @@ def run_sweep(keys, sizes=SIZES, config=TINY):
     """(state, metrics) of 2 updates of ``len(keys)`` seeds in the shared compiled program."""
     _, init, segment = tiny_programs(config)
     state = init(keys, sizes)
-    return segment(2)(state, jnp.arange(len(keys)))
+    return segment(2)(state, jnp.arange(len(keys)), np.int32(2))  # as train_run calls it: 2 of its 2 updates
