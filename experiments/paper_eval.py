@@ -32,7 +32,7 @@ import jax
 
 from experiments.bench_common import RESULTS, machine
 from experiments.evaluate import summarize_seeds
-from experiments.paper import SHIPPED, VARIANTS, has_checkpoint, resolve
+from experiments.paper import SHIPPED, VARIANTS, has_checkpoint, resolve, run_name
 from mad_gnn.run import load_run
 from mad_gnn.evaluate import evaluate
 from mad_gnn.ppo import make_trainer
@@ -80,7 +80,11 @@ def evaluate_run(run_dir: str, sizes, args) -> dict:
 def target(out: pathlib.Path, res: dict) -> pathlib.Path:
     """Where evaluation ``res`` goes: ``eval_<variant>.json``, unless that file evaluates more seeds
     of a run than ``res`` does of a shipped checkpoint; a one-seed evaluation never replaces the
-    5-seed one that Table 1's mean over training seeds is read from."""
+    5-seed one that Table 1's mean over training seeds is read from. A run that is not the
+    variant's paper run (a probe, ``--runs ~/runs/p_maginit7_n5_s5``) goes to
+    ``eval_<run directory>.json``, so that it never replaces the paper run's evaluation."""
+    if res["source"] == "run" and pathlib.Path(res["run"]).name != run_name(res["variant"]):
+        return out / f"eval_{pathlib.Path(res['run']).name}.json"
     path = out / f"eval_{res['variant']}.json"
     if res["source"] == "shipped" and path.exists():
         kept = json.loads(path.read_text())

@@ -22,3 +22,7 @@ def test_a_shipped_checkpoints_evaluation_goes_beside_the_runs_evaluation_of_all
     (tmp_path / "eval_mad_gnn.json").write_text(json.dumps({**run_eval, "num_seeds": 1}))
     assert paper_eval.target(tmp_path, got) == tmp_path / "eval_mad_gnn.json"
     assert paper_eval.target(tmp_path, {**got, "variant": "no_stability"}) == tmp_path / "eval_no_stability.json"
+    # a run that is not the paper run (a probe of ours) never replaces the paper run's evaluation
+    probe = {**run_eval, "run": "/root/runs/p_maginit7_n5_s5"}
+    assert paper_eval.target(tmp_path, probe) == tmp_path / "eval_p_maginit7_n5_s5.json"
+    assert paper_eval.target(tmp_path, run_eval) == tmp_path / "eval_mad_gnn.json"
