@@ -184,8 +184,8 @@ def _programs(key: TrainConfig, progress: bool, compiler_options: tuple):
 def programs(config: TrainConfig, progress: bool = False, compiler_options: Optional[dict] = None):
     """The compiled pieces ``train_run`` uses, cached per program: ``(trainer, init, segment)`` with
     ``init = jit(vmap(trainer.init))`` over ``(keys, num_agents)`` and ``segment(length) =
-    jit(vmap(run length updates))`` over ``(states, run_ids, active)``, of which the first
-    ``active`` update (unbatched inside for one seed; the metrics of the rest are zeros). Sweeps, tests and resumes that
+    jit(vmap(run length updates))`` over ``(states, run_ids, active)``, which runs the first
+    ``active`` of those updates (unbatched inside for one seed; the metrics of the rest are zeros). Sweeps, tests and resumes that
     share a config (up to the budget, seed and seed count) share one compilation.
     ``compiler_options``: XLA options for the segment program (``jax.jit(compiler_options=...)``),
     e.g. full optimisation for a run inside a process whose ``XLA_FLAGS`` favour compile time (the
