@@ -178,7 +178,12 @@ def ship(runs_dir, variants: Sequence[str] = VARIANTS, shipped: pathlib.Path = S
 
 def lock_path(runs_dir, variant: str) -> pathlib.Path:
     """The lock ``experiments/sweep_cpu.sh`` holds while it trains ``variant``'s run."""
-    return pathlib.Path(runs_dir).expanduser() / f".{run_name(variant)}.lock"
+    return run_lock(pathlib.Path(runs_dir).expanduser() / run_name(variant))
+
+
+def run_lock(run: pathlib.Path) -> pathlib.Path:
+    """The lock file beside run directory ``run``: ``.<run name>.lock`` in its runs directory."""
+    return run.parent / f".{run.name}.lock"
 
 
 def is_held(path: pathlib.Path, locks: pathlib.Path = pathlib.Path("/proc/locks")) -> bool | None:
@@ -196,14 +201,15 @@ def is_held(path: pathlib.Path, locks: pathlib.Path = pathlib.Path("/proc/locks"
 
 
 def _reached(run: pathlib.Path, total_env_steps: int) -> bool:
-    """Whether ``run`` has a complete checkpoint at ``total_env_steps``. Reads config.json as JSON,
-    so the sweep's bookkeeping does not import JAX."""
+    """Whether ``run`` has a complete checkpoint at the last update that ``total_env_steps`` holds
+    (``TrainConfig.num_updates``: a budget that is not a multiple of an update ends one short of it).
+    Reads config.json as JSON, so the sweep's bookkeeping does not import JAX."""
     saved = saved_steps(run)
     if not saved:
         return False
     config = json.loads((run / "config.json").read_text())
     steps_per_update = config["num_envs"] * config["env"]["episode_length"]  # TrainConfig.steps_per_update
-    return saved[-1] * steps_per_update >= total_env_steps
+    return saved[-1] >= total_env_steps // steps_per_update
 
 
 def unfinished(runs_dir, variants: Sequence[str], total_env_steps: int, shipped: pathlib.Path | None = SHIPPED,
@@ -260,9 +266,9 @@ def _settled(run: pathlib.Path, variant: str, step: int, shipped: pathlib.Path, 
     that update, and ``results/eval_<variant>.json`` evaluates that run's update with all its seeds.
     Such a run is kept by the repository already; parking it again would only add 4 MB to the history."""
     config = json.loads((run / "config.json").read_text())
-    budget = config["total_env_steps"] // (config["num_envs"] * config["env"]["episode_length"])
     ev = results / f"eval_{variant}.json"
-    if step < budget or saved_steps(shipped / f"{variant}_n5")[-1:] != [step] or not ev.exists():
+    if not _reached(run, config["total_env_steps"]) or saved_steps(shipped / f"{variant}_n5")[-1:] != [step] \
+            or not ev.exists():
         return False
     ev = json.loads(ev.read_text())
     return ev.get("source") == "run" and ev.get("update") == step and ev.get("num_seeds") == config["num_seeds"]
@@ -306,7 +312,7 @@ def unpark(runs_dir, variants: Sequence[str] = VARIANTS, parked: pathlib.Path = 
         have, there = saved_steps(src), saved_steps(run)
         if not have or (there and there[-1] >= have[-1]):
             continue
-        if is_held(run.parent / f".{name}.lock"):
+        if is_held(run_lock(run)):
             log(f"{v}: {run} is being trained; the parked copy (update {have[-1]}) is not put back")
             continue
         run.parent.mkdir(parents=True, exist_ok=True)

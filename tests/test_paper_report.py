@@ -210,6 +210,23 @@ def test_park_leaves_a_run_that_is_finished_shipped_and_evaluated(tmp_path):
     assert park() == [parked / run.name]
 
 
+def test_a_run_at_the_last_update_its_budget_holds_is_finished(tmp_path):
+    """1M env steps at 3,200 per update is 312 updates (998,400 steps): a run checkpointed at 312
+    is finished, so the sweep does not resume it for nothing; at 311 it is not."""
+    import json
+
+    from experiments import paper
+
+    run = tmp_path / paper.run_name("mad_gnn")
+    (run / "checkpoints" / "311").mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"num_envs": 128, "env": {"episode_length": 25}}))
+    quiet = lambda _: None  # noqa: E731
+    assert paper.unfinished(tmp_path, ["mad_gnn"], 1_000_000, shipped=None, log=quiet) == ["mad_gnn"]
+    (run / "checkpoints" / "312").mkdir()
+    assert paper.unfinished(tmp_path, ["mad_gnn"], 1_000_000, shipped=None, log=quiet) == []
+    assert paper.unfinished(tmp_path, ["mad_gnn"], 2_000_000, shipped=None, log=quiet) == ["mad_gnn"]
+
+
 def test_compare_reference_reports_each_reference_and_the_minutes_to_a_return(tmp_path):
     """``python -m experiments.compare_reference --variant mad_gnn --variant no_stability``: one
     reference row per variant (the mean over the original's seeds at each point), the run's mean
