@@ -70,11 +70,15 @@ def evaluate_run(run_dir: str, sizes, args) -> dict:
               flush=True)
     rows.sort(key=lambda r: r["N"])
     untrained_rows = evaluate_untrained(config, small, args)
-    shipped = pathlib.Path(run_dir).resolve().parent == SHIPPED
-    return {"run": str(run_dir), "source": "shipped" if shipped else "run", "variant": config.variant,
+    return {"run": str(run_dir), "source": source(run_dir), "variant": config.variant,
             "train_n": config.num_agents, "update": step, "env_steps": step * config.steps_per_update, "num_seeds": config.num_seeds, "eval_seed": args.seed,
             "deterministic": True, "disturbance": True, "wall_s": timing, "machine": machine(), "rows": rows,
             "untrained_rows": untrained_rows}
+
+
+def source(run_dir) -> str:
+    """``"shipped"`` for a checkpoint in ``experiments/checkpoints/``, else ``"run"``."""
+    return "shipped" if pathlib.Path(run_dir).resolve().parent == SHIPPED else "run"
 
 
 def target(out: pathlib.Path, res: dict) -> pathlib.Path:
@@ -118,7 +122,9 @@ def main(argv=None):
             continue
         if args.only_untrained:  # add the untrained rows to an existing evaluation
             config = load_run(run)[0]
-            path = out / f"eval_{config.variant}.json"
+            # the file this run's evaluation went to (a probe's is its own, not the paper run's)
+            path = target(out, {"run": str(run), "source": source(run), "variant": config.variant,
+                                "num_seeds": config.num_seeds})
             res = json.loads(path.read_text())
             small = [r["N"] for r in res["rows"] if r["N"] <= 10]
             res["untrained_rows"] = evaluate_untrained(config, small, args)
