@@ -58,6 +58,12 @@ def run_name(variant: str) -> str:
     return f"paper_{variant}_n5_s5"
 
 
+def shipped_dir(variant: str, shipped=None) -> pathlib.Path:
+    """Where seed 0 of ``variant``'s paper run is shipped under ``shipped`` (``SHIPPED``, read at
+    call time, if ``None``)."""
+    return pathlib.Path(SHIPPED if shipped is None else shipped) / f"{variant}_n5"
+
+
 def saved_steps(run_dir: pathlib.Path) -> list[int]:
     """The updates of a run's complete checkpoints (orbax names each by its step once it is
     written), read from the directory, without opening orbax."""
@@ -77,7 +83,7 @@ def resolve(runs_dir, variant: str, log: Callable[[str], None] = print) -> pathl
     run = pathlib.Path(runs_dir).expanduser() / run_name(variant)
     if has_checkpoint(run):
         return run
-    shipped = SHIPPED / f"{variant}_n5"
+    shipped = shipped_dir(variant)
     if has_checkpoint(shipped):
         log(f"{variant}: no checkpoint in {run}; using the shipped {shipped.relative_to(EXPERIMENTS.parent)}")
         return shipped
@@ -165,7 +171,7 @@ def ship(runs_dir, variants: Sequence[str] = VARIANTS, shipped: pathlib.Path = S
         if step < budget and not partial:
             log(f"{v}: {run} is at update {step} of {budget}; not shipped (--partial ships it as it is)")
             continue
-        target = shipped / f"{v}_n5"
+        target = shipped_dir(v, shipped)
         swap_in(target, lambda new: extract_seed(run, 0, new))
         log(f"{v}: shipped seed 0 of {run} at update {step} of {budget} as {target}")
         done.append(target)
@@ -225,7 +231,7 @@ def unfinished(runs_dir, variants: Sequence[str], total_env_steps: int, shipped:
         run = pathlib.Path(runs_dir).expanduser() / run_name(v)
         if _reached(run, total_env_steps):
             continue
-        ship = None if shipped is None else pathlib.Path(shipped) / f"{v}_n5"
+        ship = None if shipped is None else shipped_dir(v, shipped)
         if not saved_steps(run) and ship is not None and _reached(ship, total_env_steps):
             log(f"{v}: finished and shipped as {ship}; not trained again (RETRAIN=1 trains it)")
             continue
@@ -267,7 +273,7 @@ def _settled(run: pathlib.Path, variant: str, step: int, shipped: pathlib.Path, 
     Such a run is kept by the repository already; parking it again would only add 4 MB to the history."""
     config = json.loads((run / "config.json").read_text())
     ev = results / f"eval_{variant}.json"
-    if not _reached(run, config["total_env_steps"]) or saved_steps(shipped / f"{variant}_n5")[-1:] != [step] \
+    if not _reached(run, config["total_env_steps"]) or saved_steps(shipped_dir(variant, shipped))[-1:] != [step] \
             or not ev.exists():
         return False
     ev = json.loads(ev.read_text())
@@ -341,7 +347,7 @@ def status(runs_dir, variants: Sequence[str] = VARIANTS, window: int = 10,
     for v in variants:
         run = pathlib.Path(runs_dir).expanduser() / run_name(v)
         kept = saved_steps(pathlib.Path(parked) / run_name(v))
-        ship = saved_steps(pathlib.Path(shipped) / f"{v}_n5")
+        ship = saved_steps(shipped_dir(v, shipped))
         row = {"variant": v, "run": str(run), "training": is_held(lock_path(runs_dir, v)),
                "parked": kept[-1] if kept else None, "shipped": ship[-1] if ship else None}
         rows = ckpt.read_metrics(run) if (run / "metrics.jsonl").exists() else []
