@@ -2,6 +2,10 @@
 
 ``python -m experiments.compare_reference --run ~/runs/<name> [--run ...] [--variant mad_gnn [--variant ...]] [--out fig.png]``
 
+``--run paper:<variant>`` (e.g. ``paper:mad_gnn``) is that variant's finished paper run, read from
+the compact curves the repository keeps (``experiments/results/paper_curves.json``), so a probe can
+be drawn beside the paper's runs on a clone that has none of them.
+
 For each run: the mean episode return (over its seeds) at the reference's checkpoints (the mean
 of the updates within +-8k env steps of each point, as the reference's README), beside the
 reference's mean over its seeds (one row per ``--variant``: MAD's, InforMARL's or both), and the wall-clock minutes this run took to reach each point
@@ -35,13 +39,31 @@ def reference_curves(variant: str, path=REFERENCE):
     return {s: tuple(np.array(v) for v in zip(*sorted(rows))) for s, rows in by_seed.items()}
 
 
-def run_curve(run_dir):
-    """(steps, mean return over seeds, wall seconds) per update of a run directory."""
+PAPER_RUN = "paper:"
+CURVES = pathlib.Path(__file__).resolve().parent / "results" / "paper_curves.json"
+
+
+def run_rows(run: str, curves=CURVES) -> list[dict]:
+    """The metric rows of a run directory, or of ``paper:<variant>``'s kept curve."""
+    if run.startswith(PAPER_RUN):
+        from experiments.paper import expand_curve, read_curves
+
+        variant, kept = run[len(PAPER_RUN):], read_curves(pathlib.Path(curves))
+        if variant not in kept:
+            raise ValueError(f"--run {run}: {curves} keeps the curves of {sorted(kept)}, not {variant!r}")
+        return expand_curve(kept[variant])
     from mad_gnn.checkpoint import read_metrics  # wall_time counted across resumes
 
-    rows = read_metrics(pathlib.Path(run_dir).expanduser())
+    rows = read_metrics(pathlib.Path(run).expanduser())
     if not rows:
-        raise FileNotFoundError(f"no metrics in {run_dir}")
+        raise FileNotFoundError(f"no metrics in {run}")
+    return rows
+
+
+def run_curve(run, curves=CURVES):
+    """(steps, mean return over seeds, wall seconds) per update of a run directory or of
+    ``paper:<variant>``."""
+    rows = run_rows(str(run), curves)
     steps = sorted({r["env_steps"] for r in rows})
     ret = np.array([np.mean([r["episode_return"] for r in rows if r["env_steps"] == s]) for s in steps])
     wall = np.array([max(r["wall_time"] for r in rows if r["env_steps"] == s) for s in steps])
@@ -55,7 +77,8 @@ def at(steps, values, point):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--run", action="append", required=True, help="a run directory (repeatable)")
+    ap.add_argument("--run", action="append", required=True,
+                    help="a run directory, or paper:<variant> for a kept paper curve (repeatable)")
     ap.add_argument("--variant", action="append", choices=["mad_gnn", "no_stability"],
                     help="whose reference curve to draw (repeatable; default mad_gnn)")
     ap.add_argument("--out", default=None, help="figure path (PNG)")

@@ -253,3 +253,31 @@ def test_compare_reference_reports_each_reference_and_the_minutes_to_a_return(tm
     assert r["at"]["100000"] == pytest.approx(50.0)  # updates 23..27 (92k..108k): mean return 4*25 - 50
     assert np.isnan(r["at"]["300000"]) and r["final_steps"] == 208_000
     assert r["minutes_to"] == {"150.0": 50.0, "220.0": None}  # 4u - 50 >= 150 first at u = 50, 60 s each
+
+
+def test_compare_reference_draws_a_kept_paper_curve_beside_a_run(tmp_path):
+    """``--run paper:<variant>`` reads that variant's compact curve (what a clone keeps of a paper
+    run) and gives the same curve as the run it was compacted from; a variant it does not keep is
+    refused by name."""
+    import json
+
+    from experiments import compare_reference as cr
+    from experiments import paper
+
+    run = tmp_path / "run"
+    run.mkdir()
+    rows = [{"update": u, "seed": s, "env_steps": 3200 * u, "episode_return": 2.0 * u + s, "goal_reach_rate": 0.5,
+             "wall_time": 30.0 * u + s} for u in range(1, 41) for s in range(3)]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    curves = tmp_path / "paper_curves.json"
+    paper.write_curves({"no_stability": paper.compact_curve(rows, source="run")}, curves)
+    steps, ret, wall = cr.run_curve("paper:no_stability", curves)
+    want = cr.run_curve(run)
+    np.testing.assert_array_equal(steps, want[0])
+    np.testing.assert_allclose(ret, want[1], rtol=1e-4)  # the compact curve keeps 4 significant digits
+    np.testing.assert_array_equal(wall, want[2])
+    with pytest.raises(ValueError, match="not 'mad_gnn'"):
+        cr.run_curve("paper:mad_gnn", curves)
+    # the repository's own file keeps every paper variant at its full 2M budget
+    for v in paper.VARIANTS:
+        assert cr.run_curve(f"paper:{v}")[0][-1] == 2_000_000
