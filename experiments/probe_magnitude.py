@@ -16,6 +16,11 @@ It also prints where the return is earned: per step, the team reward, the share 
 their goals and their mean distance to them after the step. Two runs evaluated with the same
 ``--seed`` see the same starts and disturbances, so the difference of their reward columns is the
 difference of their returns, step by step. Writes ``--json`` if given.
+
+``--magnitude-scale c`` deploys the trained policy with its magnitude scaled by ``c`` (the SSM's
+output layers multiplied by ``c``: ``SSM`` is linear in them, so ``M = min(c ||SSM||, m_max)``,
+still a finite-gain operator of ``w``). It asks whether the trained policy would earn more with
+more authority than it learned to use.
 """
 from __future__ import annotations
 
@@ -36,6 +41,15 @@ from experiments.fig_stability import rollout  # noqa: E402
 SATURATED = 0.95  # |tanh(y_k)| above this: y_k > 1.83, where the direction has no room left
 
 
+def scale_magnitude(actor: dict, c: float) -> dict:
+    """``actor`` (``{"actor": {"magnitude": {"ssm": ...}, ...}}``) with the SSM's output layers
+    (``nn3`` and the skip ``F``, ``mad_gnn.lru.StableSSM``) multiplied by ``c``, so ``SSM(z)``
+    scales by exactly ``c``."""
+    ssm = actor["actor"]["magnitude"]["ssm"]
+    ssm = {**ssm, **{k: {"kernel": c * ssm[k]["kernel"]} for k in ("nn3", "skip")}}
+    return {**actor, "actor": {**actor["actor"], "magnitude": {**actor["actor"]["magnitude"], "ssm": ssm}}}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", required=True)
@@ -43,8 +57,12 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=1234)
     ap.add_argument("--run-seed", type=int, default=0)
+    ap.add_argument("--magnitude-scale", type=float, default=1.0,
+                    help="deploy with M scaled by this factor (mad_gnn_n5-like runs only; default 1)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+    if not (args.magnitude_scale >= 0 and np.isfinite(args.magnitude_scale)):
+        ap.error(f"--magnitude-scale must be finite and >= 0, got {args.magnitude_scale}")
 
     from mad_gnn.evaluate import actor_config
     from mad_gnn.policy import make_policy
@@ -54,6 +72,10 @@ def main(argv=None) -> int:
     env = dataclasses.replace(config.env, max_agents=max(args.n, config.env.max_agents))
     policy = make_policy(actor_config(config), env)
     actor = {"actor": jax.tree.map(lambda x: x[args.run_seed], state.params["actor"])}
+    if args.magnitude_scale != 1.0:
+        if "magnitude" not in actor["actor"]:
+            ap.error(f"--magnitude-scale: {args.run} is a {config.variant} run, which has no magnitude")
+        actor = scale_magnitude(actor, args.magnitude_scale)
     T = env.episode_length
 
     def episode(key):  # the episodes of the stability figure and the GIFs, keyed the same way
@@ -69,7 +91,8 @@ def main(argv=None) -> int:
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
     mag, corr, base, u, d_norm, d_sat, reward, reached, dist = (np.asarray(x).mean(0) for x in jax.jit(jax.vmap(episode))(keys))
     print(f"{args.run} ({config.variant}, update {step}, seed {args.run_seed}), N={args.n}, "
-          f"{args.episodes} deterministic episodes, disturbance on; return {reward.sum():.2f}")
+          f"{args.episodes} deterministic episodes, disturbance on, M scaled by {args.magnitude_scale:g}; "
+          f"return {reward.sum():.2f}")
     print("| t | M | ||u - u_base|| | ||u_base|| | ||u|| | ||D|| | D saturated | team reward | at goal | distance to goal |\n"
           "|---|---|---|---|---|---|---|---|---|---|")
     for t in range(T):
@@ -78,7 +101,7 @@ def main(argv=None) -> int:
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(
             {"run": str(args.run), "update": step, "n": args.n, "episodes": args.episodes, "seed": args.seed,
-             "run_seed": args.run_seed, "return": float(reward.sum()),
+             "run_seed": args.run_seed, "magnitude_scale": args.magnitude_scale, "return": float(reward.sum()),
              "magnitude": mag.tolist(), "correction": corr.tolist(), "u_base": base.tolist(), "u": u.tolist(),
              "direction_norm": d_norm.tolist(), "direction_saturated": d_sat.tolist(),
              "team_reward": reward.tolist(), "at_goal": reached.tolist(), "goal_distance": dist.tolist()},

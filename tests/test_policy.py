@@ -706,3 +706,22 @@ def test_magnitude_is_the_saturated_norm_of_the_ssm_output(k):
     assert s.shape == (3, k)
     want = np.minimum(np.linalg.norm(np.asarray(s, np.float64), axis=-1), 2.0)
     np.testing.assert_allclose(out.magnitude, want, rtol=1e-5)
+
+
+def test_probe_magnitude_scale_multiplies_the_ssm_output_and_keeps_the_rest():
+    """``probe_magnitude --magnitude-scale c``: the SSM's output is exactly c times the trained
+    one (so M = min(c ||SSM||, m_max)), and no other parameter moves."""
+    from experiments.probe_magnitude import scale_magnitude
+
+    env = EnvParams(max_agents=3, num_obstacles=1)
+    policy = make_policy(PolicyConfig(), env)
+    params = policy.init(jax.random.PRNGKey(0))
+    _, obs = reset(jax.random.PRNGKey(1), env, 3)
+    xi = policy.initial_carry().lru
+    scaled = scale_magnitude(params, 1.7)
+    _, s = fast_jit(policy.magnitude_unsaturated)(params, xi, obs)
+    _, s2 = fast_jit(policy.magnitude_unsaturated)(scaled, xi, obs)
+    np.testing.assert_allclose(s2, 1.7 * s, rtol=1e-5, atol=1e-7)
+    moved = [jax.tree_util.keystr(path) for (path, a), b in
+             zip(jax.tree_util.tree_flatten_with_path(params)[0], jax.tree.leaves(scaled)) if not np.array_equal(a, b)]
+    assert moved == ["['actor']['magnitude']['ssm']['nn3']['kernel']", "['actor']['magnitude']['ssm']['skip']['kernel']"]
