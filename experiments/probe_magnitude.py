@@ -58,7 +58,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1234)
     ap.add_argument("--run-seed", type=int, default=0)
     ap.add_argument("--magnitude-scale", type=float, default=1.0,
-                    help="deploy with M scaled by this factor (mad_gnn_n5-like runs only; default 1)")
+                    help="deploy with M scaled by this factor (a variant with a magnitude; default 1)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     if not (args.magnitude_scale >= 0 and np.isfinite(args.magnitude_scale)):
