@@ -58,6 +58,11 @@ def run_name(variant: str) -> str:
     return f"paper_{variant}_n5_s5"
 
 
+def paper_run_dir(runs_dir, variant: str) -> pathlib.Path:
+    """``variant``'s paper run directory under ``runs_dir``."""
+    return pathlib.Path(runs_dir).expanduser() / run_name(variant)
+
+
 def shipped_dir(variant: str, shipped=None) -> pathlib.Path:
     """Where seed 0 of ``variant``'s paper run is shipped under ``shipped`` (``SHIPPED``, read at
     call time, if ``None``)."""
@@ -80,7 +85,7 @@ def resolve(runs_dir, variant: str, log: Callable[[str], None] = print) -> pathl
     checkpoint, else the shipped ``experiments/checkpoints/<variant>_n5``, else ``None``."""
     if variant not in VARIANTS:
         raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
-    run = pathlib.Path(runs_dir).expanduser() / run_name(variant)
+    run = paper_run_dir(runs_dir, variant)
     if has_checkpoint(run):
         return run
     shipped = shipped_dir(variant)
@@ -163,7 +168,7 @@ def ship(runs_dir, variants: Sequence[str] = VARIANTS, shipped: pathlib.Path = S
     for v in variants:
         if v not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {v!r}")
-        run = pathlib.Path(runs_dir).expanduser() / run_name(v)
+        run = paper_run_dir(runs_dir, v)
         if not has_checkpoint(run):
             log(f"{v}: no checkpoint in {run}; nothing shipped")
             continue
@@ -184,7 +189,7 @@ def ship(runs_dir, variants: Sequence[str] = VARIANTS, shipped: pathlib.Path = S
 
 def lock_path(runs_dir, variant: str) -> pathlib.Path:
     """The lock ``experiments/sweep_cpu.sh`` holds while it trains ``variant``'s run."""
-    return run_lock(pathlib.Path(runs_dir).expanduser() / run_name(variant))
+    return run_lock(paper_run_dir(runs_dir, variant))
 
 
 def run_lock(run: pathlib.Path) -> pathlib.Path:
@@ -228,7 +233,7 @@ def unfinished(runs_dir, variants: Sequence[str], total_env_steps: int, shipped:
     trained and shipped in an earlier session (``shipped=None`` trains it again)."""
     left = []
     for v in variants:
-        run = pathlib.Path(runs_dir).expanduser() / run_name(v)
+        run = paper_run_dir(runs_dir, v)
         if _reached(run, total_env_steps):
             continue
         ship = None if shipped is None else shipped_dir(v, shipped)
@@ -345,7 +350,7 @@ def status(runs_dir, variants: Sequence[str] = VARIANTS, window: int = 10,
 
     out = []
     for v in variants:
-        run = pathlib.Path(runs_dir).expanduser() / run_name(v)
+        run = paper_run_dir(runs_dir, v)
         kept = saved_steps(pathlib.Path(parked) / run_name(v))
         ship = saved_steps(shipped_dir(v, shipped))
         row = {"variant": v, "run": str(run), "training": is_held(lock_path(runs_dir, v)),

@@ -22,7 +22,7 @@ import numpy as np
 from experiments.bench_common import RESULTS
 from mad_gnn.checkpoint import read_metrics
 from experiments.paper import (COLORS, LABELS, PAPER_TABLE1, REFERENCE_LABELS, REFERENCE_VARIANT, VARIANTS,
-                               compact_curve, expand_curve, read_curves, run_name, write_curves)
+                               compact_curve, expand_curve, paper_run_dir, read_curves, write_curves)
 
 
 def curve(rows: list[dict], key: str = "episode_return"):
@@ -246,7 +246,7 @@ def training_rows(runs_dir: pathlib.Path, out: pathlib.Path) -> tuple[dict, dict
     runs, sources, fresh = {}, {}, {}
     shipped = read_curves(out / "paper_curves.json")
     for v in VARIANTS:
-        run = runs_dir / run_name(v)
+        run = paper_run_dir(runs_dir, v)
         rows = read_metrics(run)
         if rows:
             runs[v], sources[v] = rows, str(run)
