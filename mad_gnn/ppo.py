@@ -113,6 +113,11 @@ class Trainer(NamedTuple):
     run: Callable  # (RunnerState, num_updates: static int) -> (RunnerState, metrics stacked over updates)
 
 
+def _zeros_of_output(fn, *args):
+    """Zeros shaped like ``fn(*args)``, without running it: the branch of a ``lax.cond`` that skips."""
+    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(fn, *args))
+
+
 def masked_mean(x, mask):
     w = jnp.broadcast_to(mask, x.shape).astype(x.dtype)
     return (x * w).sum() / jnp.maximum(w.sum(), 1.0)
@@ -277,8 +282,7 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Tr
             return keep(new_params, params), keep(new_opt, opt_state), stop, {**stats, "taken": ~stop}
 
         def skipped_stats(params, opt_state, idx):
-            shapes = jax.eval_shape(grad_step, params, opt_state, idx)[3]
-            return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+            return _zeros_of_output(grad_step, params, opt_state, idx)[3]
 
         def minibatch(carry, idx):
             params, opt_state, stopped = carry
@@ -333,8 +337,7 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Tr
             return jax.lax.scan(lambda r, _: update(r, run_id), runner, None, length=num_updates)
 
         def skip(r):
-            shapes = jax.eval_shape(update, r, run_id)[1]
-            return r, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+            return r, _zeros_of_output(update, r, run_id)[1]
 
         def body(r, i):
             return jax.lax.cond(i < active, lambda r: update(r, run_id), skip, r)
