@@ -113,9 +113,10 @@ class Trainer(NamedTuple):
     run: Callable  # (RunnerState, num_updates: static int) -> (RunnerState, metrics stacked over updates)
 
 
-def _zeros_of_output(fn, *args):
-    """Zeros shaped like ``fn(*args)``, without running it: the branch of a ``lax.cond`` that skips."""
-    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(fn, *args))
+def _zeros_like(shapes):
+    """Zeros for a tree of ``jax.ShapeDtypeStruct`` (from ``jax.eval_shape``): the outputs of a
+    ``lax.cond`` branch that skips."""
+    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
 
 
 def masked_mean(x, mask):
@@ -282,7 +283,7 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Tr
             return keep(new_params, params), keep(new_opt, opt_state), stop, {**stats, "taken": ~stop}
 
         def skipped_stats(params, opt_state, idx):
-            return _zeros_of_output(grad_step, params, opt_state, idx)[3]
+            return _zeros_like(jax.eval_shape(grad_step, params, opt_state, idx)[3])
 
         def minibatch(carry, idx):
             params, opt_state, stopped = carry
@@ -337,7 +338,7 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Tr
             return jax.lax.scan(lambda r, _: update(r, run_id), runner, None, length=num_updates)
 
         def skip(r):
-            return r, _zeros_of_output(update, r, run_id)[1]
+            return r, _zeros_like(jax.eval_shape(update, r, run_id)[1])
 
         def body(r, i):
             return jax.lax.cond(i < active, lambda r: update(r, run_id), skip, r)
