@@ -351,7 +351,7 @@ def status(runs_dir, variants: Sequence[str] = VARIANTS, window: int = 10,
     out = []
     for v in variants:
         run = paper_run_dir(runs_dir, v)
-        kept = saved_steps(pathlib.Path(parked) / run_name(v))
+        kept = saved_steps(paper_run_dir(parked, v))
         ship = saved_steps(shipped_dir(v, shipped))
         row = {"variant": v, "run": str(run), "training": is_held(lock_path(runs_dir, v)),
                "parked": kept[-1] if kept else None, "shipped": ship[-1] if ship else None}
