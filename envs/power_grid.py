@@ -1,0 +1,886 @@
+"""Power-grid frequency control: generators coupled through lines (swing equations), in pure JAX.
+
+The network system (paper, eq. 1). Bus i carries a generator (classical machine model after Kron
+reduction) with rotor angle delta_i (rad) and frequency deviation omega_i (rad/s from 60 Hz):
+
+    d delta_i / dt = omega_i,
+    M_i d omega_i / dt = P_i - D_i omega_i - sum_j b_ij sin(delta_i - delta_j) + u_i,
+
+M_i inertia (pu s^2/rad on 100 MVA), D_i damping (pu s/rad), P_i net power (pu), b_ij the line
+couplings (pu), u_i the controlled power injection (pu). The step map f integrates this over the
+control interval ``dt`` with u held (zero-order hold) by ``substeps`` classical RK4 steps (1e-6 of a
+fine ODE solution at the defaults, tests/test_power_grid.py). The disturbance is then added to the
+state, ``x_t = f(x_{t-1}, u_{t-1}) + w_t``: load and renewable fluctuations, power impulses through
+each machine's inertia, ``w_t,i = [0, sigma N(0, 1) exp(-lambda t) / M_i]`` (decaying, so w is in
+l_p), after an initial deviation from the equilibrium ``w_0 = x_0 - x*`` (angles, and frequencies
+from impulses of ``init_impulse_std``).
+
+G_d is the lines (b_ij > 0). G_c is the lines too (``comm_graph="lines"``), or the buses closer
+than ``comm_radius`` (``"radius"``); ``link_drop_prob`` drops links at every step from a key
+derived from the step key (``link_key``), exactly as navigation does. Communication faults act
+only on the graph the policy sees, never on the physics.
+
+Angles' common mode. The dynamics depend on angle differences only: shifting every angle by the
+same constant is again a solution, and after a disturbance the absolute angles settle at the
+equilibrium plus a common constant (the integral of the centre-of-inertia frequency), which is
+*not* zero. So stability (Assumption 1, Corollary 1) is stated in centre-of-inertia coordinates:
+the error state is ``e_i = [delta_i - delta_COI - (delta*_i - delta*_COI), omega_i]`` with
+``delta_COI = sum_i M_i delta_i / sum_i M_i`` (``error_state``). It converges to 0 under the droop
+base controller while the absolute angles may drift by a common constant. The observations are
+frame-relative: a message j -> i reads the relative angle error ``e_j - e_i`` (line-angle
+coordinates), in which the common mode cancels.
+
+Base controller (Assumption 1): droop, ``u_base,i = -k_i omega_i`` with ``k_i = droop * M_i`` (a
+common per-unit droop on each machine's base; ratings, and so gains, scale with inertia). With D, k
+> 0 the linearised grid is exponentially stable in the error coordinates (every mode is damped).
+
+Disturbance reconstruction (Corollary 1's w): ``obs.disturbance = x_t - f_nom(x_{t-1}, u_{t-1})``
+in absolute coordinates (each bus's residual is local: f_nom at bus i reads its neighbours only),
+with ``w_0 = x_0 - x*`` (the initial angle deviation has zero centre of inertia, so w_0 is e_0).
+The nominal model f_nom differs from the plant under model mismatch: ``nominal_inertia_scale`` and
+``nominal_damping_scale`` (the model's M and D are the plant's times these), and tripped lines
+(``num_line_trips`` lines, drawn at reset among those whose loss keeps the grid connected, are
+lost in the plant at t = 0 but not in the model). Inertia and damping do not move the equilibrium,
+so their residual vanishes there; a trip moves the plant's equilibrium (solved at reset by
+Newton's method, ``GridState.grid.delta_eq``), so its residual stays nonzero: w is then not in
+l_p, and Corollary 1's hypothesis does not hold (the error state is measured about the plant's
+new equilibrium).
+
+Reward (per agent): ``r_i = -(q_freq omega_i^2 + q_angle e_delta,i^2 + q_control u_i^2)``, with
+q_freq = 1 s^2/rad^2, q_control = 1 /pu^2, q_angle = 0: 1 rad/s (0.16 Hz) of frequency deviation
+costs as much as 1 pu (100 MW) of control power, and the frequency is what primary control is
+judged by. At the default initial deviation (angles 0.1 rad, frequencies ~0.5 rad/s) the first
+step's reward is -0.3 to -0.6 per agent (ieee39 and synthetic grids of 5-10 buses), 0 at
+equilibrium; droop-only episodes return about -9 (5 buses) to -36 (ieee39), the LQR about half.
+
+Instances (``instance``):
+  * ``"synthetic"``: a random connected grid of ``num_agents`` buses sampled at reset: buses
+    uniform in a square of side sqrt(N) (unit density); the minimum spanning tree of their
+    distances plus each other pair closer than ``extra_line_radius`` with probability
+    ``extra_line_prob``; b_ij, M_i, D_i uniform in ``susceptance_range``, ``inertia_range``,
+    ``damping_range``; equilibrium angles delta* ~ N(0, delta_star_std^2) and ``P_i = sum_j b_ij
+    sin(delta*_i - delta*_j)``, so the equilibrium is exact and sum_i P_i = 0.
+  * ``"ieee39"``: the IEEE 39-bus New England system Kron-reduced to its 10 generators
+    (``envs.ieee39``: PYPOWER's case39 power flow, H and x'_d of Athay et al. 1979), with
+    ``D_i = ieee39_damping * M_i`` (the source has no damping; 0.05 /s totals 1.3 pu/pu of the
+    62.5 pu load, in Kundur's typical 1-2); num_agents must be 10.
+  * ``"explicit"``: a given grid (``grid_b``, ``grid_inertia``, ``grid_damping``, ``grid_delta``,
+    optional ``grid_positions``); num_agents must be its size.
+
+Padding: A = ``max_agents`` slots, the first ``num_agents`` active (data: one program serves every
+team size); padded slots have no lines, carry zero state, input, reward and features.
+
+The centralized LQR of the linearised grid for the reward's cost (``lqr_gain``, ``lqr_action``) is
+a reference baseline: the Jacobian of the nominal one-step map at the equilibrium (jax.jacfwd) in
+the error coordinates, where the common mode is an eigenvalue 0, and the discrete Riccati equation
+solved in pure JAX by the structure-preserving doubling algorithm.
+"""
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from envs import ieee39
+from envs.system import GraphObs, NetworkSystem, SystemSpec, check_field, is_concrete
+
+ACTION_DIM = 1
+DIST_DIM = 2  # [w_delta, w_omega]
+OBS_DIM = 6  # [omega, power imbalance, P, M, D, k]
+NODE_DIM = 7  # [angle error, omega, power imbalance, P, M, D, k]
+EDGE_DIM = 2  # [b_ij, b_ij cos(delta*_i - delta*_j)]
+NUM_TYPES = 1
+INSTANCES = ("synthetic", "ieee39", "explicit")
+COMM_GRAPHS = ("lines", "radius")
+NEWTON_ITERATIONS = 20  # the tripped grid's equilibrium (quadratic convergence from delta*)
+
+
+# --------------------------------------------------------------------------------------------
+# parameters
+
+# What a physical constant may be; anything else in a leaf is a placeholder that JAX put there.
+_VALUE_TYPES = (int, float, np.number, np.ndarray, jax.Array, str, list)
+
+
+def _all(pred):
+    """A check of a leaf (or a tuple of leaves): numbers only; an array is checked elementwise."""
+    def ok(v):
+        try:
+            x = np.asarray(v, float)
+        except (TypeError, ValueError):
+            return False
+        return bool(np.all(np.isfinite(x)) and np.all(pred(x)))
+    return ok
+
+
+def _range_ok(lo_ok):
+    def ok(v):
+        try:
+            lo, hi = (float(x) for x in v)
+        except (TypeError, ValueError):
+            return False
+        return np.isfinite(lo) and np.isfinite(hi) and lo_ok(lo) and lo <= hi
+    return ok
+
+
+@functools.lru_cache(maxsize=64)
+def _connected(adj: tuple) -> bool:
+    a = np.asarray(adj, bool)
+    seen = np.zeros(len(a), bool)
+    seen[0] = True
+    for _ in range(len(a)):
+        seen = seen | a[seen].any(axis=0)
+    return bool(seen.all())
+
+
+@struct.dataclass
+class PowerGridParams:
+    """Every constant of the grid; physical constants are pytree leaves (a sweep is a ``vmap``).
+
+    Static (shape-setting or structural): ``instance``, ``max_agents``, ``episode_length``,
+    ``substeps`` (RK4 steps per control interval), ``comm_graph``, ``num_line_trips``, and the
+    ``grid_*`` arrays of an explicit grid (nested tuples, so the class stays hashable).
+    Units: rad, rad/s, s, pu on 100 MVA. Ranges are ``(low, high)`` of a uniform draw.
+    ``num_line_trips`` on a synthetic grid trips at most its lines off a spanning tree (a tree
+    grid trips none); on a fixed grid it is checked here. A sweep over a leaf: ``jax.vmap(lambda
+    v: f(params.replace(field=v)))(values)`` (the check skips traced values).
+    """
+
+    instance: str = struct.field(pytree_node=False, default="synthetic")
+    max_agents: int = struct.field(pytree_node=False, default=10)
+    episode_length: int = struct.field(pytree_node=False, default=50)
+    substeps: int = struct.field(pytree_node=False, default=20)
+    comm_graph: str = struct.field(pytree_node=False, default="lines")
+    num_line_trips: int = struct.field(pytree_node=False, default=0)
+    grid_b: Any = struct.field(pytree_node=False, default=None)  # (N, N) line couplings b_ij
+    grid_inertia: Any = struct.field(pytree_node=False, default=None)  # (N,) M_i
+    grid_damping: Any = struct.field(pytree_node=False, default=None)  # (N,) D_i
+    grid_delta: Any = struct.field(pytree_node=False, default=None)  # (N,) equilibrium angles delta*_i
+    grid_positions: Any = struct.field(pytree_node=False, default=None)  # (N, 2), for comm_graph="radius"
+    dt: float = 0.1  # control interval (s)
+    droop: float = 2.0  # k_i = droop * M_i (1/s)
+    inertia_range: tuple = (0.1, 0.3)  # M (pu s^2/rad): H = 19-57 s on 100 MVA
+    damping_range: tuple = (0.005, 0.02)  # D (pu s/rad)
+    susceptance_range: tuple = (1.0, 5.0)  # b (pu)
+    delta_star_std: float = 0.1  # equilibrium angles (rad)
+    extra_line_radius: float = 1.5  # lines beyond the spanning tree join buses closer than this (mean degree 2.5-3)
+    extra_line_prob: float = 0.3
+    ieee39_damping: float = 0.05  # D_i = ieee39_damping * M_i (1/s)
+    comm_radius: float = 1.0  # G_c with comm_graph="radius" (synthetic: unit density; ieee39: 100 km)
+    link_drop_prob: float = 0.0  # probability that a link of G_c is down at a step
+    link_drop_symmetric: bool = True  # a dropped link is dropped in both directions
+    init_angle_std: float = 0.1  # initial angle deviation (rad), zero centre of inertia
+    init_impulse_std: float = 0.1  # initial power impulse (pu s): omega_i(0) = impulse_i / M_i
+    disturbance_std: float = 0.01  # power impulse at t = 1 (pu s): the frequency jumps by it / M_i
+    disturbance_decay: float = 0.1  # its decay per step
+    q_freq: float = 1.0
+    q_angle: float = 0.0
+    q_control: float = 1.0
+    nominal_inertia_scale: float = 1.0  # the model's M is the plant's times this
+    nominal_damping_scale: float = 1.0  # the model's D is the plant's times this
+
+    def __post_init__(self):
+        name = type(self).__name__
+        for f in ("inertia_range", "damping_range", "susceptance_range"):  # JSON gives lists
+            if isinstance(getattr(self, f), list):
+                object.__setattr__(self, f, tuple(getattr(self, f)))
+        for f in ("grid_b", "grid_inertia", "grid_damping", "grid_delta", "grid_positions"):
+            v = getattr(self, f)
+            if v is not None and not isinstance(v, tuple):
+                object.__setattr__(self, f, _as_tuple(v))
+
+        def need(cond, field, what):
+            if not cond:
+                raise ValueError(f"{name}.{field} {what}, got {getattr(self, field)!r}")
+
+        need(self.instance in INSTANCES, "instance", f"must be one of {INSTANCES}")
+        need(self.comm_graph in COMM_GRAPHS, "comm_graph", f"must be one of {COMM_GRAPHS}")
+        for f in ("max_agents", "episode_length", "substeps", "num_line_trips"):
+            v = getattr(self, f)
+            least = 0 if f == "num_line_trips" else 1
+            need(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= least, f,
+                 f"must be an int >= {least}")
+        self._check_fixed_grid(need)
+
+        def check(field, ok, what):
+            v = getattr(self, field)
+            if not all(isinstance(x, _VALUE_TYPES) for x in (v if isinstance(v, tuple) else (v,))):
+                return  # a placeholder of JAX's (None, ArgInfo, ... when it rebuilds the tree), not a value
+            check_field(self, field, ok, what)  # skips traced values (a vmapped sweep)
+
+        positive = ("dt", "comm_radius", "nominal_inertia_scale", "nominal_damping_scale", "extra_line_radius")
+        for f in positive:
+            check(f, _all(lambda x: x > 0), "must be a finite number > 0")
+        nonneg = ("droop", "delta_star_std", "ieee39_damping", "init_angle_std", "init_impulse_std",
+                  "disturbance_std", "disturbance_decay", "q_freq", "q_angle", "q_control")
+        for f in nonneg:
+            check(f, _all(lambda x: x >= 0), "must be a finite number >= 0")
+        for f in ("link_drop_prob", "extra_line_prob"):
+            check(f, _all(lambda x: (x >= 0) & (x <= 1)), "must be a probability in [0, 1]")
+        for f in ("inertia_range", "damping_range", "susceptance_range"):
+            check(f, _range_ok(lambda lo: lo > 0), "must be (low, high) with 0 < low <= high")
+
+    def _check_fixed_grid(self, need):
+        if self.instance == "ieee39":
+            need(self.max_agents >= len(ieee39.GEN_BUS), "max_agents",
+                 f"must be >= {len(ieee39.GEN_BUS)} for instance='ieee39' (its generators)")
+        if self.instance != "explicit":
+            for f in ("grid_b", "grid_inertia", "grid_damping", "grid_delta", "grid_positions"):
+                need(getattr(self, f) is None, f, "is only for instance='explicit'")
+        else:
+            for f in ("grid_b", "grid_inertia", "grid_damping", "grid_delta"):
+                need(getattr(self, f) is not None, f, "must be given for instance='explicit'")
+            b = np.asarray(self.grid_b, float)
+            need(b.ndim == 2 and b.shape[0] == b.shape[1] and b.shape[0] >= 1, "grid_b", "must be a square matrix")
+            n = b.shape[0]
+            need(np.all(np.isfinite(b)) and np.all(b >= 0) and np.allclose(b, b.T) and np.all(np.diag(b) == 0),
+                 "grid_b", "must be symmetric, finite, >= 0 with a zero diagonal")
+            need(self.max_agents >= n, "max_agents", f"must be >= the explicit grid's {n} buses")
+            for f, lo in (("grid_inertia", 0.0), ("grid_damping", 0.0)):
+                x = np.asarray(getattr(self, f), float)
+                need(x.shape == (n,) and np.all(np.isfinite(x)) and np.all(x > lo), f,
+                     f"must be {n} finite numbers > 0")
+            x = np.asarray(self.grid_delta, float)
+            need(x.shape == (n,) and np.all(np.isfinite(x)), "grid_delta", f"must be {n} finite angles")
+            if self.grid_positions is not None:
+                x = np.asarray(self.grid_positions, float)
+                need(x.shape == (n, 2) and np.all(np.isfinite(x)), "grid_positions", f"must have shape ({n}, 2)")
+            need(self.comm_graph != "radius" or self.grid_positions is not None, "grid_positions",
+                 "must be given for comm_graph='radius'")
+        if self.instance != "synthetic":
+            b = _fixed_arrays(self)["b"]
+            need(_connected(tuple(map(tuple, b > 0))), "grid_b" if self.instance == "explicit" else "instance",
+                 "must be a connected grid (every bus reachable over lines)")
+            n_lines, n = int((np.triu(b, 1) > 0).sum()), b.shape[0]
+            need(self.num_line_trips <= n_lines - (n - 1), "num_line_trips",
+                 f"must leave a spanning tree: at most {n_lines - (n - 1)} of this grid's {n_lines} lines")
+
+    @property
+    def fixed_size(self) -> int | None:
+        """The number of buses of an ieee39/explicit grid (None for synthetic)."""
+        if self.instance == "ieee39":
+            return len(ieee39.GEN_BUS)
+        if self.instance == "explicit":
+            return len(self.grid_b)
+        return None
+
+    @property
+    def nominal_is_plant(self) -> bool:
+        """True when the model is known to equal the plant (concrete scales of 1, no trips)."""
+        scales = (self.nominal_inertia_scale, self.nominal_damping_scale)
+        return self.num_line_trips == 0 and all(is_concrete(s) and float(np.asarray(s)) == 1.0 for s in scales)
+
+
+def _as_tuple(x):
+    x = np.asarray(x, float)
+    return tuple(_as_tuple(r) for r in x) if x.ndim > 1 else tuple(float(v) for v in x)
+
+
+def _fixed_arrays(params: PowerGridParams) -> dict:
+    """numpy arrays of an ieee39/explicit grid, unpadded (damping of ieee39 without its scale)."""
+    if params.instance == "ieee39":
+        return {"b": np.asarray(ieee39.B_RED, float), "inertia": ieee39.inertia(),
+                "delta": np.asarray(ieee39.DELTA_STAR, float), "positions": np.asarray(ieee39.POSITIONS, float)}
+    n = len(params.grid_b)
+    pos = np.zeros((n, 2)) if params.grid_positions is None else np.asarray(params.grid_positions, float)
+    return {"b": np.asarray(params.grid_b, float), "inertia": np.asarray(params.grid_inertia, float),
+            "damping": np.asarray(params.grid_damping, float), "delta": np.asarray(params.grid_delta, float),
+            "positions": pos}
+
+
+# --------------------------------------------------------------------------------------------
+# state
+
+@struct.dataclass
+class Grid:
+    """One episode's grid, padded to A slots (padded: no lines, M = 1, everything else 0)."""
+
+    b: jax.Array  # (A, A) the plant's line couplings (tripped lines removed)
+    b_nom: jax.Array  # (A, A) the model's (every line)
+    inertia: jax.Array  # (A,) plant M
+    damping: jax.Array  # (A,) plant D
+    power: jax.Array  # (A,) P
+    delta_star: jax.Array  # (A,) the model's equilibrium angles
+    delta_eq: jax.Array  # (A,) the plant's equilibrium angles (delta_star without trips)
+    positions: jax.Array  # (A, 2)
+    tripped: jax.Array  # (A, A) bool, lines lost in the plant
+    eq_residual: jax.Array  # () max |P - flows| at delta_eq (Newton's residual; 0 without trips)
+
+
+@struct.dataclass
+class GridState:
+    delta: jax.Array  # (A,) rotor angles (rad)
+    omega: jax.Array  # (A,) frequency deviations (rad/s)
+    grid: Grid
+    num_agents: jax.Array  # () int32
+    t: jax.Array  # () int32
+    disturbance: jax.Array  # (A, 2) the latest reconstructed w_t = x_t - f_nom(x_{t-1}, u_{t-1})
+
+    @property
+    def agent_mask(self) -> jax.Array:
+        return jnp.arange(self.delta.shape[-1]) < self.num_agents[..., None]
+
+
+@struct.dataclass
+class StepInfo:
+    freq_dev: jax.Array  # (A,) |omega_i| (rad/s)
+    control: jax.Array  # (A,) |u_i| (pu)
+    error_norm: jax.Array  # () ||e_t||_2 over the active buses
+    nonfinite_action: jax.Array  # (A,) bool, a NaN/inf action replaced by 0
+
+
+# --------------------------------------------------------------------------------------------
+# physics
+
+def _float():
+    return jnp.zeros(()).dtype  # float32, or float64 under jax_enable_x64
+
+
+def line_flows(delta: jax.Array, b: jax.Array) -> jax.Array:
+    """``sum_j b_ij sin(delta_i - delta_j)`` as two mat-vecs: sin(a - b) = sin a cos b - cos a sin b."""
+    s, c = jnp.sin(delta), jnp.cos(delta)
+    return s * (b @ c) - c * (b @ s)
+
+
+def swing(delta, omega, u, b, inertia, damping, power):
+    """The continuous-time right-hand side ``(d delta/dt, d omega/dt)``."""
+    return omega, (power - damping * omega - line_flows(delta, b) + u) / inertia
+
+
+def physics(delta, omega, u, b, inertia, damping, power, dt, substeps: int):
+    """f: the state after one control interval ``dt`` with u held, by ``substeps`` RK4 steps."""
+    h = dt / substeps
+
+    def rk4(_, x):
+        d, w = x
+        k1 = swing(d, w, u, b, inertia, damping, power)
+        k2 = swing(d + 0.5 * h * k1[0], w + 0.5 * h * k1[1], u, b, inertia, damping, power)
+        k3 = swing(d + 0.5 * h * k2[0], w + 0.5 * h * k2[1], u, b, inertia, damping, power)
+        k4 = swing(d + h * k3[0], w + h * k3[1], u, b, inertia, damping, power)
+        return (d + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]),
+                w + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]))
+
+    return jax.lax.fori_loop(0, substeps, rk4, (delta, omega))
+
+
+def nominal_constants(grid: Grid, params: PowerGridParams, mask):
+    """The model's (b, M, D): every line, and the plant's M and D times the nominal scales."""
+    inertia = jnp.where(mask, grid.inertia * params.nominal_inertia_scale, 1.0)
+    return grid.b_nom, inertia, grid.damping * params.nominal_damping_scale
+
+
+def droop_gains(grid: Grid, params: PowerGridParams, mask) -> jax.Array:
+    """``k_i = droop * M_i`` (plant ratings), zero in padded slots."""
+    return jnp.where(mask, params.droop * grid.inertia, 0.0)
+
+
+def plant_step(state: GridState, u, params: PowerGridParams):
+    g = state.grid
+    d, w = physics(state.delta, state.omega, u, g.b, g.inertia, g.damping, g.power, params.dt, params.substeps)
+    m = state.agent_mask
+    return jnp.where(m, d, 0.0), jnp.where(m, w, 0.0)
+
+
+def nominal_step(state: GridState, u, params: PowerGridParams):
+    m = state.agent_mask
+    b, inertia, damping = nominal_constants(state.grid, params, m)
+    d, w = physics(state.delta, state.omega, u, b, inertia, damping, state.grid.power, params.dt, params.substeps)
+    return jnp.where(m, d, 0.0), jnp.where(m, w, 0.0)
+
+
+def coi_error(delta, delta_ref, inertia, mask):
+    """``delta_i - delta_COI - (delta_ref,i - delta_ref,COI)``: the angle error about the centre of
+    inertia (M-weighted mean), zero in padded slots."""
+    x = jnp.where(mask, delta - delta_ref, 0.0)
+    m = jnp.where(mask, inertia, 0.0)
+    return jnp.where(mask, x - (m * x).sum() / m.sum(), 0.0)
+
+
+def error_state(state: GridState) -> jax.Array:
+    """``(A, 2)`` ``[angle error about the centre of inertia, omega]`` about the plant's equilibrium
+    (the coordinates in which Corollary 1's convergence holds), zero in padded slots."""
+    m = state.agent_mask
+    e = coi_error(state.delta, state.grid.delta_eq, state.grid.inertia, m)
+    return jnp.stack([e, jnp.where(m, state.omega, 0.0)], axis=-1)
+
+
+def base_controller(state: GridState, params: PowerGridParams) -> jax.Array:
+    """Droop, ``u_base,i = -k_i omega_i`` (A, 1), zero in padded slots (Assumption 1)."""
+    return (-droop_gains(state.grid, params, state.agent_mask) * state.omega)[:, None]
+
+
+def sample_disturbance(key, params: PowerGridParams, t, inertia) -> jax.Array:
+    """The frequency jumps ``sigma N(0, 1) exp(-lambda t) / M_i`` (A,), t = 1, 2, ...: power
+    impulses (load and renewable fluctuations, pu s) through each machine's inertia."""
+    scale = params.disturbance_std * jnp.exp(-params.disturbance_decay * jnp.asarray(t, _float()))
+    return scale * slot_normal(key, inertia.shape[0]) / inertia
+
+
+# --------------------------------------------------------------------------------------------
+# grids
+
+def _pairwise_dist(pos):
+    dx = pos[:, 0][:, None] - pos[:, 0][None, :]
+    dy = pos[:, 1][:, None] - pos[:, 1][None, :]
+    return jnp.sqrt(dx * dx + dy * dy)
+
+
+# Padding invariance of the draws: an N-bus episode is the same in A or in A' > A slots (the same
+# grid, noise and faults). Per-slot numbers are one draw of shape (A, ...), whose first N rows do
+# not depend on A (JAX's partitionable threefry, the default, counts each element on its own);
+# pair (i, j)'s number is element j of row i's draw from ``fold_in(key, i)``.
+
+def slot_uniform(key, a: int, shape=(), lo=0.0, hi=1.0) -> jax.Array:
+    """``(a, *shape)`` uniform draws; slot i's do not depend on a."""
+    return jax.random.uniform(key, (a, *shape), _float(), lo, hi)
+
+
+def slot_normal(key, a: int, shape=()) -> jax.Array:
+    """``(a, *shape)`` standard normal draws; slot i's do not depend on a."""
+    return jax.random.normal(key, (a, *shape), _float())
+
+
+def pair_uniform(key, a: int, shape=(), lo=0.0, hi=1.0) -> jax.Array:
+    """``(a, a, *shape)`` uniform draws; pair (i, j)'s do not depend on a."""
+    return jax.vmap(lambda i: slot_uniform(jax.random.fold_in(key, i), a, shape, lo, hi))(jnp.arange(a))
+
+
+def _symmetric(u):
+    a = u.shape[0]
+    return jnp.where(jnp.triu(jnp.ones((a, a), bool), 1), u, u.T)
+
+
+def _normal(u):
+    """Standard normal from uniform [0, 1) draws (the inverse CDF, as jax.random.normal does)."""
+    lo = jnp.nextafter(jnp.asarray(-1.0, u.dtype), jnp.asarray(0.0, u.dtype))
+    return jnp.sqrt(2.0).astype(u.dtype) * jax.lax.erf_inv(jnp.maximum(2.0 * u - 1.0, lo))
+
+
+def spanning_tree(weights: jax.Array, lines: jax.Array, mask: jax.Array) -> jax.Array:
+    """``(A, A)`` bool: a minimum spanning tree of the active buses over ``lines`` (Prim's algorithm
+    in A - 1 fixed steps; slot 0 is always active). On a disconnected grid it spans slot 0's part."""
+    a = mask.shape[0]
+    w = jnp.where(lines & mask[:, None] & mask[None, :] & ~jnp.eye(a, dtype=bool), weights, jnp.inf)
+
+    def body(_, c):
+        in_tree, best, parent, tree = c
+        cand = jnp.where(in_tree | ~mask, jnp.inf, best)
+        j = jnp.argmin(cand)
+        ok = jnp.isfinite(cand[j])
+        p = parent[j]
+        tree = tree.at[j, p].set(tree[j, p] | ok).at[p, j].set(tree[p, j] | ok)
+        in_tree = in_tree.at[j].set(in_tree[j] | ok)
+        better = ok & (w[j] < best)
+        return in_tree, jnp.where(better, w[j], best), jnp.where(better, j.astype(jnp.int32), parent), tree
+
+    init = (jnp.arange(a) == 0, w[0], jnp.zeros((a,), jnp.int32), jnp.zeros((a, a), bool))
+    return jax.lax.fori_loop(0, a - 1, body, init)[3]
+
+
+def sample_synthetic(key, params: PowerGridParams, n) -> dict:
+    """A random connected grid of ``n`` active buses (the module docstring's recipe)."""
+    a = params.max_agents
+    mask = jnp.arange(a) < n
+    pair = mask[:, None] & mask[None, :] & ~jnp.eye(a, dtype=bool)
+    k_slot, k_pair = jax.random.split(key)
+    u = slot_uniform(k_slot, a, (5,))  # one draw per bus (compiles once): position, M, D, delta*
+    side = jnp.sqrt(jnp.asarray(n, _float()))
+    pos = jnp.where(mask[:, None], u[:, :2] * side, 0.0)
+    dist = _pairwise_dist(pos)
+    tree = spanning_tree(dist, jnp.ones((a, a), bool), mask)
+    v = pair_uniform(k_pair, a, (2,))  # one draw per pair: the extra line's coin, b
+    coin, frac = _symmetric(v[..., 0]), _symmetric(v[..., 1])
+    extra = (dist < params.extra_line_radius) & (coin < params.extra_line_prob)
+    lines = (tree | extra) & pair
+
+    def between(x, bounds):
+        return bounds[0] + (bounds[1] - bounds[0]) * x
+
+    b = jnp.where(lines, between(frac, params.susceptance_range), 0.0)
+    inertia = jnp.where(mask, between(u[:, 2], params.inertia_range), 1.0)
+    damping = jnp.where(mask, between(u[:, 3], params.damping_range), 0.0)
+    delta = coi_error(params.delta_star_std * _normal(u[:, 4]), 0.0, inertia, mask)
+    return {"b": b, "inertia": inertia, "damping": damping, "delta": delta, "positions": pos}
+
+
+def fixed_grid(params: PowerGridParams) -> dict:
+    """An ieee39/explicit grid padded to ``max_agents`` slots."""
+    f = _fixed_arrays(params)
+    n, a = f["b"].shape[0], params.max_agents
+    damping = params.ieee39_damping * f["inertia"] if params.instance == "ieee39" else f["damping"]
+    def pad(x, value=0.0):
+        return np.pad(x, [(0, a - n)] + [(0, 0)] * (x.ndim - 1), constant_values=value)
+
+    b = np.pad(f["b"], ((0, a - n), (0, a - n)))
+    out = {"b": b, "inertia": pad(f["inertia"], 1.0), "delta": pad(f["delta"]), "positions": pad(f["positions"])}
+    out = {k: jnp.asarray(v, _float()) for k, v in out.items()}
+    out["damping"] = jnp.pad(jnp.asarray(damping, _float()), (0, a - n))  # may be traced (ieee39_damping)
+    return out
+
+
+def trip_lines(key, b, mask, num_trips: int):
+    """``(b_plant, tripped)``: ``num_trips`` lines lost, drawn uniformly among those off a random
+    spanning tree (so the grid stays connected; every line on a cycle can be drawn)."""
+    a = mask.shape[0]
+    v = pair_uniform(key, a, (2,))  # the random tree's weights, the trips' scores
+    lines = b > 0
+    tree = spanning_tree(_symmetric(v[..., 0]), lines, mask)
+    cand = lines & ~tree & jnp.triu(jnp.ones((a, a), bool), 1)
+    score = jnp.where(cand, v[..., 1], -jnp.inf).reshape(-1)
+    val, idx = jax.lax.top_k(score, min(num_trips, a * a))  # -inf scores (no candidate left) trip nothing
+    hit = jnp.zeros((a * a,), bool).at[idx].set(jnp.isfinite(val)).reshape(a, a)
+    tripped = hit | hit.T
+    return jnp.where(tripped, 0.0, b), tripped
+
+
+def solve_equilibrium(b, power, delta0, mask, iterations: int = NEWTON_ITERATIONS):
+    """The angles with ``sum_j b_ij sin(delta_i - delta_j) = P_i`` near ``delta0`` (Newton's method;
+    the common mode fixed by the rank-one term ``1 1^T``), and the final max residual."""
+    ones = mask.astype(b.dtype)
+
+    def residual(d):
+        return jnp.where(mask, power - line_flows(d, b), 0.0)
+
+    def body(_, d):
+        c = b * jnp.cos(d[:, None] - d[None, :])
+        jac = jnp.diag(c.sum(axis=1)) - c + jnp.outer(ones, ones) + jnp.diag(1.0 - ones)
+        return d + jnp.where(mask, jnp.linalg.solve(jac, residual(d)), 0.0)
+
+    d = jax.lax.fori_loop(0, iterations, body, jnp.where(mask, delta0, 0.0))
+    return d, jnp.abs(residual(d)).max()
+
+
+def make_grid(key, params: PowerGridParams, n) -> Grid:
+    """The episode's grid: sampled (synthetic) or fixed, then the plant's line trips."""
+    k_grid, k_trip = jax.random.split(key)
+    mask = jnp.arange(params.max_agents) < n
+    f = sample_synthetic(k_grid, params, n) if params.instance == "synthetic" else fixed_grid(params)
+    b, delta = f["b"], f["delta"]
+    power = jnp.where(mask, line_flows(delta, b), 0.0)
+    if params.num_line_trips:
+        b_plant, tripped = trip_lines(k_trip, b, mask, params.num_line_trips)
+        delta_eq, res = solve_equilibrium(b_plant, power, delta, mask)
+    else:
+        b_plant, tripped = b, jnp.zeros(b.shape, bool)
+        delta_eq, res = delta, jnp.zeros((), b.dtype)
+    return Grid(b=b_plant, b_nom=b, inertia=f["inertia"], damping=f["damping"], power=power, delta_star=delta,
+                delta_eq=delta_eq, positions=f["positions"], tripped=tripped, eq_residual=res)
+
+
+# --------------------------------------------------------------------------------------------
+# graphs and observations
+
+_LINK_SALT = 0x4C494E4B  # "LINK": the same stream as navigation's link_key
+
+
+def link_key(key: jax.Array) -> jax.Array:
+    """The key of the dropped links, derived from the reset/step key: the grid and the disturbance
+    are drawn from ``key`` exactly as without communication faults."""
+    return jax.random.fold_in(key, _LINK_SALT)
+
+
+def dropped_links(key, a: int, prob, symmetric=True) -> jax.Array:
+    """``(A, A)`` bool, true where the link ``j -> i`` is down (each link with probability ``prob``;
+    ``symmetric`` drops both directions together)."""
+    u = pair_uniform(key, a)
+    u = jnp.where(symmetric, _symmetric(u), u)
+    return u < prob
+
+
+def communication_graph(grid: Grid, params: PowerGridParams, mask, key=None) -> jax.Array:
+    """G_c ``(A, A)`` bool: the model's lines, or the buses within ``comm_radius``, between distinct
+    active buses, minus the links dropped this step."""
+    a = mask.shape[0]
+    pair = mask[:, None] & mask[None, :] & ~jnp.eye(a, dtype=bool)
+    if params.comm_graph == "lines":
+        adj = (grid.b_nom > 0) & pair
+    else:
+        adj = (_pairwise_dist(grid.positions) < params.comm_radius) & pair
+    p = params.link_drop_prob
+    if not (is_concrete(p) and float(np.asarray(p)) == 0.0):
+        if key is None:
+            raise ValueError("a key is needed to drop links (link_drop_prob > 0): pass the key of reset/step")
+        adj = adj & ~dropped_links(key, a, p, params.link_drop_symmetric)
+    return adj
+
+
+def observe(state: GridState, params: PowerGridParams, key=None) -> GraphObs:
+    """The policy's view: nodes are the buses (E = A), features in the model's constants.
+
+    ``nodes = [angle error, omega, power imbalance, P, M, D, k]`` (angle error about the model's
+    equilibrium and centre of inertia; imbalance ``P_i - sum_j b_ij sin(delta_i - delta_j)`` over
+    the plant's lines, as a bus measures it), ``frame = [angle error, 0, ...]`` so that a message
+    ``j -> i`` reads the relative angle error ``e_j - e_i``; ``agent_obs`` the node features without
+    the angle error (an absolute angle says nothing); ``edges = [b_ij, b_ij cos(delta*_i - delta*_j)]``
+    (the model's coupling and its linearised stiffness) on G_c, 0 elsewhere.
+    """
+    m = state.agent_mask
+    g = state.grid
+    b_nom, inertia, damping = nominal_constants(g, params, m)
+    k = droop_gains(g, params, m)
+    ang = coi_error(state.delta, g.delta_star, inertia, m)
+    imbalance = g.power - line_flows(state.delta, g.b)
+    own = jnp.stack([state.omega, imbalance, g.power, inertia, damping, k], axis=-1)
+    own = jnp.where(m[:, None], own, 0.0)
+    nodes = jnp.concatenate([ang[:, None], own], axis=-1)
+    adj = communication_graph(g, params, m, key)
+    stiffness = b_nom * jnp.cos(g.delta_star[:, None] - g.delta_star[None, :])
+    edges = jnp.where(adj[..., None], jnp.stack([b_nom, stiffness], axis=-1), 0.0)
+    a = params.max_agents
+    return GraphObs(agent_obs=own, nodes=nodes, node_type=jnp.zeros((a,), jnp.int32), node_mask=m, adj=adj,
+                    edges=edges, frame=jnp.concatenate([ang[:, None], jnp.zeros((a, NODE_DIM - 1), ang.dtype)], -1),
+                    agent_node=jnp.arange(a, dtype=jnp.int32), agent_mask=m, disturbance=state.disturbance,
+                    u_base=base_controller(state, params), t=state.t)
+
+
+def _graph_key(key, params):
+    p = params.link_drop_prob
+    return None if key is None or (is_concrete(p) and float(np.asarray(p)) == 0.0) else link_key(key)
+
+
+# --------------------------------------------------------------------------------------------
+# reset and step
+
+def _num_agents(num_agents, params: PowerGridParams):
+    size = params.fixed_size
+    if size is None:
+        return NetworkSystem().check_num_agents(num_agents, params)
+    if is_concrete(num_agents) and int(np.asarray(num_agents)) != size:
+        raise ValueError(f"num_agents must be {size} for instance={params.instance!r} (its buses), "
+                         f"got {int(np.asarray(num_agents))}")
+    return jnp.asarray(size, jnp.int32)  # a traced value cannot be checked; the grid sets it
+
+
+def reset(key: jax.Array, params: PowerGridParams, num_agents) -> tuple[GraphObs, GridState]:
+    """``obs, state``: the equilibrium of a (sampled or fixed) grid plus the initial deviation
+    ``w_0 = x_0 - x*``: angles ``init_angle_std`` with zero centre of inertia, frequencies
+    ``init_impulse_std / M_i`` (a power impulse through each machine's inertia)."""
+    n = _num_agents(num_agents, params)
+    k_grid, k_init = jax.random.split(key)
+    grid = make_grid(k_grid, params, n)
+    a = params.max_agents
+    m = jnp.arange(a) < n
+    z = slot_normal(k_init, a, (2,))
+    d0 = coi_error(params.init_angle_std * z[:, 0], 0.0, grid.inertia, m)
+    w0 = jnp.where(m, params.init_impulse_std * z[:, 1] / grid.inertia, 0.0)
+    state = GridState(delta=jnp.where(m, grid.delta_star + d0, 0.0), omega=w0, grid=grid, num_agents=n,
+                      t=jnp.zeros((), jnp.int32), disturbance=jnp.stack([d0, w0], axis=-1))
+    return observe(state, params, _graph_key(key, params)), state
+
+
+def reward(state: GridState, u, params: PowerGridParams) -> jax.Array:
+    """``-(q_freq omega^2 + q_angle e_delta^2 + q_control u^2)`` per bus, zero in padded slots."""
+    e = error_state(state)
+    r = -(params.q_freq * e[:, 1] ** 2 + params.q_angle * e[:, 0] ** 2 + params.q_control * u ** 2)
+    return jnp.where(state.agent_mask, r, 0.0)
+
+
+def step(key: jax.Array, state: GridState, action: jax.Array, params: PowerGridParams, disturbance=None):
+    """``obs, state, reward (A,), done, info``: ``x_t = f(x_{t-1}, u_{t-1}) + w_t`` (paper, eq. 1).
+
+    ``action (A, 1)`` is the applied power u (the base controller's share included); a NaN/inf
+    action applies no power and is flagged. ``disturbance`` ``None`` samples the decaying process
+    from ``key``; an ``(A, 2)`` array ``[w_delta, w_omega]`` is injected exactly. ``key`` also draws
+    the dropped links (``link_key``): pass a fresh key at every step.
+    """
+    a = params.max_agents
+    action = jnp.asarray(action)
+    if action.shape != (a, ACTION_DIM):
+        raise ValueError(f"action must have shape (max_agents, 1) = ({a}, 1), got {action.shape}")
+    m = state.agent_mask
+    u = action[:, 0].astype(state.omega.dtype)
+    nonfinite = ~jnp.isfinite(u)
+    u = jnp.where(nonfinite | ~m, 0.0, u)
+    t = state.t + 1
+    if disturbance is None:
+        w = jnp.stack([jnp.zeros((a,), _float()), sample_disturbance(key, params, t, state.grid.inertia)], -1)
+    else:
+        w = jnp.asarray(disturbance, state.omega.dtype)
+        if w.shape != (a, DIST_DIM):
+            raise ValueError(f"disturbance must have shape ({a}, {DIST_DIM}), got {w.shape}")
+    w = jnp.where(m[:, None], w, 0.0)
+    d, om = plant_step(state, u, params)
+    d, om = d + w[:, 0], om + w[:, 1]
+    if params.nominal_is_plant:
+        observed = w  # x_t - f_nom(x_{t-1}, u_{t-1}) is exactly the injected noise
+    else:
+        dn, omn = nominal_step(state, u, params)
+        observed = jnp.where(m[:, None], jnp.stack([d - dn, om - omn], axis=-1), 0.0)
+    new = state.replace(delta=d, omega=om, t=t, disturbance=observed)
+    r = reward(new, u, params)
+    info = StepInfo(freq_dev=jnp.abs(om), control=jnp.abs(u), error_norm=jnp.linalg.norm(error_state(new)),
+                    nonfinite_action=nonfinite & m)
+    done = t >= params.episode_length
+    return observe(new, params, _graph_key(key, params)), new, r, done, info
+
+
+# --------------------------------------------------------------------------------------------
+# the LQR reference
+
+def _error_map(grid: Grid, params: PowerGridParams, mask):
+    """The model's one-step map in error coordinates, ``(e (A, 2), u (A,)) -> e'``."""
+    b, inertia, damping = nominal_constants(grid, params, mask)
+
+    def g(e, u):
+        d = grid.delta_star + e[:, 0]
+        d1, w1 = physics(d, e[:, 1], u, b, inertia, damping, grid.power, params.dt, params.substeps)
+        e1 = coi_error(d1, grid.delta_star, inertia, mask)
+        return jnp.stack([e1, jnp.where(mask, w1, 0.0)], axis=-1)
+
+    return g
+
+
+def lqr_problem(state: GridState, params: PowerGridParams, discount=1.0):
+    """``(A, B, Q, R)`` of the linearised grid: the Jacobians (jax.jacfwd) of the model's one-step
+    map at the equilibrium in the error coordinates ``e`` flattened bus-major (``e.reshape(-1)``),
+    times sqrt(discount), and the reward's cost. The common angle mode is an eigenvalue 0 here (the
+    coordinates remove it), padded slots are zero rows: (A, B) stabilisable, (A, Q) detectable."""
+    m = state.agent_mask
+    a = params.max_agents
+    g = _error_map(state.grid, params, m)
+    e0, u0 = jnp.zeros((a, 2), _float()), jnp.zeros((a,), _float())
+    s = jnp.sqrt(jnp.asarray(discount, _float()))
+    big_a = jax.jacfwd(g, 0)(e0, u0).reshape(2 * a, 2 * a) * s
+    big_b = jax.jacfwd(g, 1)(e0, u0).reshape(2 * a, a) * s
+    q = jnp.where(m[:, None], jnp.stack([jnp.full((a,), params.q_angle), jnp.full((a,), params.q_freq)], -1), 0.0)
+    return big_a, big_b, jnp.diag(q.reshape(-1).astype(_float())), params.q_control * jnp.eye(a, dtype=_float())
+
+
+def solve_dare(a, b, q, r, iterations: int = 30):
+    """The stabilising solution X of ``X = A'XA - A'XB (R + B'XB)^-1 B'XA + Q`` by the
+    structure-preserving doubling algorithm (quadratic convergence: after k steps the error is
+    ~rho^(2^k), rho the closed loop's spectral radius), in a fixed number of iterations."""
+    n = a.shape[0]
+    eye = jnp.eye(n, dtype=a.dtype)
+
+    def body(_, c):
+        ak, gk, hk = c
+        w = eye + gk @ hk
+        v1, v2 = jnp.linalg.solve(w, ak), jnp.linalg.solve(w, gk)
+        gk = gk + ak @ v2 @ ak.T
+        hk = hk + ak.T @ hk @ v1
+        return ak @ v1, 0.5 * (gk + gk.T), 0.5 * (hk + hk.T)
+
+    g0 = b @ jnp.linalg.solve(r, b.T)
+    return jax.lax.fori_loop(0, iterations, body, (a, 0.5 * (g0 + g0.T), q))[2]
+
+
+def lqr_gain(state: GridState, params: PowerGridParams, discount=1.0, iterations: int = 30) -> jax.Array:
+    """``K (A, A, 2)``: the centralized discrete-time LQR of the linearised grid for the reward's
+    quadratic cost, ``u_i = -sum_j K[i, j] . e_j`` (``lqr_action``); zero for padded slots."""
+    if is_concrete(params.q_control) and float(np.asarray(params.q_control)) <= 0:
+        raise ValueError("PowerGridParams.q_control must be > 0 for the LQR (its R), got "
+                         f"{params.q_control!r}")
+    big_a, big_b, q, r = lqr_problem(state, params, discount)
+    x = solve_dare(big_a, big_b, q, r, iterations)
+    k = jnp.linalg.solve(r + big_b.T @ x @ big_b, big_b.T @ x @ big_a)
+    a = params.max_agents
+    return jnp.where(state.agent_mask[:, None, None], k.reshape(a, a, 2), 0.0)
+
+
+def lqr_action(state: GridState, params: PowerGridParams, gain: jax.Array) -> jax.Array:
+    """``u = -K e`` (A, 1), e the error about the *model's* equilibrium (what a controller knows)."""
+    m = state.agent_mask
+    _, inertia, _ = nominal_constants(state.grid, params, m)
+    e = jnp.stack([coi_error(state.delta, state.grid.delta_star, inertia, m), jnp.where(m, state.omega, 0.0)], -1)
+    return -jnp.einsum("ijk,jk->i", gain, e)[:, None]
+
+
+# --------------------------------------------------------------------------------------------
+# the system
+
+class PowerGrid(NetworkSystem):
+    """Power-grid frequency control behind the protocol of ``envs.system``."""
+
+    name = "power_grid"
+    params_class = PowerGridParams
+
+    def spec(self, params: PowerGridParams) -> SystemSpec:
+        return SystemSpec(action_dim=ACTION_DIM, obs_dim=OBS_DIM, node_dim=NODE_DIM, edge_dim=EDGE_DIM,
+                          disturbance_dim=DIST_DIM, num_node_types=NUM_TYPES, max_agents=params.max_agents,
+                          num_nodes=params.max_agents, episode_length=params.episode_length)
+
+    def reset(self, key, params, num_agents):
+        return reset(key, params, num_agents)
+
+    def step(self, key, state, action, params):
+        return step(key, state, action, params)
+
+    def nominal_model(self, state, action, params):
+        u = jnp.asarray(action)[:, 0].astype(state.omega.dtype)
+        u = jnp.where(jnp.isfinite(u) & state.agent_mask, u, 0.0)
+        d, w = nominal_step(state, u, params)
+        return state.replace(delta=d, omega=w, t=state.t + 1)
+
+    def base_controller(self, state, params):
+        return base_controller(state, params)
+
+    def error_state(self, state, params):
+        return error_state(state)
+
+    def episode_metrics(self, info: StepInfo, num_agents) -> dict:
+        n = jnp.asarray(num_agents, jnp.float32)
+        steps = info.control.shape[0]
+        return {"max_freq_dev_hz": info.freq_dev.max() / (2 * jnp.pi),
+                "final_error_norm": info.error_norm[-1],
+                "mean_abs_control": info.control.sum() / (n * steps)}
+
+    lqr_gain = staticmethod(lqr_gain)
+    lqr_action = staticmethod(lqr_action)
+
+
+# --------------------------------------------------------------------------------------------
+# drawing
+
+def plot_episode(states: GridState, params: PowerGridParams, path: str | None = None, title: str = "",
+                 fps: int = 8):
+    """Frequencies (Hz from 60) of every active bus over a recorded episode (``states`` with a
+    leading time axis, t = 0 first). ``path`` ending in ``.gif`` animates the curves as they are
+    drawn; any other path saves the figure; ``None`` returns it (matplotlib, imported here)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib import animation
+
+    omega = np.asarray(states.omega)
+    n = int(np.asarray(states.num_agents).reshape(-1)[0])
+    t = np.asarray(states.t).reshape(-1) * float(np.asarray(params.dt))
+    f = omega[:, :n] / (2 * np.pi)
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    lim = max(float(np.abs(f).max()), 1e-3) * 1.1
+    cmap = plt.get_cmap("tab10")
+
+    def draw(k):
+        ax.clear()
+        for i in range(n):
+            ax.plot(t[: k + 1], f[: k + 1, i], color=cmap(i % 10), lw=1.0)
+        ax.axhline(0.0, color="0.6", lw=0.5)
+        ax.set_xlim(t[0], max(t[-1], t[0] + 1e-6))
+        ax.set_ylim(-lim, lim)
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel("frequency deviation (Hz)")
+        ax.set_title(title or f"{params.instance}, {n} buses")
+        return ax.lines
+
+    if path is not None and str(path).endswith(".gif"):
+        anim = animation.FuncAnimation(fig, draw, frames=len(t), blit=False)
+        anim.save(str(path), writer=animation.PillowWriter(fps=fps))
+        plt.close(fig)
+        return str(path)
+    draw(len(t) - 1)
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(str(path), dpi=120)
+        plt.close(fig)
+        return str(path)
+    return fig
+
+
+def save_gif(states: GridState, params: PowerGridParams, path: str, fps: int = 8, title: str = "") -> str:
+    """``envs.render.save_gif``'s signature for the grid: the frequency plot, animated."""
+    return plot_episode(states, params, path if str(path).endswith(".gif") else f"{path}.gif", title, fps)
