@@ -337,13 +337,20 @@ def params_of_seed(state, seed: int = 0):
     return jax.tree.map(lambda x: x[seed], state.params)
 
 
+@functools.lru_cache(maxsize=16)
+def _state_shapes(config: TrainConfig):
+    """The shapes and dtypes of a run's vmapped ``RunnerState`` (``jax.eval_shape``: nothing runs)."""
+    keys = jax.eval_shape(lambda: jax.random.split(jax.random.PRNGKey(0), config.num_seeds))
+    return jax.eval_shape(jax.vmap(make_trainer(config).init), keys)
+
+
 def load_run(run_dir, step: Optional[int] = None):
     """``(config, vmapped RunnerState, update)`` of a run directory's checkpoint at ``step`` (default:
-    the latest), on the host; the state's leaves have a leading axis of ``config.num_seeds``."""
-    config = ckpt.read_config(run_dir)
-    trainer = make_trainer(config)
-    keys = jax.random.split(jax.random.PRNGKey(config.seed), config.num_seeds)
-    like = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), jax.eval_shape(jax.vmap(trainer.init), keys))
+    the latest), on the host; the state's leaves have a leading axis of ``config.num_seeds``. A
+    damaged or mismatched run directory raises ``checkpoint.CheckpointError`` (one line, naming
+    the file or checkpoint); nothing is written."""
+    config = ckpt.read_config(run_dir, complete=True)
+    like = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), _state_shapes(config))
     step, state = ckpt.restore(run_dir, like, step)
     return config, state, step
 
@@ -356,7 +363,7 @@ def extract_seed(run_dir, seed: int, out_dir, step: Optional[int] = None) -> pat
     differs from the batched one. ``out_dir`` must not exist yet (nothing is ever overwritten);
     the config's ``num_agents`` is that seed's team size."""
     run_dir, out_dir = pathlib.Path(run_dir), pathlib.Path(out_dir)
-    num_seeds = ckpt.read_config(run_dir).num_seeds
+    num_seeds = ckpt.read_config(run_dir, complete=True).num_seeds
     if not 0 <= seed < num_seeds:
         raise ValueError(f"seed must be in [0, {num_seeds}) for {run_dir}, got {seed}")
     if out_dir.exists():
@@ -365,7 +372,8 @@ def extract_seed(run_dir, seed: int, out_dir, step: Optional[int] = None) -> pat
     one = jax.tree.map(lambda x: np.asarray(x)[seed:seed + 1], state)
     n = int(one.num_agents[0])
     config = config.replace(num_seeds=1, num_agents=n, keep_checkpoints=1)
-    rows = [{**r, "seed": 0} for r in ckpt.read_metrics(run_dir) if r["seed"] == seed and r["update"] <= step]
+    rows = [{**r, "seed": 0} for r in ckpt.read_metrics(run_dir, fields=("update", "seed"))
+            if r["seed"] == seed and r["update"] <= step]
     ckpt.write_config(out_dir, config)
     ckpt.write_metrics(out_dir, rows)
     ckpt.save(out_dir, step, one, keep=1)
