@@ -4,6 +4,13 @@ Writes ``runs/<name>/``: config.json, metrics.jsonl, checkpoints/, learning_curv
 tensorboard/ if tensorboardX is installed). ``--resume`` continues a killed run from its last
 checkpoint. Every field of ``TrainConfig`` (and of its ``env.`` and ``policy.`` parts) is a flag.
 
+A damaged run directory is refused with one line (exit 2) that names the file or checkpoint and
+what is wrong, and nothing in it changes. When the latest checkpoint is damaged (a file of it cut
+short or missing), that line names the newest complete one; ``--resume-from STEP`` continues from
+it (or from any complete checkpoint), after moving the checkpoints past STEP, with a copy of
+metrics.jsonl, into ``runs/<name>/superseded/`` (nothing is deleted). docs/runs.md, "Damaged run
+directories".
+
 ``--distributed`` (implied by ``JAX_COORDINATOR_ADDRESS``) runs one process of a multi-process
 run: the same command on every host, with the coordinator's address, the process count and
 this process's id from the flags, from ``JAX_COORDINATOR_ADDRESS``/``JAX_NUM_PROCESSES``/
@@ -46,6 +53,10 @@ def main(argv=None):
     ap.add_argument("--name", default=None, help="run name (default <variant>_n<N>_s<seeds>)")
     ap.add_argument("--runs-dir", default="runs")
     ap.add_argument("--resume", action="store_true", help="continue runs/<name> from its last checkpoint")
+    ap.add_argument("--resume-from", type=int, default=None, metavar="STEP",
+                    help="continue runs/<name> from its checkpoint of update STEP instead of the last (implies "
+                         "--resume), e.g. the newest complete one when the last is damaged; the checkpoints "
+                         "past STEP are moved, with a copy of metrics.jsonl, into runs/<name>/superseded/")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--on-nonfinite", choices=["stop", "continue"], default="stop",
                     help="when a seed's loss or parameters become NaN/inf: stop before checkpointing that state "
@@ -63,16 +74,18 @@ def main(argv=None):
                        help="seconds without a heartbeat after which a process counts as dead (default 100)")
     add_config_flags(ap)
     args = ap.parse_args(argv)
+    resume = args.resume or args.resume_from is not None
     try:
         config = build_config(args)
         name = args.name or f"{config.variant}_n{config.num_agents}_s{config.num_seeds}"
         run_dir = f"{args.runs_dir}/{name}"
-        if args.resume:
-            try:  # resume keeps the saved config, with this command line's flags on top
-                config = config_from_args(args, read_config(run_dir).replace(
-                    **({"num_seeds": args.seeds} if args.seeds else {})))
-            except CheckpointError:
-                pass
+        if resume and os.path.exists(f"{run_dir}/config.json"):  # else --resume starts the run
+            # resume keeps the saved config, with this command line's flags on top
+            config = config_from_args(args, read_config(run_dir, complete=True).replace(
+                **({"num_seeds": args.seeds} if args.seeds else {})))
+    except CheckpointError as e:  # the run directory's fault, not the command line's: no usage
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     except ValueError as e:
         ap.error(str(e))
     distributed = args.distributed or args.coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS")
@@ -95,8 +108,8 @@ def main(argv=None):
               f"{getattr(dev, 'device_kind', dev.platform)}{layout}", flush=True)
     t0 = time.perf_counter()
     try:
-        _, rows = train_run(config, run_dir, resume=args.resume, progress=not args.no_progress,
-                            on_nonfinite=args.on_nonfinite)
+        _, rows = train_run(config, run_dir, resume=resume, progress=not args.no_progress,
+                            on_nonfinite=args.on_nonfinite, resume_from=args.resume_from)
     except (dist.StartupError, CheckpointError, NonFiniteError) as e:
         # raised by every process alike at start-up, so the normal exit's shutdown barrier passes
         print(f"error: {e}", file=sys.stderr)

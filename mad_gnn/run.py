@@ -194,6 +194,27 @@ def programs(config: TrainConfig, progress: bool = False, compiler_options: Opti
     return _programs(_program_key(config), progress, options)
 
 
+def _resume_step(run_dir: pathlib.Path, like, resume_from: Optional[int]) -> int:
+    """The checkpoint a resume starts from, verified whole against ``like``: ``resume_from`` or
+    the latest. A damaged one raises ``DamagedCheckpointError`` naming it and the newest complete
+    checkpoint before it (the one to pass as ``resume_from``)."""
+    steps = ckpt.all_steps(run_dir)
+    if resume_from is not None and resume_from not in steps:
+        raise ckpt.CheckpointError(f"{run_dir} has no complete checkpoint {resume_from} to resume from "
+                                   f"(complete: {', '.join(map(str, steps)) if steps else 'none'})")
+    step = steps[-1] if resume_from is None else resume_from
+    try:
+        ckpt.verify(run_dir, step, like)
+    except ckpt.DamagedCheckpointError as e:
+        older = ckpt.newest_complete(run_dir, like, before=step)
+        hint = ("no earlier checkpoint is complete" if older is None else
+                f"the newest complete checkpoint is {older}: resume from it with --resume-from {older} "
+                f"(resume_from={older})")
+        raise ckpt.DamagedCheckpointError(run_dir, step, f"{e.what}; {hint}; nothing in the run directory "
+                                                         "was changed") from None
+    return step
+
+
 class NonFiniteError(RuntimeError):
     """A seed's loss or parameters became NaN/inf; the run stopped before checkpointing that state."""
 
@@ -201,8 +222,14 @@ class NonFiniteError(RuntimeError):
 def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool = True,
               num_agents: Optional[np.ndarray] = None, log: Callable[[str], None] = print,
               stop_after_updates: Optional[int] = None, on_nonfinite: str = "stop",
-              compiler_options: Optional[dict] = None):
+              compiler_options: Optional[dict] = None, resume_from: Optional[int] = None):
     """Train ``config.num_seeds`` seeds (one program), checkpointing into ``run_dir``.
+
+    ``resume``: continue from the latest checkpoint, which must be whole: a damaged one (a file cut
+    short, missing or unreadable) raises ``checkpoint.DamagedCheckpointError`` naming it and the
+    newest complete one, and nothing in ``run_dir`` changes. ``resume_from``: continue from the
+    checkpoint of this update instead (implies ``resume``); the checkpoints after it are moved,
+    with a copy of metrics.jsonl, into ``run_dir/superseded/`` (``checkpoint.set_aside``), never deleted.
 
     ``num_agents``: optional per-seed team sizes (data; default ``config.num_agents`` for all).
     ``stop_after_updates``: stop after this many updates in total (for tests of resume).
@@ -225,18 +252,22 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
     n = np.full((S,), config.num_agents, np.int32) if num_agents is None else np.asarray(num_agents, np.int32)
     if n.shape != (S,) or int(n.max()) > config.env.max_agents or int(n.min()) < 1:
         raise ValueError(f"num_agents must hold {S} team sizes in [1, env.max_agents={config.env.max_agents}], got {n}")
+    resume = resume or resume_from is not None
     existing = ckpt.latest_step(run_dir)
     if multi:  # before anything is written or compiled: every process must be about to run the same thing
         dist.check_agreement(
-            {**config.to_flat(), "run_dir": str(run_dir), "resume": resume, "num_agents": n.tolist(), "stop_after_updates": stop_after_updates, "latest checkpoint": existing, "on_nonfinite": on_nonfinite},
+            {**config.to_flat(), "run_dir": str(run_dir), "resume": resume, "resume_from": resume_from, "num_agents": n.tolist(), "stop_after_updates": stop_after_updates, "latest checkpoint": existing, "on_nonfinite": on_nonfinite},
             hints={"latest checkpoint": "the run directory must be on a filesystem every host shares",
                    "run_dir": "give every process the same --runs-dir and --name"})
         dist.check_shared_dir(run_dir)  # a fresh run too, before anything is written into it
     if existing is not None and not resume:
         raise ckpt.CheckpointError(f"{run_dir} already holds checkpoints (latest update {existing}); "
                                    "pass resume=True (--resume) to continue it, or choose another run name")
+    if resume_from is not None and existing is None:
+        raise ckpt.CheckpointError(f"no complete checkpoint in {run_dir / 'checkpoints'} to resume from "
+                                   f"(resume_from={resume_from})")
     if existing is not None:
-        ckpt.check_compatible(ckpt.read_config(run_dir), config)
+        ckpt.check_compatible(ckpt.read_config(run_dir, complete=True), config)
     try:
         sharding = seed_sharding(S)
     except ValueError as e:
@@ -256,18 +287,31 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
         keys, n, run_ids = (dist.global_array(x, sharding) for x in (keys, n, run_ids))
     else:  # device arrays, as a sweep calling ``programs`` passes them: numpy inputs compile the segment again
         keys, n, run_ids = jnp.asarray(keys), jnp.asarray(n), jnp.asarray(run_ids, jnp.int32)
+    start, logged = 0, []
+    if existing is not None:  # refused before anything compiles or is written
+        start = _resume_step(run_dir, jax.eval_shape(init, keys, n), resume_from)
+        logged = ckpt.read_metrics(run_dir, fields=("update", "seed"))
+        later = [s for s in ckpt.all_steps(run_dir) if s > start]
+        what = "the moving aside of the checkpoints past the resumed one"
+        if multi and resume_from is not None:  # every process has looked before process 0 moves them
+            dist.gather(np.zeros(1, np.uint8), what)
+        if later and primary:
+            aside = ckpt.set_aside(run_dir, later, start)
+            say(f"moved checkpoint(s) {', '.join(map(str, later))}, past update {start}, and a copy of "
+                f"metrics.jsonl to {aside}")
+        if multi and resume_from is not None:  # and every process saves into checkpoints/ as process 0 left it
+            dist.gather(np.zeros(1, np.uint8), what)
     state = init(keys, n)
     if sharding is not None:
         state = jax.device_put(state, sharding)
         say(f"seed axis sharded over {len(jax.devices())} devices"
             + (f" in {jax.process_count()} processes" if multi else ""))
     rows: list[dict] = []
-    start = 0
     if existing is not None:
-        start, state = ckpt.restore(run_dir, state)  # into the shardings of ``state``
+        start, state = ckpt.restore(run_dir, state, start, check=False)  # into the shardings of ``state``; verified above
         if sharding is None:  # orbax returns committed arrays, for which the segment would compile again
             state = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), state)
-        rows = [r for r in ckpt.read_metrics(run_dir) if r["update"] <= start]
+        rows = [r for r in logged if r["update"] <= start]
         if primary:
             ckpt.write_metrics(run_dir, rows)  # drop what a killed segment logged past its checkpoint
         say(f"resumed {run_dir} from update {start}")
