@@ -32,7 +32,8 @@ coordinates), in which the common mode cancels.
 
 Base controller (Assumption 1): droop, ``u_base,i = -k_i omega_i`` with ``k_i = droop * M_i`` (a
 common per-unit droop on each machine's base; ratings, and so gains, scale with inertia). With D, k
-> 0 the linearised grid is exponentially stable in the error coordinates (every mode is damped).
+> 0 (and the equilibrium's line angles under pi/2) the linearised grid is exponentially stable in
+the error coordinates: every mode but the common angle, which they remove, is damped.
 
 Disturbance reconstruction (Corollary 1's w): ``obs.disturbance = x_t - f_nom(x_{t-1}, u_{t-1})``
 in absolute coordinates (each bus's residual is local: f_nom at bus i reads its neighbours only),
@@ -103,7 +104,7 @@ NEWTON_ITERATIONS = 20  # the tripped grid's equilibrium (quadratic convergence 
 # parameters
 
 # What a physical constant may be; anything else in a leaf is a placeholder that JAX put there.
-_VALUE_TYPES = (int, float, np.number, np.ndarray, jax.Array, str, list)
+_VALUE_TYPES = (int, float, np.number, np.ndarray, jax.Array, str)
 
 
 def _all(pred):
@@ -223,6 +224,8 @@ class PowerGridParams:
             check(f, _all(lambda x: (x >= 0) & (x <= 1)), "must be a probability in [0, 1]")
         for f in ("inertia_range", "damping_range", "susceptance_range"):
             check(f, _range_ok(lambda lo: lo > 0), "must be (low, high) with 0 < low <= high")
+        v = self.link_drop_symmetric
+        need(not isinstance(v, (int, float, str)) or isinstance(v, bool), "link_drop_symmetric", "must be a bool")
 
     def _check_fixed_grid(self, need):
         if self.instance == "ieee39":
