@@ -4,9 +4,10 @@ model that does not match, and leaves every file as it was (sha256 before and af
 whose latest checkpoint is damaged names the newest complete one, which ``--resume-from``
 continues; a run killed inside a checkpoint's write resumes from the last complete one.
 
-One tiny run (3 updates, a checkpoint after each) is trained once for the module, through
-``experiments.train``; the tests damage copies of it. The commands run in-process (``main(argv)``)
-except where a real process is the point: the kill, and orbax's shutdown noise."""
+One tiny run (2 updates, a checkpoint after each) is trained once for the module, through
+``experiments.train``: a process SIGKILLed inside its write of checkpoint 2, then resumed in this
+one. The tests damage copies of it. The commands run in-process (``main(argv)``) except where a
+real process is the point: the kill, and orbax's shutdown noise."""
 import contextlib
 import hashlib
 import io
@@ -30,9 +31,9 @@ from mad_gnn.run import load_run
 
 ROOT = pathlib.Path(__file__).parents[1]
 SHIPPED = ROOT / "experiments" / "checkpoints" / "mad_gnn_n5"
-# N=2 without obstacles, 2 episodes per update, one gradient step, 3 updates of one seed
+# N=2 without obstacles, 2 episodes per update, one gradient step, 2 updates of one seed
 TINY = ["--n", "2", "--env.num-obstacles", "0", "--num-envs", "2", "--num-minibatches", "1", "--update-epochs", "1",
-        "--total-env-steps", str(2 * 25 * 3), "--checkpoint-every", "1", "--no-progress"]
+        "--total-env-steps", str(2 * 25 * 2), "--checkpoint-every", "1", "--no-progress"]
 
 
 def digest(run: pathlib.Path) -> dict:
@@ -61,15 +62,63 @@ def assert_one_error_line(err: str, *words: str) -> str:
     return lines[0]
 
 
+# The training process, killed inside orbax's write of checkpoint 2: all of it is written into
+# its temporary directory, whose rename into checkpoints/2 (the commit) never comes.
+KILLED_IN_WRITE = textwrap.dedent("""
+    import pathlib, sys, time
+    from orbax.checkpoint._src.path import atomicity
+
+    finalize = atomicity.AtomicRenameTemporaryPath.finalize
+
+    async def pause_before_the_commit_of_2(self, *args, **kwargs):
+        if self.get_final().name == "2":
+            pathlib.Path(sys.argv[1]).write_text(str(self.get()))
+            time.sleep(600)
+        return await finalize(self, *args, **kwargs)
+
+    atomicity.AtomicRenameTemporaryPath.finalize = pause_before_the_commit_of_2
+    from experiments import train
+    sys.exit(train.main(sys.argv[2:]))
+""")
+
+
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory) -> pathlib.Path:
-    """``python -m experiments.train`` of the tiny run: checkpoints 1, 2 and 3."""
+def killed(tmp_path_factory) -> tuple[pathlib.Path, pathlib.Path]:
+    """``python -m experiments.train`` of the tiny run, SIGKILLed inside its write of checkpoint 2:
+    (the run directory, checkpoint 2's temporary directory)."""
+    runs = tmp_path_factory.mktemp("killed")
+    marker = runs / "writing"
+    with open(runs / "stderr", "w") as stderr:
+        proc = subprocess.Popen([sys.executable, "-c", KILLED_IN_WRITE, str(marker)] + TINY +
+                                ["--runs-dir", str(runs), "--name", "tiny"], cwd=ROOT,
+                                stdout=subprocess.DEVNULL, stderr=stderr)
+    try:
+        deadline = time.monotonic() + 300
+        while not marker.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert marker.exists(), (runs / "stderr").read_text()[-3000:] or "no write of checkpoint 2 in 300 s"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    return runs / "tiny", pathlib.Path(marker.read_text())
+
+
+@pytest.fixture(scope="module")
+def resumed(killed, tmp_path_factory) -> tuple[pathlib.Path, str]:
+    """A copy of the killed run, resumed (``--resume``) in this process: (its directory, stdout)."""
     runs = tmp_path_factory.mktemp("runs")
-    with contextlib.redirect_stdout(io.StringIO()):
-        assert train.main(TINY + ["--runs-dir", str(runs), "--name", "tiny"]) == 0
-    run = runs / "tiny"
-    assert ckpt.all_steps(run) == [1, 2, 3]
-    return run
+    shutil.copytree(killed[0], runs / "tiny")
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert train.main(TINY + ["--runs-dir", str(runs), "--name", "tiny", "--resume"]) == 0
+    return runs / "tiny", out.getvalue()
+
+
+@pytest.fixture(scope="module")
+def tiny_run(resumed) -> pathlib.Path:
+    """The tiny run: checkpoints 1 and 2, complete."""
+    assert ckpt.all_steps(resumed[0]) == [1, 2]
+    return resumed[0]
 
 
 def copy(run: pathlib.Path, tmp_path: pathlib.Path, name: str = "copy") -> pathlib.Path:
@@ -130,7 +179,7 @@ def test_a_damaged_config_json_is_named_with_its_field(tiny_run, tmp_path, capsy
 
 
 def _metadata_without_tree(run):
-    path = run / "checkpoints" / "3" / "default" / "_METADATA"
+    path = run / "checkpoints" / "2" / "default" / "_METADATA"
     saved = json.loads(path.read_text())
     path.write_text(json.dumps({"params": {}, "use_ocdbt": saved["use_ocdbt"]}))  # an older orbax's layout
 
@@ -141,17 +190,17 @@ def _other_model(run):
 
 # every way a checkpoint goes wrong: (damage, words of the message; {run} and {file} filled in)
 CHECKPOINT_DAMAGE = {
-    "data_file_truncated": (lambda run: cut(data_file(run, 3), 100),
-                            "checkpoint 3 of {run} is damaged: data file {file} is truncated: 100 bytes, "
+    "data_file_truncated": (lambda run: cut(data_file(run, 2), 100),
+                            "checkpoint 2 of {run} is damaged: data file {file} is truncated: 100 bytes, "
                             "where the checkpoint reads up to byte "),
-    "data_file_missing": (lambda run: data_file(run, 3).unlink(), "checkpoint 3 of {run} is damaged: data file {file} is missing"),
-    "metadata_not_json": (lambda run: cut(run / "checkpoints/3/default/_METADATA", 40),
-                          "checkpoint 3 of {run} is damaged: checkpoints/3/default/_METADATA is not valid JSON ("),
-    "manifest_missing": (lambda run: (run / "checkpoints/3/default/manifest.ocdbt").unlink(),
-                         "checkpoint 3 of {run} is damaged: checkpoints/3/default/manifest.ocdbt is missing"),
-    "older_orbax": (_metadata_without_tree, "checkpoint 3 of {run} was written by an incompatible version of orbax: "
-                                            "checkpoints/3/default/_METADATA has no tree_metadata"),
-    "other_model": (_other_model, "checkpoint 3 of {run} does not match the model its config describes: parameter "
+    "data_file_missing": (lambda run: data_file(run, 2).unlink(), "checkpoint 2 of {run} is damaged: data file {file} is missing"),
+    "metadata_not_json": (lambda run: cut(run / "checkpoints/2/default/_METADATA", 40),
+                          "checkpoint 2 of {run} is damaged: checkpoints/2/default/_METADATA is not valid JSON ("),
+    "manifest_missing": (lambda run: (run / "checkpoints/2/default/manifest.ocdbt").unlink(),
+                         "checkpoint 2 of {run} is damaged: checkpoints/2/default/manifest.ocdbt is missing"),
+    "older_orbax": (_metadata_without_tree, "checkpoint 2 of {run} was written by an incompatible version of orbax: "
+                                            "checkpoints/2/default/_METADATA has no tree_metadata"),
+    "other_model": (_other_model, "checkpoint 2 of {run} does not match the model its config describes: parameter "
                                   "params/actor/direction/gru/"),
     "no_checkpoints": (lambda run: shutil.rmtree(run / "checkpoints"), "no complete checkpoint in {run}/checkpoints"),
 }
@@ -160,7 +209,7 @@ CHECKPOINT_DAMAGE = {
 @pytest.mark.parametrize("damage", CHECKPOINT_DAMAGE, ids=str)
 def test_a_damaged_checkpoint_is_told_apart_from_a_model_that_does_not_match(tiny_run, tmp_path, capsys, damage):
     run = copy(tiny_run, tmp_path)
-    file = data_file(run, 3).relative_to(run).as_posix()
+    file = data_file(run, 2).relative_to(run).as_posix()
     change, words = CHECKPOINT_DAMAGE[damage]
     change(run)
     before = digest(run)
@@ -174,7 +223,7 @@ def test_a_damaged_checkpoint_is_told_apart_from_a_model_that_does_not_match(tin
 @pytest.mark.parametrize("command", ["extract_seed", "gifs", "robustness"])
 def test_every_command_that_reads_a_run_names_the_damaged_file(tiny_run, tmp_path, capsys, command):
     run = copy(tiny_run, tmp_path)
-    file = data_file(run, 3)
+    file = data_file(run, 2)
     cut(file, 100)
     before = digest(run)
     main, argv = {"extract_seed": (extract_seed.main, ["--run", str(run), "--out", str(tmp_path / "seed0")]),
@@ -182,7 +231,7 @@ def test_every_command_that_reads_a_run_names_the_damaged_file(tiny_run, tmp_pat
                   "robustness": (robustness.main, ["--run", str(run), "--ns", "2", "--out", str(tmp_path / "out")])}[command]
     rc, _, err = call(main, argv, capsys)
     assert rc == 2
-    assert_one_error_line(err, f"checkpoint 3 of {run} is damaged: data file {file.relative_to(run).as_posix()} is truncated")
+    assert_one_error_line(err, f"checkpoint 2 of {run} is damaged: data file {file.relative_to(run).as_posix()} is truncated")
     assert digest(run) == before and not (tmp_path / "seed0").exists()
 
 
@@ -190,7 +239,7 @@ def test_a_damaged_metrics_line_is_named_and_a_line_cut_short_by_a_kill_is_not(t
     run = copy(tiny_run, tmp_path)
     lines = (run / "metrics.jsonl").read_text().splitlines(keepends=True)
     (run / "metrics.jsonl").write_text("".join(lines) + lines[-1][:30])  # an append cut short: no newline
-    assert [r["update"] for r in ckpt.read_metrics(run)] == [1, 2, 3]
+    assert [r["update"] for r in ckpt.read_metrics(run)] == [1, 2]
     (run / "metrics.jsonl").write_text(lines[0] + lines[1][:30] + "\n" + "".join(lines[2:]))
     before = digest(run)
     rc, _, err = call(extract_seed.main, ["--run", str(run), "--out", str(tmp_path / "seed0")], capsys)
@@ -202,90 +251,70 @@ def test_a_damaged_metrics_line_is_named_and_a_line_cut_short_by_a_kill_is_not(t
 def test_a_resume_refuses_a_damaged_latest_checkpoint_and_resume_from_continues_from_the_complete_one(
         tiny_run, tmp_path, capsys):
     run = copy(tiny_run, tmp_path)
-    damaged = data_file(run, 3)
+    damaged = data_file(run, 2)
     cut(damaged, 100)
     before = digest(run)
     resume = TINY + ["--runs-dir", str(tmp_path), "--name", "copy"]
     rc, _, err = call(train.main, resume + ["--resume"], capsys)
     assert rc == 2
-    assert_one_error_line(err, f"error: checkpoint 3 of {run} is damaged: data file "
+    assert_one_error_line(err, f"error: checkpoint 2 of {run} is damaged: data file "
                                f"{damaged.relative_to(run).as_posix()} is truncated",
-                          "the newest complete checkpoint is 2: resume from it with --resume-from 2",
+                          "the newest complete checkpoint is 1: resume from it with --resume-from 1",
                           "nothing in the run directory was changed")
     rc, _, err = call(train.main, resume + ["--resume-from", "7"], capsys)
     assert rc == 2
-    assert_one_error_line(err, f"error: {run} has no complete checkpoint 7 to resume from (complete: 1, 2, 3)")
-    rc, _, err = call(train.main, resume + ["--resume-from", "3"], capsys)
+    assert_one_error_line(err, f"error: {run} has no complete checkpoint 7 to resume from (complete: 1, 2)")
+    rc, _, err = call(train.main, resume + ["--resume-from", "2"], capsys)
     assert rc == 2
-    assert_one_error_line(err, f"error: checkpoint 3 of {run} is damaged", "newest complete checkpoint is 2")
+    assert_one_error_line(err, f"error: checkpoint 2 of {run} is damaged", "newest complete checkpoint is 1")
     assert digest(run) == before
 
-    rc, out, err = call(train.main, resume + ["--resume-from", "2"], capsys)
+    rc, out, err = call(train.main, resume + ["--resume-from", "1"], capsys)
     assert rc == 0, err
-    assert f"resumed {run} from update 2" in out and "moved checkpoint(s) 3, past update 2" in out
+    assert f"resumed {run} from update 1" in out and "moved checkpoint(s) 2, past update 1" in out
     # the damaged checkpoint and the metrics as they were are kept, byte for byte, under superseded/
     (aside,) = (run / "superseded").iterdir()
-    assert aside.name.startswith("resume_from_2_")
+    assert aside.name.startswith("resume_from_1_")
     kept = digest(aside)
     assert kept["metrics.jsonl"] == before["metrics.jsonl"]
-    assert {k: v for k, v in kept.items() if k.startswith("checkpoints/3")} == \
-        {k: v for k, v in before.items() if k.startswith("checkpoints/3")}
-    assert {k: v for k, v in digest(run).items() if k.startswith(("checkpoints/1", "checkpoints/2"))} == \
-        {k: v for k, v in before.items() if k.startswith(("checkpoints/1", "checkpoints/2"))}
-    # update 3 trained again from checkpoint 2 is the run's own update 3, bit for bit
+    assert {k: v for k, v in kept.items() if k.startswith("checkpoints/2")} == \
+        {k: v for k, v in before.items() if k.startswith("checkpoints/2")}
+    assert {k: v for k, v in digest(run).items() if k.startswith("checkpoints/1")} == \
+        {k: v for k, v in before.items() if k.startswith("checkpoints/1")}
+    # update 2 trained again from checkpoint 1 is the run's own update 2, bit for bit
     _, state, step = load_run(run)
     _, want, _ = load_run(tiny_run)
-    assert step == 3
+    assert step == 2
     jax.tree.map(np.testing.assert_array_equal, state, want)
-    assert [(r["update"], r["seed"]) for r in ckpt.read_metrics(run)] == [(1, 0), (2, 0), (3, 0)]
+    assert [(r["update"], r["seed"]) for r in ckpt.read_metrics(run)] == [(1, 0), (2, 0)]
 
 
-# The training process, killed inside orbax's write of checkpoint 3: everything of it is written
-# into its temporary directory, whose rename into checkpoints/3 (the commit) never comes.
-KILLED_IN_WRITE = textwrap.dedent("""
-    import pathlib, sys, time
-    from orbax.checkpoint._src.path import atomicity
+def test_a_run_killed_inside_a_checkpoint_write_resumes_from_the_last_complete_one(killed, resumed):
+    """The killed process had written all of checkpoint 2 but its commit: orbax sees 1 alone, the
+    resume continues from 1 (dropping the metrics line the killed process logged for update 2),
+    writes 2 anew in place of the temporary directory, and lands on the state the killed process
+    was writing, bit for bit."""
+    import orbax.checkpoint as ocp
 
-    finalize = atomicity.AtomicRenameTemporaryPath.finalize
+    from mad_gnn.run import _state_shapes
 
-    async def pause_before_the_commit_of_3(self, *args, **kwargs):
-        if self.get_final().name == "3":
-            pathlib.Path(sys.argv[1]).write_text(str(self.get()))
-            time.sleep(600)
-        return await finalize(self, *args, **kwargs)
+    run, tmp = killed
+    assert tmp.parent == run / "checkpoints" and tmp.name.startswith("2.") and (tmp / "default" / "_METADATA").exists()
+    assert ckpt.all_steps(run) == [1] and ckpt.latest_step(run) == 1
+    logged = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["update"] for r in logged] == [1, 2]
+    config = ckpt.read_config(run, complete=True)
+    with ocp.Checkpointer(ocp.StandardCheckpointHandler()) as checkpointer:  # what the killed process wrote
+        written = checkpointer.restore(tmp / "default", args=ocp.args.StandardRestore(_state_shapes(config)))
 
-    atomicity.AtomicRenameTemporaryPath.finalize = pause_before_the_commit_of_3
-    from experiments import train
-    sys.exit(train.main(sys.argv[2:]))
-""")
-
-
-def test_a_run_killed_inside_a_checkpoint_write_resumes_from_the_last_complete_one(tiny_run, tmp_path, capsys):
-    marker = tmp_path / "writing"
-    argv = TINY + ["--runs-dir", str(tmp_path), "--name", "killed"]
-    with open(tmp_path / "stderr", "w") as stderr:
-        proc = subprocess.Popen([sys.executable, "-c", KILLED_IN_WRITE, str(marker)] + argv, cwd=ROOT,
-                                stdout=subprocess.DEVNULL, stderr=stderr)
-    try:
-        deadline = time.monotonic() + 300
-        while not marker.exists() and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert marker.exists(), (tmp_path / "stderr").read_text()[-3000:] or "no write of checkpoint 3 in 300 s"
-    finally:
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait()
-    run = tmp_path / "killed"
-    tmp = pathlib.Path(marker.read_text())
-    assert tmp.parent == run / "checkpoints" and tmp.name.startswith("3.") and (tmp / "default").is_dir()
-    assert ckpt.all_steps(run) == [1, 2]
-    rc, out, err = call(train.main, argv + ["--resume"], capsys)
-    assert rc == 0, err
-    assert f"resumed {run} from update 2" in out
-    assert ckpt.all_steps(run) == [1, 2, 3] and not tmp.exists()
-    _, state, _ = load_run(run)
-    _, want, _ = load_run(tiny_run)
-    jax.tree.map(np.testing.assert_array_equal, state, want)
-    assert [(r["update"], r["seed"]) for r in ckpt.read_metrics(run)] == [(1, 0), (2, 0), (3, 0)]
+    again, out = resumed
+    assert f"resumed {again} from update 1" in out
+    assert ckpt.all_steps(again) == [1, 2] and not any(p.name.startswith("2.") for p in (again / "checkpoints").iterdir())
+    _, state, _ = load_run(again)
+    jax.tree.map(np.testing.assert_array_equal, jax.tree.map(np.asarray, written), state)
+    rows = ckpt.read_metrics(again)
+    strip = lambda r: {k: v for k, v in r.items() if k != "wall_time"}  # noqa: E731
+    assert [strip(r) for r in rows] == [strip(r) for r in logged]
 
 
 def test_the_command_line_prints_one_line_and_no_shutdown_noise(tmp_path):
