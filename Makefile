@@ -7,6 +7,8 @@ RUN    := JAX_PLATFORMS=$${JAX_PLATFORMS:-cpu} $(BIN)/python
 
 N      ?= 5
 SEEDS  ?= 1
+# the network system trained on (envs.registry): navigation (the paper's) or power_grid
+SYSTEM ?= navigation
 ARGS   ?=
 RUN_DIR ?= runs/mad_gnn_n5_s1
 EVAL_N ?= 5 7 10 20 50
@@ -16,7 +18,7 @@ EPISODES ?= 100
 
 help:
 	@echo "make test          create .venv if needed, install, run the test suite on the CPU"
-	@echo "make train N=5     train the MAD-GNN policy (SEEDS=, ARGS='--key value ...')"
+	@echo "make train N=5     train the MAD-GNN policy (SYSTEM=power_grid, SEEDS=, ARGS='--key value ...')"
 	@echo "make sweep N=5     the 4 variants x 5 seeds of the training-curve figure"
 	@echo "make evaluate RUN_DIR=runs/<name>   evaluate a run at N = EVAL_N (default 5 7 10 20 50)"
 	@echo "make bench-env     env steps/s table, writes experiments/results/bench_env.json"
@@ -48,7 +50,7 @@ test-slow: $(STAMP)
 	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -m slow
 
 train: $(STAMP)
-	$(RUN) -m experiments.train --n $(N) --seeds $(SEEDS) $(ARGS)
+	$(RUN) -m experiments.train --system $(SYSTEM) --n $(N) --seeds $(SEEDS) $(ARGS)
 
 bench-env: $(STAMP)
 	$(RUN) -m experiments.bench_env $(ARGS)

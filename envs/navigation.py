@@ -1,4 +1,4 @@
-"""The InforMARL navigation scenario as pure JAX functions over padded, immutable state.
+"""The InforMARL navigation scenario: a ``NetworkSystem`` (``envs.system``) in pure JAX.
 
 N agents (point masses) move to their own goals among static obstacles. The network system of
 the paper (eq. 1, ``x_t = f(x_{t-1}, u_{t-1}) + w_t``) is written here in *error coordinates*
@@ -10,12 +10,19 @@ every team size up to ``max_agents`` under ``vmap``. Entities are ordered
 ``[agents (A), goals (A), obstacles (M)]``, E = 2A + M. Padded agents and their goals are inert:
 they never move, collide, earn reward or appear in any graph.
 
-Graph form. The GNNs of ``mad_gnn`` consume the *dense* form: an ``(E, E)`` boolean adjacency
-and an ``(E, E)`` distance matrix, stored once per environment (they do not depend on the ego
-agent), with the entity features ``(E, 7)``; the per-ego node features ``(A, E, 7)`` are a
-derived view, ``Observation.node_feats``. Dense masked attention over <= ~100 nodes is
-far faster on CPU and GPU than edge-list segment ops; ``to_graphs_tuple`` gives the equivalent
-padded ``jraph.GraphsTuple`` for library users.
+Graph form (``envs.system.GraphObs``). The GNNs of ``mad_gnn`` consume the *dense* form: an
+``(E, E)`` boolean adjacency and the ``(E, E, 1)`` edge distances, stored once per environment
+(they do not depend on the ego agent), with the entity features ``nodes (E, 6) = [v, p, g]``
+(a landmark's "goal" is its own position) and their types. A message ``j -> i`` reads
+``nodes[j] - frame[i]`` with ``frame = [v_i, p_i, p_i]``: the sender in the receiver's frame,
+``[v_j - v_i, p_j - p_i, g_j - p_i]``; for an agent receiver exactly its ego graph
+(``GraphObs.ego_nodes``, the reference's ``node_obs``). Dense masked attention over <= ~100
+nodes is far faster on CPU and GPU than edge-list segment ops; ``to_graphs_tuple`` gives the
+equivalent padded ``jraph.GraphsTuple`` for library users.
+
+API (gymnax order, observation first): ``obs, state = reset(key, params, num_agents)``,
+``obs, state, rewards, done, info = step(key, state, action, params)``; ``Navigation()`` is the
+same as a ``NetworkSystem`` object.
 
 Order of operations in ``step`` (matching the original numpy implementation):
   1. force = sensitivity * u + contact forces (softplus penetration between colliding entities);
@@ -24,7 +31,7 @@ Order of operations in ``step`` (matching the original numpy implementation):
   4. rewards, collisions and observations are computed on the new state.
 
 Communication faults (``EnvParams.comm_radius``, ``link_drop_prob``) act on the graph the policy
-sees (``Observation.adj``), never on the physics: the paper's support matrix ``S_c`` changes
+sees (``GraphObs.adj``), never on the physics: the paper's support matrix ``S_c`` changes
 (Theorem 2's ``Delta S``), the plant does not. Dropped links are drawn from a key derived from
 the key ``reset``/``step`` receive (``link_key``), so the functions stay pure.
 """
@@ -38,30 +45,34 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from envs.system import GraphObs, NetworkSystem, SystemSpec, check_field, is_concrete as _is_concrete
+
 AGENT, GOAL, OBSTACLE = 0, 1, 2
+NUM_TYPES = 3
+ACTION_DIM = 2  # a force direction in the plane
 OBS_DIM = 6  # [v, p, g - p]
-NODE_DIM = 7  # [v_j - v_i, p_j - p_i, g_j - p_i, type_j]
+NODE_DIM = 6  # [v, p, g] of every entity (its type is GraphObs.node_type)
+EDGE_DIM = 1  # the distance
 DIST_DIM = 4  # [p - g, v]
 
 
-def _is_concrete(x) -> bool:
-    try:
-        np.asarray(x)
-        return True
-    except Exception:  # noqa: BLE001 - tracers raise several error types
-        return False
+def _static(default):
+    return struct.field(pytree_node=False, default=default)
 
 
-@dataclasses.dataclass(frozen=True)
+@struct.dataclass
 class EnvParams:
     """Every constant of the scenario; reference values are the defaults.
 
-    Frozen and hashable: pass it as a static argument or close over it. ``nominal_*`` fields set
+    A pytree: the sizes (``max_agents``, ``num_obstacles``, ``episode_length``,
+    ``placement_candidates``, ``link_drop_symmetric``) are static, the physical constants are
+    leaves, so a sweep over, e.g., ``nominal_mass`` is a ``vmap`` over a stacked ``EnvParams``. With
+    Python numbers it is also hashable (a static jit argument). ``nominal_*`` fields set
     the *model* that the disturbance observer uses (paper, Theorem 1: ``w_t = x_t - f(x_{t-1},
     u_{t-1})``); ``None`` means "same as the simulated physics". Setting them apart from
     ``mass``/``damping``/``sensitivity`` simulates model mismatch.
 
-    The communication graph (``Observation.adj``, the paper's ``G_c``) links two active entities
+    The communication graph (``GraphObs.adj``, the paper's ``G_c``) links two active entities
     closer than ``comm_radius`` (``edge_radius`` in run directories saved before the rename;
     ``mad_gnn.checkpoint.read_config`` maps it). With ``link_drop_prob = p > 0`` every link is
     dropped independently with probability p at every step (both directions together when
@@ -69,8 +80,8 @@ class EnvParams:
     training and evaluation: the policy's parameters do not depend on the graph.
     """
 
-    max_agents: int = 5
-    num_obstacles: int = 3
+    max_agents: int = _static(5)
+    num_obstacles: int = _static(3)
     world_size: float = 1.0  # world is [-world_size, world_size]^2
     spawn_fraction: float = 0.8  # goals and obstacles are drawn in this fraction of the world
     agent_radius: float = 0.05
@@ -86,13 +97,13 @@ class EnvParams:
     goal_threshold: float = 0.05  # "inside the goal" when ||p - g|| < goal_threshold
     goal_reward: float = 5.0
     collision_penalty: float = 5.0
-    episode_length: int = 25
+    episode_length: int = _static(25)
     comm_radius: float = 1.0  # communication radius of G_c
     link_drop_prob: float = 0.0  # probability that a link is down at a step
-    link_drop_symmetric: bool = True  # a dropped link is dropped in both directions
+    link_drop_symmetric: bool = _static(True)  # a dropped link is dropped in both directions
     disturbance_std: float = 0.1
     disturbance_decay: float = 0.1
-    placement_candidates: int = 64  # bounded rejection sampling at reset
+    placement_candidates: int = _static(64)  # bounded rejection sampling at reset
     nominal_mass: float | None = None
     nominal_damping: float | None = None
     nominal_sensitivity: float | None = None
@@ -109,26 +120,24 @@ class EnvParams:
         need(self.num_obstacles >= 0, "num_obstacles", "must be >= 0")
         need(self.episode_length >= 1, "episode_length", "must be >= 1")
         need(self.placement_candidates >= 1, "placement_candidates", "must be >= 1")
+        need(isinstance(self.link_drop_symmetric, (bool, np.bool_)), "link_drop_symmetric", "must be a bool")
+        # the leaves are checked where they are concrete (a vmapped sweep checks its values when made)
         positive = ("world_size", "agent_radius", "goal_radius", "obstacle_radius", "mass", "dt",
                     "max_speed", "contact_margin", "comm_radius")
         for name in positive:
-            v = getattr(self, name)
-            need(isinstance(v, (int, float)) and np.isfinite(v) and v > 0, name, "must be a finite number > 0")
+            check_field(self, name, lambda v: _numbers(v) and np.all(v > 0), "must be a finite number > 0")
         nonneg = ("damping", "sensitivity", "contact_force", "goal_threshold", "disturbance_std",
                   "disturbance_decay", "goal_reward", "collision_penalty")
         for name in nonneg:
-            v = getattr(self, name)
-            need(isinstance(v, (int, float)) and np.isfinite(v) and v >= 0, name, "must be a finite number >= 0")
-        need(self.damping <= 1, "damping", "must be in [0, 1]")
-        need(0 < self.spawn_fraction <= 1, "spawn_fraction", "must be in (0, 1]")
-        p = self.link_drop_prob
-        need(isinstance(p, (int, float, np.floating)) and not isinstance(p, bool) and np.isfinite(p) and 0 <= p <= 1,
-             "link_drop_prob", "must be a number in [0, 1]")
-        need(isinstance(self.link_drop_symmetric, (bool, np.bool_)), "link_drop_symmetric", "must be a bool")
+            check_field(self, name, lambda v: _numbers(v) and np.all(v >= 0), "must be a finite number >= 0")
+        check_field(self, "damping", lambda v: np.all(np.asarray(v) <= 1), "must be in [0, 1]")
+        check_field(self, "spawn_fraction", lambda v: _numbers(v) and np.all((0 < v) & (v <= 1)), "must be in (0, 1]")
+        check_field(self, "link_drop_prob", lambda v: _numbers(v) and np.all((0 <= v) & (v <= 1)),
+                    "must be a number in [0, 1]")
         for name in ("nominal_mass", "nominal_damping", "nominal_sensitivity"):
-            v = getattr(self, name)
-            need(v is None or (np.isfinite(v) and v >= 0 and (name != "nominal_mass" or v > 0)),
-                 name, "must be None or a finite number >= 0 (> 0 for mass)")
+            check_field(self, name, lambda v, name=name: _numbers(v) and np.all(v >= 0)
+                        and (name != "nominal_mass" or np.all(v > 0)),
+                        "must be None or a finite number >= 0 (> 0 for mass)")
 
     @property
     def num_entities(self) -> int:
@@ -147,8 +156,19 @@ class EnvParams:
 
     @property
     def has_model_mismatch(self) -> bool:
+        """Static: whether ``step`` reconstructs the disturbance with a model of its own. A ``None``
+        nominal field is the plant's value; a traced one (a sweep) always counts as a mismatch."""
         n = self.nominal
-        return (n.mass, n.damping, n.sensitivity) != (self.mass, self.damping, self.sensitivity)
+        pairs = ((n.mass, self.mass), (n.damping, self.damping), (n.sensitivity, self.sensitivity))
+        if not all(_is_concrete(a) and _is_concrete(b) for a, b in pairs):
+            return True
+        return any(bool(np.any(np.asarray(a) != np.asarray(b))) for a, b in pairs)
+
+
+def _numbers(v) -> bool:
+    """A real number (or array of them), finite: not a bool, a string or None."""
+    a = np.asarray(v)
+    return a.dtype.kind in "iuf" and not isinstance(v, (bool, np.bool_)) and bool(np.all(np.isfinite(a)))
 
 
 @struct.dataclass
@@ -164,40 +184,6 @@ class EnvState:
     @property
     def agent_mask(self) -> jax.Array:
         return jnp.arange(self.agent_pos.shape[-2]) < self.num_agents[..., None]
-
-
-@struct.dataclass
-class Observation:
-    """What the policy sees of one environment (A = max_agents, E = 2A + M).
-
-    Everything here is stored once per environment. The per-ego node features of the paper's
-    communication graph are a derived view (``node_feats``): they are the entity features
-    shifted into agent i's frame, so storing them would cost A times the memory for no
-    information (and dominated the step time when it was stored).
-    """
-
-    agent_obs: jax.Array  # (A, 6)    [v_i, p_i, g_i - p_i]
-    entity_feats: jax.Array  # (E, 7) [v_j, p_j, g_j, type_j] in world frame, 0 for inactive entities
-    entity_type: jax.Array  # (E,) int32
-    edge_dist: jax.Array  # (E, E) pairwise distance on edges, 0 elsewhere
-    adj: jax.Array  # (E, E) bool, 0 < d < comm_radius between active entities, minus dropped links
-    entity_mask: jax.Array  # (E,) bool
-    agent_mask: jax.Array  # (A,) bool
-    disturbance: jax.Array  # (A, 4) w_t = e_t - f_nom(e_{t-1}, u_{t-1}), w_0 = e_0
-    t: jax.Array  # () int32
-
-    @property
-    def ego_offset(self) -> jax.Array:
-        """(A, 7): what agent i subtracts from every entity feature, [v_i, p_i, p_i, 0]."""
-        v, p = self.agent_obs[..., 0:2], self.agent_obs[..., 2:4]
-        return jnp.concatenate([v, p, p, jnp.zeros_like(v[..., :1])], axis=-1)
-
-    @property
-    def node_feats(self) -> jax.Array:
-        """(A, E, 7) ego graph of agent i: ``[v_j - v_i, p_j - p_i, g_j - p_i, type_j]``, zero on
-        inactive entities and for inactive egos (as recorded by the reference)."""
-        mask = self.agent_mask[..., :, None, None] & self.entity_mask[..., None, :, None]
-        return jnp.where(mask, self.entity_feats[..., None, :, :] - self.ego_offset[..., :, None, :], 0.0)
 
 
 @struct.dataclass
@@ -235,14 +221,7 @@ def _pairwise(a: jax.Array, b: jax.Array) -> tuple[jax.Array, jax.Array, jax.Arr
 
 
 def _check_num_agents(num_agents, params: EnvParams):
-    if _is_concrete(num_agents):
-        n = np.asarray(num_agents)
-        if n.ndim != 0 or not np.issubdtype(n.dtype, np.integer):
-            raise ValueError(f"num_agents must be an integer scalar, got {num_agents!r}")
-        if not 1 <= int(n) <= params.max_agents:
-            raise ValueError(f"num_agents must be in [1, max_agents={params.max_agents}], got {int(n)}")
-    # A traced value cannot be checked here; it is clipped into [1, max_agents].
-    return jnp.clip(jnp.asarray(num_agents, jnp.int32), 1, params.max_agents)
+    return NetworkSystem.check_num_agents(None, num_agents, params)
 
 
 # --------------------------------------------------------------------------------------------
@@ -275,7 +254,7 @@ def _place(key, count, half_width, radius, fixed_pos, fixed_radius, fixed_mask, 
     return pos
 
 
-def reset(key: jax.Array, params: EnvParams, num_agents) -> tuple[EnvState, Observation]:
+def reset(key: jax.Array, params: EnvParams, num_agents) -> tuple[GraphObs, EnvState]:
     """Sample an episode start as the reference does.
 
     1. obstacles uniform in ``spawn_fraction`` of the world;
@@ -298,7 +277,7 @@ def reset(key: jax.Array, params: EnvParams, num_agents) -> tuple[EnvState, Obse
 
 
 def reset_to(params: EnvParams, agent_pos, goal_pos, obstacle_pos, num_agents=None,
-             key: jax.Array | None = None) -> tuple[EnvState, Observation]:
+             key: jax.Array | None = None) -> tuple[GraphObs, EnvState]:
     """A state from given positions, with zero velocities.
 
     ``agent_pos`` and ``goal_pos`` are ``(N, 2)`` with N <= max_agents (padded here), or, when
@@ -336,7 +315,7 @@ def _initial_state(params, agent_pos, goal_pos, obstacle_pos, n, key=None):
     w0 = jnp.concatenate([agent_pos - goal_pos, vel], axis=-1) * mask  # w_0 = e_0
     state = EnvState(agent_pos=agent_pos, agent_vel=vel, goal_pos=goal_pos, obstacle_pos=obstacle_pos,
                      num_agents=jnp.asarray(n, jnp.int32), t=jnp.zeros((), jnp.int32), disturbance=w0)
-    return state, observe(state, params, _graph_key(key, params))
+    return observe(state, params, _graph_key(key, params)), state
 
 
 # --------------------------------------------------------------------------------------------
@@ -398,8 +377,8 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams, 
       disturbance: ``None`` samples the decaying process; an ``(max_agents, 4)`` array
         ``[dp, dv]`` is injected exactly.
 
-    Returns ``(state, obs, rewards (A,), team_reward (), done (), info)``. Every agent's reward is
-    its own; the team reward (their sum) is what the paper's agents share.
+    Returns ``(obs, state, rewards (A,), done (), info)``. Every agent's reward is its own; the
+    team reward (their sum) is what the paper's agents share.
     """
     A = params.max_agents
     action = jnp.asarray(action)
@@ -430,7 +409,7 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams, 
     rewards, info = _rewards(params, new_state)
     info = info.replace(nonfinite_action=nonfinite & mask)
     done = t >= params.episode_length
-    return new_state, observe(new_state, params, _graph_key(key, params)), rewards, rewards.sum(), done, info
+    return observe(new_state, params, _graph_key(key, params)), new_state, rewards, done, info
 
 
 def _rewards(params: EnvParams, state: EnvState) -> tuple[jax.Array, StepInfo]:
@@ -480,7 +459,9 @@ def link_key(key: jax.Array) -> jax.Array:
 
 
 def _graph_key(key, params: EnvParams):
-    return link_key(key) if key is not None and params.link_drop_prob > 0 else None
+    p = params.link_drop_prob
+    may_drop = not _is_concrete(p) or float(np.max(np.asarray(p))) > 0  # a traced probability (a sweep) may be > 0
+    return link_key(key) if key is not None and may_drop else None
 
 
 def dropped_links(key: jax.Array, num_entities: int, prob, symmetric=True) -> jax.Array:
@@ -511,7 +492,7 @@ def communication_graph(pos: jax.Array, entity_mask: jax.Array, comm_radius, lin
     return adj, jnp.where(adj, dist, 0.0)
 
 
-def observe(state: EnvState, params: EnvParams, key: jax.Array | None = None) -> Observation:
+def observe(state: EnvState, params: EnvParams, key: jax.Array | None = None) -> GraphObs:
     """Observation of every agent, and the ego-independent graph of the environment.
 
     ``key`` draws the dropped links (``link_key`` of the reset/step key); only needed when
@@ -519,14 +500,31 @@ def observe(state: EnvState, params: EnvParams, key: jax.Array | None = None) ->
     """
     mask = state.agent_mask
     pos, vel, goal, etype, emask = entity_arrays(state, params)
-    feats = jnp.concatenate([vel, pos, goal, etype.astype(pos.dtype)[:, None]], axis=-1)
+    feats = jnp.where(emask[:, None], jnp.concatenate([vel, pos, goal], axis=-1), 0.0)
     adj, edge_dist = communication_graph(pos, emask, params.comm_radius, params.link_drop_prob, key,
                                          params.link_drop_symmetric)
     agent_obs = jnp.concatenate([state.agent_vel, state.agent_pos, state.goal_pos - state.agent_pos], -1)
-    return Observation(
-        agent_obs=jnp.where(mask[:, None], agent_obs, 0.0), entity_feats=jnp.where(emask[:, None], feats, 0.0),
-        entity_type=etype, edge_dist=edge_dist, adj=adj, entity_mask=emask, agent_mask=mask,
-        disturbance=state.disturbance, t=state.t)
+    agent_obs = jnp.where(mask[:, None], agent_obs, 0.0)
+    return GraphObs(
+        agent_obs=agent_obs, nodes=feats, node_type=etype, node_mask=emask, adj=adj, edges=edge_dist[..., None],
+        frame=receiver_frame(feats), agent_node=jnp.arange(params.max_agents, dtype=jnp.int32), agent_mask=mask,
+        disturbance=state.disturbance, u_base=base_controller(state), t=state.t)
+
+
+def receiver_frame(nodes: jax.Array) -> jax.Array:
+    """``(E, 6)`` frame of every entity as a receiver: ``[v_i, p_i, p_i]`` from ``[v, p, g]``.
+
+    A message ``j -> i`` then reads ``[v_j - v_i, p_j - p_i, g_j - p_i]``: for an agent receiver
+    exactly the features of its own ego graph, and invariant to a shift of the whole world.
+    """
+    v, p = nodes[..., 0:2], nodes[..., 2:4]
+    return jnp.concatenate([v, p, p], axis=-1)
+
+
+def base_controller(state: EnvState) -> jax.Array:
+    """``u_base = g - p`` per agent (the paper's proportional base controller at unit gain; the
+    policy's ``kp`` scales it), zero in padded slots."""
+    return jnp.where(state.agent_mask[:, None], state.goal_pos - state.agent_pos, 0.0)
 
 
 def error_state(state: EnvState) -> jax.Array:
@@ -535,7 +533,7 @@ def error_state(state: EnvState) -> jax.Array:
     return e * state.agent_mask[:, None]
 
 
-def to_graphs_tuple(obs: Observation, ego: int | jax.Array, node_features: Any = None):
+def to_graphs_tuple(obs: GraphObs, ego: int | jax.Array, node_features: Any = None):
     """The ego graph of agent ``ego`` as a padded ``jraph.GraphsTuple``.
 
     Graph 0 holds the active entities and the edges between them; graph 1 is jraph's padding
@@ -547,11 +545,13 @@ def to_graphs_tuple(obs: Observation, ego: int | jax.Array, node_features: Any =
     """
     import jraph
 
-    feats = obs.node_feats[ego] if node_features is None else node_features
-    E = obs.entity_mask.shape[0]
-    order = jnp.argsort(~obs.entity_mask, stable=True)  # active entities first, original order kept
+    feats = node_features
+    if feats is None:
+        feats = jnp.concatenate([obs.ego_nodes[ego], obs.node_type.astype(obs.nodes.dtype)[:, None]], axis=-1)
+    E = obs.node_mask.shape[0]
+    order = jnp.argsort(~obs.node_mask, stable=True)  # active entities first, original order kept
     rank = jnp.argsort(order)  # entity index -> node index
-    n_active = obs.entity_mask.sum()
+    n_active = obs.node_mask.sum()
     snd, rcv = jnp.meshgrid(jnp.arange(E), jnp.arange(E), indexing="ij")
     snd, rcv = snd.reshape(-1), rcv.reshape(-1)
     valid = obs.adj.reshape(-1)
@@ -559,7 +559,7 @@ def to_graphs_tuple(obs: Observation, ego: int | jax.Array, node_features: Any =
     valid_sorted = valid[edge_order]
     senders = jnp.where(valid_sorted, rank[snd[edge_order]], E)
     receivers = jnp.where(valid_sorted, rank[rcv[edge_order]], E)
-    dist = jnp.where(valid_sorted, obs.edge_dist.reshape(-1)[edge_order], 0.0)
+    dist = jnp.where(valid_sorted, obs.edges[..., 0].reshape(-1)[edge_order], 0.0)
     nodes = {
         "features": jnp.concatenate([feats[order], jnp.zeros((1, feats.shape[-1]), feats.dtype)]),
         "entity": jnp.concatenate([order, jnp.array([-1])]).astype(jnp.int32),
@@ -570,3 +570,51 @@ def to_graphs_tuple(obs: Observation, ego: int | jax.Array, node_features: Any =
         receivers=receivers.astype(jnp.int32),
         n_node=jnp.stack([n_active, E + 1 - n_active]).astype(jnp.int32),
         n_edge=jnp.stack([n_edge, E * E - n_edge]).astype(jnp.int32), globals=None)
+
+
+# --------------------------------------------------------------------------------------------
+# the scenario as a NetworkSystem
+
+
+class Navigation(NetworkSystem):
+    """The navigation scenario behind the protocol of ``envs.system`` (the module's functions)."""
+
+    name = "navigation"
+    params_class = EnvParams
+
+    def params_from_dict(self, d: dict) -> EnvParams:
+        d = dict(d)
+        if "edge_radius" in d:  # the communication radius's name in run directories saved before the rename
+            d["comm_radius"] = d.pop("edge_radius")
+        return super().params_from_dict(d)
+
+    def spec(self, params: EnvParams) -> SystemSpec:
+        return SystemSpec(action_dim=ACTION_DIM, obs_dim=OBS_DIM, node_dim=NODE_DIM, edge_dim=EDGE_DIM,
+                          disturbance_dim=DIST_DIM, num_node_types=NUM_TYPES, max_agents=params.max_agents,
+                          num_nodes=params.num_entities, episode_length=params.episode_length)
+
+    def reset(self, key, params, num_agents):
+        return reset(key, params, num_agents)
+
+    def step(self, key, state, action, params):
+        return step(key, state, action, params)
+
+    def nominal_model(self, state, action, params):
+        pos, vel = physics(params.nominal, state, jnp.where(jnp.isfinite(action), action, 0.0))
+        return state.replace(agent_pos=pos, agent_vel=vel, t=state.t + 1)
+
+    def base_controller(self, state, params):
+        return base_controller(state)
+
+    def error_state(self, state, params):
+        return error_state(state)
+
+    def episode_metrics(self, info: StepInfo, num_agents) -> dict:
+        n = jnp.asarray(num_agents, jnp.float32)
+        collided = (info.agent_collisions > 0) | info.obstacle_collisions
+        return {"goal_reach_rate": info.goal_reached[-1].sum() / n, "collisions_per_agent": collided.sum() / n}
+
+
+def spec(params: EnvParams) -> SystemSpec:
+    """The sizes of the scenario ``params`` (``Navigation().spec``), for ``mad_gnn.policy.make_policy``."""
+    return Navigation().spec(params)

@@ -825,6 +825,12 @@ class PowerGrid(NetworkSystem):
     def error_state(self, state, params):
         return error_state(state)
 
+    def deviation(self, state, params):
+        """``[delta - delta*, omega]`` about the model's equilibrium, in the absolute coordinates of
+        the reconstructed disturbance (each bus's residual is local; the common mode is kept)."""
+        m = state.agent_mask
+        return jnp.stack([jnp.where(m, state.delta - state.grid.delta_star, 0.0), jnp.where(m, state.omega, 0.0)], -1)
+
     def episode_metrics(self, info: StepInfo, num_agents) -> dict:
         n = jnp.asarray(num_agents, jnp.float32)
         steps = info.control.shape[0]

@@ -17,14 +17,14 @@ from experiments.bench_common import machine, print_table, time_median, write_js
 
 def make_rollout(params: EnvParams, batch: int, steps: int):
     def one_env_step(key, state, action):
-        state, obs, r, team, done, info = step(key, state, action, params)
-        checksum = (obs.entity_feats.sum() + obs.edge_dist.sum() + obs.adj.sum() + obs.agent_obs.sum()
-                    + obs.disturbance.sum() + team + info.agent_collisions.sum())
+        obs, state, r, done, info = step(key, state, action, params)
+        checksum = (obs.nodes.sum() + obs.edges.sum() + obs.adj.sum() + obs.agent_obs.sum()
+                    + obs.disturbance.sum() + r.sum() + info.agent_collisions.sum())
         return state, checksum
 
     @jax.jit
     def rollout(key, n):
-        states, _ = jax.vmap(lambda k: reset(k, params, n))(jax.random.split(key, batch))
+        _, states = jax.vmap(lambda k: reset(k, params, n))(jax.random.split(key, batch))
 
         def body(carry, k):
             states, acc = carry

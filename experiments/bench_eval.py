@@ -33,7 +33,7 @@ def chunk_size(n: int, graph: str, config: TrainConfig, episodes: int) -> int:
 
 
 def bench(config: TrainConfig, n: int, episodes: int, repeats: int):
-    params = make_policy(config.policy, dataclasses.replace(config.env, max_agents=n)).init(jax.random.PRNGKey(0))
+    params = make_policy(config.policy, config.network_system.spec(config.env.replace(max_agents=n))).init(jax.random.PRNGKey(0))
     rollout = make_rollout(config, n)
     chunk = chunk_size(n, config.policy.graph, config, episodes)
     keys = jax.random.split(jax.random.PRNGKey(1), episodes)

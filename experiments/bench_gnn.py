@@ -12,6 +12,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from envs import navigation as nav
 from envs.navigation import EnvParams, reset
 from experiments.bench_common import machine, print_table, time_median, write_json
 from mad_gnn.networks import direction_gnn, graph_embeddings
@@ -21,12 +22,12 @@ from mad_gnn.policy import PolicyConfig
 def bench(graph: str, envs: int, n: int, repeats: int) -> dict:
     cfg = PolicyConfig(graph=graph)
     env = EnvParams(max_agents=n)
-    _, obs = jax.vmap(reset, in_axes=(0, None, None))(jax.random.split(jax.random.PRNGKey(0), envs), env, n)
+    obs, _ = jax.vmap(reset, in_axes=(0, None, None))(jax.random.split(jax.random.PRNGKey(0), envs), env, n)
 
     class Embed(nn.Module):
         @nn.compact
         def __call__(self, o):
-            return graph_embeddings(direction_gnn(cfg, "gnn"), graph, o)
+            return graph_embeddings(direction_gnn(cfg, nav.spec(env), "gnn"), graph, o)
 
     model = Embed()
     params = model.init(jax.random.PRNGKey(1), jax.tree.map(lambda x: x[0], obs))

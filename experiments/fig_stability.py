@@ -46,6 +46,9 @@ import numpy as np  # noqa: E402
 
 from envs import navigation as nav  # noqa: E402
 from mad_gnn.policy import PolicyConfig, make_policy  # noqa: E402
+from mad_gnn.rollout import rollout as run_episode  # noqa: E402
+
+NAVIGATION = nav.Navigation()
 
 VARIANTS = ("mad_gnn", "no_stability")
 LABELS = {"mad_gnn": "ours (MAD-GNN)", "no_stability": "no stability (InforMARL)"}
@@ -57,43 +60,34 @@ NS = tuple(range(1, 11))
 # the computation (pure)
 
 
-def rollout(policy, actor, env: nav.EnvParams, key: jax.Array, num_agents, steps: int, deterministic: bool):
-    """One episode (pure, jittable): the ``EnvState`` trajectory ``(steps + 1, ...)``, t = 0 first,
-    the policy's ``ActionRecord`` of each step ``(steps, ...)``, the team reward of each step
-    ``(steps,)`` and the environment's ``StepInfo`` of each step ``(steps, ...)``.
+def rollout(policy, actor, env, key: jax.Array, num_agents, steps: int, deterministic: bool, system=NAVIGATION):
+    """One episode (pure, jittable) of ``mad_gnn.rollout``: the state trajectory ``(steps + 1, ...)``,
+    t = 0 first, the policy's ``ActionRecord`` of each step ``(steps, ...)``, the team reward of
+    each step ``(steps,)`` and the system's ``info`` of each step ``(steps, ...)``.
 
-    ``key`` is split into separate reset, disturbance and action streams, so that two policies
-    given the same key see the same start and the same disturbance (``nav.step`` samples w_t).
+    The reset and the disturbance are drawn from streams of ``key`` that the policy does not touch,
+    so two policies given the same key see the same start and the same disturbance.
     """
-    k_reset, k_dist, k_act = jax.random.split(key, 3)
-    state, obs = nav.reset(k_reset, env, num_agents)
-
-    def body(c, ks):
-        state, obs, carry = c
-        k_a, k_w = ks
-        carry, rec = policy.act(actor, carry, obs, k_a, deterministic=deterministic)
-        state, obs, _, team_reward, _, info = nav.step(k_w, state, rec.action, env)  # disturbance=None: w_t is sampled
-        return (state, obs, carry), (state, rec, team_reward, info)
-
-    xs = (jax.random.split(k_act, steps), jax.random.split(k_dist, steps))
-    _, (traj, records, rewards, infos) = jax.lax.scan(body, (state, obs, policy.initial_carry()), xs)
-    return jax.tree.map(lambda s0, s: jnp.concatenate([s0[None], s]), state, traj), records, rewards, infos
+    traj, (_, start) = run_episode(system, env, policy, actor, key, num_agents, deterministic=deterministic,
+                                   length=steps, extra=lambda state, obs: state)
+    states = jax.tree.map(lambda s0, s: jnp.concatenate([s0[None], s]), start, traj.extra)
+    return states, traj.record, traj.team_reward, traj.info
 
 
-def rollout_states(policy, actor, env: nav.EnvParams, key: jax.Array, num_agents, steps: int,
-                   deterministic: bool):
-    """The ``EnvState`` trajectory ``(steps + 1, ...)`` of one episode of ``rollout``."""
-    return rollout(policy, actor, env, key, num_agents, steps, deterministic)[0]
+def rollout_states(policy, actor, env, key: jax.Array, num_agents, steps: int, deterministic: bool,
+                   system=NAVIGATION):
+    """The state trajectory ``(steps + 1, ...)`` of one episode of ``rollout``."""
+    return rollout(policy, actor, env, key, num_agents, steps, deterministic, system)[0]
 
 
-def stability_norms(policy, params, env_params: nav.EnvParams, ns: Sequence[int], steps: int, episodes: int,
-                    key: jax.Array, deterministic: bool) -> jax.Array:
+def stability_norms(policy, params, env_params, ns: Sequence[int], steps: int, episodes: int,
+                    key: jax.Array, deterministic: bool, system=NAVIGATION) -> jax.Array:
     """``||e_t||`` for every team size, episode and time: ``(len(ns), episodes, steps + 1)``.
 
     ``env_params`` must have ``max_agents >= max(ns)``; its ``episode_length`` is set to ``steps``
     (the env never resets itself; ``done`` is only a flag, but the episode should say what it is).
     ``policy`` must be built for a scenario with the same ``max_agents`` (its carry is padded to it).
-    One ``jit`` of a doubly vmapped scan: N is data, passed to ``nav.reset`` per environment.
+    One ``jit`` of a doubly vmapped scan: N is data, passed to the system's ``reset`` per environment.
     """
     ns = [int(n) for n in ns]
     if not ns or min(ns) < 1 or max(ns) > env_params.max_agents:
@@ -103,8 +97,8 @@ def stability_norms(policy, params, env_params: nav.EnvParams, ns: Sequence[int]
     env = dataclasses.replace(env_params, episode_length=int(steps))
 
     def episode(actor, k, n):
-        states = rollout_states(policy, actor, env, k, n, steps, deterministic)
-        return jnp.linalg.norm(jax.vmap(nav.error_state)(states), axis=(-2, -1))
+        states = rollout_states(policy, actor, env, k, n, steps, deterministic, system)
+        return jnp.linalg.norm(jax.vmap(lambda s: system.error_state(s, env))(states), axis=(-2, -1))
 
     run = jax.jit(jax.vmap(jax.vmap(episode, (None, 0, None)), (None, 0, 0)))
     keys = jax.random.split(key, (len(ns), episodes))
@@ -129,7 +123,7 @@ def summary(curve: np.ndarray) -> dict:
 
 def untrained(variant: str, env_params: nav.EnvParams, key: jax.Array):
     """(policy, params) of a freshly initialised policy of ``variant`` on ``env_params``."""
-    policy = make_policy(PolicyConfig(variant=variant), env_params)
+    policy = make_policy(PolicyConfig(variant=variant), nav.spec(env_params))
     return policy, policy.init(key)
 
 
@@ -144,7 +138,7 @@ def trained(run_dir, max_agents: int, seed_index: int = 0):
     if not 0 <= seed_index < config.num_seeds:
         raise ValueError(f"{run_dir} has {config.num_seeds} seed(s); --run-seed {seed_index} is out of range")
     env = dataclasses.replace(config.env, max_agents=max_agents)
-    policy = make_policy(actor_config(config), env)
+    policy = make_policy(actor_config(config), nav.spec(env))
     params = {"actor": jax.tree.map(lambda x: x[seed_index], state.params["actor"])}
     info = {"run": str(run_dir), "variant": config.variant, "train_n": config.num_agents, "update": step,
             "seed_index": seed_index}

@@ -88,7 +88,7 @@ def main(argv=None) -> int:
         pcfg = actor_config(config)
         if pcfg.centralized_actor:
             pcfg = dataclasses.replace(pcfg, num_agents=n)
-        policy = make_policy(pcfg, env)
+        policy = make_policy(pcfg, nav.spec(env))
         path = out / f"episode_{config.variant}_n{n}.gif"
         write_episode_gif(policy, params, env, n, steps, jax.random.PRNGKey(args.seed), path,
                           title=f"{config.variant}, N = {n},")

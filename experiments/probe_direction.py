@@ -29,6 +29,9 @@ from mad_gnn.run import load_run
 from mad_gnn.config import TrainConfig
 from mad_gnn.evaluate import actor_config
 from mad_gnn.policy import make_policy
+from mad_gnn.rollout import rollout
+
+NAVIGATION = nav.Navigation()
 
 
 def make_episode(config: TrainConfig, num_agents: int):
@@ -37,35 +40,28 @@ def make_episode(config: TrainConfig, num_agents: int):
     ``pd = (use_pd, a, b, sigma, stochastic_policy)``: with ``use_pd`` the direction is the PD rule;
     otherwise the policy's own (sampled when ``stochastic_policy``)."""
     env_params = config.env
-    policy = make_policy(actor_config(config), env_params)
+    policy = make_policy(actor_config(config), nav.spec(env_params))
 
     def episode(params, key, pd):
         use_pd, a, b, sigma, stochastic = pd
-        k_reset, k_steps = jax.random.split(key)
-        state, obs = nav.reset(k_reset, env_params, num_agents)
 
-        def body(c, k):
-            state, obs, carry = c
-            k_act, k_env, k_pd = jax.random.split(k, 3)
+        def act(params, carry, obs, k):
+            k_act, k_pd = jax.random.split(k)
             # one sampled step: its record holds the deterministic direction too, tanh(mean)
             carry, rec = policy.act(params, carry, obs, k_act)
-            mode = jnp.tanh(rec.mean)
-            own = jnp.where(stochastic, rec.direction, mode)
+            own = jnp.where(stochastic, rec.direction, jnp.tanh(rec.mean))
             vel, rel = obs.agent_obs[:, 0:2], obs.agent_obs[:, 4:6]
             rule = jnp.tanh(a * rel - b * vel + sigma * jax.random.normal(k_pd, rel.shape))
             d = jnp.where(use_pd, rule, own) * obs.agent_mask[:, None]
-            u = rec.u_base + rec.magnitude[:, None] * d
-            cos = jnp.sum(mode * rel, -1) / (jnp.linalg.norm(mode, axis=-1) * jnp.linalg.norm(rel, axis=-1) + 1e-9)
-            state, obs, _, team, _, info = nav.step(k_env, state, u, env_params)
-            return (state, obs, carry), (team, info.goal_reached, rec.magnitude, cos)
+            return carry, rec.replace(action=rec.u_base + rec.magnitude[:, None] * d)
 
-        carry0 = policy.initial_carry()
-        keys = jax.random.split(k_steps, env_params.episode_length)
-        _, (team, reached, mag, cos) = jax.lax.scan(body, (state, obs, carry0), keys)
-        mask = obs.agent_mask
+        traj, _ = rollout(NAVIGATION, env_params, policy, params, key, num_agents, act=act)
+        mode, rel = jnp.tanh(traj.record.mean), traj.obs.agent_obs[..., 4:6]
+        cos = jnp.sum(mode * rel, -1) / (jnp.linalg.norm(mode, axis=-1) * jnp.linalg.norm(rel, axis=-1) + 1e-9)
+        mask = traj.obs.agent_mask[0]
         n = mask.sum()
-        return (team.sum(), (reached[-1] & mask).sum() / n,
-                jnp.where(mask, mag, 0.0).sum(-1) / n, jnp.where(mask, cos, 0.0).sum(-1) / n)
+        return (traj.team_reward.sum(), (traj.info.goal_reached[-1] & mask).sum() / n,
+                jnp.where(mask, traj.record.magnitude, 0.0).sum(-1) / n, jnp.where(mask, cos, 0.0).sum(-1) / n)
 
     # the magnitude and cos traces (over t) are not needed by pd rules but come along for free
     return policy, jax.jit(jax.vmap(episode, in_axes=(None, 0, None)))
@@ -89,7 +85,7 @@ def main(argv=None):
         where = f"{args.run}, update {step}, seed 0"
     else:
         config = TrainConfig(num_agents=args.n).replace(**overrides)
-        policy = make_policy(actor_config(config), config.env)
+        policy = make_policy(actor_config(config), nav.spec(config.env))
         params, where = policy.init(jax.random.PRNGKey(0)), f"initial parameters (key 0) {overrides or ''}"
     if not config.policy.is_mad:
         ap.error(f"variant {config.variant!r} has no magnitude and base controller to keep")

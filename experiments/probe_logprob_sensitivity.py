@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import mad_gnn  # noqa: F401
+from envs import navigation as nav
 from envs.navigation import EnvParams, reset, step
 from mad_gnn.policy import PolicyConfig, make_policy
 
@@ -31,15 +32,15 @@ def main(argv=None):
     args = ap.parse_args(argv)
     env = EnvParams(max_agents=args.n, num_obstacles=args.obstacles)
     pol = make_policy(PolicyConfig(variant=args.variant, direction_clip=args.direction_clip,
-                                        log_std_init=args.log_std_init, mag_out_dim=args.mag_out_dim), env)
+                                        log_std_init=args.log_std_init, mag_out_dim=args.mag_out_dim), nav.spec(env))
     params = pol.init(jax.random.PRNGKey(0))
     B, T = args.envs, env.episode_length
-    states, obs = jax.vmap(reset, in_axes=(0, None, None))(jax.random.split(jax.random.PRNGKey(1), B), env, args.n)
+    obs, states = jax.vmap(reset, in_axes=(0, None, None))(jax.random.split(jax.random.PRNGKey(1), B), env, args.n)
 
     def env_step(c, k):
         states, obs, carry = c
         carry, rec = jax.vmap(pol.act, in_axes=(None, 0, 0, 0))(params, carry, obs, jax.random.split(k, B))
-        states, nobs, *_ = jax.vmap(step, in_axes=(0, 0, 0, None))(jax.random.split(k, B), states, rec.action, env)
+        nobs, states, *_ = jax.vmap(step, in_axes=(0, 0, 0, None))(jax.random.split(k, B), states, rec.action, env)
         return (states, nobs, carry), (obs, rec)
 
     _, (O, R) = jax.jit(lambda: jax.lax.scan(env_step, (states, obs, pol.initial_carry((B,))),

@@ -36,6 +36,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from envs import navigation as nav  # noqa: E402
 from experiments.fig_stability import rollout  # noqa: E402
 
 SATURATED = 0.95  # |tanh(y_k)| above this: y_k > 1.83, where the direction has no room left
@@ -70,7 +71,7 @@ def main(argv=None) -> int:
 
     config, state, step = load_run(args.run)
     env = dataclasses.replace(config.env, max_agents=max(args.n, config.env.max_agents))
-    policy = make_policy(actor_config(config), env)
+    policy = make_policy(actor_config(config), nav.spec(env))
     actor = {"actor": jax.tree.map(lambda x: x[args.run_seed], state.params["actor"])}
     if args.magnitude_scale != 1.0:
         if "magnitude" not in actor["actor"]:

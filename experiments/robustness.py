@@ -182,13 +182,13 @@ def disturbance_profile(env: nav.EnvParams, profile, t):
 # the closed loops (pure)
 
 
-def perturbed_graph(obs: nav.Observation, state: nav.EnvState, env: nav.EnvParams, spec: Perturbation, key):
+def perturbed_graph(obs, state: nav.EnvState, env: nav.EnvParams, spec: Perturbation, key):
     """``obs`` with the communication graph of ``spec`` (``key``: the reset/step key), exactly the
     graph ``nav.observe`` builds for ``EnvParams(comm_radius=..., link_drop_prob=...)``."""
     pos, *_ = nav.entity_arrays(state, env)
-    adj, dist = nav.communication_graph(pos, obs.entity_mask, spec.comm_radius, spec.link_drop_prob,
+    adj, dist = nav.communication_graph(pos, obs.node_mask, spec.comm_radius, spec.link_drop_prob,
                                         nav.link_key(key), spec.link_drop_symmetric)
-    return obs.replace(adj=adj, edge_dist=dist)
+    return obs.replace(adj=adj, edges=dist[..., None])
 
 
 def observed_disturbance(env: nav.EnvParams, prev: nav.EnvState, action, new: nav.EnvState, injected, model):
@@ -227,7 +227,7 @@ def closed_loop(policy, env: nav.EnvParams, steps: int, directions: str = "deter
 
     def episode(actor, spec: Perturbation, key, n):
         k_reset, k_dist, k_act, k_links = jax.random.split(key, 4)
-        state, obs = nav.reset(k_reset, env, n)
+        obs, state = nav.reset(k_reset, env, n)
         obs = perturbed_graph(obs, state, env, spec, k_reset)
         noise = jax.random.normal(k_dist, (steps, A, nav.DIST_DIM))
         t = jnp.arange(1, steps + 1)
@@ -244,7 +244,7 @@ def closed_loop(policy, env: nav.EnvParams, steps: int, directions: str = "deter
                 gp = obs.agent_obs[:, 4:6]
                 away = -gp / jnp.maximum(jnp.linalg.norm(gp, axis=-1, keepdims=True), 1e-12)
                 u = (rec.u_base + rec.magnitude[:, None] * away) * obs.agent_mask[:, None]
-            new, obs_new, _, _, _, info = nav.step(k_s, state, u, env, disturbance=w_t)
+            obs_new, new, _, _, info = nav.step(k_s, state, u, env, disturbance=w_t)
             speed = jnp.linalg.norm(new.agent_vel - w_t[:, 2:], axis=-1)  # after the clip, before w
             clipped = (speed >= env.max_speed * (1 - 1e-5)) & state.agent_mask
             nonlinear = jnp.any(clipped | (info.agent_collisions > 0) | info.obstacle_collisions)
@@ -688,7 +688,7 @@ def main(argv=None):
         else:
             env = nav.EnvParams(max_agents=A)
             for variant in VARIANTS if args.directions != "adversarial" else ("mad_gnn",):
-                policy = make_policy(PolicyConfig(variant=variant), env)
+                policy = make_policy(PolicyConfig(variant=variant), nav.spec(env))
                 info = {"policy": "untrained", "init_key": f"split(PRNGKey({args.seed}))[0]"}
                 policies[variant] = (policy, policy.init(k_init)["actor"], env, info)
     except ValueError as e:  # CheckpointError is a ValueError

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import typing
 
+from envs import registry
 from mad_gnn.config import TrainConfig, field_types
 
 
@@ -30,12 +31,27 @@ def _parser_for(tp):
 
 
 def add_config_flags(parser: argparse.ArgumentParser) -> None:
-    defaults = TrainConfig().to_flat()
-    group = parser.add_argument_group("config fields (see mad_gnn/config.py, envs/navigation.py, mad_gnn/policy.py)")
-    for name, tp in field_types().items():
+    """A ``--flag`` for every field of ``TrainConfig``; the ``--env.*`` flags of every built-in
+    system (a flag that is not a field of the chosen ``--system``'s parameters is refused by name)."""
+    group = parser.add_argument_group("config fields (see mad_gnn/config.py, mad_gnn/policy.py and the "
+                                      "system's parameters in envs/)")
+    seen = {}
+    for system in registry.names():
+        try:
+            types = field_types(system)
+            defaults = TrainConfig(system=system).to_flat()
+        except (ImportError, ValueError):  # a registered system that cannot be built here
+            continue
+        for name, tp in types.items():
+            if name in seen:
+                seen[name][2].append(f"{system} {defaults[name]!r}")
+                continue
+            where = f"{system} " if name.startswith("env.") else ""
+            seen[name] = (tp, name, [f"{where}{defaults[name]!r}"])
+    for name, (tp, _, defaults) in seen.items():
         flag = "--" + name.replace("_", "-")
         group.add_argument(flag, dest="cfg:" + name, type=_parser_for(tp), default=None, metavar=type_name(tp),
-                           help=f"default {defaults[name]!r}")
+                           help="default " + ", ".join(defaults))
 
 
 def type_name(tp) -> str:

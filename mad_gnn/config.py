@@ -1,7 +1,8 @@
 """One frozen dataclass for every hyperparameter of a training run, validated at the boundary.
 
-``TrainConfig`` nests the environment (``EnvParams``) and the policy (``PolicyConfig``) so that a
-saved run is fully described by one JSON file. ``from_flat``/``to_flat`` map it to and from
+``TrainConfig`` names the network system (``system``, looked up in ``envs.registry``) and nests
+its parameters (``env``) and the policy's (``PolicyConfig``), so that a saved run is fully
+described by one JSON file. ``from_flat``/``to_flat`` map it to and from
 ``{"lr": ..., "env.num_obstacles": ..., "policy.kp": ...}`` for the command line.
 """
 from __future__ import annotations
@@ -12,8 +13,11 @@ import math
 import typing
 from typing import Any
 
-from envs.navigation import EnvParams
+from envs import registry
 from mad_gnn.policy import ENTROPIES, VARIANTS, PolicyConfig
+
+# policy fields that the system's spec now sets (dropped when an older config.json is read)
+_SPEC_FIELDS = ("num_entity_types",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -27,8 +31,9 @@ class TrainConfig:
     """
 
     variant: str = "mad_gnn"
+    system: str = "navigation"  # the network system (envs.registry): "navigation", "power_grid", or registered
     num_agents: int = 5  # team size trained on (the default of train(key)); data, not a shape
-    env: EnvParams = dataclasses.field(default_factory=EnvParams)
+    env: Any = None  # the system's parameters (None: its defaults; a dict is read as their JSON form)
     policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
     total_env_steps: int = 2_000_000
     num_envs: int = 128
@@ -74,8 +79,19 @@ class TrainConfig:
     keep_checkpoints: int = 3
 
     def __post_init__(self):
-        if isinstance(self.env, dict):
-            object.__setattr__(self, "env", EnvParams(**self.env))
+        if not isinstance(self.system, str):
+            raise ValueError(f"TrainConfig.system must be a system's name, got {self.system!r}")
+        try:
+            system = registry.get(self.system)
+        except ValueError as e:
+            raise ValueError(f"TrainConfig.system: {e}") from None
+        if self.env is None:
+            object.__setattr__(self, "env", system.default_params())
+        elif isinstance(self.env, dict):
+            object.__setattr__(self, "env", system.params_from_dict(self.env))
+        elif not isinstance(self.env, system.params_class):
+            raise ValueError(f"TrainConfig.env must be {system.params_class.__name__} (the parameters of system "
+                             f"{self.system!r}), got {type(self.env).__name__}")
         if isinstance(self.policy, dict):  # built with the run's variant (fields like no_stability_action depend on it)
             object.__setattr__(self, "policy", PolicyConfig(**{**self.policy, "variant": self.variant}))
         # the policy's variant is the run's variant; one source of truth
@@ -116,6 +132,11 @@ class TrainConfig:
 
     # derived sizes ------------------------------------------------------------------------
     @property
+    def network_system(self):
+        """The ``NetworkSystem`` that ``system`` names."""
+        return registry.get(self.system)
+
+    @property
     def steps_per_update(self) -> int:
         return self.num_envs * self.env.episode_length
 
@@ -129,7 +150,10 @@ class TrainConfig:
 
     # serialisation ------------------------------------------------------------------------
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["env"] = {f.name: getattr(self.env, f.name) for f in dataclasses.fields(self.env)}
+        d["policy"] = dataclasses.asdict(self.policy)
+        return d
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
@@ -142,14 +166,18 @@ class TrainConfig:
             raise ValueError(f"TrainConfig: unknown field(s) {sorted(unknown)}")
         env = d.pop("env", {})
         policy = d.pop("policy", {})
-        policy = {k: tuple(v) if isinstance(v, list) else v for k, v in policy.items()}
+        policy = {k: tuple(v) if isinstance(v, list) else v for k, v in policy.items() if k not in _SPEC_FIELDS}
         # the policy is built with the run's variant: its own copy of it may be stale (a flat
         # override of ``variant``), and fields such as no_stability_action are validated against it
-        return cls(env=EnvParams(**env), policy={**policy, "variant": d.get("variant", "mad_gnn")}, **d)
+        return cls(env=env, policy={**policy, "variant": d.get("variant", "mad_gnn")}, **d)
 
     def replace(self, **overrides) -> "TrainConfig":
-        """``replace(lr=1e-3, **{"env.num_obstacles": 0, "policy.kp": 1.0})``."""
-        return self.from_flat({**self.to_flat(), **overrides})
+        """``replace(lr=1e-3, **{"env.num_obstacles": 0, "policy.kp": 1.0})``. A new ``system``
+        starts from that system's default parameters (plus the ``env.`` overrides given)."""
+        flat = self.to_flat()
+        if overrides.get("system", self.system) != self.system:
+            flat = {k: v for k, v in flat.items() if not k.startswith("env.")}
+        return self.from_flat({**flat, **overrides})
 
     def to_flat(self) -> dict:
         out = {}
@@ -173,19 +201,26 @@ class TrainConfig:
                 nested[group][name] = v
             else:
                 top[k] = v
-        env_fields = {f.name for f in dataclasses.fields(EnvParams)}
+        system = top.get("system", "navigation")
+        try:
+            env_cls = registry.get(system).params_class
+        except ValueError as e:
+            raise ValueError(f"TrainConfig.system: {e}") from None
+        env_fields = {f.name for f in dataclasses.fields(env_cls)}
         pol_fields = {f.name for f in dataclasses.fields(PolicyConfig)}
         for group, fields in (("env", env_fields), ("policy", pol_fields)):
             bad = set(nested[group]) - fields
             if bad:
-                raise ValueError(f"TrainConfig: unknown field(s) {sorted(f'{group}.{b}' for b in bad)}")
+                where = f" (system {system!r})" if group == "env" else ""
+                raise ValueError(f"TrainConfig: unknown field(s) {sorted(f'{group}.{b}' for b in bad)}{where}")
         return cls.from_dict({**top, "env": nested["env"], "policy": nested["policy"]})
 
 
-def field_types() -> dict[str, Any]:
-    """Flat field name -> Python type, for building a command line."""
+def field_types(system: str = "navigation") -> dict[str, Any]:
+    """Flat field name -> Python type, for building a command line (``env.`` fields of ``system``)."""
     out = {}
-    for cls, prefix in ((TrainConfig, ""), (EnvParams, "env."), (PolicyConfig, "policy.")):
+    env_cls = registry.get(system).params_class
+    for cls, prefix in ((TrainConfig, ""), (env_cls, "env."), (PolicyConfig, "policy.")):
         hints = typing.get_type_hints(cls)
         for f in dataclasses.fields(cls):
             if prefix == "" and f.name in ("env", "policy"):

@@ -14,9 +14,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import navigation as nav
 from mad_gnn.config import TrainConfig
 from mad_gnn.policy import make_policy
+from mad_gnn.rollout import rollout as run_episode
 
 
 def actor_config(config: TrainConfig):
@@ -38,50 +38,38 @@ def check_sizes(config: TrainConfig, sizes: Sequence[int]) -> None:
         raise ValueError(f"team sizes must be >= 1, got {list(sizes)}")
 
 
-def make_rollout(config: TrainConfig, max_agents: int, deterministic: bool = True, record_states: bool = False):
-    """``rollout(params, key, num_agents) -> dict`` of one episode in a scenario padded to ``max_agents``."""
-    env_params = dataclasses.replace(config.env, max_agents=max_agents)
+def make_rollout(config: TrainConfig, max_agents: int, deterministic: bool = True, record_states: bool = False,
+                 system=None):
+    """``rollout(params, key, num_agents) -> dict`` of one episode of the system padded to ``max_agents``:
+    the team return, the system's episode metrics and the error-state norm after every step."""
+    system = config.network_system if system is None else system
+    env_params = system.with_max_agents(config.env, max_agents)
     pcfg = actor_config(config)
     if pcfg.centralized_actor:
         pcfg = dataclasses.replace(pcfg, num_agents=max_agents)
-    policy = make_policy(pcfg, env_params)
+    policy = make_policy(pcfg, system.spec(env_params))
+
+    def kept(state, obs):
+        out = {"error_norm": jnp.linalg.norm(system.error_state(state, env_params))}
+        return {**out, "state": state} if record_states else out
 
     def rollout(params, key, num_agents):
-        k_reset, k_steps = jax.random.split(key)
-        state, obs = nav.reset(k_reset, env_params, num_agents)
-        carry = policy.initial_carry()
-
-        def body(c, k):
-            state, obs, carry = c
-            k_act, k_env = jax.random.split(k)
-            carry, rec = policy.act(params, carry, obs, k_act, deterministic=deterministic)
-            state, obs, r, team, done, info = nav.step(k_env, state, rec.action, env_params)
-            out = {"team_reward": team, "info": info, "error_norm": jnp.linalg.norm(nav.error_state(state))}
-            if record_states:
-                out["state"] = state
-            return (state, obs, carry), out
-
-        (final, _, _), traj = jax.lax.scan(body, (state, obs, carry), jax.random.split(k_steps, env_params.episode_length))
-        n = jnp.asarray(num_agents, jnp.float32)
-        info = traj["info"]
-        collided = (info.agent_collisions > 0) | info.obstacle_collisions
-        result = {
-            "team_return": traj["team_reward"].sum(),
-            "goal_reach_rate": info.goal_reached[-1].sum() / n,
-            "collisions_per_agent": collided.sum() / n,
-            "error_norm": traj["error_norm"],
-        }
+        traj, (_, start) = run_episode(system, env_params, policy, params, key, num_agents,
+                                       deterministic=deterministic, extra=kept)
+        result = {"team_return": traj.team_reward.sum(), **system.episode_metrics(traj.info, num_agents),
+                  "error_norm": traj.extra["error_norm"]}
         if record_states:
-            result["states"] = traj["state"]
-            result["initial_state"] = state
+            result["states"] = traj.extra["state"]
+            result["initial_state"] = start
         return result
 
     return rollout
 
 
 def evaluate(config: TrainConfig, params, sizes: Sequence[int], episodes: int = 100, seed: int = 0,
-             chunk: int = 64, stacked: bool = False):
-    """Per team size: mean and std of the team return per episode, goal-reach rate, collisions per agent.
+             chunk: int = 64, stacked: bool = False, system=None):
+    """Per team size: mean and std of the team return per episode, and the mean of each of the
+    system's episode metrics (navigation: goal-reach rate, collisions per agent).
 
     ``params`` holds ``{"actor": ...}`` (a critic, if present, is ignored). With ``stacked=True``
     its leaves have a leading seed axis: all seeds run in the same program (vmapped) and the
@@ -91,7 +79,7 @@ def evaluate(config: TrainConfig, params, sizes: Sequence[int], episodes: int = 
     check_sizes(config, sizes)
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
-    rollout = make_rollout(config, max(sizes))
+    rollout = make_rollout(config, max(sizes), system=system)
     n_arr = jnp.repeat(jnp.asarray(sizes, jnp.int32), episodes)
     keys = jax.random.split(jax.random.PRNGKey(seed), len(sizes) * episodes)
     actor = {"actor": params["actor"]}
@@ -115,8 +103,7 @@ def evaluate(config: TrainConfig, params, sizes: Sequence[int], episodes: int = 
                 "N": n, "episodes": episodes,
                 "return_mean": float(ret.mean()), "return_std": float(ret.std()),
                 "return_per_agent": float(ret.mean() / n),
-                "goal_reach_rate": float(np.mean(out["goal_reach_rate"][s, sl])),
-                "collisions_per_agent": float(np.mean(out["collisions_per_agent"][s, sl])),
+                **{k: float(np.mean(v[s, sl])) for k, v in out.items() if k not in ("team_return", "error_norm")},
             }
         per_seed.append(results)
     return per_seed if stacked else per_seed[0]

@@ -318,21 +318,9 @@ class DirectionGNN(nn.Module):
         return h
 
 
-def receiver_offset(entity_feats: jax.Array) -> jax.Array:
-    """``(E, 6)`` frame of every entity as a receiver: ``[v_i, p_i, p_i]`` from ``[v, p, g]``.
-
-    A message ``j -> i`` then reads ``[v_j - v_i, p_j - p_i, g_j - p_i]``: for an agent receiver
-    exactly the features of its own ego graph, and invariant to a shift of the whole world.
-    """
-    v, p = entity_feats[..., 0:2], entity_feats[..., 2:4]
-    return jnp.concatenate([v, p, p], axis=-1)
-
-
-def ego_readout(h: jax.Array) -> jax.Array:
-    """Actor readout: ``h (A, E, F)`` computed on agent i's ego graph -> row ``h[i, i]`` (A, F)."""
-    a = h.shape[-3]
-    idx = jnp.arange(a)
-    return h[..., idx, idx, :]
+def ego_readout(h: jax.Array, agent_node: jax.Array) -> jax.Array:
+    """Actor readout: ``h (A, E, F)`` computed on agent a's ego graph -> row ``h[a, agent_node[a]]`` (A, F)."""
+    return h[..., jnp.arange(h.shape[-3]), agent_node, :]
 
 
 # --------------------------------------------------------------------------------------------

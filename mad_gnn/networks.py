@@ -16,13 +16,16 @@ rollout (one step at a time) and a re-evaluation (whole sequences) run the same 
 
 Graph modes (``PolicyConfig.graph``) of the direction and critic GNNs:
   * ``"scene"`` (default): one message-passing pass over the environment's communication graph
-    (nodes: agents, goals, obstacles; edges within the communication radius). Agent i aggregates
-    the messages of its neighbours, i.e. its local graph ``G_c^[i]``; a message ``j -> i``
-    carries ``x_j`` in the receiver's frame ``[v_j - v_i, p_j - p_i, g_j - p_i]``, the edge
-    distance and ``j``'s entity embedding (``mad_gnn.gnn.receiver_offset``). Agent i's direction
-    reads node i; the critic combines node i with the mean over the scene.
+    (``envs.system.GraphObs``: e.g. agents, goals and obstacles in navigation, buses in the power
+    grid). Agent i aggregates the messages of its neighbours, i.e. its local graph ``G_c^[i]``; a
+    message ``j -> i`` carries ``x_j`` in the receiver's frame (``nodes[j] - frame[i]``), the
+    edge features and ``j``'s node-type embedding. Agent i's direction reads its own node
+    (``agent_node[i]``); the critic combines that node with the mean over the scene.
   * ``"ego"``: InforMARL's per-agent ego graph: every agent runs the whole GNN on its own copy of
     the graph in its own frame and reads its own node (A times the work of ``"scene"``).
+
+The networks are sized from the system's ``envs.system.SystemSpec`` (action, node, edge and
+disturbance sizes, node types); nothing here knows a particular system.
 
 The magnitude GNN is ego-independent in both modes: it runs once per environment on the
 disturbance graph and each agent reads its own node.
@@ -37,13 +40,10 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from mad_gnn.gnn import DirectionGNN, LayerNorm, MagnitudeGNN, ego_readout, masked_mean, receiver_offset
+from envs.system import SystemSpec
+from mad_gnn.gnn import DirectionGNN, LayerNorm, MagnitudeGNN, ego_readout, masked_mean
 from mad_gnn.lru import StableSSM
 
-ACTION_DIM = 2
-OBS_DIM = 6  # agent_obs: [v, p, g - p]
-NODE_DIM = 6  # node features without the trailing entity-type column (the type is embedded instead)
-DIST_DIM = 4  # disturbance in error coordinates [p - g, v]
 GRAPH_MODES = ("scene", "ego")
 
 
@@ -71,7 +71,8 @@ class Encoding:
 
     ``direction``: the GRU input (A, actor_mlp[-1]) (``(actor_mlp[-1],)`` centralized);
     ``magnitude``: the LRU input z_t = Phi(W_t) (A, z) (the team's disturbances, centralized; an
-    empty (A, 0) array for ``no_stability``); ``u_base``: K_p (g - p), (A, 2).
+    empty (A, 0) array for ``no_stability``); ``u_base``: K_p times the system's base controller,
+    (A, m).
     """
 
     direction: jax.Array
@@ -83,10 +84,10 @@ class Encoding:
 class StepOutput:
     """Everything the actor computes at one step, before sampling (per agent)."""
 
-    mean: jax.Array  # (A, 2) mu
-    log_std: jax.Array  # (2,) state-independent log sigma
+    mean: jax.Array  # (A, m) mu
+    log_std: jax.Array  # (m,) state-independent log sigma
     magnitude: jax.Array  # (A,) M_t = min(||SSM||, m_max)  (ones for no_stability)
-    u_base: jax.Array  # (A, 2) K_p (g - p)             (zeros for no_stability)
+    u_base: jax.Array  # (A, m) K_p u_base(x)          (zeros for no_stability)
 
 
 # --------------------------------------------------------------------------------------------
@@ -115,10 +116,10 @@ class MLP(nn.Module):
         return x
 
 
-def direction_gnn(cfg, name=None) -> DirectionGNN:
+def direction_gnn(cfg, spec: SystemSpec, name=None) -> DirectionGNN:
     return DirectionGNN(hidden=cfg.gnn_hidden, heads=cfg.gnn_heads, num_attention_layers=cfg.gnn_attention_layers,
                         msg_hidden=cfg.msg_hidden, msg_hidden_layers=cfg.msg_hidden_layers,
-                        num_types=cfg.num_entity_types, embed_dim=cfg.embed_dim, name=name)
+                        num_types=spec.num_node_types, embed_dim=cfg.embed_dim, edge_dim=spec.edge_dim, name=name)
 
 
 def stable_ssm(cfg, out_dim: int, name=None) -> StableSSM:
@@ -129,17 +130,20 @@ def stable_ssm(cfg, out_dim: int, name=None) -> StableSSM:
 
 def graph_embeddings(gnn: DirectionGNN, graph: str, obs) -> jax.Array:
     """Node embeddings of the direction/critic GNN: ``(E, H)`` for ``"scene"``, ``(A, E, H)`` for
-    ``"ego"`` (one ego graph per agent, ``obs.node_feats``)."""
+    ``"ego"`` (one ego graph per agent, ``obs.ego_nodes``)."""
     if graph == "scene":
-        x = obs.entity_feats[..., :NODE_DIM]
-        return gnn(x, obs.entity_type, obs.edge_dist, obs.adj, obs.entity_mask, offset=receiver_offset(x))
-    x = obs.node_feats[..., :NODE_DIM]
-    return gnn(x, obs.entity_type, obs.edge_dist, obs.adj, obs.entity_mask)
+        return gnn(obs.nodes, obs.node_type, obs.edges, obs.adj, obs.node_mask, offset=obs.frame)
+    return gnn(obs.ego_nodes, obs.node_type, obs.edges, obs.adj, obs.node_mask)
 
 
-def agent_readout(h: jax.Array, graph: str, num_agents: int) -> jax.Array:
-    """Agent i's embedding ``(A, H)``: node i of the scene graph, or node i of its own ego graph."""
-    return h[..., :num_agents, :] if graph == "scene" else ego_readout(h)
+def agent_nodes(h: jax.Array, obs) -> jax.Array:
+    """``(A, H)``: the rows of the scene embeddings ``h (E, H)`` at the agents' nodes."""
+    return jnp.take(h, obs.agent_node, axis=-2)
+
+
+def agent_readout(h: jax.Array, graph: str, obs) -> jax.Array:
+    """Agent i's embedding ``(A, H)``: its node of the scene graph, or its node of its own ego graph."""
+    return agent_nodes(h, obs) if graph == "scene" else ego_readout(h, obs.agent_node)
 
 
 def bounded_mean(raw, cfg):
@@ -172,14 +176,6 @@ def safe_norm(s):
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
 
-def disturbance_graph(obs):
-    """Node inputs ``W_t (E, 4)`` of the magnitude GNN: agents carry w_t, goals/obstacles zero."""
-    a = obs.disturbance.shape[-2]
-    e = obs.entity_mask.shape[-1]
-    pad = jnp.zeros((e - a, obs.disturbance.shape[-1]), obs.disturbance.dtype)
-    return jnp.concatenate([obs.disturbance, pad], axis=-2)
-
-
 # --------------------------------------------------------------------------------------------
 # direction psi(x_{t:0}) = Head(GRU(MLP(GNN(X_t))))   (eq. direction_output)
 
@@ -188,19 +184,19 @@ class GNNDirection(nn.Module):
     """Direction: GNN -> readout (+ own observation) -> MLP -> GRU -> Gaussian mean head."""
 
     cfg: Any
+    spec: SystemSpec
 
     def setup(self):
-        cfg = self.cfg
-        self.gnn = direction_gnn(cfg)
+        cfg, m = self.cfg, self.spec.action_dim
+        self.gnn = direction_gnn(cfg, self.spec)
         self.mlp = MLP(cfg.actor_mlp, layer_norm=cfg.actor_layer_norm)
         self.gru = nn.GRUCell(cfg.gru_hidden)
-        self.mean = nn.Dense(ACTION_DIM, kernel_init=nn.initializers.orthogonal(cfg.mean_init_gain),
+        self.mean = nn.Dense(m, kernel_init=nn.initializers.orthogonal(cfg.mean_init_gain),
                              bias_init=nn.initializers.zeros)
-        self.log_std = self.param("log_std", nn.initializers.constant(cfg.log_std_init), (ACTION_DIM,))
+        self.log_std = self.param("log_std", nn.initializers.constant(cfg.log_std_init), (m,))
 
     def encode(self, obs):
-        a = obs.agent_obs.shape[-2]
-        v = agent_readout(graph_embeddings(self.gnn, self.cfg.graph, obs), self.cfg.graph, a)
+        v = agent_readout(graph_embeddings(self.gnn, self.cfg.graph, obs), self.cfg.graph, obs)
         if self.cfg.concat_agent_obs:
             v = jnp.concatenate([v, obs.agent_obs], axis=-1)
         return self.mlp(v)
@@ -216,25 +212,25 @@ class CentralizedDirection(nn.Module):
     """Ablation 2 direction: MLP on the concatenated observations of all N agents -> GRU -> head."""
 
     cfg: Any
+    spec: SystemSpec
     num_agents: int
 
     def setup(self):
-        cfg = self.cfg
+        cfg, m = self.cfg, self.spec.action_dim
         self.mlp = MLP(cfg.actor_mlp, layer_norm=cfg.actor_layer_norm)
         self.gru = nn.GRUCell(cfg.gru_hidden)
-        self.mean = nn.Dense(self.num_agents * ACTION_DIM, kernel_init=nn.initializers.orthogonal(cfg.mean_init_gain),
+        self.mean = nn.Dense(self.num_agents * m, kernel_init=nn.initializers.orthogonal(cfg.mean_init_gain),
                              bias_init=nn.initializers.zeros)
-        self.log_std = self.param("log_std", nn.initializers.constant(cfg.log_std_init), (ACTION_DIM,))
+        self.log_std = self.param("log_std", nn.initializers.constant(cfg.log_std_init), (m,))
 
     def encode(self, obs):
-        a = obs.agent_obs.shape[-2]
-        return self.mlp(obs.agent_obs.reshape(a * OBS_DIM))
+        return self.mlp(obs.agent_obs.reshape(-1))
 
     def recur(self, h, x):
         return self.gru(h, x)[0]
 
     def head(self, h):
-        return bounded_mean(self.mean(h).reshape(self.num_agents, ACTION_DIM), self.cfg), self.log_std
+        return bounded_mean(self.mean(h).reshape(self.num_agents, self.spec.action_dim), self.cfg), self.log_std
 
 
 # --------------------------------------------------------------------------------------------
@@ -256,8 +252,7 @@ class GNNMagnitude(nn.Module):
         self.ssm = stable_ssm(cfg, cfg.mag_out_dim)
 
     def encode(self, obs):
-        a = obs.disturbance.shape[-2]
-        return self.gnn(disturbance_graph(obs), obs.adj, obs.entity_mask)[:a]  # (A, z)
+        return agent_nodes(self.gnn(obs.agent_disturbance_nodes(), obs.adj, obs.node_mask), obs)  # (A, z)
 
     def recur(self, xi, z):
         return self.ssm.state_update(xi, z)
@@ -276,8 +271,7 @@ class CentralizedMagnitude(nn.Module):
         self.ssm = stable_ssm(self.cfg, self.num_agents * self.cfg.mag_out_dim)
 
     def encode(self, obs):
-        a = obs.disturbance.shape[-2]
-        return obs.disturbance.reshape(a * DIST_DIM)
+        return obs.disturbance.reshape(-1)
 
     def recur(self, xi, z):
         return self.ssm.state_update(xi, z)
@@ -294,15 +288,16 @@ class Actor(nn.Module):
     """One step of the policy for one environment, in three parts (see the module docstring)."""
 
     cfg: Any
+    spec: SystemSpec
     num_agents: int  # training N (only used by the centralized actor)
 
     def setup(self):
         cfg = self.cfg
         if cfg.centralized_actor:
-            self.direction = CentralizedDirection(cfg, self.num_agents)
+            self.direction = CentralizedDirection(cfg, self.spec, self.num_agents)
             self.magnitude = CentralizedMagnitude(cfg, self.num_agents)
         else:
-            self.direction = GNNDirection(cfg)
+            self.direction = GNNDirection(cfg, self.spec)
             if cfg.is_mad:
                 self.magnitude = GNNMagnitude(cfg)
         if cfg.is_mad and cfg.learn_kp:
@@ -322,15 +317,15 @@ class Actor(nn.Module):
         return jnp.asarray(self.cfg.kp, jnp.float32)
 
     def base_controller(self, obs):
-        """``u_base = K_p (g - p)``; ``g - p = agent_obs[:, 4:6]``."""
-        return self.kp() * obs.agent_obs[..., 4:6]
+        """``K_p u_base``: the system's base controller (``obs.u_base``) scaled by the policy's gain."""
+        return self.kp() * obs.u_base
 
     def encode(self, obs) -> Encoding:
         self._check(obs)
         x = self.direction.encode(obs)
         if not self.cfg.is_mad:
             a = obs.agent_obs.shape[-2]
-            return Encoding(direction=x, magnitude=jnp.zeros((a, 0), x.dtype), u_base=jnp.zeros((a, ACTION_DIM)))
+            return Encoding(direction=x, magnitude=jnp.zeros((a, 0), x.dtype), u_base=jnp.zeros((a, self.spec.action_dim)))
         return Encoding(direction=x, magnitude=self.magnitude.encode(obs), u_base=self.base_controller(obs))
 
     def recur(self, carry: PolicyCarry, enc: Encoding) -> PolicyCarry:
@@ -372,18 +367,17 @@ class GNNCritic(nn.Module):
     """
 
     cfg: Any
-    episode_length: int = 25  # for ``cfg.critic_time``
+    spec: SystemSpec
 
     @nn.compact
     def __call__(self, obs):
         cfg = self.cfg
-        a = obs.agent_obs.shape[-2]
-        h = graph_embeddings(direction_gnn(cfg, "gnn"), cfg.graph, obs)
-        pooled = masked_mean(h, obs.entity_mask)  # (H,) scene, (A, H) ego
+        h = graph_embeddings(direction_gnn(cfg, self.spec, "gnn"), cfg.graph, obs)
+        pooled = masked_mean(h, obs.node_mask)  # (H,) scene, (A, H) ego
         if cfg.graph == "scene":
-            own = h[..., :a, :]
+            own = agent_nodes(h, obs)
             pooled = jnp.concatenate([jnp.broadcast_to(pooled[..., None, :], own.shape), own], axis=-1)
-        x = with_time(pooled, obs, cfg, self.episode_length)
+        x = with_time(pooled, obs, cfg, self.spec.episode_length)
         v = nn.Dense(1, name="value")(MLP(cfg.critic_mlp, layer_norm=cfg.critic_layer_norm, name="mlp")(x))
         return jnp.where(obs.agent_mask, v[..., 0], 0.0)
 
@@ -400,8 +394,8 @@ class MLPCritic(nn.Module):
     """Ablation 3 critic: MLP on the concatenated observations of all N agents -> ``(A,)`` values."""
 
     cfg: Any
+    spec: SystemSpec
     num_agents: int
-    episode_length: int = 25  # for ``cfg.critic_time``
 
     @nn.compact
     def __call__(self, obs):
@@ -410,6 +404,6 @@ class MLPCritic(nn.Module):
             raise ValueError(
                 f"variant 'mlp_critic' has a centralized critic built for N={self.num_agents} agents and cannot "
                 f"evaluate {a} agents (the actor itself runs at any N)")
-        x = with_time(obs.agent_obs.reshape(a * OBS_DIM), obs, self.cfg, self.episode_length)
+        x = with_time(obs.agent_obs.reshape(-1), obs, self.cfg, self.spec.episode_length)
         v = nn.Dense(a, name="value")(MLP(self.cfg.critic_mlp, layer_norm=self.cfg.critic_layer_norm, name="mlp")(x))
         return jnp.where(obs.agent_mask, v, 0.0)

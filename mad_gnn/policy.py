@@ -9,7 +9,7 @@ Policies", Methodology, eqs. ``policy_param``--``direction_output``, Corollary 1
 over environments and, where needed, time):
 
     u_t     = u_base,t + |M_t(w_{t:0})| * D_t,            D_t = tanh(y_t),  y_t ~ N(mu_t, diag sigma^2)
-    u_base  = K_p (g - p)                                  (base controller, pre-stabilises the plant)
+    u_base  = K_p u_base(x)                                (the system's base controller, pre-stabilises the plant)
     M_t     = min(||SSM(z_{t:0})||_2, m_max), z_t = Phi(W_t) (magnitude: stable SSM on the disturbance GNN;
                                            the SSM has ``mag_out_dim`` outputs per agent, 1 = the paper's |.|)
     SSM(z)  = NN(LRU(z)) + F z                             (``mad_gnn.lru.StableSSM``)
@@ -64,13 +64,13 @@ import jax.numpy as jnp
 from flax import struct
 
 from mad_gnn.gnn import magnitude_gnn_gain_bound
-from mad_gnn.lru import lru_max_modulus, ssm_gain_bound
-from mad_gnn.networks import (ACTION_DIM, DIST_DIM, GRAPH_MODES, NODE_DIM, OBS_DIM, Actor, Encoding, GNNCritic,
-                              MLPCritic, PolicyCarry, StepOutput, safe_norm)
+from mad_gnn.lru import ssm_gain_bound
+from envs.system import GraphObs, SystemSpec
+from mad_gnn.networks import GRAPH_MODES, Actor, Encoding, GNNCritic, MLPCritic, PolicyCarry, StepOutput, safe_norm
 
 __all__ = ["VARIANTS", "GRAPH_MODES", "PolicyConfig", "Policy", "PolicyCarry", "StepOutput", "Encoding",
            "ActionRecord", "make_policy", "NO_STABILITY_ACTIONS", "tanh_log_prob", "mad_log_prob", "mad_action_entropy", "gaussian_log_prob", "reconstruct_direction",
-           "safe_norm", "parameter_counts", "ACTION_DIM", "OBS_DIM", "NODE_DIM", "DIST_DIM"]
+           "safe_norm", "parameter_counts", "dummy_observation"]
 
 VARIANTS = ("mad_gnn", "no_stability", "centralized_actor", "mlp_critic")
 NO_STABILITY_ACTIONS = ("gaussian", "tanh")
@@ -89,7 +89,7 @@ class PolicyConfig:
     ``K_p = exp(log_kp)`` (initialised at ``kp``), which keeps it positive, so the base controller
     stays a proportional attraction to the goal; ``K_p`` is shared by all agents.
     ``num_agents`` is the training N of the centralized parts (``centralized_actor``'s actor,
-    ``mlp_critic``'s critic); ``None`` takes ``env_params.max_agents`` in ``make_policy``.
+    ``mlp_critic``'s critic); ``None`` takes the system's ``max_agents`` in ``make_policy``.
     """
 
     variant: str = "mad_gnn"
@@ -102,7 +102,6 @@ class PolicyConfig:
     msg_hidden: int = 16
     msg_hidden_layers: int = 1
     embed_dim: int = 2
-    num_entity_types: int = 3
     concat_agent_obs: bool = True  # InforMARL feeds [GNN readout, own observation] to the actor MLP
     # direction head
     actor_mlp: Sequence[int] = (64, 64)
@@ -176,7 +175,7 @@ class PolicyConfig:
 
         need(self.variant in VARIANTS, "variant", f"must be one of {VARIANTS}")
         need(self.graph in GRAPH_MODES, "graph", f"must be one of {GRAPH_MODES}")
-        for name in ("gnn_hidden", "gnn_heads", "msg_hidden", "embed_dim", "num_entity_types", "gru_hidden",
+        for name in ("gnn_hidden", "gnn_heads", "msg_hidden", "embed_dim", "gru_hidden",
                      "mag_gnn_heads", "lru_states", "lru_out", "ssm_hidden", "mag_out_dim"):
             v = getattr(self, name)
             need(isinstance(v, int) and v >= 1, name, "must be a positive int")
@@ -374,7 +373,7 @@ class Policy(NamedTuple):
     """
 
     config: PolicyConfig
-    env_params: Any
+    spec: SystemSpec
     init: Callable
     initial_carry: Callable
     act: Callable
@@ -393,44 +392,43 @@ class Policy(NamedTuple):
     critic_module: nn.Module
 
 
-def dummy_observation(env_params, num_agents: Optional[int] = None):
-    """An observation of the scenario ``env_params`` (with ``max_agents = num_agents`` if given), for ``init``."""
-    from envs.navigation import reset
-
-    if num_agents is not None and num_agents != env_params.max_agents:
-        env_params = dataclasses.replace(env_params, max_agents=num_agents)
-    shapes = jax.eval_shape(lambda k: reset(k, env_params, env_params.max_agents)[1], jax.random.PRNGKey(0))
-    obs = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
-    e = obs.entity_mask.shape[-1]
-    a = obs.agent_mask.shape[-1]
-    types = jnp.concatenate([jnp.zeros(a), jnp.ones(a), jnp.full(e - 2 * a, 2)]).astype(obs.entity_type.dtype)
-    return obs.replace(entity_type=types, entity_mask=jnp.ones_like(obs.entity_mask),
-                       agent_mask=jnp.ones_like(obs.agent_mask))
+def dummy_observation(spec: SystemSpec, num_agents: Optional[int] = None) -> GraphObs:
+    """A zero observation of the system ``spec`` (``num_agents`` agent slots if given), for ``init``:
+    parameter shapes depend on the sizes only."""
+    a = spec.max_agents if num_agents is None else num_agents
+    e = max(spec.num_nodes, a)
+    z = lambda *shape: jnp.zeros(shape, jnp.float32)
+    return GraphObs(agent_obs=z(a, spec.obs_dim), nodes=z(e, spec.node_dim), node_type=jnp.zeros((e,), jnp.int32),
+                    node_mask=jnp.ones((e,), bool), adj=jnp.zeros((e, e), bool), edges=z(e, e, spec.edge_dim),
+                    frame=z(e, spec.node_dim), agent_node=jnp.arange(a, dtype=jnp.int32), agent_mask=jnp.ones((a,), bool),
+                    disturbance=z(a, spec.disturbance_dim), u_base=z(a, spec.action_dim), t=jnp.zeros((), jnp.int32))
 
 
 def count_params(tree) -> int:
     return int(sum(x.size for x in jax.tree_util.tree_leaves(tree)))
 
 
-def make_policy(config: PolicyConfig, env_params) -> Policy:
-    """Build the pure functions of the policy for ``config`` on the scenario ``env_params``.
+def make_policy(config: PolicyConfig, spec: SystemSpec) -> Policy:
+    """Build the pure functions of the policy for ``config`` on a system of sizes ``spec``
+    (``system.spec(params)``, ``envs.system``).
 
     Parameters do not depend on N for the GNN variants: params from a policy made at N=5 work with
     the functions of a policy made at N=50 (and the functions infer N from the observation).
     """
     if not isinstance(config, PolicyConfig):
         raise TypeError(f"config must be a PolicyConfig, got {type(config).__name__}")
-    n_train = env_params.max_agents if config.num_agents is None else config.num_agents
-    if (config.centralized_actor or config.centralized_critic) and n_train != env_params.max_agents:
+    if not isinstance(spec, SystemSpec):
+        raise TypeError(f"spec must be an envs.system.SystemSpec (system.spec(params)), got {type(spec).__name__}")
+    n_train = spec.max_agents if config.num_agents is None else config.num_agents
+    if (config.centralized_actor or config.centralized_critic) and n_train != spec.max_agents:
         raise ValueError(
-            f"PolicyConfig.num_agents={n_train} differs from env_params.max_agents={env_params.max_agents}: "
+            f"PolicyConfig.num_agents={n_train} differs from the system's max_agents={spec.max_agents}: "
             f"variant {config.variant!r} has a centralized part that only runs at its training N")
-    actor = Actor(config, n_train)
-    horizon = env_params.episode_length
-    critic = MLPCritic(config, n_train, horizon) if config.centralized_critic else GNNCritic(config, horizon)
+    actor = Actor(config, spec, n_train)
+    critic = MLPCritic(config, spec, n_train) if config.centralized_critic else GNNCritic(config, spec)
 
     def initial_carry(batch_shape=(), num_agents=None):
-        a = env_params.max_agents if num_agents is None else num_agents
+        a = spec.max_agents if num_agents is None else num_agents
         batch_shape = tuple(batch_shape)
         if config.centralized_actor:
             return PolicyCarry(lru=jnp.zeros(batch_shape + (config.lru_states,), jnp.complex64),
@@ -447,9 +445,9 @@ def make_policy(config: PolicyConfig, env_params) -> Policy:
 
     def init(key, obs=None):
         """Parameters ``{"actor": ..., "critic": ...}``; ``obs`` (one environment) fixes the shapes of
-        the centralized parts (default: an observation of ``env_params``)."""
+        the centralized parts (default: a zero observation of ``spec``)."""
         if obs is None:
-            obs = dummy_observation(env_params, n_train)
+            obs = dummy_observation(spec, n_train)
         return _init(key, obs)
 
     def step(params, carry, obs):
@@ -569,7 +567,7 @@ def make_policy(config: PolicyConfig, env_params) -> Policy:
         ``|min(|s|, m_max)| <= |s|``): ``gamma(SSM) * gamma(Phi)`` (Corollary 1).
 
         ``max_degree``: the largest node degree of the disturbance graphs the bound must cover
-        (``None``: ``E - 1`` for the scenario's ``E``, i.e. every graph). Ignored by the
+        (``None``: ``E - 1`` for the system's ``E`` nodes, i.e. every graph). Ignored by the
         centralized actor, whose magnitude has no GNN."""
         if not config.is_mad:
             raise ValueError("variant 'no_stability' has no magnitude operator")
@@ -578,29 +576,24 @@ def make_policy(config: PolicyConfig, env_params) -> Policy:
         if config.centralized_actor:
             return g_ssm
         if max_degree is None:
-            max_degree = 2 * env_params.max_agents + env_params.num_obstacles - 1
+            max_degree = spec.num_nodes - 1
         return g_ssm * magnitude_gnn_gain_bound(mag["gnn"], max_degree, config.mag_self_loops, config.mag_gnn_heads)
 
     def magnitude_unsaturated(params, xi, obs):
         return actor.apply({"params": params["actor"]}, xi, obs, method=Actor.magnitude_unsaturated)
 
-    return Policy(config=config, env_params=env_params, init=init, initial_carry=initial_carry, act=act, step=step,
+    return Policy(config=config, spec=spec, init=init, initial_carry=initial_carry, act=act, step=step,
                   encode=encode, recur=recur, heads=heads, evaluate_sequence=evaluate_sequence, log_prob=log_prob, entropy=entropy,
                   value=value, num_params=num_params,
                   magnitude_gain_bound=magnitude_gain_bound, magnitude_unsaturated=magnitude_unsaturated,
                   actor_module=actor, critic_module=critic)
 
 
-def lru_decay_rate(params) -> jax.Array:
-    """``max |lambda|`` of the magnitude LRU: the free state decays at least this fast."""
-    return lru_max_modulus(params["actor"]["magnitude"]["ssm"]["lru"])
-
-
-def parameter_counts(env_params, variants: Sequence[str] = VARIANTS, **overrides) -> dict:
-    """``{variant: {"actor": n, "critic": n, "total": n, ...}}`` at the given scenario."""
+def parameter_counts(spec: SystemSpec, variants: Sequence[str] = VARIANTS, **overrides) -> dict:
+    """``{variant: {"actor": n, "critic": n, "total": n, ...}}`` on a system of sizes ``spec``."""
     out = {}
     for v in variants:
-        pol = make_policy(PolicyConfig(variant=v, **overrides), env_params)
+        pol = make_policy(PolicyConfig(variant=v, **overrides), spec)
         params = jax.eval_shape(pol.init, jax.random.PRNGKey(0))
         out[v] = pol.num_params(params)
     return out
@@ -641,7 +634,7 @@ def estimate_magnitude_gain(policy: Policy, params, obs, key, horizon: int = 20,
     grad = jax.value_and_grad(ratio_log)
 
     def run(k):
-        w = jax.random.normal(k, (horizon, a, DIST_DIM))
+        w = jax.random.normal(k, (horizon, a, policy.spec.disturbance_dim))
 
         def body(c, _):
             w, st, best = c

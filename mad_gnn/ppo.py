@@ -1,15 +1,17 @@
 """End-to-end jitted PPO: rollouts and updates as one program of nested ``lax.scan``.
 
 ``make_train(config)`` returns a pure ``train(key, num_agents=None)``; ``jax.vmap(train)``
-runs many seeds (and team sizes: ``num_agents`` is data) in one compiled program.
+runs many seeds (and team sizes: ``num_agents`` is data) in one compiled program. The system is
+``config.system`` (``envs.registry``), or any ``NetworkSystem`` passed as ``system=``.
 ``make_trainer(config)`` exposes the pieces (``init``, ``update``, ``run``) that the command line
 uses to run in segments with checkpoints in between; ``train`` is ``run(init(key), all)``.
 
 Structure of one update (PureJaxRL style):
   1. reset ``num_envs`` environments and roll out one whole episode with the current policy
-     (scan over ``episode_length`` steps), storing observations and ``ActionRecord``s;
+     (``mad_gnn.rollout``: a scan over ``episode_length`` steps), storing observations and
+     ``ActionRecord``s;
   2. values of every stored observation (the critic is not recurrent), GAE with the episode end
-     terminal, and every agent receiving the shared team reward;
+     terminal, every agent credited with its own reward (or the team's, ``shared_reward``);
   3. ``update_epochs`` x ``num_minibatches`` gradient steps (scan over epochs, then over
      minibatches of whole episodes); each re-runs the LRU and GRU over the episodes from their
      zero initial state, so BPTT is exact and no stored recurrent state goes stale.
@@ -37,9 +39,10 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from envs import navigation as nav
+from envs.system import NetworkSystem, check_system
 from mad_gnn.config import TrainConfig
-from mad_gnn.policy import ActionRecord, make_policy
+from mad_gnn.policy import make_policy
+from mad_gnn.rollout import Transition, rollout as run_episode
 
 
 # --------------------------------------------------------------------------------------------
@@ -93,16 +96,9 @@ class RunnerState:
     update: jax.Array  # () int32, updates done
 
 
-class Transition(NamedTuple):
-    obs: nav.Observation  # (T, B, ...)
-    record: ActionRecord  # (T, B, A, ...)
-    team_reward: jax.Array  # (T, B)
-    agent_reward: jax.Array  # (T, B, A)
-    info: nav.StepInfo  # (T, B, A)
-
-
 class Trainer(NamedTuple):
     config: TrainConfig
+    system: NetworkSystem
     policy: Any
     init: Callable  # (key, num_agents=None) -> RunnerState
     rollout: Callable  # (params, key, num_agents) -> Transition (T, num_envs, ...)
@@ -171,11 +167,15 @@ def _optimizer(config: TrainConfig, params) -> optax.GradientTransformation:
     return optax.chain(tx, optax.masked(optax.scale(config.magnitude_lr_scale), is_mag))
 
 
-def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Trainer:
+def make_trainer(config: TrainConfig, callback: Optional[Callable] = None,
+                 system: Optional[NetworkSystem] = None) -> Trainer:
     """Build the pure pieces of a run. ``callback(run_id, update, metrics)``, if given, is called on
-    the host once per update and run (``jax.debug.callback``), e.g. for a progress bar."""
+    the host once per update and run (``jax.debug.callback``), e.g. for a progress bar. ``system``
+    (default: ``config.system`` from the registry) is the network system trained on."""
+    system = config.network_system if system is None else system
+    check_system(system)
     env_params = config.env
-    policy = make_policy(config.policy, env_params)
+    policy = make_policy(config.policy, system.spec(env_params))
     B, T = config.num_envs, env_params.episode_length
     MB = config.minibatch_envs
 
@@ -188,21 +188,7 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Tr
                            num_agents=jnp.asarray(n, jnp.int32), update=jnp.zeros((), jnp.int32))
 
     def rollout(params, key, num_agents):
-        k_reset, k_steps = jax.random.split(key)
-        states, obs = jax.vmap(nav.reset, in_axes=(0, None, None))(jax.random.split(k_reset, B), env_params, num_agents)
-        carry = policy.initial_carry((B,))
-
-        def env_step(c, k):
-            states, obs, carry = c
-            k_act, k_env = jax.random.split(k)
-            carry, record = jax.vmap(policy.act, in_axes=(None, 0, 0, 0))(params, carry, obs, jax.random.split(k_act, B))
-            states, next_obs, rewards, team, _, info = jax.vmap(nav.step, in_axes=(0, 0, 0, None))(
-                jax.random.split(k_env, B), states, record.action, env_params)
-            return (states, next_obs, carry), Transition(obs=obs, record=record, team_reward=team,
-                                                          agent_reward=rewards, info=info)
-
-        _, traj = jax.lax.scan(env_step, (states, obs, carry), jax.random.split(k_steps, T))
-        return traj
+        return run_episode(system, env_params, policy, params, key, num_agents, num_envs=B)[0]
 
     values_of = jax.vmap(jax.vmap(policy.value, in_axes=(None, 0)), in_axes=(None, 0))  # (T, B, A)
     resets = jnp.zeros((T,), bool).at[0].set(True)
@@ -243,7 +229,7 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Tr
         mask = traj.obs.agent_mask
         v = values_of(params, traj.obs)
         v = value_norm.denormalize(v) if config.value_norm else v
-        reward = traj.team_reward if config.shared_reward else traj.agent_reward
+        reward = traj.team_reward if config.shared_reward else traj.reward
         adv, targets = gae(reward, v, config.gamma, config.gae_lambda)
         new_norm = value_norm.update(targets, mask, config.value_norm_beta) if config.value_norm else value_norm
         if config.normalize_advantages:
@@ -304,15 +290,14 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Tr
         taken = stats.pop("taken")
         n = runner.num_agents.astype(jnp.float32)
         episode_return = traj.team_reward.sum(0)  # (B,)
-        final = jax.tree.map(lambda x: x[-1], traj.info)
+        per_episode = jax.vmap(system.episode_metrics, in_axes=(1, None), axis_size=B)(traj.info, runner.num_agents)
         metrics = {
             "update": runner.update + 1,
             "env_steps": (runner.update + 1) * B * T,
             "episode_return": episode_return.mean(),
             "episode_return_std": episode_return.std(),
             "return_per_agent": episode_return.mean() / n,
-            "goal_reach_rate": (final.goal_reached.sum(-1) / n).mean(),
-            "collisions_per_agent": ((traj.info.agent_collisions > 0) | traj.info.obstacle_collisions).sum((0, 2)).mean() / n,
+            **{k: v.mean() for k, v in per_episode.items()},
             "magnitude_mean": masked_mean(traj.record.magnitude, mask),
             "explained_variance": explained_variance(v, targets, mask),
             **{k: masked_mean(v, taken) for k, v in stats.items() if k != "ratio_dev"},
@@ -344,14 +329,14 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None) -> Tr
             return jax.lax.cond(i < active, lambda r: update(r, run_id), skip, r)
         return jax.lax.scan(body, runner, jnp.arange(num_updates))
 
-    return Trainer(config=config, policy=policy, init=init, rollout=rollout, advantages=advantages,
+    return Trainer(config=config, system=system, policy=policy, init=init, rollout=rollout, advantages=advantages,
                    schedule=schedule, loss=loss_fn, update=update, run=run)
 
 
-def make_train(config: TrainConfig, callback: Optional[Callable] = None):
+def make_train(config: TrainConfig, callback: Optional[Callable] = None, system: Optional[NetworkSystem] = None):
     """PureJaxRL-style: a pure ``train(key, num_agents=None, run_id=0) -> (RunnerState, metrics)``
     covering the whole run; ``jax.jit(jax.vmap(train))(keys)`` sweeps seeds (and team sizes)."""
-    trainer = make_trainer(config, callback)
+    trainer = make_trainer(config, callback, system)
 
     def train(key, num_agents=None, run_id=0):
         return trainer.run(trainer.init(key, num_agents), config.num_updates, run_id)

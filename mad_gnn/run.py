@@ -98,9 +98,11 @@ def plot_learning_curve(rows: list[dict], path: pathlib.Path, title: str = "") -
 
     if not rows:
         return
-    fig, axes = plt.subplots(1, len(CURVE_METRICS), figsize=(4.2 * len(CURVE_METRICS), 3.4))
+    # the system's episode metrics are drawn where it reports them (navigation's goal reach and collisions)
+    keys = [k for k in CURVE_METRICS if k in rows[0]]
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.4))
     steps = sorted({r["env_steps"] for r in rows})
-    for ax, key in zip(axes, CURVE_METRICS):
+    for ax, key in zip(axes, keys):
         by = {s: [r[key] for r in rows if r["env_steps"] == s] for s in steps}
         mean = np.array([np.mean(by[s]) for s in steps])
         std = np.array([np.std(by[s]) for s in steps])

@@ -18,8 +18,8 @@ def rollout_fn(params):
     @jax.jit
     def rollout(state, actions, dists):
         def body(s, aw):
-            s, o, r, team, done, _ = step(jax.random.PRNGKey(0), s, aw[0], params, disturbance=aw[1])
-            return s, (s, o, r, team, done)
+            o, s, r, done, *_ = step(jax.random.PRNGKey(0), s, aw[0], params, disturbance=aw[1])
+            return s, (s, o, r, r.sum(), done)
         return jax.lax.scan(body, state, (actions, dists))[1]
     return rollout
 
@@ -32,7 +32,7 @@ def replay(ep, pad, dtype_tol):
     params = EnvParams(max_agents=A, num_obstacles=M)
     # Entity index of the recorded (unpadded) order inside the padded order.
     idx = np.r_[0:N, A:A + N, 2 * A:2 * A + M]
-    state, obs = reset_to(params, ep["agent_pos0"], ep["goal_pos"], ep["obstacle_pos"])
+    obs, state = reset_to(params, ep["agent_pos0"], ep["goal_pos"], ep["obstacle_pos"])
     np.testing.assert_allclose(state.agent_vel[:N], ep["agent_vel0"], atol=dtype_tol)
     err = {}
 
@@ -43,14 +43,17 @@ def replay(ep, pad, dtype_tol):
 
     def check_obs(obs, t):
         check("obs", obs.agent_obs[:N], ep["obs"][t], t)
-        check("node_obs", obs.node_feats[:N][:, idx], ep["node_obs"][t], t)
+        ego = np.concatenate([np.asarray(obs.ego_nodes), np.broadcast_to(np.asarray(obs.node_type, np.float64),
+                                                                         obs.ego_nodes.shape[:2])[..., None]], -1)
+        ego = np.where(np.asarray(obs.agent_mask)[:, None, None] & np.asarray(obs.node_mask)[None, :, None], ego, 0.0)
+        check("node_obs", ego[:N][:, idx], ep["node_obs"][t], t)
         ref = ep["adj"][t]
         for i in range(N):  # the recorded adjacency is per ego but the same for every ego
             ref_edges = (ref[i] > 0) & (ref[i] < 1)
             np.testing.assert_array_equal(np.asarray(obs.adj)[np.ix_(idx, idx)], ref_edges, err_msg=f"edges at t={t}")
-            check("edge_dist", obs.edge_dist[np.ix_(idx, idx)], np.where(ref_edges, ref[i], 0.0), t)
+            check("edge_dist", obs.edges[..., 0][np.ix_(idx, idx)], np.where(ref_edges, ref[i], 0.0), t)
         # padded slots never appear in the graph
-        inactive = ~np.asarray(obs.entity_mask)
+        inactive = ~np.asarray(obs.node_mask)
         assert not np.asarray(obs.adj)[inactive].any() and not np.asarray(obs.adj)[:, inactive].any()
 
     check_obs(jax.device_get(obs), 0)

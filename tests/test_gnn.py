@@ -167,9 +167,10 @@ def test_padding_does_not_change_outputs(direction_gnn, magnitude_gnn):
     np.testing.assert_allclose(z_big[:9], z_small, atol=1e-5)
 
 
-def test_ego_readout_picks_diagonal():
+def test_ego_readout_picks_each_agents_own_node():
     h = jnp.arange(3 * 5 * 2).reshape(3, 5, 2)
-    np.testing.assert_array_equal(ego_readout(h), np.stack([h[i, i] for i in range(3)]))
+    np.testing.assert_array_equal(ego_readout(h, jnp.arange(3)), np.stack([h[i, i] for i in range(3)]))
+    np.testing.assert_array_equal(ego_readout(h, jnp.array([2, 0, 1])), np.stack([h[0, 2], h[1, 0], h[2, 1]]))
 
 
 def test_edge_mask_excludes_padded_and_adds_self_loops():

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from envs import navigation as nav
 from envs.navigation import EnvParams, observe, reset_to
 from mad_gnn.networks import direction_gnn, graph_embeddings
 from mad_gnn.policy import PolicyConfig, make_policy
@@ -30,7 +31,7 @@ def scene(seed, n=4, env=ENV):
     rng = np.random.default_rng(seed)
     agents, goals = rng.uniform(-0.9, 0.9, (n, 2)), rng.uniform(-0.7, 0.7, (n, 2))
     obstacles = rng.uniform(-0.7, 0.7, (env.num_obstacles, 2))
-    state, _ = reset_to(env, agents, goals, obstacles)
+    _, state = reset_to(env, agents, goals, obstacles)
     vel = jnp.zeros((env.max_agents, 2)).at[:n].set(rng.normal(size=(n, 2)) * 0.3)
     w = jnp.zeros((env.max_agents, 4)).at[:n].set(rng.normal(size=(n, 4)) * 0.1)
     return state.replace(agent_vel=vel, disturbance=w)
@@ -38,7 +39,7 @@ def scene(seed, n=4, env=ENV):
 
 @pytest.fixture(scope="module")
 def scene_policy():
-    policy = make_policy(PolicyConfig(graph="scene"), ENV)
+    policy = make_policy(PolicyConfig(graph="scene"), nav.spec(ENV))
     params = jax.jit(policy.init)(jax.random.PRNGKey(0))
     # larger direction means, so the tests compare more than the tiny initial head (gain 0.01)
     head = params["actor"]["direction"]["mean"]
@@ -84,12 +85,12 @@ def test_scene_gnn_and_critic_are_invariant_to_a_shift_of_the_world(scene_policy
     class Embed(nn.Module):
         @nn.compact
         def __call__(self, obs):
-            return graph_embeddings(direction_gnn(policy.config, "gnn"), "scene", obs)
+            return graph_embeddings(direction_gnn(policy.config, policy.spec, "gnn"), "scene", obs)
 
     embed = jax.jit(lambda s: Embed().apply({"params": params["critic"]}, observe(s, ENV)))
     np.testing.assert_allclose(embed(moved), embed(state), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(outputs(params, moved)["value"], outputs(params, state)["value"], rtol=1e-4, atol=1e-5)
-    blind = make_policy(PolicyConfig(graph="scene", concat_agent_obs=False), ENV)
+    blind = make_policy(PolicyConfig(graph="scene", concat_agent_obs=False), nav.spec(ENV))
     p = jax.jit(blind.init)(jax.random.PRNGKey(3))
     mean = jax.jit(lambda s: blind.step(p, blind.initial_carry(), observe(s, ENV))[1].mean)
     means = [mean(s) for s in (state, moved)]
@@ -104,10 +105,10 @@ def test_scene_mode_only_hears_the_communication_graph(scene_policy):
     near = np.array([[-0.9, -0.9], [-0.8, -0.9]])
     far = np.array([[0.6, 0.6], [0.7, 0.5]])
     goals = np.concatenate([near + 0.05, far - 0.05])
-    state, _ = reset_to(env, np.concatenate([near, far]), goals, np.array([[-0.85, -0.75], [0.8, 0.8], [0.5, 0.8]]))
+    _, state = reset_to(env, np.concatenate([near, far]), goals, np.array([[-0.85, -0.75], [0.8, 0.8], [0.5, 0.8]]))
     moved = state.replace(agent_pos=state.agent_pos.at[2:].add(jnp.array([0.1, -0.05])),
                           obstacle_pos=state.obstacle_pos.at[1].add(jnp.array([-0.1, 0.05])))
-    policy = make_policy(PolicyConfig(graph="scene"), env)
+    policy = make_policy(PolicyConfig(graph="scene"), nav.spec(env))
     step = jax.jit(lambda s: policy.step(params, policy.initial_carry(), observe(s, env))[1].mean)
     a, b = np.asarray(step(state)), np.asarray(step(moved))
     np.testing.assert_array_equal(a[:2], b[:2])  # bit for bit: nothing reaches them
@@ -120,10 +121,10 @@ def test_padded_env_equals_unpadded_env(graph):
     magnitudes, log-probabilities and values."""
     big, small = dataclasses.replace(ENV, max_agents=5), dataclasses.replace(ENV, max_agents=3)
     state = scene(2, n=3, env=big)
-    small_state, _ = reset_to(small, state.agent_pos[:3], state.goal_pos[:3], state.obstacle_pos)
+    _, small_state = reset_to(small, state.agent_pos[:3], state.goal_pos[:3], state.obstacle_pos)
     small_state = small_state.replace(agent_vel=state.agent_vel[:3], disturbance=state.disturbance[:3])
     cfg = PolicyConfig(graph=graph)
-    pol_big, pol_small = make_policy(cfg, big), make_policy(cfg, small)
+    pol_big, pol_small = make_policy(cfg, nav.spec(big)), make_policy(cfg, nav.spec(small))
     params = jax.jit(pol_big.init)(jax.random.PRNGKey(4))
 
     def run(pol, env, s):
@@ -163,7 +164,7 @@ def test_critic_time_input_is_the_only_difference(variant):
     state = scene(3)
     values = {}
     for timed in (False, True):
-        pol = make_policy(PolicyConfig(variant=variant, critic_time=timed), ENV)
+        pol = make_policy(PolicyConfig(variant=variant, critic_time=timed), nav.spec(ENV))
         params = {"critic": jax.jit(pol.critic_module.init)(jax.random.PRNGKey(6), observe(state, ENV))["params"]}
         value = jax.jit(lambda s, t: pol.value(params, observe(s, ENV).replace(t=t)))
         values[timed] = [np.asarray(value(state, jnp.asarray(t, jnp.int32))) for t in (0, 12, 24)]
@@ -176,7 +177,7 @@ def test_critic_layer_norm_normalises_the_mlp_input_and_leaves_the_actor_alone()
     original's MLPs). It adds only the norms' parameters, masks padded agents, and makes the MLP
     blind to a common scale of its input, so GNN embeddings of scale ~5 cannot swamp t / T."""
     obs = observe(scene(3), ENV)
-    plain, normed = (make_policy(PolicyConfig(critic_layer_norm=ln, critic_time=True), ENV) for ln in (False, True))
+    plain, normed = (make_policy(PolicyConfig(critic_layer_norm=ln, critic_time=True), nav.spec(ENV)) for ln in (False, True))
     c0 = plain.critic_module.init(jax.random.PRNGKey(0), obs)["params"]
     c1 = normed.critic_module.init(jax.random.PRNGKey(0), obs)["params"]
     assert set(c1["mlp"]) == set(c0["mlp"]) | {"norm_in", "norm_0", "norm_1"}

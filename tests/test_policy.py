@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from envs import navigation as nav
 from envs.navigation import EnvParams, reset, reset_to, step
 from mad_gnn.policy import (VARIANTS, PolicyConfig, gaussian_entropy, log1m_tanh_sq, mad_action_entropy,
                             mad_log_det_jacobian, mad_log_prob, make_policy, parameter_counts, reconstruct_direction)
@@ -30,7 +31,7 @@ def make_rollout(policy, env, num_agents, horizon=T, deterministic=False, distur
 
     def run(params, key):
         k0, key = jax.random.split(key)
-        state, obs = reset(k0, env, num_agents)
+        obs, state = reset(k0, env, num_agents)
 
         def body(c, k):
             state, obs, carry = c
@@ -38,8 +39,8 @@ def make_rollout(policy, env, num_agents, horizon=T, deterministic=False, distur
             carry, rec = policy.act(params, carry, obs, k_act, deterministic)
             w = env.disturbance_std * disturbance_scale * jnp.exp(-env.disturbance_decay * (state.t + 1.0)) \
                 * jax.random.normal(k_env, (env.max_agents, 4))
-            state2, obs2, _, _, done, _ = step(k_env, state, rec.action, env, disturbance=w)
-            fresh_state, fresh_obs = reset(k_reset, env, num_agents)
+            obs2, state2, _, done, *_ = step(k_env, state, rec.action, env, disturbance=w)
+            fresh_obs, fresh_state = reset(k_reset, env, num_agents)
             pick = lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(done, x, y), a, b)
             return (pick(fresh_state, state2), pick(fresh_obs, obs2), carry), (obs, rec)
 
@@ -58,7 +59,7 @@ def setups():
     """Per variant: policy, params, a rollout and jitted functions (compiled once per module)."""
     out = {}
     for variant in VARIANTS:
-        policy = make_policy(PolicyConfig(variant=variant), ENV)
+        policy = make_policy(PolicyConfig(variant=variant), nav.spec(ENV))
         if variant == "mlp_critic":  # the mad_gnn actor; only the (cheap) critic needs initialising
             obs0 = jax.tree_util.tree_map(lambda x: x[0], out["mad_gnn"]["obs"])
             critic = policy.critic_module.init(jax.random.PRNGKey(1), obs0)["params"]
@@ -114,7 +115,7 @@ def test_record_shapes_and_action_construction(setups):
 
 
 def test_initial_carry_shapes():
-    pol = make_policy(PolicyConfig(), ENV)
+    pol = make_policy(PolicyConfig(), nav.spec(ENV))
     c = pol.initial_carry((2, 3))
     assert c.lru.shape == (2, 3, ENV.max_agents, 64) and c.lru.dtype == jnp.complex64
     assert c.gru.shape == (2, 3, ENV.max_agents, 64)
@@ -122,7 +123,7 @@ def test_initial_carry_shapes():
 
 
 def test_parameter_counts_about_50k():
-    counts = parameter_counts(EnvParams(max_agents=5, num_obstacles=3))
+    counts = parameter_counts(nav.spec(EnvParams(max_agents=5, num_obstacles=3)))
     for variant, c in counts.items():
         assert 30_000 < c["actor"] < 70_000, (variant, c)
         assert c["total"] == c["actor"] + c["critic"]
@@ -423,12 +424,12 @@ def test_bounded_mean_keeps_the_ratio_of_saturated_actions_finite(setups):
     diverged this way). ``bound_mean`` caps the mean at c: the same change then moves log pi by
     less than PPO's clip range, and near zero the bounded mean is the raw one."""
     c = np.arctanh(1 - PolicyConfig().direction_clip)
-    obs = reset(jax.random.PRNGKey(0), ENV, ENV.max_agents)[1]
+    obs = reset(jax.random.PRNGKey(0), ENV, ENV.max_agents)[0]
     keys = jax.random.split(jax.random.PRNGKey(1), 64)
     moved = {}
     assert setups["mad_gnn"]["policy"].config == PolicyConfig(bound_mean=True)
     for bound in (True, False):
-        policy = make_policy(PolicyConfig(bound_mean=bound), ENV)
+        policy = make_policy(PolicyConfig(bound_mean=bound), nav.spec(ENV))
         params = jax.tree.map(lambda x: x, setups["mad_gnn"]["params"])  # the bound adds no parameter
         head = params["actor"]["direction"]["mean"]
         params["actor"]["direction"]["mean"] = {**head, "kernel": head["kernel"] * 3000.0}  # raw means ~ 10
@@ -467,7 +468,7 @@ def test_no_stability_tanh_action_is_the_papers_m_equals_one():
     Gaussian, independent of our formula), its re-evaluation gives a ratio of 1, and its "action"
     entropy adds exactly the tanh's log-det-Jacobian, log pi(u) = log N(y) - log|det|."""
     cfg = PolicyConfig(variant="no_stability", no_stability_action="tanh")
-    policy = make_policy(cfg, ENV)
+    policy = make_policy(cfg, nav.spec(ENV))
     params = fast_jit(policy.init)(jax.random.PRNGKey(0))
     # a wide Gaussian, so that some directions saturate
     params["actor"]["direction"]["log_std"] = jnp.array([0.7, 0.4])
@@ -586,8 +587,8 @@ def test_padded_env_equals_unpadded_env(setups):
     policy, params, act, value = s["policy"], s["params"], s["act"], s["value"]
     agents, goals, obstacles = _positions(3, 0)
     small_env = dataclasses.replace(ENV, max_agents=3)
-    _, obs_big = reset_to(ENV, agents, goals, obstacles)
-    _, obs_small = reset_to(small_env, agents, goals, obstacles)
+    obs_big, _ = reset_to(ENV, agents, goals, obstacles)
+    obs_small, _ = reset_to(small_env, agents, goals, obstacles)
     w = jax.random.normal(jax.random.PRNGKey(0), (3, 4)) * 0.1
     obs_big = obs_big.replace(disturbance=obs_big.disturbance.at[:3].set(w))
     obs_small = obs_small.replace(disturbance=w)
@@ -601,12 +602,12 @@ def test_padded_env_equals_unpadded_env(setups):
 
 def test_params_from_n5_run_at_n50():
     env5, env50 = EnvParams(max_agents=5, num_obstacles=3), EnvParams(max_agents=50, num_obstacles=3)
-    pol5 = make_policy(PolicyConfig(), env5)
+    pol5 = make_policy(PolicyConfig(), nav.spec(env5))
     params = fast_jit(pol5.init)(jax.random.PRNGKey(0))
-    pol50 = make_policy(PolicyConfig(), env50)
+    pol50 = make_policy(PolicyConfig(), nav.spec(env50))
     shapes50 = jax.eval_shape(pol50.init, jax.random.PRNGKey(0))
     assert jax.tree_util.tree_map(jnp.shape, params) == jax.tree_util.tree_map(lambda x: x.shape, shapes50)
-    _, obs = fast_jit(reset, static_argnums=(1, 2))(jax.random.PRNGKey(1), env50, 50)
+    obs, _ = fast_jit(reset, static_argnums=(1, 2))(jax.random.PRNGKey(1), env50, 50)
     carry, rec = fast_jit(pol5.act)(params, pol50.initial_carry(), obs, jax.random.PRNGKey(2))
     assert rec.action.shape == (50, 2) and np.isfinite(np.asarray(rec.action)).all()
     assert fast_jit(pol5.value)(params, obs).shape == (50,)
@@ -615,11 +616,11 @@ def test_params_from_n5_run_at_n50():
 def test_centralized_parts_reject_other_n(setups):
     s = setups["centralized_actor"]
     other = dataclasses.replace(ENV, max_agents=ENV.max_agents + 1)
-    _, obs = reset(jax.random.PRNGKey(0), other, 3)
+    obs, _ = reset(jax.random.PRNGKey(0), other, 3)
     with pytest.raises(ValueError, match="centralized_actor"):
         s["policy"].act(s["params"], s["policy"].initial_carry(num_agents=5), obs, jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="num_agents"):
-        make_policy(PolicyConfig(variant="centralized_actor", num_agents=3), ENV)
+        make_policy(PolicyConfig(variant="centralized_actor", num_agents=3), nav.spec(ENV))
     m = setups["mlp_critic"]
     with pytest.raises(ValueError, match="mlp_critic"):
         m["policy"].value(m["params"], obs)
@@ -646,7 +647,7 @@ def test_reconstruction_with_a_changed_base_controller():
 
 
 def test_learnable_kp_is_positive_and_reevaluates(setups):
-    policy = make_policy(PolicyConfig(learn_kp=True, kp=0.8), ENV)
+    policy = make_policy(PolicyConfig(learn_kp=True, kp=0.8), nav.spec(ENV))
     shapes = jax.eval_shape(policy.init, jax.random.PRNGKey(0))
     assert shapes["actor"]["log_kp"].shape == ()
     # the mad_gnn parameters plus the learnable gain (initialised at log(kp))
@@ -697,9 +698,9 @@ def test_safe_norm_is_abs_for_one_output_and_has_a_zero_gradient_at_zero():
 @pytest.mark.parametrize("k", [1, 4])
 def test_magnitude_is_the_saturated_norm_of_the_ssm_output(k):
     env = EnvParams(max_agents=3, num_obstacles=1)
-    policy = make_policy(PolicyConfig(mag_out_dim=k), env)
+    policy = make_policy(PolicyConfig(mag_out_dim=k), nav.spec(env))
     params = policy.init(jax.random.PRNGKey(0))
-    _, obs = reset(jax.random.PRNGKey(1), env, 3)
+    obs, _ = reset(jax.random.PRNGKey(1), env, 3)
     carry = policy.initial_carry()
     _, s = fast_jit(policy.magnitude_unsaturated)(params, carry.lru, obs)  # jitted: op by op is slower
     _, out = fast_jit(policy.step)(params, carry, obs)
@@ -714,9 +715,9 @@ def test_probe_magnitude_scale_multiplies_the_ssm_output_and_keeps_the_rest():
     from experiments.probe_magnitude import scale_magnitude
 
     env = EnvParams(max_agents=3, num_obstacles=1)
-    policy = make_policy(PolicyConfig(), env)
+    policy = make_policy(PolicyConfig(), nav.spec(env))
     params = policy.init(jax.random.PRNGKey(0))
-    _, obs = reset(jax.random.PRNGKey(1), env, 3)
+    obs, _ = reset(jax.random.PRNGKey(1), env, 3)
     xi = policy.initial_carry().lru
     scaled = scale_magnitude(params, 1.7)
     _, s = fast_jit(policy.magnitude_unsaturated)(params, xi, obs)

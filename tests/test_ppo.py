@@ -386,7 +386,7 @@ def batch():
 def test_each_environment_gets_its_own_reset_and_disturbances(batch):
     _, _, traj, _, _ = batch
     obs = traj.obs
-    scene0 = np.asarray(obs.entity_feats[0])  # (B, E, 7): agents, goals and obstacles at reset
+    scene0 = np.asarray(obs.nodes[0])  # (B, E, 6): agents, goals and obstacles at reset
     B = scene0.shape[0]
     assert len({scene0[b].tobytes() for b in range(B)}) == B
     w = np.asarray(obs.disturbance[3])  # (B, A, 4) a few steps in: the sampled process
@@ -410,7 +410,7 @@ def test_reward_credit_and_advantage_normalisation_with_padded_agents(batch, sha
     assert (~mask).any() and mask.any()
     val = np.asarray(v, np.float64)
     r = (np.asarray(traj.team_reward, np.float64)[..., None] * np.ones_like(val) if shared
-         else np.asarray(traj.agent_reward, np.float64))
+         else np.asarray(traj.reward, np.float64))
     if not shared:  # the own rewards are the team reward's terms
         np.testing.assert_allclose(np.where(mask, r, 0).sum(-1), np.asarray(traj.team_reward), rtol=1e-5, atol=1e-4)
     T = r.shape[0]

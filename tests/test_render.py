@@ -10,10 +10,10 @@ from envs.render import draw_state, save_gif
 
 def test_gif_has_one_frame_per_state(tmp_path):
     params = EnvParams(max_agents=4)
-    state, _ = reset(jax.random.PRNGKey(0), params, 3)
+    _, state = reset(jax.random.PRNGKey(0), params, 3)
 
     def body(s, k):
-        s, *_ = step(k, s, jnp.ones((4, 2)) * 0.3, params)
+        _, s, *_ = step(k, s, jnp.ones((4, 2)) * 0.3, params)
         return s, s
 
     _, states = jax.lax.scan(body, state, jax.random.split(jax.random.PRNGKey(1), 6))
@@ -27,7 +27,7 @@ def test_gif_has_one_frame_per_state(tmp_path):
 
 def test_draw_state_places_agents():
     params = EnvParams(max_agents=5)
-    state, _ = reset(jax.random.PRNGKey(2), params, 2)
+    _, state = reset(jax.random.PRNGKey(2), params, 2)
     ax = draw_state(state, params)
     circles = [p for p in ax.patches if p.get_gid() == "agent"]
     centres = sorted(tuple(np.round(c.center, 5)) for c in circles)

@@ -43,12 +43,12 @@ def episode_fn(params, steps):
     def run(key):
         k0, key = jax.random.split(key)
         pos = jax.random.uniform(k0, (2 * 4 + params.num_obstacles, 2), minval=-0.9, maxval=0.9)
-        first = nav.reset_to(params, pos[:4], pos[4:8], pos[8:], key=k0)
+        first = nav.reset_to(params, pos[:4], pos[4:8], pos[8:], key=k0)[::-1]  # (state, obs)
 
         def body(c, k):
             k_a, k_s = jax.random.split(k)
             a = jax.random.uniform(k_a, (params.max_agents, 2), minval=-1, maxval=1)
-            state, obs, *_ = nav.step(k_s, c[0], a, params)
+            obs, state, *_ = nav.step(k_s, c[0], a, params)
             return (state, obs), (state, obs)
 
         return first, jax.lax.scan(body, first, jax.random.split(key, steps))[1]
@@ -71,7 +71,7 @@ def test_zero_drop_is_todays_radius_graph_bit_for_bit():
     for (s, o), (s0, o0) in zip(faultless, zero):
         adj, d = radius_graph(s, ENV)
         np.testing.assert_array_equal(np.asarray(o.adj), adj)
-        np.testing.assert_allclose(np.asarray(o.edge_dist), np.where(adj, d, 0.0), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(o.edges[..., 0]), np.where(adj, d, 0.0), atol=1e-6)
         jax.tree.map(np.testing.assert_array_equal, (s, o), (s0, o0))  # every output, bit for bit
 
 
@@ -87,7 +87,7 @@ def test_drop_one_means_no_agent_hears_another():
     for t, (s, o) in enumerate(some_steps(ENV)):
         assert np.asarray(o.adj).any()  # there are links to drop
         o = nav.observe(s, params, jax.random.PRNGKey(t))
-        assert not np.asarray(o.adj).any() and not np.asarray(o.edge_dist).any()
+        assert not np.asarray(o.adj).any() and not np.asarray(o.edges[..., 0]).any()
 
 
 def test_faults_change_the_graph_and_nothing_else():
@@ -98,12 +98,12 @@ def test_faults_change_the_graph_and_nothing_else():
     kept = []
     for (s, o), (s0, o0) in zip(faulty, clean):
         jax.tree.map(np.testing.assert_array_equal, s, s0)
-        np.testing.assert_array_equal(o.entity_feats, o0.entity_feats)
+        np.testing.assert_array_equal(o.nodes, o0.nodes)
         np.testing.assert_array_equal(o.disturbance, o0.disturbance)
         adj, adj0 = np.asarray(o.adj), np.asarray(o0.adj)
         assert not (adj & ~adj0).any()
         np.testing.assert_array_equal(adj, adj.T)  # symmetric by default
-        np.testing.assert_array_equal(np.asarray(o.edge_dist), np.where(adj, np.asarray(o0.edge_dist), 0.0))
+        np.testing.assert_array_equal(np.asarray(o.edges[..., 0]), np.where(adj, np.asarray(o0.edges[..., 0]), 0.0))
         kept.append(adj[adj0])
     assert 0 < np.concatenate(kept).mean() < 1
     assert len({a.tobytes() for a in kept}) > 1  # a fresh draw at every step
@@ -190,11 +190,11 @@ def test_the_experiments_data_path_equals_the_scenario_options():
 
     @fast_jit
     def both(key):
-        state, obs = nav.reset(key, ENV, 5)
-        _, obs_f = nav.reset(key, options, 5)
+        obs, state = nav.reset(key, ENV, 5)
+        obs_f, _ = nav.reset(key, options, 5)
         u, w = jnp.full((6, 2), 0.7), 0.01 * jnp.ones((6, 4))
-        new, obs_new, *_ = nav.step(key, state, u, ENV, disturbance=w)
-        new_f, obs_nf, *_ = nav.step(key, state, u, options, disturbance=w)
+        obs_new, new, *_ = nav.step(key, state, u, ENV, disturbance=w)
+        obs_nf, new_f, *_ = nav.step(key, state, u, options, disturbance=w)
         return (rb.perturbed_graph(obs, state, ENV, spec, key), obs_f, rb.perturbed_graph(obs_new, new, ENV, spec, key),
                 obs_nf, rb.observed_disturbance(ENV, state, u, new, w, spec.model), new_f.disturbance,
                 rb.observed_disturbance(ENV, state, u, new, w, jnp.ones(3)), new.disturbance)
@@ -202,7 +202,7 @@ def test_the_experiments_data_path_equals_the_scenario_options():
     got0, want0, got1, want1, w_got, w_want, exact, injected = both(jax.random.PRNGKey(5))
     for got, want in ((got0, want0), (got1, want1)):
         np.testing.assert_array_equal(got.adj, want.adj)
-        np.testing.assert_array_equal(got.edge_dist, want.edge_dist)
+        np.testing.assert_array_equal(got.edges, want.edges)
     np.testing.assert_allclose(w_got, w_want, rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(exact, injected)  # the exact model: the injected w itself
 
@@ -322,7 +322,7 @@ def test_plant_gain_is_the_linear_plants_l2_gain():
 
     @fast_jit
     def one_step():
-        state, _ = nav.reset_to(params, jnp.array([[0.3, -0.2]]), jnp.array([[0.1, 0.1]]), jnp.zeros((0, 2)))
+        _, state = nav.reset_to(params, jnp.array([[0.3, -0.2]]), jnp.array([[0.1, 0.1]]), jnp.zeros((0, 2)))
         state = state.replace(agent_vel=jnp.array([[0.2, -0.1]]))
         return state, nav.physics(params, state, kp * (state.goal_pos - state.agent_pos) + c)
 
@@ -374,7 +374,7 @@ def small_table(variant):
 def ours():
     """Ours with adversarial directions (|D| = 1 away from the goal, the worst case Corollary 1
     allows), every perturbation of ``small_table`` in one program."""
-    policy = make_policy(PolicyConfig(**SMALL_POLICY), SMALL)
+    policy = make_policy(PolicyConfig(**SMALL_POLICY), nav.spec(SMALL))
     actor = fast_jit(lambda k: policy.init(k)["actor"])(jax.random.PRNGKey(0))  # inlined: the critic is dropped
     res = rb.measure(policy, actor, SMALL, [4], STEPS, EPISODES, jax.random.PRNGKey(1), "adversarial",
                      small_table("mad_gnn"), jit=fast_jit)

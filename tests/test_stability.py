@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
+from envs import navigation as nav
 from envs.navigation import EnvParams, error_state, reset, step
 from mad_gnn.lru import lru_max_modulus, nn_gain_bound
 from mad_gnn.policy import PolicyConfig, magnitude_gain_report, make_policy
@@ -45,7 +46,7 @@ GRAPHS = ("scene", "ego")  # every stability property is checked in both graph m
 
 @pytest.fixture(scope="module", params=GRAPHS)
 def mad20(request):
-    return make_policy(PolicyConfig(graph=request.param), ENV20)
+    return make_policy(PolicyConfig(graph=request.param), nav.spec(ENV20))
 
 
 # --------------------------------------------------------------------------------------------
@@ -61,7 +62,7 @@ def decay_run(mad20):
     def run(key, n, scale, rho, zero_all):
         k_init, k_env, k_w = jax.random.split(key, 3)
         params = adversarial(policy.init(k_init), scale, rho)
-        _, obs = reset(k_env, ENV20, n)
+        obs, _ = reset(k_env, ENV20, n)
         w = jax.random.normal(k_w, (horizon, ENV20.max_agents, 4)) * obs.agent_mask[None, :, None]
         w = jnp.where((jnp.arange(horizon) <= t0)[:, None, None] & ~zero_all, w, 0.0)
 
@@ -130,7 +131,7 @@ def gain_run(mad20):
     def run(key, n, scale, rho):
         k_init, k_env, k_est = jax.random.split(key, 3)
         params = adversarial(policy.init(k_init), scale, rho)
-        _, obs = reset(k_env, ENV20, n)
+        obs, _ = reset(k_env, ENV20, n)
         return magnitude_gain_report(policy, params, obs, k_est, horizon=6, steps=40, lr=0.1, restarts=2)
 
     return run
@@ -160,7 +161,7 @@ def closed_loop(policy, env, horizon):
     def run(key, n, scale, adversarial):
         k_init, k_env, key = jax.random.split(key, 3)
         params = policy.init(k_init)
-        state, obs = reset(k_env, env, n)
+        obs, state = reset(k_env, env, n)
 
         def body(c, k):
             state, obs, carry = c
@@ -172,7 +173,7 @@ def closed_loop(policy, env, horizon):
             u = jnp.where(adversarial, u_adv, rec.action)
             w = scale * env.disturbance_std * jnp.exp(-env.disturbance_decay * (state.t + 1.0)) \
                 * jax.random.normal(k_w, (env.max_agents, 4))
-            state, obs, *_ = step(k_w, state, u, env, disturbance=w)
+            obs, state, *_ = step(k_w, state, u, env, disturbance=w)
             return (state, obs, carry), (error_state(state), obs.disturbance)
 
         e0 = error_state(state)
@@ -205,12 +206,12 @@ def _summary(e, w):
 @pytest.fixture(scope="module", params=GRAPHS)
 def free_mad(request):
     """MAD-GNN in obstacle-free worlds (shared by the convergence and contrast tests)."""
-    return closed_loop(make_policy(PolicyConfig(graph=request.param), FREE), FREE, HORIZON)(*_inits(0), 1.0, False)
+    return closed_loop(make_policy(PolicyConfig(graph=request.param), nav.spec(FREE)), FREE, HORIZON)(*_inits(0), 1.0, False)
 
 
 @pytest.fixture(scope="module", params=GRAPHS)
 def obstacle_loop(request):
-    return closed_loop(make_policy(PolicyConfig(graph=request.param), OBSTACLES), OBSTACLES, HORIZON)
+    return closed_loop(make_policy(PolicyConfig(graph=request.param), nav.spec(OBSTACLES)), OBSTACLES, HORIZON)
 
 
 def test_closed_loop_converges_without_obstacles(free_mad):
@@ -243,7 +244,7 @@ def test_adversarial_direction_stays_bounded_and_converges(obstacle_loop):
 
 @pytest.fixture(scope="module")
 def free_no_stability():
-    return closed_loop(make_policy(PolicyConfig(variant="no_stability"), FREE), FREE, HORIZON)(*_inits(0), 1.0, False)
+    return closed_loop(make_policy(PolicyConfig(variant="no_stability"), nav.spec(FREE)), FREE, HORIZON)(*_inits(0), 1.0, False)
 
 
 def test_contrast_untrained_no_stability_does_not_converge(free_mad, free_no_stability):

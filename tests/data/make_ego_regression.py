@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs import navigation as nav
 from envs.navigation import EnvParams, reset, step
 from mad_gnn.policy import PolicyConfig, make_policy
 
@@ -24,9 +25,9 @@ def record(variant, jit=False):
     # the defaults at 94bdf0d, where the outputs were recorded (K_p, the critic's input, the initial
     # magnitude and the mean bound changed since)
     policy = make_policy(PolicyConfig(variant=variant, kp=0.5, critic_time=False, critic_layer_norm=False,
-                                       mag_init_scale=1.0, bound_mean=False), ENV)
+                                       mag_init_scale=1.0, bound_mean=False), nav.spec(ENV))
     params = policy.init(jax.random.PRNGKey(0))
-    state, obs = reset(jax.random.PRNGKey(1), ENV, NUM_AGENTS)
+    obs, state = reset(jax.random.PRNGKey(1), ENV, NUM_AGENTS)
     carry = policy.initial_carry()
     act, value = (jax.jit(policy.act), jax.jit(policy.value)) if jit else (policy.act, policy.value)
     out = {"action": [], "log_prob": [], "mean": [], "magnitude": [], "value": []}
@@ -36,7 +37,7 @@ def record(variant, jit=False):
         out["value"].append(value(params, obs))
         for name in ("action", "log_prob", "mean", "magnitude"):
             out[name].append(getattr(rec, name))
-        state, obs, *_ = step(k_env, state, rec.action, ENV)
+        obs, state, *_ = step(k_env, state, rec.action, ENV)
     return {f"{variant}/{k}": np.asarray(jnp.stack(v)) for k, v in out.items()}
 
 

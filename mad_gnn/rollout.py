@@ -1,0 +1,78 @@
+"""The rollout, written once: a policy acting on a network system for one episode.
+
+Training, evaluation, the stability figure, the robustness sweeps and the probes all run this
+function; they differ only in what they keep (``extra``) and in how many environments run at once
+(``num_envs``). It is pure: ``jit`` it, ``vmap`` it over seeds, team sizes or system parameters.
+
+Keys: ``k_reset, k_steps = split(key)``; step t uses ``k_act, k_env = split(split(k_steps, T)[t])``.
+With ``num_envs = B`` each of these is split into B, one per environment.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+from envs.system import GraphObs, NetworkSystem
+from mad_gnn.policy import ActionRecord, Policy
+
+
+class Transition(NamedTuple):
+    """One step of an episode, stacked over time (``(T, [B,] ...)``)."""
+
+    obs: GraphObs  # the observation the action was taken at
+    record: ActionRecord  # the action and what its log-probability needs
+    reward: jax.Array  # (A,) each agent's own reward after the step (the team reward is their sum)
+    done: jax.Array  # ()
+    info: Any  # the system's per-step diagnostics
+    extra: Any  # extra(state after the step, obs after it) if given, else None
+
+    @property
+    def team_reward(self) -> jax.Array:
+        return self.reward.sum(-1)
+
+
+def rollout(system: NetworkSystem, env_params, policy: Policy, params, key: jax.Array, num_agents,
+            num_envs: Optional[int] = None, deterministic: bool = False, length: Optional[int] = None,
+            act: Optional[Callable] = None, extra: Optional[Callable] = None):
+    """``(traj, start)``: one episode of ``length`` steps (default the system's episode length).
+
+    ``params``: the policy's parameters (``{"actor": ...}`` suffices). ``num_envs``: ``None`` runs
+    one environment unbatched, ``B`` runs B in one program (``traj`` leaves gain a B axis after
+    time). ``act(params, carry, obs, key) -> (carry, ActionRecord)`` replaces the policy's sampling
+    (a probe's action rule; default ``policy.act`` with ``deterministic``). ``extra(state, obs)``
+    computes what a caller keeps of each new state (e.g. the error norm). ``start`` is the
+    ``(obs, state)`` of the reset.
+    """
+    if act is None:
+        def act(p, carry, obs, k):
+            return policy.act(p, carry, obs, k, deterministic=deterministic)
+    length = system.spec(env_params).episode_length if length is None else length
+    k_reset, k_steps = jax.random.split(key)
+    batched = num_envs is not None
+
+    def over_envs(f, *in_axes):
+        return jax.vmap(f, in_axes=in_axes) if batched else f
+
+    def split(k):
+        return jax.random.split(k, num_envs) if batched else k
+
+    reset = over_envs(lambda k: system.reset(k, env_params, num_agents), 0)
+    obs, state = reset(split(k_reset))
+    carry = policy.initial_carry((num_envs,) if batched else ())
+    act_all = over_envs(act, None, 0, 0, 0)
+    step_all = over_envs(lambda k, s, a: system.step(k, s, a, env_params), 0, 0, 0)
+    extra_all = None if extra is None else over_envs(extra, 0, 0)
+
+    def body(c, k):
+        state, obs, carry = c
+        k_act, k_env = jax.random.split(k)
+        carry, record = act_all(params, carry, obs, split(k_act))
+        next_obs, state, reward, done, info = step_all(split(k_env), state, record.action)
+        kept = None if extra_all is None else extra_all(state, next_obs)
+        return (state, next_obs, carry), Transition(obs=obs, record=record, reward=reward, done=done, info=info,
+                                                    extra=kept)
+
+    _, traj = jax.lax.scan(body, (state, obs, carry), jax.random.split(k_steps, length))
+    return traj, (obs, state)
