@@ -1,0 +1,28 @@
+"""The documentation's code runs: every ```python block of a page, in order, in one namespace.
+
+A page can mark a block that must not run (a long command, a fragment) with ```python no-run.
+"""
+import pathlib
+import re
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+BLOCK = re.compile(r"^```python( no-run)?\n(.*?)^```", re.M | re.S)
+
+
+def blocks(page: pathlib.Path) -> list[str]:
+    return [m.group(2) for m in BLOCK.finditer(page.read_text()) if not m.group(1)]
+
+
+PAGES = [p for p in sorted((ROOT / "docs").glob("*.md")) if blocks(p)]
+
+
+@pytest.mark.parametrize("page", PAGES, ids=[p.name for p in PAGES])
+def test_page_code_runs(page, capsys):
+    namespace = {"__name__": f"docs.{page.stem}"}
+    for i, code in enumerate(blocks(page)):
+        try:
+            exec(compile(code, f"{page.name}[block {i}]", "exec"), namespace)
+        except Exception as e:
+            raise AssertionError(f"{page.name}, code block {i} failed: {type(e).__name__}: {e}") from e
