@@ -28,11 +28,11 @@ help:
 	@echo "make test-slow     the slow tests excluded from the default suite"
 	@echo "make paper         train the paper runs (PAPER_STEPS=) and regenerate experiments/RESULTS.md figures and tables"
 	@echo "make paper-eval | paper-report | paper-stability | paper-gifs   one part of it, from the runs already trained"
-	@echo "make paper-park    keep each paper run under way in experiments/parked/ (commit it: it outlives the machine)"
+	@echo "make paper-park    keep each paper run under way in .runs-in-flight/ (commit it: it outlives the machine)"
 	@echo "make paper-ship    seed 0 of each finished paper run becomes its checkpoint in experiments/checkpoints/"
 	@echo "make fig-stability [RUN_OURS=runs/<mad_gnn run>] [RUN_NOSTAB=runs/<no_stability run>]   paper Fig. 1"
 	@echo "make gifs RUN_DIR=runs/<name>   one deterministic episode per N as GIFs (ARGS='--n 5 20 --seed 0')"
-	@echo "make robustness [ROBUST_RUNS='runs/<mad_gnn run> runs/<no_stability run>']   Theorem 2 measured (issue 11)"
+	@echo "make robustness [ROBUST_RUNS='runs/<mad_gnn run> runs/<no_stability run>']   Theorem 2 measured"
 
 # The environment is (re)built whenever pyproject.toml changes.
 $(STAMP): pyproject.toml
@@ -88,7 +88,7 @@ gifs: $(STAMP)
 # experiments/RESULTS.md: `make paper` trains the paper's runs (resuming any already there) and
 # regenerates every figure and table; the smaller targets reuse the runs already trained.
 # PAPER_STEPS is env steps per seed (the paper's budget, 2M: about 5 h per variant of 5 vmapped seeds
-# on the 2-core CPU, so the sweep spans sessions: rerun `make paper-runs` to resume what is unfinished;
+# on the 2-core CPU, so the sweep runs for days: rerun `make paper-runs` to resume what is unfinished;
 # finished runs are left as they are). Keep PAPER_RUNS_DIR outside the checkout for long runs, e.g.
 # `make paper-runs PAPER_RUNS_DIR=~/runs`, and pass the same PAPER_RUNS_DIR to the other paper targets.
 # Where a variant has no run there (a fresh clone), they use the checkpoint shipped for it in
@@ -98,7 +98,7 @@ PAPER_RUNS_DIR ?= runs
 # runs trained at once, each on its own cores (experiments/sweep_cpu.sh); 2 on the 2-core CPU trains 1.67x faster
 PAPER_LANES ?= 1
 # A run under way outlives the machine only if parked: `make paper-park PAPER_RUNS_DIR=~/runs` copies
-# each paper run's latest checkpoint into experiments/parked/ (commit it); `make paper-runs` puts back
+# each paper run's latest checkpoint into .runs-in-flight/ (commit it); `make paper-runs` puts back
 # every parked run that is ahead of its copy in PAPER_RUNS_DIR, then resumes it. Variants whose
 # finished run is shipped in experiments/checkpoints/ are not trained again (RETRAIN=1 trains them).
 RETRAIN ?=
@@ -132,7 +132,7 @@ paper-status: $(STAMP)
 paper-gifs: $(STAMP)
 	for v in mad_gnn no_stability; do $(RUN) -m experiments.gifs --variant $$v --runs-dir $(PAPER_RUNS_DIR) --n 5 20 --seed 0 || exit 1; done
 
-# Theorem 2 measured (issue 11): topology faults, weight perturbations, model mismatch, disturbance
+# Theorem 2 measured: topology faults, weight perturbations, model mismatch, disturbance
 # scale, for untrained policies or the given runs; deterministic directions, then ours with the
 # adversarial direction (|D| = 1 away from the goal). Writes experiments/results/robustness*.{json,md,png}.
 ROBUST_RUNS ?=

@@ -17,11 +17,10 @@ shipped checkpoint by seed 0 of its finished paper run (``--partial``: of a run 
 ``python -m experiments.paper status --runs-dir ~/runs`` (``make paper-status``) prints how far
 each paper run is, its return beside the reference's, its pace, and whether it is training now.
 
-The sweep spans sessions, and a session's machine may come back without its home directory (it
-did on 2026-12-17: two runs of ~16 lane-hours were lost). So a run under way is also kept in the
-repository: ``python -m experiments.paper park --runs-dir ~/runs`` (``make paper-park``) copies
+The sweep runs for days, and a machine may come back without its home directory (a run's
+directory is then lost). So a run under way can also be kept in the repository: ``python -m experiments.paper park --runs-dir ~/runs`` (``make paper-park``) copies
 each paper run's latest complete checkpoint, its config and its metrics up to that checkpoint
-into ``experiments/parked/<run>/`` (about 4 MB per run: commit it), and ``make paper-runs``
+into ``.runs-in-flight/<run>/`` (about 4 MB per run: commit it), and ``make paper-runs``
 first puts back (``unpark``) every parked run that is ahead of the one in its runs directory,
 then resumes it. A variant whose finished run is shipped (``experiments/checkpoints/<variant>_n5``
 at its budget) counts as done, so a fresh clone does not train it again (``RETRAIN=1`` does).
@@ -38,7 +37,7 @@ from typing import Callable, Sequence
 
 EXPERIMENTS = pathlib.Path(__file__).resolve().parent
 SHIPPED = EXPERIMENTS / "checkpoints"
-PARKED = EXPERIMENTS / "parked"
+PARKED = EXPERIMENTS.parent / ".runs-in-flight"  # committed with the repository, not packaged
 
 VARIANTS = ("mad_gnn", "no_stability", "centralized_actor", "mlp_critic")
 LABELS = {"mad_gnn": "ours (MAD-GNN)", "no_stability": "no stability", "centralized_actor": "centralized actor",
@@ -230,7 +229,7 @@ def unfinished(runs_dir, variants: Sequence[str], total_env_steps: int, shipped:
     these alone: a finished run is not started again (its resume would compile for nothing), and
     no more lanes start than there are runs left. A variant with no run in ``runs_dir`` whose
     shipped checkpoint (``shipped/<variant>_n5``) is at the budget is finished too: its run was
-    trained and shipped in an earlier session (``shipped=None`` trains it again)."""
+    trained and shipped before (``shipped=None`` trains it again)."""
     left = []
     for v in variants:
         run = paper_run_dir(runs_dir, v)

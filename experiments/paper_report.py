@@ -5,8 +5,8 @@
 ``<out>/eval_<variant>.json`` (from ``experiments.paper_eval``: Table 1 and the transfer study),
 and writes ``fig_training.png`` (each variant's mean ± std over seeds, the original
 implementation's curves beside it), ``fig_transfer.png`` and ``tables.md``: Table 1 with the
-paper's protocol (training seed 0) and with ours (mean ± std over seeds), issue 12's bar for
-each, goal reach and collisions, and the training summary. The curves it reads are kept compact
+paper's protocol (training seed 0) and with ours (mean ± std over seeds), the reproduction's bar
+for each, goal reach and collisions, and the training summary. The curves it reads are kept compact
 in ``<out>/paper_curves.json``, which stands in for a variant's run where there is none (a fresh
 clone), so that Fig. 2 is drawn without the runs (``experiments.paper``).
 """
@@ -148,7 +148,7 @@ def _evaluated(ev: dict) -> str:
 
 
 def the_bar(evals: dict, key) -> list[str]:
-    """Issue 12's bar for Table 1, per column: ours at or above the paper's number and above every
+    """The reproduction's bar for Table 1, per column: ours at or above the paper's number and above every
     ablation; ``key(row)`` picks the protocol's number. Each line names every ablation's number and
     budget, and calls the verdict provisional while an ablation is missing or was evaluated on
     fewer env steps than ours (a run still under way)."""
@@ -207,7 +207,7 @@ def _table1(evals: dict, cell, untrained: bool) -> list[str]:
 
 def tables(evals: dict, training: dict) -> str:
     """Table 1 twice (the paper's protocol: seed 0 of each variant; ours: mean ± std over the
-    training seeds), the bar of issue 12, goal reach and collisions, and the training summary."""
+    training seeds), the reproduction's bar, goal reach and collisions, and the training summary."""
     def seed0(r):
         return r["per_seed_return"][0] if r.get("per_seed_return") else r["return_mean"]
 

@@ -1,4 +1,4 @@
-"""How much of the return can the critic explain? A diagnostic of the advantages' quality (issue 12).
+"""How much of the return can the critic explain? A diagnostic of the advantages' quality.
 
 ``python -m experiments.probe_critic [--run DIR] [--n 5] [--steps 400] [--override critic_lr=3e-3 ...]``
 

@@ -1,4 +1,4 @@
-"""What return would a simple direction reach under the policy's own magnitude? (issue 12)
+"""What return would a simple direction reach under the policy's own magnitude?
 
 ``python -m experiments.probe_direction [--run DIR] [--n 5] [--episodes 256]``
 

@@ -1,4 +1,4 @@
-"""Is there a learning signal in the PPO gradient? Signal-to-noise of its estimates (issue 12).
+"""Is there a learning signal in the PPO gradient? Signal-to-noise of its estimates.
 
 ``python -m experiments.probe_gradient [--batches 8] [--override shared_reward=false ...]``
 

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The paper's runs (issue 12 section 2): 4 variants x 5 seeds at N=5, one vmapped program per
+# The paper's runs: 4 variants x 5 seeds at N=5, one vmapped program per
 # variant, with the defaults (128 episodes per update, 4 epochs x 8 minibatches) and STEPS env
 # steps per seed (default the paper's 2M). Resumable: rerun it to continue every unfinished run
 # from its last checkpoint. Runs go to RUNS_DIR/paper_<variant>_n5_s5 (keep RUNS_DIR outside
@@ -8,7 +8,7 @@
 #
 # Runs that have their STEPS already are left alone (`python -m experiments.paper todo`), and so
 # are variants whose finished run is shipped in experiments/checkpoints/ (RETRAIN=1 trains them).
-# First, every run parked in experiments/parked/ (`make paper-park`, committed so that it outlives
+# First, every run parked in .runs-in-flight/ (`make paper-park`, committed so that it outlives
 # the machine) that is ahead of its copy in RUNS_DIR is put back there, and resumed
 # (`python -m experiments.paper unpark`; PARKED= another folder).
 # LANES=k trains k runs at once, each lane pinned to its own nproc/k cores (taskset); never more

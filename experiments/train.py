@@ -36,6 +36,9 @@ from mad_gnn.run import NonFiniteError, train_run
 
 def build_config(args) -> TrainConfig:
     flat = {}
+    system = getattr(args, "cfg:system")
+    if system is not None:  # first: a system's parameters start from its own defaults
+        flat["system"] = system
     if args.n is not None:
         flat["num_agents"] = args.n
         if getattr(args, "cfg:env.max_agents") is None:
@@ -77,7 +80,8 @@ def main(argv=None):
     resume = args.resume or args.resume_from is not None
     try:
         config = build_config(args)
-        name = args.name or f"{config.variant}_n{config.num_agents}_s{config.num_seeds}"
+        prefix = "" if config.system == "navigation" else f"{config.system}_"
+        name = args.name or f"{prefix}{config.variant}_n{config.num_agents}_s{config.num_seeds}"
         run_dir = f"{args.runs_dir}/{name}"
         if resume and os.path.exists(f"{run_dir}/config.json"):  # else --resume starts the run
             # resume keeps the saved config, with this command line's flags on top

@@ -108,9 +108,8 @@ class PolicyConfig:
     gru_hidden: int = 64
     mean_init_gain: float = 0.01
     log_std_init: float = 0.0
-    # LayerNorm on the direction MLP's input and after each hidden layer (the original's MLPs; the
-    # critic's helped, critic_layer_norm). Measured on the direction with the session-2 defaults: no
-    # gain at N=5 (+32 at 80k env steps against +31 without; RESULTS.md, p_actorln_n5), so off
+    # LayerNorm on the direction MLP's input and after each hidden layer (the original's MLPs); no
+    # gain measured at N=5 (docs/design_choices.md), so off
     actor_layer_norm: bool = False
     # magnitude
     mag_gnn_features: Sequence[int] = (16, 16)

@@ -45,7 +45,7 @@ def reference_episodes():
 # xdist (``--dist loadfile --no-loadscope-reorder``, pyproject.toml) hands the test files to the
 # two workers in collection order as each frees up. Longest first keeps their ends together
 # (LPT scheduling): xdist's own reorder, by number of tests, put the 2-test, 70-s test_training
-# last. The costs are summed test times of a cold run (seconds, session 7); a file not listed
+# last. The costs are summed test times of a cold run (seconds); a file not listed
 # goes after them, in the order pytest collects it.
 COLD_SECONDS = {"test_ppo.py": 169, "test_policy.py": 102, "test_stability.py": 92, "test_training.py": 77,
                 "test_networks.py": 70, "test_env.py": 46, "test_robustness.py": 25, "test_gnn.py": 22,
@@ -53,5 +53,5 @@ COLD_SECONDS = {"test_ppo.py": 169, "test_policy.py": 102, "test_stability.py": 
                 "test_lru.py": 9, "test_shipped_checkpoints.py": 9, "test_sweep.py": 12, "test_render.py": 3}
 
 
-def pytest_collection_modifyitems(session, config, items):
+def pytest_collection_modifyitems(items):
     items.sort(key=lambda item: -COLD_SECONDS.get(item.path.name, 0))  # stable: a file's own order stays

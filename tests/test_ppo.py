@@ -331,7 +331,7 @@ def test_sharded_sweep_equals_unsharded(sweep):
 def test_runs_saved_before_a_field_existed_read_with_the_value_they_had(tmp_path):
     """A config.json written before ``policy.graph`` (and the critic and entropy options) existed
     describes an ego-graph policy without them; the actor's parameters fit both modes, so reading
-    it with today's defaults would silently change the policy."""
+    it with the current defaults would silently change the policy."""
     saved = TINY.to_dict()
     for name in ("graph", "critic_time", "critic_layer_norm"):
         del saved["policy"][name]

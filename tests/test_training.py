@@ -25,7 +25,7 @@ def test_ppo_learns_on_a_tiny_problem():
 
 def test_ppo_learns_the_mad_policy_on_a_tiny_problem():
     """MAD-GNN improves on its base controller at N=1 without obstacles, with the default
-    configuration: the direction learns to add ``M tanh(y)`` toward the goal (observed with today's
+    configuration: the direction learns to add ``M tanh(y)`` toward the goal (observed with the
     defaults: first 5 updates -1, last 5 +43; goal reach 0.26 -> 0.96); the critic learns to
     predict returns on episodes it has not trained on (explained variance on each update's fresh
     episodes, observed 0.11 over the first 5 updates, 0.63 over the last 10); and every update
@@ -81,9 +81,9 @@ def test_default_config_at_n5_keeps_up_with_the_original_implementation():
     updates; about 15 min on a 2-core CPU): the mean return of the updates within 8k steps of
     100k and of 200k is at least the original implementation's mean over its seeds there
     (../shared/reference/authors_learning_curves.csv: -43 and +27), and no update is non-finite.
-    This is issue 12's bar. With the session-2 defaults (team credit, initial magnitude 1x) the
-    CLI's seed 0 was at +30 and +28 there; with today's, +26 and +185 (RESULTS.md, "What made it
-    learn"). This test's own key has not been run with today's defaults."""
+    With team credit and an initial magnitude of 1x the CLI's seed 0 was at +30 and +28 there; with
+    the defaults, +26 and +185 (docs/design_choices.md). This test's own key has not been run with
+    the current defaults."""
     from experiments.compare_reference import at, reference_curves
     from mad_gnn.config import TrainConfig
 

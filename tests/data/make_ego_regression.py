@@ -1,9 +1,9 @@
 """Records the ``policy.graph = "ego"`` regression values in ``ego_regression.npz``.
 
-Run once, at commit 94bdf0d (before the scene graph mode existed), with
-``python -m tests.data.make_ego_regression``. ``tests/test_networks.py`` checks that today's ego
-mode reproduces these outputs at the same parameters (``init(PRNGKey(0))``). Re-running it after
-that commit records today's values instead, which would make the test vacuous: don't.
+Recorded once, by the implementation of the ego graph that predates the scene graph mode (git:
+94bdf0d), with ``python -m tests.data.make_ego_regression``. ``tests/test_networks.py`` checks that
+the ego mode reproduces these outputs at the same parameters (``init(PRNGKey(0))``). Re-running it
+now records the current outputs instead, which would make the test vacuous: don't.
 """
 import pathlib
 
