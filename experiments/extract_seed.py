@@ -1,4 +1,4 @@
-"""Write one seed of a multi-seed run as a run directory of its own (issue 12 §3: the shipped policies).
+"""Write one seed of a multi-seed run as a run directory of its own (how the shipped policies are made).
 
 ``python -m experiments.extract_seed --run ~/runs/paper_mad_gnn_n5_s5 --seed 0 --out experiments/checkpoints/mad_gnn_n5``
 

@@ -426,18 +426,19 @@ def main(argv=None) -> int:
         pk.add_argument("--runs", nargs="+", default=[], metavar="NAME",
                         help="other runs in --runs-dir (probes), by directory name, as well as the paper's")
     args = ap.parse_args(argv)
-    if args.command == "ship":
-        ship(args.runs_dir, args.variants, partial=args.partial)
-    elif args.command == "todo":
-        print(" ".join(unfinished(args.runs_dir, args.variants, args.total_env_steps, args.shipped or None)))
-    elif args.command in ("park", "unpark"):
-        try:
+    try:
+        if args.command == "ship":
+            ship(args.runs_dir, args.variants, partial=args.partial)
+        elif args.command == "todo":
+            print(" ".join(unfinished(args.runs_dir, args.variants, args.total_env_steps, args.shipped or None)))
+        elif args.command in ("park", "unpark"):
             (park if args.command == "park" else unpark)(args.runs_dir, args.variants, pathlib.Path(args.parked),
                                                          runs=args.runs)
-        except ValueError as e:
-            ap.error(str(e))
-    else:
-        print(format_status(status(args.runs_dir, args.variants, parked=pathlib.Path(args.parked))))
+        else:
+            print(format_status(status(args.runs_dir, args.variants, parked=pathlib.Path(args.parked))))
+    except ValueError as e:  # a bad argument, or a damaged run directory (CheckpointError): one line
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -116,6 +116,14 @@ def main(argv=None):
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     runs = args.runs or [r for v in VARIANTS if (r := resolve(args.runs_dir, v)) is not None]
+    try:
+        return _evaluate_runs(runs, out, args)
+    except ValueError as e:  # CheckpointError (a damaged run directory) is a ValueError: one line
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+def _evaluate_runs(runs, out: pathlib.Path, args) -> int:
     for run in runs:
         if not has_checkpoint(pathlib.Path(run)):
             print(f"skip {run}: no checkpoints (train it first: experiments/sweep_cpu.sh)", file=sys.stderr)

@@ -172,7 +172,7 @@ def read_config(run_dir: pathlib.Path, complete: bool = False) -> TrainConfig:
                 raise CheckpointError(f"{path} has both {old!r} and its new name {new!r}")
             holder[new_field] = holder.pop(old_field)
     hints = _field_hints(saved)
-    # a field added after a run was saved takes the value that run had, not today's default: e.g.
+    # a field added after a run was saved takes the value that run had, not the current default: e.g.
     # the actor's parameters have the same shapes in both graph modes, so reading an ego-graph run
     # as "scene" would silently change its policy
     for name, value in LEGACY_VALUES.items():
@@ -479,8 +479,8 @@ def read_metrics(run_dir: pathlib.Path, fields: tuple[str, ...] = ()) -> list[di
 
 def cumulative_wall_time(rows: list[dict]) -> list[dict]:
     """``rows`` with ``wall_time`` counted across resumes: the seconds the run's processes spent
-    from their start to each update, the time between them left out. Logs written before session
-    6 restarted the clock at each resume; a drop in ``wall_time`` marks one, and the time of the
+    from their start to each update, the time between them left out. Older logs restarted the
+    clock at each resume; a drop in ``wall_time`` marks one, and the time of the
     processes before it is added back (exact, unless a process ran shorter than the next one's
     first segment, which then goes unnoticed)."""
     out, offset, last_raw, last = [], 0.0, None, 0.0
