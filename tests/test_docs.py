@@ -1,4 +1,5 @@
-"""The documentation's code runs: every ```python block of a page, in order, in one namespace.
+"""The documentation's code runs: every ```python block of README.md and of each page of docs/, in
+order, in one namespace per page.
 
 A page can mark a block that must not run (a long command, a fragment) with ```python no-run.
 """
@@ -15,11 +16,12 @@ def blocks(page: pathlib.Path) -> list[str]:
     return [m.group(2) for m in BLOCK.finditer(page.read_text()) if not m.group(1)]
 
 
-PAGES = [p for p in sorted((ROOT / "docs").glob("*.md")) if blocks(p)]
+PAGES = [p for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))] if blocks(p)]
 
 
 @pytest.mark.parametrize("page", PAGES, ids=[p.name for p in PAGES])
-def test_page_code_runs(page, capsys):
+def test_page_code_runs(page, monkeypatch):
+    monkeypatch.chdir(ROOT)  # the pages' paths are relative to the repository's root
     namespace = {"__name__": f"docs.{page.stem}"}
     for i, code in enumerate(blocks(page)):
         try:
