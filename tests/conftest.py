@@ -19,7 +19,9 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
 # MAD_GNN_TEST_CACHE=0 turns it off; JAX_COMPILATION_CACHE_DIR picks another place.
 if os.environ.get("MAD_GNN_TEST_CACHE", "1") != "0":
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(pathlib.Path.home() / ".cache" / "mad_gnn" / "xla-tests"))
-import mad_gnn  # noqa: E402,F401  (sets the XLA:CPU flag before any test starts JAX)
+from mad_gnn.xla import use_safe_cpu_scheduler  # noqa: E402
+
+use_safe_cpu_scheduler()  # before any test starts JAX
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402

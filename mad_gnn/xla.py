@@ -1,0 +1,24 @@
+"""XLA:CPU flags for the vmapped programs of this library; the library itself sets none on import.
+
+The CPU runtime's concurrency-optimized thunk scheduler intermittently wedges (every thread idle,
+the result never ready) on the vmapped policy programs here: a 2-seed vmapped policy step hung in
+3 of 16 runs and the vmapped trainer in every run, against 0 of 16 and 0 of 4 with the scheduler
+off. ``use_safe_cpu_scheduler()`` turns it off; call it before JAX starts its backend (before the
+first computation). The commands (``python -m experiments.*``) and the tests call it; a program of
+your own that vmaps the trainer on a CPU should too, or set ``XLA_FLAGS`` itself.
+"""
+from __future__ import annotations
+
+import os
+
+SAFE_CPU_SCHEDULER = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+
+
+def use_safe_cpu_scheduler() -> None:
+    """Add ``SAFE_CPU_SCHEDULER`` to ``XLA_FLAGS`` unless the variable already sets that flag or
+    ``MAD_GNN_KEEP_XLA_FLAGS`` is set. It only concerns the CPU backend, and only takes effect
+    before JAX's backend starts."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if os.environ.get("MAD_GNN_KEEP_XLA_FLAGS") or SAFE_CPU_SCHEDULER.split("=")[0] in flags:
+        return
+    os.environ["XLA_FLAGS"] = (flags + " " + SAFE_CPU_SCHEDULER).strip()
