@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -36,8 +37,10 @@ def check_shapes(system, params, obs: GraphObs, reward=None) -> None:
             "adj": (E, E), "edges": (E, E, spec.edge_dim), "frame": (E, spec.node_dim), "agent_node": (A,),
             "agent_mask": (A,), "disturbance": (A, spec.disturbance_dim), "u_base": (A, spec.action_dim), "t": ()}
     for name, shape in want.items():
-        got = tuple(getattr(obs, name).shape)
-        _expect(got == shape, f"{system.name}: GraphObs.{name} has shape {got}, the spec says {shape}")
+        try:
+            chex.assert_shape(getattr(obs, name), shape)
+        except AssertionError as e:
+            raise AssertionError(f"{system.name}: GraphObs.{name} does not have the spec's shape: {e}") from None
     for name in ("node_mask", "adj", "agent_mask"):
         _expect(getattr(obs, name).dtype == jnp.bool_, f"{system.name}: GraphObs.{name} must be bool")
     for name in ("node_type", "agent_node", "t"):

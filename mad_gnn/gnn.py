@@ -222,7 +222,8 @@ class GraphTransformerLayer(nn.Module):
     def use_edge(self) -> bool:
         return self.edge_dim > 0
 
-    def _edge_kernel(self, edge_dim):
+    def _edge_kernel(self):
+        """``W_e`` as ``(F_e, heads, C)``."""
         return self.edge_kernel.reshape(self.edge_dim, self.heads, self.features)
 
     def _qkv(self, x):
@@ -241,7 +242,7 @@ class GraphTransformerLayer(nn.Module):
         scale = 1.0 / math.sqrt(self.features)
         logits = jnp.einsum("...ihc,...jhc->...ijh", q, k)
         if self.use_edge:
-            we = self._edge_kernel(edge_feats.shape[-1])  # (F_e, H, C)
+            we = self._edge_kernel()  # (F_e, H, C)
             qe = jnp.einsum("...ihc,fhc->...ihf", q, we)
             logits = logits + jnp.einsum("ijf,...ihf->...ijh", edge_feats, qe)
         alpha = masked_softmax(logits * scale, recv_mask[..., None], axis=-2)  # over j
@@ -257,7 +258,7 @@ class GraphTransformerLayer(nn.Module):
         q, k, v = self._qkv(x)
         kj, vj = k[senders], v[senders]
         if self.use_edge:
-            e = jnp.einsum("ef,fhc->ehc", edge_feats, self._edge_kernel(edge_feats.shape[-1]))
+            e = jnp.einsum("ef,fhc->ehc", edge_feats, self._edge_kernel())
             kj, vj = kj + e, vj + e
         logits = jnp.sum(q[receivers] * kj, axis=-1) / math.sqrt(self.features)  # (n_e, H)
         alpha = jraph.segment_softmax(logits, receivers, num_segments=n)

@@ -33,13 +33,6 @@ import jax.numpy as jnp
 MIN_DECAY = 1e-6
 
 
-def _uniform(lo, hi):
-    def init(key, shape, dtype=jnp.float32):
-        return jax.random.uniform(key, shape, dtype, lo, hi)
-
-    return init
-
-
 def nu_init(r_min: float, r_max: float):
     """``nu`` with ``|lambda|^2 ~ U[r_min^2, r_max^2]`` (Orvieto et al., Lemma 3.2)."""
 

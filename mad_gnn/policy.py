@@ -16,7 +16,7 @@ over environments and, where needed, time):
     (mu_t, sigma) = psi(x_{t:0}) = Head(GRU(MLP(GNN(X_t)))) (direction, eq. ``direction_output``)
 
 By Corollary 1, with ``|D_t| <= 1`` (componentwise) and the finite gains of ``Phi`` (``mad_gnn.gnn``)
-and of the SSM (``mad_gnn.lru``), ``||u - u_base|| <= gamma(SSM) gamma(Phi) ||w||``
+and of the SSM (``mad_gnn.lru``), ``||u - u_base|| <= sqrt(m) gamma(SSM) gamma(Phi) ||w||`` (m the action size: ``||D_t||_2 <= sqrt(m)``)
 (``Policy.magnitude_gain_bound``) for *every* parameter value, so the closed loop stays in l_p
 whatever the direction network does. No floor is added to the magnitude: ``u - u_base`` is exactly
 zero when the disturbance history is zero (epsilon appears only inside ``log(M + eps)``).

@@ -302,7 +302,7 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None,
             "explained_variance": explained_variance(v, targets, mask),
             **{k: masked_mean(v, taken) for k, v in stats.items() if k != "ratio_dev"},
             "grad_steps": taken.sum(),
-            "ratio_dev_first": stats["ratio_dev"][0, 0],  # must be 0: first minibatch of the first epoch
+            "ratio_dev_first": stats["ratio_dev"][0, 0],  # float32 rounding only: the first minibatch of the first epoch re-evaluates the sampling parameters
             "ratio_dev_max": jnp.where(taken, stats["ratio_dev"], 0.0).max(),
         }
         finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(params)]))
