@@ -4,8 +4,9 @@ For each graph mode, N and seed count, the program that ``make train`` runs
 (``mad_gnn.run.programs(config).segment``: vmapped over seeds, unbatched for one seed) over
 ``--updates`` updates is compiled (timed separately) and then timed by median over ``--repeats`` calls.
 Throughput counts the env steps of all seeds. Both graph modes (``policy.graph`` = scene, ego) run
-in the same invocation, so their ratio is measured on the same machine at the same time. Prints
-a table, writes experiments/results/bench_train.json.
+in the same invocation, so their ratio is measured on the same machine at the same time.
+``--system`` picks the network system (default navigation). Prints a table, writes
+experiments/results/bench_train.json (``bench_train_<system>.json`` for another system).
 """
 from __future__ import annotations
 
@@ -34,12 +35,15 @@ def main(argv=None):
     ap.add_argument("--num-envs", type=int, default=None)
     ap.add_argument("--update-epochs", type=int, default=None)
     ap.add_argument("--num-minibatches", type=int, default=None)
+    ap.add_argument("--system", default="navigation", help="the network system (envs.registry)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
+    name = "bench_train" if args.system == "navigation" else f"bench_train_{args.system}"
     rows = []
     for n in args.n:
         for graph in args.graph:
-            over = {"num_agents": n, "env.max_agents": n, "variant": args.variant, "policy.graph": graph}
+            over = {"system": args.system, "num_agents": n, "env.max_agents": n, "variant": args.variant,
+                    "policy.graph": graph}
             for k in ("num_envs", "update_epochs", "num_minibatches"):
                 if getattr(args, k) is not None:
                     over[k] = getattr(args, k)
@@ -67,8 +71,8 @@ def main(argv=None):
                 print(f"graph={graph} N={n} seeds={s}: {rows[-1]['env_steps_per_s']:,.0f} env-steps/s, "
                       f"{med:.2f} s/update", flush=True)
                 # written after every row, so a long benchmark that is stopped keeps what it measured
-                write_json("bench_train", {"machine": machine(), "variant": args.variant, "rows": rows,
-                                           "complete": False}, args.out)
+                write_json(name, {"machine": machine(), "system": args.system, "variant": args.variant, "rows": rows,
+                                  "complete": False}, args.out)
         ego = {(r["N"], r["seeds"]): r for r in rows if r["graph"] == "ego" and r["N"] == n}
         for r in rows:
             if r["graph"] == "scene" and r["N"] == n and (n, r["seeds"]) in ego:
@@ -80,7 +84,7 @@ def main(argv=None):
     print_table(rows, [("graph", "graph"), ("N", "N"), ("seeds", "seeds"), ("env_steps_per_s", "env-steps/s (all seeds)"),
                        ("speedup_vs_ego", "scene / ego"), ("s_per_update", "s/update"),
                        ("min_2M_steps_per_seed", "min for 2M steps/seed"), ("compile_s", "compile s")])
-    print(f"wrote {write_json('bench_train', {'machine': info, 'variant': args.variant, 'rows': rows, 'complete': True}, args.out)}")
+    print(f"wrote {write_json(name, {'machine': info, 'system': args.system, 'variant': args.variant, 'rows': rows, 'complete': True}, args.out)}")
 
 
 if __name__ == "__main__":
