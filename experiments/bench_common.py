@@ -14,15 +14,6 @@ import numpy as np
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 
 
-def parse_override(text: str) -> tuple[str, object]:
-    """``"policy.kp=1.0"`` -> ``("policy.kp", 1.0)``: the value as JSON, else as a string."""
-    key, value = text.split("=", 1)
-    try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value
-
-
 def machine() -> dict:
     dev = jax.devices()[0]
     return {

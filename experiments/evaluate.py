@@ -1,7 +1,11 @@
 """Evaluate a trained run on other team sizes, as one vmapped program.
 
 ``python -m experiments.evaluate --run runs/<name> --n 5 7 10 20 50 --episodes 100
-[--env comm_radius=0.25 link_drop_prob=0.1]``
+[--env.comm-radius 0.25 --env.link-drop-prob 0.1]``
+
+The system's parameters can be set apart from the run's (``--env.<field> value``, the flags of
+``make train``): the policy does not depend on them. Other fields would change the trained
+model and are refused.
 
 Deterministic actions, disturbance on. Per N: mean and std of the team return per episode, the
 goal-reach rate and collisions per agent, for every seed of the run (and their mean and std).
@@ -17,7 +21,8 @@ import time
 
 import numpy as np
 
-from experiments.bench_common import machine, parse_override, print_table
+from experiments.bench_common import machine, print_table
+from mad_gnn.cli import add_config_flags, config_overrides
 from mad_gnn.evaluate import check_sizes, evaluate
 from mad_gnn.run import load_run
 
@@ -46,13 +51,16 @@ def main(argv=None):
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=1234, help="evaluation seed (independent of training seeds)")
     ap.add_argument("--chunk", type=int, default=64, help="episodes per vectorised chunk (memory bound)")
-    ap.add_argument("--env", nargs="+", default=[], metavar="FIELD=VALUE",
-                    help="scenario options at evaluation time (envs.navigation.EnvParams), e.g. comm_radius=0.25")
     ap.add_argument("--out", default=None)
+    add_config_flags(ap)
     args = ap.parse_args(argv)
+    env_overrides = config_overrides(args)
+    bad = sorted(k for k in env_overrides if not k.startswith("env."))
+    if bad:
+        ap.error(f"--{bad[0].replace('_', '-')}: evaluation sets only the system's parameters (--env.*); "
+                 "the other fields are the trained model's")
     try:
         config, state, step = load_run(args.run)
-        env_overrides = dict(parse_override(f"env.{o}") for o in args.env)
         config = config.replace(**env_overrides) if env_overrides else config
         check_sizes(config, args.n)
     except ValueError as e:

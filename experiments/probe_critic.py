@@ -1,6 +1,6 @@
 """How much of the return can the critic explain? A diagnostic of the advantages' quality.
 
-``python -m experiments.probe_critic [--run DIR] [--n 5] [--steps 400] [--override critic_lr=3e-3 ...]``
+``python -m experiments.probe_critic [--run DIR] [--n 5] [--steps 400] [--critic-lr 3e-3 ...]``
 
 Rolls out independent sets of ``num_envs`` episodes with one policy (the initial one, or the
 latest checkpoint of ``--run``): ``--fit-rollouts`` to fit on, one held out. It then fits the critic alone, from its
@@ -20,7 +20,8 @@ import numpy as np
 import optax
 
 import mad_gnn  # noqa: F401
-from experiments.bench_common import parse_override
+
+from mad_gnn.cli import add_config_flags, config_overrides
 from mad_gnn.run import load_run
 from mad_gnn.config import TrainConfig
 from mad_gnn.ppo import ValueNorm, explained_variance, gae, make_trainer, masked_mean
@@ -33,11 +34,11 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=400, help="critic Adam steps")
     ap.add_argument("--minibatch", type=int, default=16, help="episodes per critic step")
     ap.add_argument("--fit-rollouts", type=int, default=8, help="rollouts of num_envs episodes to fit on")
-    ap.add_argument("--override", nargs="*", default=[], help="flat TrainConfig overrides, key=value")
     ap.add_argument("--seed", type=int, default=0)
+    add_config_flags(ap)
     args = ap.parse_args(argv)
 
-    overrides = dict(parse_override(o) for o in args.override)
+    overrides = config_overrides(args)
     if args.run:
         config, vstate, step = load_run(args.run)
         config = config.replace(**overrides)

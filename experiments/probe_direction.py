@@ -24,7 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs.navigation as nav
-from experiments.bench_common import parse_override, write_json
+from experiments.bench_common import write_json
+from mad_gnn.cli import add_config_flags, config_overrides
 from mad_gnn.run import load_run
 from mad_gnn.config import TrainConfig
 from mad_gnn.evaluate import actor_config
@@ -73,10 +74,10 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=5)
     ap.add_argument("--episodes", type=int, default=256)
     ap.add_argument("--seed", type=int, default=3)
-    ap.add_argument("--override", nargs="*", default=[], help="flat TrainConfig overrides, key=value")
     ap.add_argument("--out", default=None)
+    add_config_flags(ap)
     args = ap.parse_args(argv)
-    overrides = dict(parse_override(o) for o in args.override)
+    overrides = config_overrides(args)
 
     if args.run:
         config, state, step = load_run(args.run)

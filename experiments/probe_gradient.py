@@ -1,6 +1,6 @@
 """Is there a learning signal in the PPO gradient? Signal-to-noise of its estimates.
 
-``python -m experiments.probe_gradient [--batches 8] [--override shared_reward=false ...]``
+``python -m experiments.probe_gradient [--batches 8] [--shared-reward false ...]``
 
 At the initial parameters of a config, over ``--batches`` independent rollouts of ``num_envs``
 episodes (advantages exactly as the trainer computes them), it reports:
@@ -25,7 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.bench_common import parse_override, write_json
+from experiments.bench_common import write_json
+from mad_gnn.cli import add_config_flags, config_overrides
 from mad_gnn.config import TrainConfig
 from mad_gnn.evaluate import make_rollout
 from mad_gnn.ppo import make_trainer
@@ -46,11 +47,11 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=5)
     ap.add_argument("--batches", type=int, default=8)
     ap.add_argument("--fd-episodes", type=int, default=2048, help="episodes of the finite-difference dJ/dlogM")
-    ap.add_argument("--override", nargs="*", default=[], help="flat TrainConfig overrides, key=value")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None)
+    add_config_flags(ap)
     args = ap.parse_args(argv)
-    overrides = dict(parse_override(o) for o in args.override)
+    overrides = config_overrides(args)
     config = TrainConfig(num_agents=args.n).replace(**overrides)
     trainer = make_trainer(config)
     state = trainer.init(jax.random.PRNGKey(args.seed), args.n)

@@ -1,6 +1,6 @@
 """Where one PPO update's time goes: each part jitted and timed alone (median of repeats).
 
-Parts, at the default config (or ``--override key=value ...``):
+Parts, at the default config (or with any config flag of ``make train``, e.g. ``--num-minibatches 4``):
   rollout         ``num_envs`` whole episodes with the current policy (env + one actor step per t)
   values          the critic on every stored step (GAE's input)
   grad step       one minibatch: loss, gradients of actor and critic, Adam; then the same step's
@@ -21,7 +21,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from experiments.bench_common import machine, parse_override, print_table, time_median, write_json
+from experiments.bench_common import machine, print_table, time_median, write_json
+from mad_gnn.cli import add_config_flags, config_overrides
 from mad_gnn.config import TrainConfig
 from mad_gnn.policy import reset_carry
 from mad_gnn.ppo import _optimizer, make_trainer
@@ -105,13 +106,13 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=5)
     ap.add_argument("--graph", nargs="+", default=["scene", "ego"], choices=["scene", "ego"])
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--override", nargs="*", default=[], help="config fields, e.g. num_minibatches=4")
     ap.add_argument("--out", default=None)
+    add_config_flags(ap)
     args = ap.parse_args(argv)
     out = {"machine": machine(), "N": args.n, "modes": {}}
     for graph in args.graph:
         over = {"num_agents": args.n, "env.max_agents": args.n, "policy.graph": graph,
-                **dict(parse_override(o) for o in args.override)}
+                **config_overrides(args)}
         config = TrainConfig().replace(**over)
         rows, update_ms = profile(config, args.repeats)
         print(f"\ngraph={graph}, N={args.n}: sum of the parts {update_ms / 1e3:.2f} s per update")

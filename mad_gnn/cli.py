@@ -32,7 +32,8 @@ def _parser_for(tp):
 
 def add_config_flags(parser: argparse.ArgumentParser) -> None:
     """A ``--flag`` for every field of ``TrainConfig``; the ``--env.*`` flags of every built-in
-    system (a flag that is not a field of the chosen ``--system``'s parameters is refused by name)."""
+    system (a flag that is not a field of the chosen ``--system``'s parameters is refused by name).
+    A flag the parser already has (a command's own ``--seed``) is left to the command."""
     group = parser.add_argument_group("config fields (see mad_gnn/config.py, mad_gnn/policy.py and the "
                                       "system's parameters in envs/)")
     seen = {}
@@ -48,8 +49,11 @@ def add_config_flags(parser: argparse.ArgumentParser) -> None:
                 continue
             where = f"{system} " if name.startswith("env.") else ""
             seen[name] = (tp, name, [f"{where}{defaults[name]!r}"])
+    taken = set(parser._option_string_actions)  # a command's own flag (e.g. its --seed) keeps its meaning
     for name, (tp, _, defaults) in seen.items():
         flag = "--" + name.replace("_", "-")
+        if flag in taken:
+            continue
         group.add_argument(flag, dest="cfg:" + name, type=_parser_for(tp), default=None, metavar=type_name(tp),
                            help="default " + ", ".join(defaults))
 
@@ -58,8 +62,13 @@ def type_name(tp) -> str:
     return getattr(tp, "__name__", str(tp).replace("typing.", ""))
 
 
+def config_overrides(args: argparse.Namespace) -> dict:
+    """The config fields given on the command line, flat (``{"policy.kp": 2.0, ...}``)."""
+    return {k[4:]: v for k, v in vars(args).items() if k.startswith("cfg:") and v is not None}
+
+
 def config_from_args(args: argparse.Namespace, base: TrainConfig | None = None) -> TrainConfig:
     """The base config (default ``TrainConfig()``) with every flag given on the command line applied."""
     base = TrainConfig() if base is None else base
-    overrides = {k[4:]: v for k, v in vars(args).items() if k.startswith("cfg:") and v is not None}
+    overrides = config_overrides(args)
     return base.replace(**overrides) if overrides else base
