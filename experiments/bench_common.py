@@ -12,6 +12,17 @@ import jax
 import numpy as np
 
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
+REPO = RESULTS.parents[1]
+
+
+def run_label(run_dir) -> str:
+    """How results name a run: its path inside the repository (a shipped checkpoint), else the run
+    directory's name, never a machine's absolute path (results regenerate the same anywhere)."""
+    path = pathlib.Path(run_dir).expanduser().resolve()
+    try:
+        return path.relative_to(REPO).as_posix()
+    except ValueError:
+        return path.name
 
 
 def machine() -> dict:

@@ -21,6 +21,8 @@ import pathlib
 
 import numpy as np
 
+from experiments.bench_common import run_label
+
 REFERENCE = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "reference" / "authors_learning_curves.csv"
 POINTS = (32_000, 100_000, 200_000, 300_000, 500_000, 1_000_000, 1_500_000, 2_000_000)
 WINDOW = 8_000
@@ -102,7 +104,7 @@ def main(argv=None):
         for level in LEVELS:
             hit = np.nonzero(ret >= level)[0]
             reach[level] = float(wall[hit[0]] / 60) if len(hit) else None
-        result["runs"][run] = {"at": vals, "minutes_to": reach, "final_steps": int(steps[-1]),
+        result["runs"][run if run.startswith(PAPER_RUN) else run_label(run)] = {"at": vals, "minutes_to": reach, "final_steps": int(steps[-1]),
                                "minutes": float(wall[-1] / 60)}
         fmt = lambda v: "" if not np.isfinite(v) else f"{v:+.0f}"  # noqa: E731
         mins = lambda v: "not reached" if v is None else f"{v:.1f}"  # noqa: E731

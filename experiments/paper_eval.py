@@ -30,7 +30,7 @@ import time
 
 import jax
 
-from experiments.bench_common import RESULTS, machine
+from experiments.bench_common import RESULTS, machine, run_label
 from experiments.evaluate import summarize_seeds
 from experiments.paper import SHIPPED, VARIANTS, has_checkpoint, resolve, run_name
 from mad_gnn.run import load_run
@@ -70,7 +70,7 @@ def evaluate_run(run_dir: str, sizes, args) -> dict:
               flush=True)
     rows.sort(key=lambda r: r["N"])
     untrained_rows = evaluate_untrained(config, small, args)
-    return {"run": str(run_dir), "source": source(run_dir), "variant": config.variant,
+    return {"run": run_label(run_dir), "source": source(run_dir), "variant": config.variant,
             "train_n": config.num_agents, "update": step, "env_steps": step * config.steps_per_update, "num_seeds": config.num_seeds, "eval_seed": args.seed,
             "deterministic": True, "disturbance": True, "wall_s": timing, "machine": machine(), "rows": rows,
             "untrained_rows": untrained_rows}
@@ -131,7 +131,7 @@ def _evaluate_runs(runs, out: pathlib.Path, args) -> int:
         if args.only_untrained:  # add the untrained rows to an existing evaluation
             config = load_run(run)[0]
             # the file this run's evaluation went to (a probe's is its own, not the paper run's)
-            path = target(out, {"run": str(run), "source": source(run), "variant": config.variant,
+            path = target(out, {"run": run_label(run), "source": source(run), "variant": config.variant,
                                 "num_seeds": config.num_seeds})
             res = json.loads(path.read_text())
             small = [r["N"] for r in res["rows"] if r["N"] <= 10]

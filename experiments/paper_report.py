@@ -19,7 +19,7 @@ import sys
 
 import numpy as np
 
-from experiments.bench_common import RESULTS
+from experiments.bench_common import RESULTS, run_label
 from mad_gnn.checkpoint import read_metrics
 from experiments.paper import (COLORS, LABELS, PAPER_TABLE1, REFERENCE_LABELS, REFERENCE_VARIANT, VARIANTS,
                                compact_curve, expand_curve, paper_run_dir, read_curves, write_curves)
@@ -249,8 +249,8 @@ def training_rows(runs_dir: pathlib.Path, out: pathlib.Path) -> tuple[dict, dict
         run = paper_run_dir(runs_dir, v)
         rows = read_metrics(run)
         if rows:
-            runs[v], sources[v] = rows, str(run)
-            fresh[v] = compact_curve(rows, str(run))
+            runs[v], sources[v] = rows, run_label(run)
+            fresh[v] = compact_curve(rows, run_label(run))
         elif v in shipped:
             runs[v], sources[v] = expand_curve(shipped[v]), f"{out.name}/paper_curves.json ({shipped[v]['source']})"
             print(f"{v}: no metrics in {run}; Fig. 2 uses the shipped curve of {shipped[v]['source']}")
