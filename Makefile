@@ -132,11 +132,12 @@ paper-status: $(STAMP)
 paper-gifs: $(STAMP)
 	for v in mad_gnn no_stability; do $(RUN) -m experiments.gifs --variant $$v --runs-dir $(PAPER_RUNS_DIR) --n 5 20 --seed 0 || exit 1; done
 
-# Theorem 2 measured: topology faults, weight perturbations, model mismatch, disturbance
-# scale, for untrained policies or the given runs; deterministic directions, then ours with the
-# adversarial direction (|D| = 1 away from the goal). Writes experiments/results/robustness*.{json,md,png}.
+# Theorem 2 measured on SYSTEM (navigation or power_grid): topology faults, weight perturbations,
+# model mismatch, disturbance scale, for untrained policies or the given runs; deterministic
+# directions, then ours with the adversarial direction (|D| = 1 opposite the base controller).
+# Writes experiments/results/robustness*.{json,md,png} (the power grid's: robustness_power_grid*).
 ROBUST_RUNS ?=
 .PHONY: robustness
 robustness: $(STAMP)
-	$(RUN) -m experiments.robustness $(if $(ROBUST_RUNS),--run $(ROBUST_RUNS)) $(ARGS)
-	$(RUN) -m experiments.robustness --directions adversarial $(if $(ROBUST_RUNS),--run $(ROBUST_RUNS)) $(ARGS)
+	$(RUN) -m experiments.robustness --system $(SYSTEM) $(if $(ROBUST_RUNS),--run $(ROBUST_RUNS)) $(ARGS)
+	$(RUN) -m experiments.robustness --system $(SYSTEM) --directions adversarial $(if $(ROBUST_RUNS),--run $(ROBUST_RUNS)) $(ARGS)

@@ -1,5 +1,6 @@
-"""Issue 11: communication faults as scenario options, the pieces of Theorem 2's bound, and a small
-version of every robustness experiment (``experiments/robustness.py``) asserting its properties."""
+"""Communication faults as scenario options, the pieces of Theorem 2's bound, and a small version of
+every robustness experiment (``experiments/robustness.py``, navigation and the power grid)
+asserting its properties."""
 import dataclasses
 import functools
 import json
@@ -13,6 +14,7 @@ import numpy as np
 import pytest
 
 from envs import navigation as nav
+from envs import power_grid as pg
 from envs.navigation import EnvParams
 from experiments import robustness as rb
 from mad_gnn import checkpoint as ckpt
@@ -20,6 +22,7 @@ from mad_gnn.config import TrainConfig
 from mad_gnn.gnn import MagnitudeGNN, magnitude_gnn_gain_bound, magnitude_gnn_perturbation_terms
 from mad_gnn.lru import StableSSM, ssm_lipschitz_bound
 from mad_gnn.policy import PolicyConfig, make_policy
+from mad_gnn.rollout import rollout
 
 # Tests run small programs: XLA's backend optimisation level 0 halves compile time.
 fast_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
@@ -27,7 +30,7 @@ ENV = EnvParams(max_agents=6, num_obstacles=2)
 
 
 def radius_graph(state, params):
-    """Today's rule, in numpy: active entities closer than the radius (and apart)."""
+    """The radius rule, in numpy: active entities closer than the radius (and apart)."""
     pos = np.concatenate([np.asarray(state.agent_pos), np.asarray(state.goal_pos), np.asarray(state.obstacle_pos)])
     n, A = int(state.num_agents), params.max_agents
     mask = np.r_[np.arange(A) < n, np.arange(A) < n, np.ones(params.num_obstacles, bool)]
@@ -176,35 +179,6 @@ def test_a_run_trained_with_faults_is_refused_not_measured_against_another_basel
     assert rb.main(["--run", str(run), "--out", str(tmp_path / "out"), "--ns", "5", "--episodes", "1"]) == 2
     assert "link_drop_prob" in capsys.readouterr().err
     assert not any((tmp_path / "out").glob("*.json"))
-
-
-def test_the_experiments_data_path_equals_the_scenario_options():
-    """``robustness`` sweeps the faults and the model as data; they must be what ``EnvParams`` does."""
-    spec = rb.stack_specs([{"spec": dict(comm_radius=0.5, link_drop_prob=0.3, link_drop_symmetric=False,
-                                         eps_magnitude=0.0, eps_direction=0.0, model=(1.3, 0.8, 1.1), w_scale=1.0,
-                                         w_profile=0)}])
-    spec = jax.tree.map(lambda x: x[0], spec)
-    options = dataclasses.replace(ENV, comm_radius=0.5, link_drop_prob=0.3, link_drop_symmetric=False,
-                                  nominal_mass=1.3 * ENV.mass, nominal_damping=0.8 * ENV.damping,
-                                  nominal_sensitivity=1.1 * ENV.sensitivity)
-
-    @fast_jit
-    def both(key):
-        obs, state = nav.reset(key, ENV, 5)
-        obs_f, _ = nav.reset(key, options, 5)
-        u, w = jnp.full((6, 2), 0.7), 0.01 * jnp.ones((6, 4))
-        obs_new, new, *_ = nav.step(key, state, u, ENV, disturbance=w)
-        obs_nf, new_f, *_ = nav.step(key, state, u, options, disturbance=w)
-        return (rb.perturbed_graph(obs, state, ENV, spec, key), obs_f, rb.perturbed_graph(obs_new, new, ENV, spec, key),
-                obs_nf, rb.observed_disturbance(ENV, state, u, new, w, spec.model), new_f.disturbance,
-                rb.observed_disturbance(ENV, state, u, new, w, jnp.ones(3)), new.disturbance)
-
-    got0, want0, got1, want1, w_got, w_want, exact, injected = both(jax.random.PRNGKey(5))
-    for got, want in ((got0, want0), (got1, want1)):
-        np.testing.assert_array_equal(got.adj, want.adj)
-        np.testing.assert_array_equal(got.edges, want.edges)
-    np.testing.assert_allclose(w_got, w_want, rtol=1e-5, atol=1e-6)
-    np.testing.assert_array_equal(exact, injected)  # the exact model: the injected w itself
 
 
 # --------------------------------------------------------------------------------------------
@@ -385,6 +359,41 @@ def _rows(res, group=None, param=None):
     return [r for r in res["rows"] if (group is None or r["group"] == group) and (param is None or r["param"] == param)]
 
 
+def test_the_experiments_data_path_equals_the_scenario_options(ours):
+    """``robustness`` sweeps the faults and the model as system parameters: a spec is
+    ``EnvParams.replace`` of its fields (a field whose value is None stacks as the plant's), and the
+    vmapped program over the stacked leaves runs the episode that ``rollout`` runs on those options,
+    written as a user writes them (one key: the same start, noise and link draws)."""
+    combined = rb._row("topology", "combined", 0.0, "combined", {
+        "comm_radius": 0.5, "link_drop_prob": 0.3, "nominal_mass": 1.3 * ENV.mass,
+        "nominal_damping": 0.8 * ENV.damping, "nominal_sensitivity": 1.1 * ENV.sensitivity},
+        static={"link_drop_symmetric": False})["spec"]
+    options = dataclasses.replace(ENV, comm_radius=0.5, link_drop_prob=0.3, link_drop_symmetric=False,
+                                  nominal_mass=1.3 * ENV.mass, nominal_damping=0.8 * ENV.damping,
+                                  nominal_sensitivity=1.1 * ENV.sensitivity)
+    assert rb.spec_params(ENV, combined) == options
+    leaves = rb.stacked_leaves(ENV, [combined, dict(combined, params={"link_drop_prob": 0.3})])
+    np.testing.assert_allclose(leaves["nominal_mass"], [1.3 * ENV.mass, ENV.mass])
+    assert sorted(leaves) == sorted(combined["params"])
+
+    policy, actor, res = ours
+    rows = small_table("mad_gnn")
+    i = [j for j, r in enumerate(rows) if r["label"] == "nominal mass +10%"][0]
+    assert [g for g in rb.program_groups(rows) if i in g][0][0] == 0  # swept with the nominal loop and the faults
+    written = dataclasses.replace(SMALL, nominal_mass=1.1 * SMALL.mass, episode_length=STEPS)
+    assert rb.spec_params(dataclasses.replace(SMALL, episode_length=STEPS), rows[i]["spec"]) == written
+    key = jax.random.split(jax.random.PRNGKey(1), EPISODES)[0]  # the fixture's first episode
+    act = rb.adversarial_act(policy)
+
+    @fast_jit
+    def on_options(key):
+        traj, (_, start) = rollout(nav.Navigation(), written, policy, {"actor": actor}, key, 4, act=act,
+                                   extra=lambda s, o: jnp.linalg.norm(nav.error_state(s)))
+        return jnp.concatenate([jnp.linalg.norm(nav.error_state(start))[None], traj.extra])
+
+    np.testing.assert_allclose(res["raw"]["e_t"][i, 0], on_options(key), rtol=1e-4, atol=1e-6)
+
+
 def test_ours_stays_stable_under_every_topology_fault(ours):
     _, _, res = ours
     for r in _rows(res, "topology") + _rows(res, "nominal"):
@@ -433,7 +442,8 @@ def test_model_mismatch_enters_w_and_ours_converges_at_10_percent(ours):
     _, _, res = ours
     plant = _rows(res, "plant")
     assert all(r["model_error_mean"] > 0 for r in plant)
-    assert all(r["model_error_mean"] == 0 for r in _rows(res, "topology"))  # exogenous w without mismatch
+    exact = max(r["model_error_mean"] for r in _rows(res, "topology"))  # exogenous w without mismatch: float
+    assert exact < 1e-5 and exact < 1e-4 * min(r["model_error_mean"] for r in plant)  # rounding only
     mass = {r["size"]: r["model_error_mean"] for r in plant if r["param"] == "mass"}
     assert mass[0.5] > mass[0.1] and mass[-0.5] > mass[-0.1]
     for r in plant:
@@ -449,3 +459,179 @@ def test_disturbance_gain_stays_bounded(ours):
             assert r["converged_frac"] == 1.0, r["label"]
     persistent = [r for r in _rows(res, "disturbance") if r["size"] == 2.0 and r["param"] == "profile"][0]
     assert persistent["converged_frac"] == 0.0  # a persistent w keeps the loop away from 0 (bounded, not converged)
+
+
+# --------------------------------------------------------------------------------------------
+# the power grid, small
+
+GRID = pg.PowerGridParams(max_agents=6, substeps=5)  # 5 RK4 substeps: the properties do not need 1e-6 accuracy
+GRID_N = 6
+
+
+def small_grid_table():
+    keep = {"nominal": None,
+            "topology": {"link_drop_prob": (0.1, 0.5, 1.0), "link_drop_prob_directed": (0.5,), "comm_radius": (1.0, 3.0)},
+            "weights": {"magnitude_gnn": (1e-2, 1.0)},
+            "plant": {"line_trips": (1.0,), "inertia": (-0.1, 0.1), "damping": (-0.5, -0.1, 0.1, 0.5)},
+            "disturbance": {"scale": (3.0, 10.0), "profile": (2.0,)}}
+    rows = []
+    for r in rb.perturbation_table(GRID, "mad_gnn", "adversarial"):
+        sel = keep[r["group"]]
+        if sel is None or any(math.isclose(r["size"], s) for s in sel.get(r["param"], ())):
+            rows.append(r)
+    return rows
+
+
+@pytest.fixture(scope="module")
+def grid_ours():
+    """Ours on a 6-bus synthetic grid with adversarial directions (D = -u_base / |u_base|: power
+    injected with the frequency deviation), three programs: the lines graph, the radius graph, one
+    line tripped."""
+    policy = make_policy(PolicyConfig(**SMALL_POLICY), pg.PowerGrid().spec(GRID))
+    actor = fast_jit(lambda k: policy.init(k)["actor"])(jax.random.PRNGKey(0))
+    rows = small_grid_table()
+    res = rb.measure(policy, actor, GRID, [GRID_N], STEPS, EPISODES, jax.random.PRNGKey(1), "adversarial", rows,
+                     jit=fast_jit)
+    return policy, actor, rows, res
+
+
+def test_grid_ours_converges_under_every_topology_fault(grid_ours):
+    _, _, _, res = grid_ours
+    sel = _rows(res, "topology") + _rows(res, "nominal")
+    assert {r["param"] for r in sel} == {"", "link_drop_prob", "link_drop_prob_directed", "comm_radius"}
+    for r in sel:
+        print(f"{r['label']}: ||x_T||/||x_0|| max {r['final_ratio_max']:.2g}, ||x||/||w|| max {r['l2_gain_max']:.3g}")
+        assert r["finite"] and r["converged_frac"] == 1.0, r["label"]
+        assert r["l2_gain_max"] < 50.0, r["label"]
+    assert rb.statements(res["rows"], [GRID_N], ["mad_gnn"])["ours stays stable under every topology fault"]["holds"]
+
+
+def test_grid_corollary1_holds_under_faults_trips_and_model_error(grid_ours):
+    """``||u - u_base||_2 <= sqrt(m) gamma(M) ||w||_2`` (m = 1) with the w the policy saw, under every
+    graph, with model error and with a tripped line (a persistent residual in w)."""
+    policy, actor, rows, res = grid_ours
+    gamma = float(policy.magnitude_gain_bound({"actor": actor}))
+    raw = res["raw"]
+    for i, r in enumerate(rows):
+        if r["group"] != "weights":
+            assert (raw["v_norm"][i] <= gamma * raw["w_seen_norm"][i]).all(), r["label"]
+
+
+def test_grid_deviation_grows_with_link_drops_disturbance_and_damping_error(grid_ours):
+    _, _, _, res = grid_ours
+    sw = rb.sweeps(res["rows"], "mad_gnn", GRID_N)
+    assert "radius shrinks" not in sw  # the radius graph is another graph than the nominal lines, no sweep from it
+    for name in ("link drops", "magnitude_gnn weights", "disturbance scale", "model damping under", "model damping over"):
+        devs = [d for _, d in sw[name]]
+        print(name, sw[name])
+        assert devs[0] == 0.0 and all(b > a for a, b in zip(devs, devs[1:])), name
+
+
+def test_grid_v_bound_holds_for_the_magnitude_weights(grid_ours):
+    """Theorem 2's bound on ``||v - v_hat||`` (v = u - u_base, any plant); the grid has no gamma(F)
+    here, so no bound on ``||x - x_hat||`` is claimed."""
+    _, _, _, res = grid_ours
+    rows = sorted(_rows(res, "weights", "magnitude_gnn"), key=lambda r: r["size"])
+    assert len(rows) == 2
+    for r in rows:
+        assert r["bound_v_holds"] and r["bound_v_mean"] > r["bound_v_eps0_mean"] and "bound_x_mean" not in r
+    assert rows[1]["bound_v_mean"] > rows[0]["bound_v_mean"]
+    assert rb.statements(res["rows"], [GRID_N], ["mad_gnn"])[
+        "measured ||v - v_hat|| <= Theorem 2 bound on it (weights)"]["holds"]
+
+
+def test_grid_line_trips_are_model_error_in_the_plant_only(grid_ours):
+    """A tripped line is lost in the plant, not in the model: the graph (the model's lines) and the
+    exogenous noise are the nominal loop's, the reconstructed w carries a persistent residual, and
+    the loop stays bounded."""
+    _, _, rows, res = grid_ours
+    i_trip = [i for i, r in enumerate(rows) if r["param"] == "line_trips"][0]
+    raw = res["raw"]
+    np.testing.assert_array_equal(raw["degree"][i_trip], raw["degree"][0])
+    trip = res["rows"][i_trip]
+    exact = max(r["model_error_mean"] for r in _rows(res, "topology"))
+    assert exact < 1e-5 and trip["model_error_mean"] > 1e3 * exact
+    assert trip["finite"] and trip["l2_gain_max"] < 1e3
+    inertia = [r for r in _rows(res, "plant", "inertia")]
+    assert all(r["model_error_mean"] > 1e3 * exact and r["finite"] for r in inertia)
+
+
+def test_grid_link_drop_spec_changes_only_the_graph():
+    """The spec of ``drop 0.5`` replaces ``link_drop_prob`` and nothing else; with the same key,
+    state and action the grid, its states, the disturbance, the rewards and the node features are
+    the nominal ones, and the graph is a subgraph of the lines graph that changes from step to step."""
+    row = [r for r in rb.perturbation_table(GRID, "mad_gnn") if r["label"] == "drop 0.5"][0]
+    faulty = rb.spec_params(GRID, row["spec"])
+    changed = [f.name for f in dataclasses.fields(GRID) if getattr(GRID, f.name) != getattr(faulty, f.name)]
+    assert changed == ["link_drop_prob"] and faulty.link_drop_prob == 0.5
+
+    @fast_jit
+    def run(params, key):  # one program for both values: the physics cannot differ by compilation
+        obs, state = pg.reset(key, params, GRID_N)
+
+        def body(c, k):
+            u = 0.1 * jax.random.normal(jax.random.fold_in(k, 1), (GRID.max_agents, 1))
+            obs, state, r, *_ = pg.step(k, c, u, params)
+            return state, (obs, state, r)
+
+        return (obs, state), jax.lax.scan(body, state, jax.random.split(key, 4))[1]
+
+    key = jax.random.PRNGKey(3)
+    as_data = lambda p: p.replace(link_drop_prob=jnp.float32(p.link_drop_prob))
+    ((o0, s0), (o, s, r)), ((fo0, fs0), (fo, fs, fr)) = jax.device_get((run(as_data(GRID), key),
+                                                                        run(as_data(faulty), key)))
+    jax.tree.map(np.testing.assert_array_equal, (s0, s, r), (fs0, fs, fr))
+    kept = []
+    for a, b in ((o0, fo0), (o, fo)):
+        np.testing.assert_array_equal(a.nodes, b.nodes)
+        np.testing.assert_array_equal(a.disturbance, b.disturbance)
+        adj, adj_f = np.asarray(a.adj), np.asarray(b.adj)
+        assert not (adj_f & ~adj).any()
+        np.testing.assert_array_equal(np.asarray(b.edges), np.where(adj_f[..., None], np.asarray(a.edges), 0.0))
+        kept.append(adj_f[adj])
+    assert 0 < np.concatenate(kept).mean() < 1
+
+
+def test_grid_vmapped_sweep_equals_per_spec_runs(grid_ours):
+    """The programs of ``measure`` (a vmap over the stacked leaves of each static group, their rows
+    put back in table order) give every row the episodes of its own parameters run alone."""
+    policy, actor, rows, res = grid_ours
+    keys = jax.random.split(jax.random.PRNGKey(1), EPISODES)
+    setup = rb.SETUPS["power_grid"]
+    env = dataclasses.replace(GRID, episode_length=STEPS)
+    picked = [i for i, r in enumerate(rows) if r["label"] in ("drop 0.5", "model inertia +10%", "magnitude GNN eps 1")]
+    assert len(picked) == 3 and picked[-1] > [i for i, r in enumerate(rows) if r["param"] == "line_trips"][0]
+    episode = rb.episode_fn(setup, setup.system, policy, STEPS, "adversarial")
+    unit = rb.weight_directions(actor, jax.random.PRNGKey(rb.WEIGHT_DIRECTION_SEED))
+
+    @fast_jit
+    def alone(leaves, eps, key):  # one spec, one episode: no vmap anywhere
+        p = env.replace(**leaves)
+        hat = {"actor": rb.perturb_weights(actor, unit, eps, 0.0)}
+        return jnp.linalg.norm(episode(p, hat, key, GRID_N)["e"], axis=(-2, -1))
+
+    for i in picked:
+        spec = rows[i]["spec"]
+        leaves = {k: jnp.float32(spec["params"].get(k, getattr(env, k)))  # one program: the same leaves for each
+                  for k in ("link_drop_prob", "nominal_inertia_scale")}
+        for b, key in enumerate(keys):
+            e_t = alone(leaves, jnp.float32(spec["eps_magnitude"]), key)
+            np.testing.assert_allclose(e_t, res["raw"]["e_t"][i, b], rtol=1e-3, atol=1e-4, err_msg=rows[i]["label"])
+
+
+def test_a_pole_slip_converges_only_modulo_2pi():
+    """Buses resynchronised 2 pi apart are the operating point again: the wrapped norm sees it, the
+    error state does not; padded slots are ignored and a real angle error stays."""
+    e = np.zeros((3, 6, 2))
+    e[0, :4, 0] = [-np.pi, np.pi, -np.pi, np.pi]  # two groups of buses 2 pi apart (about the centre of inertia)
+    e[1, :4, 0] = [0.1, -0.1, 0.0, 0.0]
+    e[2, 4:, 0] = 5.0  # padded slots of a 4-bus grid
+    wrapped = rb._grid_wrapped_norm(e, 4)
+    assert wrapped[0] < 1e-9 < np.linalg.norm(e[0]) and wrapped[1] > 0.1 and wrapped[2] == 0.0
+
+
+def test_a_navigation_run_is_refused_for_the_power_grid(tmp_path, capsys):
+    shipped = pathlib.Path(__file__).parents[1] / "experiments" / "checkpoints" / "mad_gnn_n5"
+    assert rb.main(["--system", "power_grid", "--run", str(shipped), "--out", str(tmp_path / "out")]) == 2
+    assert "'navigation' run" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
