@@ -249,7 +249,7 @@ def test_compare_reference_reports_each_reference_and_the_minutes_to_a_return(tm
         assert got["references"][v]["200000"] == pytest.approx(want)
     assert got["variant"] == "mad_gnn" and got["reference"] == got["references"]["mad_gnn"]
     assert got["references"]["mad_gnn"]["100000"] != got["references"]["no_stability"]["100000"]
-    r = got["runs"][str(run)]
+    r = got["runs"][run.name]  # by name: results never record a machine's absolute path
     assert r["at"]["100000"] == pytest.approx(50.0)  # updates 23..27 (92k..108k): mean return 4*25 - 50
     assert np.isnan(r["at"]["300000"]) and r["final_steps"] == 208_000
     assert r["minutes_to"] == {"150.0": 50.0, "220.0": None}  # 4u - 50 >= 150 first at u = 50, 60 s each
