@@ -915,6 +915,7 @@ def _jsonable(x):
 def trained(run_dir, setup: Setup, max_agents: int, seed_index: int = 0):
     """(variant, policy, actor params, env params, info) of a run's latest checkpoint, re-padded to
     ``max_agents`` (loading and the acting config come from the evaluation code)."""
+    from experiments.bench_common import run_label
     from mad_gnn.evaluate import actor_config, check_sizes
     from mad_gnn.run import load_run
 
@@ -928,7 +929,7 @@ def trained(run_dir, setup: Setup, max_agents: int, seed_index: int = 0):
     env = setup.system.with_max_agents(config.env, max_agents)
     policy = make_policy(actor_config(config), setup.system.spec(env))
     actor = jax.tree.map(lambda x: x[seed_index], state.params["actor"])
-    info = {"run": str(run_dir), "variant": config.variant, "train_n": config.num_agents, "update": step,
+    info = {"run": run_label(run_dir), "variant": config.variant, "train_n": config.num_agents, "update": step,
             "seed_index": seed_index}
     return config.variant, policy, actor, env, info
 
@@ -1015,10 +1016,11 @@ def main(argv=None):
                    "'mod 2π': episodes that converge once the angle differences are wrapped into (-π, π] (the "
                    "grid lost synchronism and resynchronised with buses 2π apart, a pole slip; the droop base "
                    "controller stabilises only while line angles stay under π/2).")
-    from experiments.bench_common import machine
+    from experiments.bench_common import machine, run_label
 
-    payload = {"system": setup.name, "what": what,
-               "command": "python -m experiments.robustness " + " ".join(argv or sys.argv[1:]),
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = " ".join(run_label(a) if a in args.run else a for a in argv)  # runs by name, not a machine's path
+    payload = {"system": setup.name, "what": what, "command": "python -m experiments.robustness " + command,
                "ns": ns, "episodes": args.episodes, "steps": steps, "directions": args.directions,
                "seed": args.seed, "converged_if_final_over_initial_below": CONVERGED, "policies": meta,
                "statements": verdicts, "rows": rows, "wall_s": wall, "machine": machine()}
