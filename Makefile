@@ -141,3 +141,13 @@ ROBUST_RUNS ?=
 robustness: $(STAMP)
 	$(RUN) -m experiments.robustness --system $(SYSTEM) $(if $(ROBUST_RUNS),--run $(ROBUST_RUNS)) $(ARGS)
 	$(RUN) -m experiments.robustness --system $(SYSTEM) --directions adversarial $(if $(ROBUST_RUNS),--run $(ROBUST_RUNS)) $(ARGS)
+
+# Power-grid frequency control (experiments/RESULTS.md, its section): training curves, the comparison with
+# droop and the centralized LQR at N = 10 ... 200 and on ieee39, stability under faults, from the latest
+# checkpoints of the two power-grid runs in PG_RUNS_DIR. Writes experiments/results/power_grid*.
+PG_RUNS_DIR ?= $(HOME)/runs
+PG_OURS ?= $(PG_RUNS_DIR)/power_grid_mad_gnn_n10_s3
+PG_NOSTAB ?= $(PG_RUNS_DIR)/power_grid_no_stability_n10_s3
+.PHONY: power-grid-results
+power-grid-results: $(STAMP)
+	$(RUN) -m experiments.power_grid_results --ours $(PG_OURS) --no-stability $(PG_NOSTAB) $(ARGS)

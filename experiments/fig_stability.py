@@ -1,7 +1,15 @@
 """The paper's stability figure (Fig. 1, ``fig:stability_comp``): ||x_t|| over time for N = 1..10.
 
-``python -m experiments.fig_stability [--ours RUN_DIR] [--no-stability RUN_DIR] [--runs-dir DIR]
-[--steps 100] [--episodes 8] [--out experiments/results]``
+``python -m experiments.fig_stability [--system navigation|power_grid] [--ours RUN_DIR]
+[--no-stability RUN_DIR] [--runs-dir DIR] [--steps 100] [--episodes 8] [--out experiments/results]``
+
+``--system power_grid`` draws the same two panels for the power grid (``envs.power_grid``): synthetic
+grids of N = 2..10 buses (``PowerGridParams`` defaults; a trained run's own grid parameters in the
+trained panel), the error ``||e_t||`` of ``PowerGrid.error_state`` (each bus's angle error about
+the centre of inertia and the equilibrium, and its frequency), and writes
+``fig_stability_power_grid.png``, ``fig_stability_power_grid.json`` and ``fig_stability_power_grid.md``
+(navigation's files are left alone). Its ``--runs-dir`` takes ``<dir>/power_grid_<variant>_n10_s3``
+(``experiments.power_grid_results.RUN_NAMES``).
 
 ``--runs-dir`` (``make paper-stability``) takes each trained policy not given by its own flag from
 the paper run there, or from the checkpoint the repository ships for it (``experiments.paper``).
@@ -45,6 +53,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from envs import navigation as nav  # noqa: E402
+from envs import registry  # noqa: E402
 from mad_gnn.policy import PolicyConfig, make_policy  # noqa: E402
 from mad_gnn.rollout import rollout as run_episode  # noqa: E402
 
@@ -54,6 +63,10 @@ VARIANTS = ("mad_gnn", "no_stability")
 LABELS = {"mad_gnn": "ours (MAD-GNN)", "no_stability": "no stability (InforMARL)"}
 CMAPS = {"mad_gnn": "Blues", "no_stability": "Reds"}
 NS = tuple(range(1, 11))
+SYSTEM_NS = {"navigation": NS, "power_grid": tuple(range(2, 11))}  # a one-bus grid has no lines
+ERROR_LABELS = {"navigation": r"$\|[p - g, v]\|_2$", "power_grid": r"$\|[\tilde\delta, \omega]\|_2$"}
+ERROR_TEXT = {"navigation": "||[p - g, v]|| over active agents",
+              "power_grid": "||[delta - delta_COI - (delta* - delta*_COI), omega]|| over active buses (synthetic grids)"}
 
 
 # --------------------------------------------------------------------------------------------
@@ -105,9 +118,10 @@ def stability_norms(policy, params, env_params, ns: Sequence[int], steps: int, e
     return run({"actor": params["actor"]}, keys, jnp.asarray(ns, jnp.int32))
 
 
-def stability_curves(policy, params, env_params, ns, steps, episodes, key, deterministic) -> jax.Array:
+def stability_curves(policy, params, env_params, ns, steps, episodes, key, deterministic,
+                     system=NAVIGATION) -> jax.Array:
     """Episode-mean ``||e_t||``: ``(len(ns), steps + 1)``, row i for team size ``ns[i]`` (Fig. 1)."""
-    return stability_norms(policy, params, env_params, ns, steps, episodes, key, deterministic).mean(axis=1)
+    return stability_norms(policy, params, env_params, ns, steps, episodes, key, deterministic, system).mean(axis=1)
 
 
 def summary(curve: np.ndarray) -> dict:
@@ -121,27 +135,38 @@ def summary(curve: np.ndarray) -> dict:
 # policies of the two panels
 
 
-def untrained(variant: str, env_params: nav.EnvParams, key: jax.Array):
-    """(policy, params) of a freshly initialised policy of ``variant`` on ``env_params``."""
-    policy = make_policy(PolicyConfig(variant=variant), nav.spec(env_params))
+def untrained(variant: str, env_params, key: jax.Array, system=NAVIGATION):
+    """(policy, params) of a freshly initialised policy of ``variant`` on ``env_params`` of ``system``."""
+    policy = make_policy(PolicyConfig(variant=variant), system.spec(env_params))
     return policy, policy.init(key)
 
 
-def trained(run_dir, max_agents: int, seed_index: int = 0):
+def default_env(system, max_agents: int):
+    """The system's default scenario padded to ``max_agents`` (the untrained panel's)."""
+    return system.default_params(max_agents=max_agents)
+
+
+def trained(run_dir, max_agents: int, seed_index: int = 0, ns: Sequence[int] = NS, system_name: str = "navigation"):
     """(variant, policy, actor params, env params, info) of a run's latest checkpoint, re-padded to
-    ``max_agents`` (loading and the acting config come from the evaluation code)."""
+    ``max_agents`` (loading and the acting config come from the evaluation code). The run must be
+    of ``system_name``."""
     from mad_gnn.run import load_run
     from mad_gnn.evaluate import actor_config, check_sizes
 
     config, state, step = load_run(run_dir)
-    check_sizes(config, list(NS))  # the centralized actor cannot change N
+    if config.system != system_name:
+        raise ValueError(f"{run_dir} is a {config.system!r} run; this figure is of {system_name!r} (--system)")
+    check_sizes(config, list(ns))  # the centralized actor cannot change N
     if not 0 <= seed_index < config.num_seeds:
         raise ValueError(f"{run_dir} has {config.num_seeds} seed(s); --run-seed {seed_index} is out of range")
-    env = dataclasses.replace(config.env, max_agents=max_agents)
-    policy = make_policy(actor_config(config), nav.spec(env))
+    system = config.network_system
+    env = system.with_max_agents(config.env, max_agents)
+    policy = make_policy(actor_config(config), system.spec(env))
     params = {"actor": jax.tree.map(lambda x: x[seed_index], state.params["actor"])}
-    info = {"run": str(run_dir), "variant": config.variant, "train_n": config.num_agents, "update": step,
-            "seed_index": seed_index}
+    from experiments.bench_common import run_label
+
+    info = {"run": run_label(run_dir), "variant": config.variant, "train_n": config.num_agents, "update": step,
+            "env_steps": int(step) * config.steps_per_update, "seed_index": seed_index}
     return config.variant, policy, params, env, info
 
 
@@ -149,7 +174,7 @@ def trained(run_dir, max_agents: int, seed_index: int = 0):
 # output
 
 
-def plot(panels: dict, ns: Sequence[int], path: pathlib.Path) -> None:
+def plot(panels: dict, ns: Sequence[int], path: pathlib.Path, ylabel: str = ERROR_LABELS["navigation"]) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -168,7 +193,7 @@ def plot(panels: dict, ns: Sequence[int], path: pathlib.Path) -> None:
                 ax.plot(np.arange(curves.shape[1]), curves[i], color=cmap(shades[i]), lw=1.2)
             handles.append(Line2D([], [], color=cmap(0.8), lw=2, label=LABELS[variant]))
         ax.set_yscale("log")
-        ax.set_ylabel(r"$\|x_t\|_2$ (mean over episodes)")
+        ax.set_ylabel(f"{ylabel} (mean over episodes)")
         ax.set_title(panels[name]["title"])
         ax.grid(True, which="both", alpha=0.25)
         ax.legend(handles=handles, title=f"N = {ns[0]}..{ns[-1]} (lighter = fewer)", fontsize=8, title_fontsize=8)
@@ -192,10 +217,10 @@ def markdown(panels: dict, ns: Sequence[int], header: str) -> str:
     return "\n".join(lines)
 
 
-def _panel_variant(policy, params, env, ns, args, key, deterministic, info=None) -> dict:
+def _panel_variant(policy, params, env, ns, args, key, deterministic, info=None, system=NAVIGATION) -> dict:
     t0 = time.perf_counter()
     curves = np.asarray(jax.device_get(stability_curves(policy, params, env, ns, args.steps, args.episodes, key,
-                                                        deterministic)))
+                                                        deterministic, system)))
     res = {"curves": curves.tolist(), "rows": [dict(N=n, **summary(c)) for n, c in zip(ns, curves)],
            "deterministic": deterministic, "wall_s": time.perf_counter() - t0}
     if info:
@@ -205,6 +230,8 @@ def _panel_variant(policy, params, env, ns, args, key, deterministic, info=None)
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--system", default="navigation", choices=sorted(SYSTEM_NS),
+                    help="the network system (navigation: the paper's; power_grid: synthetic grids, N = 2..10)")
     ap.add_argument("--ours", default=None, help="run directory of a trained mad_gnn policy")
     ap.add_argument("--no-stability", dest="no_stability", default=None,
                     help="run directory of a trained no_stability policy")
@@ -216,23 +243,32 @@ def main(argv=None) -> int:
     ap.add_argument("--run-seed", type=int, default=0, help="which seed of a multi-seed run to load")
     ap.add_argument("--out", default="experiments/results")
     args = ap.parse_args(argv)
-    if args.runs_dir is not None:
+    system = registry.get(args.system)
+    if args.runs_dir is not None and args.system == "navigation":
         from experiments.paper import resolve
 
         args.ours = args.ours or resolve(args.runs_dir, "mad_gnn")
         args.no_stability = args.no_stability or resolve(args.runs_dir, "no_stability")
-    ns = list(NS)
+    elif args.runs_dir is not None:
+        from experiments.power_grid_results import RUN_NAMES
+
+        found = {v: pathlib.Path(args.runs_dir) / RUN_NAMES[v] for v in VARIANTS}
+        found = {v: d if (d / "config.json").exists() else None for v, d in found.items()}
+        args.ours = args.ours or found["mad_gnn"]
+        args.no_stability = args.no_stability or found["no_stability"]
+    ns = list(SYSTEM_NS[args.system])
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     k_init, k_episodes = jax.random.split(jax.random.PRNGKey(args.seed))
     t0 = time.perf_counter()
 
     panels = {}
-    env10 = nav.EnvParams(max_agents=max(ns))
+    env10 = default_env(system, max(ns))
     variants = {}
     for variant in VARIANTS:
-        policy, params = untrained(variant, env10, k_init)
-        variants[variant] = _panel_variant(policy, params, env10, ns, args, k_episodes, deterministic=False)
+        policy, params = untrained(variant, env10, k_init, system)
+        variants[variant] = _panel_variant(policy, params, env10, ns, args, k_episodes, deterministic=False,
+                                           system=system)
         print(f"untrained {variant}: {variants[variant]['wall_s']:.1f} s", flush=True)
     panels["untrained"] = {"title": "untrained policies (stochastic actions)", "variants": variants}
 
@@ -242,10 +278,10 @@ def main(argv=None) -> int:
         for expected, run_dir in runs.items():
             if not run_dir:
                 continue
-            variant, policy, params, env, info = trained(run_dir, max(ns), args.run_seed)
+            variant, policy, params, env, info = trained(run_dir, max(ns), args.run_seed, ns, args.system)
             if variant != expected:
                 raise ValueError(f"{run_dir} is a {variant!r} run, expected {expected!r}")
-            variants[variant] = _panel_variant(policy, params, env, ns, args, k_episodes, True, info)
+            variants[variant] = _panel_variant(policy, params, env, ns, args, k_episodes, True, info, system)
             print(f"trained {variant} ({run_dir}, update {info['update']}): {variants[variant]['wall_s']:.1f} s",
                   flush=True)
     except ValueError as e:  # CheckpointError is a ValueError
@@ -257,18 +293,24 @@ def main(argv=None) -> int:
         print("no run directories given (--ours / --no-stability): drawing the untrained panel only")
     wall = time.perf_counter() - t0
 
-    header = (f"# Stability (paper Fig. 1)\n\n||[p - g, v]|| over active agents, mean of {args.episodes} episodes "
+    title = "Stability (paper Fig. 1)" if args.system == "navigation" else f"Stability, {args.system}"
+    trained_at = "".join(f" Trained {v}: {r['run']}, update {r['update']} ({r['env_steps']:,} env steps), seed "
+                         f"{r['seed_index']}." for v, r in variants.items())
+    header = (f"# {title}\n\n{ERROR_TEXT[args.system]}, mean of {args.episodes} episodes "
               f"per N, {args.steps} steps, disturbance on, seed {args.seed}."
-              + ("" if variants else " No trained runs given: untrained panel only."))
-    plot(panels, ns, out / "fig_stability.png")
-    (out / "stability.md").write_text(markdown(panels, ns, header))
+              + (trained_at if variants else " No trained runs given: untrained panel only."))
+    names = (("fig_stability.png", "stability.md", "stability.json") if args.system == "navigation" else
+             tuple(f"fig_stability_{args.system}.{ext}" for ext in ("png", "md", "json")))
+    figure, table, data = (out / name for name in names)
+    plot(panels, ns, figure, ERROR_LABELS[args.system])
+    table.write_text(markdown(panels, ns, header))
     from experiments.bench_common import machine
 
-    (out / "stability.json").write_text(json.dumps(
-        {"ns": ns, "steps": args.steps, "episodes": args.episodes, "seed": args.seed, "statistic": "mean",
-         "wall_s": wall, "machine": machine(), "panels": panels}, indent=2))
+    data.write_text(json.dumps(
+        {"system": args.system, "ns": ns, "steps": args.steps, "episodes": args.episodes, "seed": args.seed,
+         "statistic": "mean", "wall_s": wall, "machine": machine(), "panels": panels}, indent=2, default=str))
     print(markdown(panels, ns, header))
-    print(f"wrote {out / 'fig_stability.png'}, {out / 'stability.json'}, {out / 'stability.md'} ({wall:.0f} s)")
+    print(f"wrote {figure}, {data}, {table} ({wall:.0f} s)")
     return 0
 
 

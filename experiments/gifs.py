@@ -7,7 +7,10 @@
 checkpoint the repository ships for it (``experiments.paper``).
 
 Writes ``<out>/episode_<variant>_n<N>.gif`` (``envs.render.save_gif``), the initial state
-included. Actions are deterministic (``y = mu``) and the disturbance is on, as in evaluation.
+included. For a power-grid run (the run's ``config.system``) it writes
+``<out>/episode_power_grid_<variant>_n<N>.gif``, the frequencies of every bus over the episode drawn
+as they go (``envs.power_grid.save_gif``), and ``.png``, the whole episode's frequencies
+(``envs.power_grid.plot_episode``), on the run's grid parameters (synthetic grids of N buses). Actions are deterministic (``y = mu``) and the disturbance is on, as in evaluation.
 The scenario of each GIF is the run's, padded to exactly ``max_agents = N``, and the reset and
 the disturbance come from keys that depend only on ``--seed``, so the same seed shows the same
 episode (same start, same disturbance) for an "ours" and a "no-stability" run trained on the
@@ -24,28 +27,44 @@ import mad_gnn  # noqa: F401  (sets the XLA:CPU flag before JAX starts its backe
 
 import jax  # noqa: E402
 
-from envs import navigation as nav  # noqa: E402
-from experiments.fig_stability import rollout_states  # noqa: E402
+from experiments.fig_stability import NAVIGATION, rollout_states  # noqa: E402
 
 
-def episode_states(policy, params, env_params: nav.EnvParams, num_agents: int, steps: int, key: jax.Array,
-                   deterministic: bool = True):
-    """The ``EnvState`` trajectory ``(steps + 1, ...)`` of one episode, t = 0 first.
+def episode_states(policy, params, env_params, num_agents: int, steps: int, key: jax.Array,
+                   deterministic: bool = True, system=NAVIGATION):
+    """The state trajectory ``(steps + 1, ...)`` of one episode of ``system``, t = 0 first.
 
     The rollout is ``experiments.fig_stability.rollout_states``, so the same key gives the same
     episode in both.
     """
     env = dataclasses.replace(env_params, episode_length=int(steps))
-    run = jax.jit(lambda actor: rollout_states(policy, actor, env, key, num_agents, steps, deterministic))
+    run = jax.jit(lambda actor: rollout_states(policy, actor, env, key, num_agents, steps, deterministic, system))
     return jax.device_get(run({"actor": params["actor"]}))
 
 
-def write_episode_gif(policy, params, env_params, num_agents: int, steps: int, key, path, title: str = "") -> str:
-    """One deterministic episode of ``policy`` at N = ``num_agents`` as a GIF at ``path``."""
-    from envs.render import save_gif
-
-    states = episode_states(policy, params, env_params, num_agents, steps, key)
+def write_episode_gif(policy, params, env_params, num_agents: int, steps: int, key, path, title: str = "",
+                      system=NAVIGATION) -> str:
+    """One deterministic episode of ``policy`` at N = ``num_agents`` as a GIF at ``path`` (navigation:
+    ``envs.render.save_gif``; the power grid: ``envs.power_grid.save_gif``, its frequencies)."""
+    states = episode_states(policy, params, env_params, num_agents, steps, key, system=system)
+    if system.name == "power_grid":
+        from envs.power_grid import save_gif
+    else:
+        from envs.render import save_gif
     return save_gif(states, env_params, str(path), title=title)
+
+
+def write_power_grid_episode(policy, params, env_params, num_agents: int, steps: int, key, stem,
+                             title: str = "", system=None) -> tuple[str, str]:
+    """One deterministic power-grid episode as ``<stem>.gif`` (animated) and ``<stem>.png`` (the
+    frequencies of every bus over the whole episode), from one rollout."""
+    from envs.power_grid import PowerGrid, plot_episode
+
+    system = PowerGrid() if system is None else system
+    states = episode_states(policy, params, env_params, num_agents, steps, key, system=system)
+    env = dataclasses.replace(env_params, episode_length=int(steps))
+    return (plot_episode(states, env, f"{stem}.gif", title=title),
+            plot_episode(states, env, f"{stem}.png", title=title))
 
 
 def main(argv=None) -> int:
@@ -83,16 +102,28 @@ def main(argv=None) -> int:
     steps = args.steps or config.env.episode_length
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    system = config.network_system
     for n in args.n:
-        env = dataclasses.replace(config.env, max_agents=n)
+        try:
+            env = system.with_max_agents(config.env, n)
+        except ValueError as e:  # e.g. a fixed grid (ieee39) has its own number of buses
+            print(f"error: {e}", file=sys.stderr)
+            return 2
         pcfg = actor_config(config)
         if pcfg.centralized_actor:
             pcfg = dataclasses.replace(pcfg, num_agents=n)
-        policy = make_policy(pcfg, nav.spec(env))
+        policy = make_policy(pcfg, system.spec(env))
+        key = jax.random.PRNGKey(args.seed)
+        where = f"({args.run}, update {step}, seed {args.seed}, {steps} steps)"
+        if config.system == "power_grid":
+            stem = out / f"episode_power_grid_{config.variant}_n{n}"
+            paths = write_power_grid_episode(policy, params, env, n, steps, key, stem,
+                                             title=f"{config.variant}, {n} buses, update {step}", system=system)
+            print(f"wrote {paths[0]} and {paths[1]} {where}")
+            continue
         path = out / f"episode_{config.variant}_n{n}.gif"
-        write_episode_gif(policy, params, env, n, steps, jax.random.PRNGKey(args.seed), path,
-                          title=f"{config.variant}, N = {n},")
-        print(f"wrote {path} ({args.run}, update {step}, seed {args.seed}, {steps} steps)")
+        write_episode_gif(policy, params, env, n, steps, key, path, title=f"{config.variant}, N = {n},")
+        print(f"wrote {path} {where}")
     return 0
 
 
