@@ -32,7 +32,7 @@ help:
 	@echo "make paper-ship    seed 0 of each finished paper run becomes its checkpoint in experiments/checkpoints/"
 	@echo "make fig-stability [RUN_OURS=runs/<mad_gnn run>] [RUN_NOSTAB=runs/<no_stability run>]   paper Fig. 1"
 	@echo "make gifs RUN_DIR=runs/<name>   one deterministic episode per N as GIFs (ARGS='--n 5 20 --seed 0')"
-	@echo "make robustness [ROBUST_RUNS='runs/<mad_gnn run> runs/<no_stability run>']   Theorem 2 measured"
+	@echo "make robustness [SYSTEM=power_grid] [ROBUST_RUNS='runs/<mad_gnn run> runs/<no_stability run>']   Theorem 2 measured"
 
 # The environment is (re)built whenever pyproject.toml changes.
 $(STAMP): pyproject.toml

@@ -50,7 +50,7 @@ def reference_episodes():
 # last. The costs are summed test times of a cold run (seconds); a file not listed
 # goes after them, in the order pytest collects it.
 COLD_SECONDS = {"test_ppo.py": 169, "test_policy.py": 102, "test_stability.py": 92, "test_training.py": 77,
-                "test_networks.py": 70, "test_env.py": 46, "test_robustness.py": 25, "test_gnn.py": 22,
+                "test_networks.py": 70, "test_env.py": 46, "test_robustness.py": 45, "test_gnn.py": 22,
                 "test_distributed.py": 20, "test_experiments_stability.py": 19, "test_env_conformance.py": 17,
                 "test_lru.py": 9, "test_shipped_checkpoints.py": 9, "test_sweep.py": 12, "test_render.py": 3,
                 "test_damaged_runs.py": 60, "test_docs.py": 60, "test_power_grid.py": 30, "test_system_protocol.py": 30}
