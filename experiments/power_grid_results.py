@@ -11,8 +11,8 @@ same runs only runs them. At N = 200 one episode of a policy costs ~2 s, of the 
 
 The two runs default to ``<runs-dir>/power_grid_mad_gnn_n10_s3`` and
 ``<runs-dir>/power_grid_no_stability_n10_s3``; each is read at its latest checkpoint (a run still
-training is read where it is; the update and env steps used are reported), every training seed of
-it in one vmapped program.
+training is read where it is; the update and env steps used are reported), or both at ``--update``,
+every training seed of it in one vmapped program.
 
 * **Training curves**: the team return of the training batches (sampled actions) against env
   steps, mean ± std over seeds, both variants; ``power_grid_training.png`` and the compact curves
@@ -229,12 +229,13 @@ def summarize(out: dict, n: int) -> dict:
 # runs
 
 
-def load_variant(run_dir) -> dict:
-    """The latest checkpoint of a power-grid run: config, the stacked actor params, update, env steps."""
+def load_variant(run_dir, update: int | None = None) -> dict:
+    """A power-grid run's checkpoint (default the latest): config, the stacked actor params, update,
+    env steps."""
     from mad_gnn.evaluate import actor_config
     from mad_gnn.run import load_run
 
-    config, state, step = load_run(run_dir)
+    config, state, step = load_run(run_dir, update)
     if config.system != "power_grid":
         raise ValueError(f"{run_dir} is a {config.system!r} run, not a power_grid one")
     from experiments.bench_common import run_label
@@ -489,6 +490,8 @@ def main(argv=None) -> int:
     ap.add_argument("--ours", default=None, help=f"mad_gnn run (default <runs-dir>/{RUN_NAMES['mad_gnn']})")
     ap.add_argument("--no-stability", dest="no_stability", default=None,
                     help=f"no_stability run (default <runs-dir>/{RUN_NAMES['no_stability']})")
+    ap.add_argument("--update", type=int, default=None,
+                    help="read both runs at this update's checkpoint (default: each run's latest)")
     ap.add_argument("--sizes", type=int, nargs="+", default=[10, 50, 100, 200])
     ap.add_argument("--episodes", type=int, default=100, help="episodes per N up to 50, on ieee39 and per fault")
     ap.add_argument("--episodes-large", type=int, default=10, help="episodes per N above 50")
@@ -512,7 +515,7 @@ def main(argv=None) -> int:
             "no_stability": args.no_stability or pathlib.Path(args.runs_dir) / RUN_NAMES["no_stability"]}
     t_all = time.perf_counter()
     try:
-        runs = {v: load_variant(d) for v, d in dirs.items()}
+        runs = {v: load_variant(d, args.update) for v, d in dirs.items()}
         for v, r in runs.items():
             if r["variant"] != v:
                 raise ValueError(f"{r['run']} is a {r['variant']!r} run, expected {v!r}")
