@@ -50,40 +50,40 @@ test-slow: $(STAMP)
 	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -m slow
 
 train: $(STAMP)
-	$(RUN) -m experiments.train --system $(SYSTEM) --n $(N) --seeds $(SEEDS) $(ARGS)
+	$(RUN) -m mad_gnn train --system $(SYSTEM) --n $(N) --seeds $(SEEDS) $(ARGS)
 
 bench-env: $(STAMP)
-	$(RUN) -m experiments.bench_env $(ARGS)
+	$(RUN) -m experiments.benchmarks.env $(ARGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis $(HOME)/.cache/mad_gnn/xla-tests
 
 bench-train: $(STAMP)
-	$(RUN) -m experiments.bench_train $(ARGS)
+	$(RUN) -m experiments.benchmarks.train $(ARGS)
 
 bench-eval: $(STAMP)
-	$(RUN) -m experiments.bench_eval $(ARGS)
+	$(RUN) -m experiments.benchmarks.eval $(ARGS)
 
 profile-update: $(STAMP)
-	$(RUN) -m experiments.profile_update $(ARGS)
+	$(RUN) -m experiments.benchmarks.profile_update $(ARGS)
 
 evaluate: $(STAMP)
-	$(RUN) -m experiments.evaluate --run $(RUN_DIR) --n $(EVAL_N) --episodes $(EPISODES)
+	$(RUN) -m mad_gnn evaluate --run $(RUN_DIR) --n $(EVAL_N) --episodes $(EPISODES)
 
 # The paper's training-curve figure: 4 variants x 5 seeds at N=5, one vmapped program per variant.
 VARIANTS ?= mad_gnn no_stability centralized_actor mlp_critic
 sweep: $(STAMP)
-	for v in $(VARIANTS); do $(RUN) -m experiments.train --n $(N) --seeds 5 --variant $$v --name $${v}_n$(N)_s5 $(ARGS) || exit 1; done
+	for v in $(VARIANTS); do $(RUN) -m mad_gnn train --n $(N) --seeds 5 --variant $$v --name $${v}_n$(N)_s5 $(ARGS) || exit 1; done
 
 # The paper's stability figure (Fig. 1): untrained panel always, trained panel from the given runs.
 RUN_OURS ?=
 RUN_NOSTAB ?=
 .PHONY: fig-stability gifs
 fig-stability: $(STAMP)
-	$(RUN) -m experiments.fig_stability $(if $(RUN_OURS),--ours $(RUN_OURS)) $(if $(RUN_NOSTAB),--no-stability $(RUN_NOSTAB)) $(ARGS)
+	$(RUN) -m experiments.paper.fig_stability $(if $(RUN_OURS),--ours $(RUN_OURS)) $(if $(RUN_NOSTAB),--no-stability $(RUN_NOSTAB)) $(ARGS)
 
 gifs: $(STAMP)
-	$(RUN) -m experiments.gifs --run $(RUN_DIR) $(ARGS)
+	$(RUN) -m mad_gnn gif --run $(RUN_DIR) $(ARGS)
 
 # experiments/RESULTS.md: `make paper` trains the paper's runs (resuming any already there) and
 # regenerates every figure and table; the smaller targets reuse the runs already trained.
@@ -95,7 +95,7 @@ gifs: $(STAMP)
 # experiments/checkpoints/<variant>_n5 and the curves in experiments/results/paper_curves.json.
 PAPER_STEPS ?= 2000000
 PAPER_RUNS_DIR ?= runs
-# runs trained at once, each on its own cores (experiments/sweep_cpu.sh); 2 on the 2-core CPU trains 1.67x faster
+# runs trained at once, each on its own cores (experiments/paper/sweep_cpu.sh); 2 on the 2-core CPU trains 1.67x faster
 PAPER_LANES ?= 1
 # A run under way outlives the machine only if parked: `make paper-park PAPER_RUNS_DIR=~/runs` copies
 # each paper run's latest checkpoint into .runs-in-flight/ (commit it); `make paper-runs` puts back
@@ -106,31 +106,31 @@ RETRAIN ?=
 paper: paper-runs paper-eval paper-report paper-stability paper-gifs
 
 paper-runs: $(STAMP)
-	STEPS=$(PAPER_STEPS) RUNS_DIR=$(PAPER_RUNS_DIR) LANES=$(PAPER_LANES) RETRAIN=$(RETRAIN) PY=$(BIN)/python experiments/sweep_cpu.sh
+	STEPS=$(PAPER_STEPS) RUNS_DIR=$(PAPER_RUNS_DIR) LANES=$(PAPER_LANES) RETRAIN=$(RETRAIN) PY=$(BIN)/python experiments/paper/sweep_cpu.sh
 
-# ARGS="--runs <name> ..." parks other runs of PAPER_RUNS_DIR too (probes); `python -m experiments.paper
+# ARGS="--runs <name> ..." parks other runs of PAPER_RUNS_DIR too (probes); `python -m experiments.paper.runs
 # unpark --runs-dir ~/runs --runs <name>` puts them back
 paper-park: $(STAMP)
-	$(RUN) -m experiments.paper park --runs-dir $(PAPER_RUNS_DIR) $(ARGS)
+	$(RUN) -m experiments.paper.runs park --runs-dir $(PAPER_RUNS_DIR) $(ARGS)
 
 paper-eval: $(STAMP)
-	$(RUN) -m experiments.paper_eval --runs-dir $(PAPER_RUNS_DIR) $(ARGS)
+	$(RUN) -m experiments.paper.evaluate --runs-dir $(PAPER_RUNS_DIR) $(ARGS)
 
 paper-report: $(STAMP)
-	$(RUN) -m experiments.paper_report --runs-dir $(PAPER_RUNS_DIR)
+	$(RUN) -m experiments.paper.report --runs-dir $(PAPER_RUNS_DIR)
 
 paper-stability: $(STAMP)
-	$(RUN) -m experiments.fig_stability --runs-dir $(PAPER_RUNS_DIR) --episodes 8
+	$(RUN) -m experiments.paper.fig_stability --runs-dir $(PAPER_RUNS_DIR) --episodes 8
 
 # seed 0 of each finished paper run replaces its checkpoint in experiments/checkpoints/ (ARGS=--partial: unfinished too)
 paper-ship: $(STAMP)
-	$(RUN) -m experiments.paper ship --runs-dir $(PAPER_RUNS_DIR) $(ARGS)
+	$(RUN) -m experiments.paper.runs ship --runs-dir $(PAPER_RUNS_DIR) $(ARGS)
 
 paper-status: $(STAMP)
-	$(RUN) -m experiments.paper status --runs-dir $(PAPER_RUNS_DIR)
+	$(RUN) -m experiments.paper.runs status --runs-dir $(PAPER_RUNS_DIR)
 
 paper-gifs: $(STAMP)
-	for v in mad_gnn no_stability; do $(RUN) -m experiments.gifs --variant $$v --runs-dir $(PAPER_RUNS_DIR) --n 5 20 --seed 0 || exit 1; done
+	$(RUN) -m experiments.paper.gifs --runs-dir $(PAPER_RUNS_DIR) --n 5 20 --seed 0
 
 # Theorem 2 measured on SYSTEM (navigation or power_grid): topology faults, weight perturbations,
 # model mismatch, disturbance scale, for untrained policies or the given runs; deterministic
@@ -139,8 +139,8 @@ paper-gifs: $(STAMP)
 ROBUST_RUNS ?=
 .PHONY: robustness
 robustness: $(STAMP)
-	$(RUN) -m experiments.robustness --system $(SYSTEM) $(if $(ROBUST_RUNS),--run $(ROBUST_RUNS)) $(ARGS)
-	$(RUN) -m experiments.robustness --system $(SYSTEM) --directions adversarial $(if $(ROBUST_RUNS),--run $(ROBUST_RUNS)) $(ARGS)
+	$(RUN) -m experiments.paper.robustness --system $(SYSTEM) $(if $(ROBUST_RUNS),--run $(ROBUST_RUNS)) $(ARGS)
+	$(RUN) -m experiments.paper.robustness --system $(SYSTEM) --directions adversarial $(if $(ROBUST_RUNS),--run $(ROBUST_RUNS)) $(ARGS)
 
 # Power-grid frequency control (experiments/RESULTS.md, its section): training curves, the comparison with
 # droop and the centralized LQR at N = 10 ... 200 and on ieee39, stability under faults, from the latest
@@ -150,4 +150,4 @@ PG_OURS ?= $(PG_RUNS_DIR)/power_grid_mad_gnn_n10_s3
 PG_NOSTAB ?= $(PG_RUNS_DIR)/power_grid_no_stability_n10_s3
 .PHONY: power-grid-results
 power-grid-results: $(STAMP)
-	$(RUN) -m experiments.power_grid_results --ours $(PG_OURS) --no-stability $(PG_NOSTAB) $(ARGS)
+	$(RUN) -m experiments.paper.power_grid --ours $(PG_OURS) --no-stability $(PG_NOSTAB) $(ARGS)

@@ -43,11 +43,11 @@ class TrainConfig:
     num_minibatches: int = 8
     lr: float = 7e-4
     # with policy.critic_layer_norm, the critic explains the held-out return faster at 3e-3 (0.11
-    # against 0.04 after 800 steps, experiments/probe_critic.py), and at N=5 the return held at
+    # against 0.04 after 800 steps, experiments/research/critic.py), and at N=5 the return held at
     # +31 by 157k steps instead of falling to +1 (RESULTS.md, probes; 1 seed). The original: 7e-4.
     critic_lr: float = 3e-3
     # the magnitude operator's Adam step is lr * this (0 freezes it): per parameter change, log pi
-    # moves 6-20x more through M than through the direction (experiments/probe_logprob_sensitivity.py)
+    # moves 6-20x more through M than through the direction (experiments/research/logprob_sensitivity.py)
     magnitude_lr_scale: float = 0.1
     target_kl: float = 0.0  # > 0: skip an update's remaining gradient steps once approx KL > 1.5 target_kl
     adam_eps: float = 1e-5
@@ -69,7 +69,7 @@ class TrainConfig:
     # every agent with R; False (default) credits agent i with its own term r_i in the policy gradient
     # and the critic: the team credit adds the other agents' noise, and at 128 episodes per update
     # its gradient along a known-good direction has a third of the signal-to-noise ratio
-    # (experiments/probe_gradient.py). At N=5 no team-credit run rose above +60 within 290k env
+    # (experiments/research/gradient.py). At N=5 no team-credit run rose above +60 within 290k env
     # steps; own credit with policy.mag_init_scale 3 reached +242 at 256k (RESULTS.md)
     shared_reward: bool = False
     anneal_lr: bool = False

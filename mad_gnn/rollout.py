@@ -76,3 +76,13 @@ def rollout(system: NetworkSystem, env_params, policy: Policy, params, key: jax.
 
     _, traj = jax.lax.scan(body, (state, obs, carry), jax.random.split(k_steps, length))
     return traj, (obs, state)
+
+
+def states(system: NetworkSystem, env_params, policy: Policy, params, key: jax.Array, num_agents,
+           length: int, deterministic: bool = True):
+    """``(states, traj)``: one episode of ``rollout`` with its state trajectory ``(length + 1, ...)``,
+    the reset state first (what figures and episode plots draw). The same key gives the same
+    start and disturbance whatever the policy, since the policy draws from its own stream."""
+    traj, (_, start) = rollout(system, env_params, policy, params, key, num_agents, deterministic=deterministic,
+                               length=length, extra=lambda state, obs: state)
+    return jax.tree.map(lambda s0, s: jnp.concatenate([s0[None], s]), start, traj.extra), traj

@@ -16,7 +16,9 @@ shards of each orbax checkpoint, so the run directory must be on a filesystem al
 from __future__ import annotations
 
 import functools
+import json
 import pathlib
+import shutil
 import sys
 import threading
 import time
@@ -172,7 +174,7 @@ def _programs(key: TrainConfig, progress: bool, compiler_options: tuple):
 
         def one(s, rid, active):
             # a single seed runs unbatched: XLA:CPU runs the vmapped program with a batch of 1
-            # about 1.2x slower (its kernels are chosen by shape; experiments/bench_train.py)
+            # about 1.2x slower (its kernels are chosen by shape; experiments/benchmarks/train.py)
             out = trainer.run(jax.tree.map(lambda x: x[0], s), length, rid[0], active)
             return jax.tree.map(lambda x: x[None], out)
 
@@ -426,3 +428,67 @@ def extract_seed(run_dir, seed: int, out_dir, step: Optional[int] = None) -> pat
     plot_learning_curve(rows, out_dir / "learning_curve.png",
                         title=f"{config.variant}, N={n}, seed {seed} of {run_dir.name}")
     return out_dir
+
+
+def swap_in(target: pathlib.Path, write: Callable[[pathlib.Path], object]) -> None:
+    """Replace the folder ``target`` by what ``write(new)`` puts in a fresh folder ``new`` beside it,
+    swapped in only once written: a failure leaves ``target`` as it was."""
+    target = pathlib.Path(target)
+    new, old = target.with_name(f".{target.name}.new"), target.with_name(f".{target.name}.old")
+    for stale in (new, old):
+        shutil.rmtree(stale, ignore_errors=True)
+    write(new)
+    if target.exists():
+        target.rename(old)
+    new.rename(target)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def copy_run(src, dest, update: Optional[int] = None) -> Optional[int]:
+    """Copy a run to ``dest``: its config, its checkpoint at ``update`` (default: the latest that
+    ``checkpoint.verify`` accepts) and its metrics up to that update, as a run directory that
+    ``train --resume`` continues. For moving a run to another machine or disk, or for keeping a run
+    under way somewhere that outlives its machine; safe while the run trains (orbax renames a
+    checkpoint into place only once complete).
+
+    Nothing is lost: the checkpoint is verified before it is copied (a damaged one raises
+    ``CheckpointError`` naming the file), ``dest`` is written beside itself and swapped in whole,
+    and a ``dest`` that holds anything but an older copy of the same run is refused. Returns the
+    update copied, or ``None`` where ``dest`` is at or past it already (left as it is)."""
+    src, dest = pathlib.Path(src).expanduser(), pathlib.Path(dest).expanduser()
+    config = ckpt.read_config(src, complete=True)
+    like = _state_shapes(config)
+    if update is None:
+        update = ckpt.newest_complete(src, like)
+        if update is None:
+            raise ckpt.CheckpointError(f"{src}: no complete checkpoint to copy")
+    elif update not in ckpt.all_steps(src):
+        raise ckpt.CheckpointError(f"{src}: no checkpoint at update {update} (it has {ckpt.all_steps(src)})")
+    else:
+        ckpt.verify(src, update, like)
+    if dest.exists():
+        if not (dest / "config.json").exists():
+            if any(dest.iterdir()):
+                raise ckpt.CheckpointError(f"{dest} exists and is not a run directory; choose a new destination")
+        elif json.loads((dest / "config.json").read_text()) != json.loads((src / "config.json").read_text()):
+            raise ckpt.CheckpointError(f"{dest} holds another run (its config.json differs from {src}'s); "
+                                       "choose a new destination")
+        elif (ckpt.latest_step(dest) or 0) >= update:
+            return None
+
+    def write(new: pathlib.Path) -> None:
+        (new / "checkpoints").mkdir(parents=True)
+        shutil.copy2(src / "config.json", new / "config.json")
+        if (src / "metrics.jsonl").exists():  # the rows past the checkpoint go, as a resume drops them
+            lines = [line for line in (src / "metrics.jsonl").read_text().splitlines() if line.strip()]
+            try:
+                lines = [line for line in lines if json.loads(line)["update"] <= update]
+            except (json.JSONDecodeError, KeyError, TypeError) as e:
+                raise ckpt.CheckpointError(f"{src}/metrics.jsonl: a line without an update ({e}); "
+                                           "nothing was copied") from None
+            (new / "metrics.jsonl").write_text("".join(line + "\n" for line in lines))
+        shutil.copytree(src / "checkpoints" / str(update), new / "checkpoints" / str(update))
+
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    swap_in(dest, write)
+    return update

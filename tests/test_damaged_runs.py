@@ -5,7 +5,7 @@ whose latest checkpoint is damaged names the newest complete one, which ``--resu
 continues; a run killed inside a checkpoint's write resumes from the last complete one.
 
 One tiny run (2 updates, a checkpoint after each) is trained once for the module, through
-``experiments.train``: a process SIGKILLed inside its write of checkpoint 2, then resumed in this
+``experiments.commands.train``: a process SIGKILLed inside its write of checkpoint 2, then resumed in this
 one. The tests damage copies of it. The commands run in-process (``main(argv)``) except where a
 real process is the point: the kill, and orbax's shutdown noise."""
 import contextlib
@@ -25,7 +25,8 @@ import jax
 import numpy as np
 import pytest
 
-from experiments import evaluate, extract_seed, gifs, robustness, train
+from experiments.commands import copy_run, evaluate, extract_seed, gif as gifs, train
+from experiments.paper import robustness
 from mad_gnn import checkpoint as ckpt
 from mad_gnn.run import load_run
 
@@ -77,14 +78,14 @@ KILLED_IN_WRITE = textwrap.dedent("""
         return await finalize(self, *args, **kwargs)
 
     atomicity.AtomicRenameTemporaryPath.finalize = pause_before_the_commit_of_2
-    from experiments import train
+    from experiments.commands import train
     sys.exit(train.main(sys.argv[2:]))
 """)
 
 
 @pytest.fixture(scope="module")
 def killed(tmp_path_factory) -> tuple[pathlib.Path, pathlib.Path]:
-    """``python -m experiments.train`` of the tiny run, SIGKILLed inside its write of checkpoint 2:
+    """``python -m experiments.commands.train`` of the tiny run, SIGKILLed inside its write of checkpoint 2:
     (the run directory, checkpoint 2's temporary directory)."""
     runs = tmp_path_factory.mktemp("killed")
     marker = runs / "writing"
@@ -220,7 +221,7 @@ def test_a_damaged_checkpoint_is_told_apart_from_a_model_that_does_not_match(tin
     assert digest(run) == before
 
 
-@pytest.mark.parametrize("command", ["extract_seed", "gifs", "robustness"])
+@pytest.mark.parametrize("command", ["extract_seed", "gifs", "robustness", "copy_run"])
 def test_every_command_that_reads_a_run_names_the_damaged_file(tiny_run, tmp_path, capsys, command):
     run = copy(tiny_run, tmp_path)
     file = data_file(run, 2)
@@ -228,7 +229,8 @@ def test_every_command_that_reads_a_run_names_the_damaged_file(tiny_run, tmp_pat
     before = digest(run)
     main, argv = {"extract_seed": (extract_seed.main, ["--run", str(run), "--out", str(tmp_path / "seed0")]),
                   "gifs": (gifs.main, ["--run", str(run), "--n", "2", "--out", str(tmp_path / "gifs")]),
-                  "robustness": (robustness.main, ["--run", str(run), "--ns", "2", "--out", str(tmp_path / "out")])}[command]
+                  "robustness": (robustness.main, ["--run", str(run), "--ns", "2", "--out", str(tmp_path / "out")]),
+                  "copy_run": (copy_run.main, [str(run), str(tmp_path / "seed0"), "--update", "2"])}[command]
     rc, _, err = call(main, argv, capsys)
     assert rc == 2
     assert_one_error_line(err, f"checkpoint 2 of {run} is damaged: data file {file.relative_to(run).as_posix()} is truncated")
@@ -318,7 +320,7 @@ def test_a_run_killed_inside_a_checkpoint_write_resumes_from_the_last_complete_o
 
 
 def test_the_command_line_prints_one_line_and_no_shutdown_noise(tmp_path):
-    """``python -m experiments.evaluate`` on a shipped policy whose largest data file is cut to 100
+    """``python -m experiments.commands.evaluate`` on a shipped policy whose largest data file is cut to 100
     bytes: before, orbax's failed read left reads in flight that hit its closed event loop
     ("RuntimeError: Event loop is closed", printed as tracebacks at exit)."""
     run = tmp_path / SHIPPED.name
@@ -326,9 +328,53 @@ def test_the_command_line_prints_one_line_and_no_shutdown_noise(tmp_path):
     file = data_file(run, 625)
     cut(file, 100)
     before = digest(run)
-    done = subprocess.run([sys.executable, "-m", "experiments.evaluate", "--run", str(run), "--n", "5", "--episodes", "2"],
+    done = subprocess.run([sys.executable, "-m", "experiments.commands.evaluate", "--run", str(run), "--n", "5", "--episodes", "2"],
                           cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 2 and done.stdout == ""
     assert done.stderr == (f"error: checkpoint 625 of {run} is damaged: data file {file.relative_to(run).as_posix()} "
                            "is truncated: 100 bytes, where the checkpoint reads up to byte 622527\n")
     assert digest(run) == before
+
+
+def test_copy_run_copies_what_a_resume_needs_and_never_loses_anything(tiny_run, tmp_path, capsys):
+    """``mad-gnn copy-run``: the copy loads as the run does at the update copied, with the metrics up
+    to it; a damaged latest checkpoint is passed over for the newest complete one (the source
+    untouched); and a destination that is ahead, holds another run or is not a run is left as it was."""
+    from mad_gnn.run import copy_run as copy_fn
+
+    run = copy(tiny_run, tmp_path, "src")
+    before = digest(run)
+    assert copy_fn(run, tmp_path / "dest") == 2
+    config, state, step = load_run(tmp_path / "dest")
+    want = load_run(run)
+    assert step == 2 and config == want[0]
+    jax.tree.map(np.testing.assert_array_equal, state, want[1])
+    assert [r["update"] for r in ckpt.read_metrics(tmp_path / "dest")] == [r["update"] for r in ckpt.read_metrics(run)]
+    assert digest(run) == before
+
+    # the destination at or past the update: left alone
+    dest = digest(tmp_path / "dest")
+    rc, out, _ = call(copy_run.main, [str(run), str(tmp_path / "dest"), "--update", "1"], capsys)
+    assert rc == 0 and "left as it is" in out and digest(tmp_path / "dest") == dest
+
+    # an older copy of the same run is brought forward
+    assert copy_fn(run, tmp_path / "old", update=1) == 1
+    assert [r["update"] for r in ckpt.read_metrics(tmp_path / "old")] == [1]
+    assert copy_fn(run, tmp_path / "old") == 2 and ckpt.all_steps(tmp_path / "old") == [2]
+
+    # another run, or a folder that is not a run: refused by name, unchanged
+    other = copy(tiny_run, tmp_path, "other")
+    edit_config(other, lambda c: c.update(lr=1.0))
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "todo.txt").write_text("keep me")
+    for dest, words in ((other, "holds another run"), (tmp_path / "notes", "is not a run directory")):
+        kept = digest(dest)
+        rc, _, err = call(copy_run.main, [str(run), str(dest)], capsys)
+        assert rc == 2
+        assert_one_error_line(err, str(dest), words)
+        assert digest(dest) == kept
+
+    # a damaged latest checkpoint: the newest complete one is copied
+    cut(data_file(run, 2), 100)
+    assert copy_fn(run, tmp_path / "from_damaged") == 1
+    assert ckpt.all_steps(tmp_path / "from_damaged") == [1]

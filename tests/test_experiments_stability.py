@@ -1,4 +1,4 @@
-"""The stability figure's computation (paper Fig. 1, ``experiments/fig_stability.py``) and the GIFs.
+"""The stability figure's computation (paper Fig. 1, ``experiments/paper/fig_stability.py``) and the GIFs.
 
 Untrained policies on a scenario padded to 10 agents, stochastic actions, disturbance on.
 """
@@ -10,8 +10,8 @@ import pytest
 from PIL import Image
 
 from envs.navigation import EnvParams
-from experiments.fig_stability import stability_curves, stability_norms, summary, untrained
-from experiments.gifs import episode_states, write_episode_gif
+from experiments.paper.fig_stability import stability_curves, stability_norms, summary, untrained
+from experiments.commands.gif import episode_states, write_episode_gif
 
 ENV10 = EnvParams(max_agents=10)
 NS = (1, 5, 10)

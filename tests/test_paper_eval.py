@@ -1,9 +1,9 @@
-"""``experiments.paper_eval`` on a fresh clone: it evaluates the shipped checkpoint, and never
+"""``experiments.paper.evaluate`` on a fresh clone: it evaluates the shipped checkpoint, and never
 replaces the evaluation of all the seeds of a paper run (Table 1's mean over training seeds) by
 the evaluation of the one seed that was shipped."""
 import json
 
-from experiments import paper, paper_eval
+from experiments.paper import evaluate as paper_eval, runs as paper
 
 
 def test_a_shipped_checkpoints_evaluation_goes_beside_the_runs_evaluation_of_all_its_seeds(tmp_path):

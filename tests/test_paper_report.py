@@ -1,11 +1,14 @@
 """The paper's report: curves over seeds, the ablation table beside the paper's numbers (no training)."""
+import pathlib
 import shutil
 
 import numpy as np
 import pytest
 
-from experiments.evaluate import summarize_seeds
-from experiments.paper_report import PAPER_TABLE1, curve, smooth, tables
+from experiments.commands.evaluate import summarize_seeds
+from experiments.paper.report import PAPER_TABLE1, curve, smooth, tables
+
+SHIPPED_RUN = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "checkpoints" / "mad_gnn_n5"
 
 
 def test_curve_is_mean_and_std_over_seeds_per_env_step():
@@ -41,7 +44,7 @@ def _rows(updates, seeds, start=0.0):
 
 
 def test_compact_curves_keep_what_fig2_draws():
-    from experiments.paper import compact_curve, expand_curve
+    from experiments.paper.curves import compact_curve, expand_curve
     rows = _rows([1, 2, 3], 2) + [{**_rows([4], 1)[0]}]  # update 4 has one seed only: a segment in flight
     c = compact_curve(rows, "somewhere")
     assert c["update"] == [1, 2, 3] and c["seeds"] == 2 and c["wall_time"] == [11.0, 21.0, 31.0]
@@ -57,7 +60,7 @@ def test_paper_targets_fall_back_to_what_the_repository_ships(tmp_path, capsys):
     compact curves that an earlier report kept; a run with metrics replaces them."""
     import json
 
-    from experiments import paper, paper_report
+    from experiments.paper import report as paper_report, runs as paper
     empty = tmp_path / "no_runs"
     assert paper.resolve(empty, "mad_gnn", log=lambda _: None) == paper.SHIPPED / "mad_gnn_n5"
     with pytest.MonkeyPatch.context() as mp:  # every variant is shipped: a clone without one
@@ -80,8 +83,28 @@ def test_paper_targets_fall_back_to_what_the_repository_ships(tmp_path, capsys):
     assert "uses the shipped curve" in capsys.readouterr().out
     again = json.loads((out / "training.json").read_text())["mad_gnn"]
     assert again["updates"] == first["updates"] == 10 and again["seeds"] == 3
-    assert again["final_return_mean"] == pytest.approx(first["final_return_mean"], rel=1e-3)
+    assert again == first  # the run and its kept curve give the same summary, source included
     assert (out / "fig_training.png").stat().st_size > 0
+
+
+def test_the_report_rebuilt_from_the_shipped_inputs_leaves_the_tracked_results_unchanged(tmp_path):
+    """A fresh clone has no paper runs: ``experiments.paper.report`` then reads the shipped curves
+    and evaluations, and must write the tables and training summary that the repository ships,
+    naming no machine's paths."""
+    from experiments.common import RESULTS
+    from experiments.paper import report as paper_report
+    from experiments.paper.runs import VARIANTS
+
+    out = tmp_path / "out"
+    out.mkdir()
+    for name in ["paper_curves.json"] + [f"eval_{v}.json" for v in VARIANTS]:
+        if (RESULTS / name).exists():
+            shutil.copy(RESULTS / name, out / name)
+    assert paper_report.main(["--runs-dir", str(tmp_path / "no_runs"), "--out", str(out)]) == 0
+    for name in ("tables.md", "training.json"):
+        text = (out / name).read_text()
+        assert text == (RESULTS / name).read_text(), f"{name} rebuilt from the shipped inputs differs"
+        assert str(tmp_path) not in text and "/home/" not in text and "/root/" not in text
 
 
 def test_table1_is_reported_with_both_protocols_and_the_bar():
@@ -112,14 +135,14 @@ def test_table1_is_reported_with_both_protocols_and_the_bar():
 
 
 def test_paper_status_reports_progress_pace_reference_and_whether_a_run_trains_now(tmp_path):
-    """``python -m experiments.paper status``: updates of the budget, the mean and range over seeds,
+    """``python -m experiments.paper.runs status``: updates of the budget, the mean and range over seeds,
     the reference at the same steps, the median pace over segments (a paused segment does not
     count), and "training now" read from the sweep's lock without taking it."""
     import fcntl
     import json
 
-    from experiments import paper
-    from experiments.compare_reference import at, reference_curves
+    from experiments.paper import runs as paper
+    from experiments.paper.reference import at, reference_curves
     from mad_gnn import checkpoint as ckpt
     from tests.tiny import tiny
 
@@ -144,7 +167,7 @@ def test_paper_status_reports_progress_pace_reference_and_whether_a_run_trains_n
     assert mad["training"] is False and mad["parked"] is None
     assert got["no_stability"] == {**got["no_stability"], "update": 0, "training": False, "parked": 40, "shipped": 625}
     with open(paper.lock_path(tmp_path, "mad_gnn"), "w") as held:
-        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as experiments/sweep_cpu.sh holds it
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as experiments/paper/sweep_cpu.sh holds it
         assert paper.status(tmp_path, ["mad_gnn"])[0]["training"] is True
     assert paper.status(tmp_path, ["mad_gnn"])[0]["training"] is False
     text = paper.format_status(list(got.values()))
@@ -159,25 +182,22 @@ def test_a_probe_run_is_parked_and_put_back_by_name_beside_the_paper_runs(tmp_pa
     a run directory's is refused before anything is written."""
     import json
 
-    from experiments import paper
+    from experiments.paper import runs as paper
 
     runs, parked, fresh = tmp_path / "runs", tmp_path / "parked", tmp_path / "fresh"
     probe = runs / "p_probe"
-    for step in (5, 10):
-        (probe / "checkpoints" / str(step)).mkdir(parents=True)
-        (probe / "checkpoints" / str(step) / "state").write_text(str(step))
-    (probe / "config.json").write_text("{}")
-    (probe / "metrics.jsonl").write_text("".join(json.dumps({"update": u}) + "\n" for u in range(1, 13)))
+    shutil.copytree(SHIPPED_RUN, probe)  # a real run: the copy verifies its checkpoint (update 625)
     quiet = lambda _: None  # noqa: E731
     assert paper.park(runs, parked=parked, log=quiet) == []  # the paper's runs alone: the probe is not one
     assert paper.park(runs, parked=parked, log=quiet, runs=["p_probe"]) == [parked / "p_probe"]
-    assert paper.saved_steps(parked / "p_probe") == [10]
-    assert [json.loads(r)["update"] for r in (parked / "p_probe" / "metrics.jsonl").open()] == list(range(1, 11))
+    assert paper.saved_steps(parked / "p_probe") == [625]
+    assert [json.loads(r)["update"] for r in (parked / "p_probe" / "metrics.jsonl").open()] == list(range(1, 626))
     assert paper.unpark(fresh, parked=parked, log=quiet, runs=["p_probe"]) == [fresh / "p_probe"]
-    assert (fresh / "p_probe" / "checkpoints" / "10" / "state").read_text() == "10"
-    (fresh / "p_probe" / "checkpoints" / "15").mkdir()  # it trains on past its parked copy
+    data = "checkpoints/625/default/manifest.ocdbt"
+    assert (fresh / "p_probe" / data).read_bytes() == (probe / data).read_bytes()
+    (fresh / "p_probe" / "checkpoints" / "630").mkdir()  # it trains on past its parked copy
     assert paper.unpark(fresh, parked=parked, log=quiet, runs=["p_probe"]) == []
-    assert paper.saved_steps(fresh / "p_probe") == [10, 15]
+    assert paper.saved_steps(fresh / "p_probe") == [625, 630]
     for bad in ("../p_probe", ".hidden", ""):
         with pytest.raises(ValueError, match="--runs"):
             paper.park(runs, parked=parked, log=quiet, runs=[bad])
@@ -189,24 +209,22 @@ def test_park_leaves_a_run_that_is_finished_shipped_and_evaluated(tmp_path):
     lose it), and not once its seed 0 is shipped and its 5-seed evaluation written."""
     import json
 
-    from experiments import paper
+    from experiments.paper import runs as paper
 
     runs, parked, shipped, results = (tmp_path / d for d in ("runs", "parked", "shipped", "results"))
     run = runs / paper.run_name("mad_gnn")
-    (run / "checkpoints" / "10").mkdir(parents=True)
-    (run / "config.json").write_text(json.dumps({"total_env_steps": 200, "num_envs": 2, "num_seeds": 2,
-                                                 "env": {"episode_length": 10}}))  # budget: 10 updates
-    (shipped / "mad_gnn_n5" / "checkpoints" / "10").mkdir(parents=True)
+    shutil.copytree(SHIPPED_RUN, run)  # a real run at its budget: update 625 of 625, one seed
+    (shipped / "mad_gnn_n5" / "checkpoints" / "625").mkdir(parents=True)
     results.mkdir()
     park = lambda: paper.park(runs, ["mad_gnn"], parked, log=lambda _: None, shipped=shipped, results=results)  # noqa: E731
-    for evaluated in ({"source": "run", "update": 5, "num_seeds": 2},  # an earlier update's
-                      {"source": "shipped", "update": 10, "num_seeds": 1}):  # seed 0 alone
+    for evaluated in ({"source": "run", "update": 5, "num_seeds": 1},  # an earlier update's
+                      {"source": "shipped", "update": 625, "num_seeds": 1}):  # the shipped seed's, not the run's
         (results / "eval_mad_gnn.json").write_text(json.dumps(evaluated))
         assert park() == [parked / run.name]
         shutil.rmtree(parked)
-    (results / "eval_mad_gnn.json").write_text(json.dumps({"source": "run", "update": 10, "num_seeds": 2}))
+    (results / "eval_mad_gnn.json").write_text(json.dumps({"source": "run", "update": 625, "num_seeds": 1}))
     assert park() == []
-    shutil.rmtree(shipped / "mad_gnn_n5" / "checkpoints" / "10")  # not shipped: parked after all
+    shutil.rmtree(shipped / "mad_gnn_n5" / "checkpoints" / "625")  # not shipped: parked after all
     assert park() == [parked / run.name]
 
 
@@ -215,7 +233,7 @@ def test_a_run_at_the_last_update_its_budget_holds_is_finished(tmp_path):
     is finished, so the sweep does not resume it for nothing; at 311 it is not."""
     import json
 
-    from experiments import paper
+    from experiments.paper import runs as paper
 
     run = tmp_path / paper.run_name("mad_gnn")
     (run / "checkpoints" / "311").mkdir(parents=True)
@@ -228,12 +246,12 @@ def test_a_run_at_the_last_update_its_budget_holds_is_finished(tmp_path):
 
 
 def test_compare_reference_reports_each_reference_and_the_minutes_to_a_return(tmp_path):
-    """``python -m experiments.compare_reference --variant mad_gnn --variant no_stability``: one
+    """``python -m experiments.paper.reference --variant mad_gnn --variant no_stability``: one
     reference row per variant (the mean over the original's seeds at each point), the run's mean
     over its seeds at the same points (±8k steps), and the wall minutes to first reach +150/+220."""
     import json
 
-    from experiments import compare_reference as cr
+    from experiments.paper import reference as cr
 
     run = tmp_path / "run"
     run.mkdir()
@@ -261,8 +279,8 @@ def test_compare_reference_draws_a_kept_paper_curve_beside_a_run(tmp_path):
     refused by name."""
     import json
 
-    from experiments import compare_reference as cr
-    from experiments import paper
+    from experiments.paper import curves as curves_io
+    from experiments.paper import reference as cr
 
     run = tmp_path / "run"
     run.mkdir()
@@ -270,7 +288,7 @@ def test_compare_reference_draws_a_kept_paper_curve_beside_a_run(tmp_path):
              "wall_time": 30.0 * u + s} for u in range(1, 41) for s in range(3)]
     (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     curves = tmp_path / "paper_curves.json"
-    paper.write_curves({"no_stability": paper.compact_curve(rows, source="run")}, curves)
+    curves_io.write_curves({"no_stability": curves_io.compact_curve(rows, source="run")}, curves)
     steps, ret, wall = cr.run_curve("paper:no_stability", curves)
     want = cr.run_curve(run)
     np.testing.assert_array_equal(steps, want[0])
@@ -279,5 +297,5 @@ def test_compare_reference_draws_a_kept_paper_curve_beside_a_run(tmp_path):
     with pytest.raises(ValueError, match="not 'mad_gnn'"):
         cr.run_curve("paper:mad_gnn", curves)
     # the repository's own file keeps every paper variant at its full 2M budget
-    for v in paper.VARIANTS:
+    for v in curves_io.VARIANTS:
         assert cr.run_curve(f"paper:{v}")[0][-1] == 2_000_000

@@ -712,7 +712,7 @@ def test_magnitude_is_the_saturated_norm_of_the_ssm_output(k):
 def test_probe_magnitude_scale_multiplies_the_ssm_output_and_keeps_the_rest():
     """``probe_magnitude --magnitude-scale c``: the SSM's output is exactly c times the trained
     one (so M = min(c ||SSM||, m_max)), and no other parameter moves."""
-    from experiments.probe_magnitude import scale_magnitude
+    from experiments.research.magnitude import scale_magnitude
 
     env = EnvParams(max_agents=3, num_obstacles=1)
     policy = make_policy(PolicyConfig(), nav.spec(env))

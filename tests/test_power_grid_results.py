@@ -1,4 +1,4 @@
-"""experiments/power_grid_results.py on a tiny fake run: freshly initialised ours and no-stability
+"""experiments/paper/power_grid.py on a tiny fake run: freshly initialised ours and no-stability
 (3 seeds, vmapped), small synthetic grids, a hand-written metrics.jsonl.
 
 What matters: the droop row is the base controller alone, the LQR row is the LQR of
@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from envs import power_grid as pg
-from experiments import power_grid_results as R
+from experiments.paper import power_grid as R
 from mad_gnn.policy import PolicyConfig, make_policy
 from mad_gnn.rollout import rollout
 

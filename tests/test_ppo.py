@@ -146,10 +146,10 @@ def test_a_shorter_last_segment_runs_in_the_same_compiled_program(full_run, tmp_
 
 
 def test_a_parked_run_put_back_on_a_new_machine_resumes_bit_identically(full_run, tmp_path):
-    """``experiments.paper park`` / ``unpark``: a run under way, kept in the repository and put back
+    """``experiments.paper.runs park`` / ``unpark``: a run under way, kept in the repository and put back
     into an empty runs directory (a machine laid anew), resumes to the state and the metrics of
     the run that was never interrupted."""
-    from experiments import paper
+    from experiments.paper import runs as paper
 
     config, _, full_state, full_rows = full_run
     runs, parked, fresh = tmp_path / "runs", tmp_path / "parked", tmp_path / "fresh"
@@ -204,7 +204,7 @@ def test_one_seed_of_a_run_extracted_resumes_onto_that_seeds_own_stream(full_run
 def test_paper_ship_replaces_a_shipped_checkpoint_by_seed_0_of_a_finished_run_only(full_run, tmp_path):
     """``experiments.paper.ship``: a finished paper run's seed 0 replaces the shipped folder; an
     unfinished one is left alone (the shipped folder untouched) unless ``partial``."""
-    from experiments import paper
+    from experiments.paper import runs as paper
     config, full_dir, _, _ = full_run
     runs, shipped = tmp_path / "runs", tmp_path / "shipped"
     shutil.copytree(full_dir, runs / "paper_mad_gnn_n5_s5")

@@ -1,5 +1,5 @@
 """Communication faults as scenario options, the pieces of Theorem 2's bound, and a small version of
-every robustness experiment (``experiments/robustness.py``, navigation and the power grid)
+every robustness experiment (``experiments/paper/robustness.py``, navigation and the power grid)
 asserting its properties."""
 import dataclasses
 import functools
@@ -16,7 +16,7 @@ import pytest
 from envs import navigation as nav
 from envs import power_grid as pg
 from envs.navigation import EnvParams
-from experiments import robustness as rb
+from experiments.paper import robustness as rb
 from mad_gnn import checkpoint as ckpt
 from mad_gnn.config import TrainConfig
 from mad_gnn.gnn import MagnitudeGNN, magnitude_gnn_gain_bound, magnitude_gnn_perturbation_terms

@@ -1,4 +1,4 @@
-"""experiments/sweep_cpu.sh (``make paper-runs``): lanes share the variants, one process per run
+"""experiments/paper/sweep_cpu.sh (``make paper-runs``): lanes share the variants, one process per run
 directory, resumes. The trainer is replaced by a stub that records its arguments and CPU affinity."""
 import fcntl
 import os
@@ -8,10 +8,10 @@ import subprocess
 import sys
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-SWEEP = ROOT / "experiments" / "sweep_cpu.sh"
+SWEEP = ROOT / "experiments" / "paper" / "sweep_cpu.sh"
 STUB = """#!/usr/bin/env bash
-# stands in for `python -m experiments.train ...`: records the call, "trains" for a moment
-[ "$2" = "experiments.paper" ] && exec "{python}" "$@"  # the sweep's bookkeeping runs for real
+# stands in for `python -m experiments.commands.train ...`: records the call, "trains" for a moment
+[ "$2" = "experiments.paper.runs" ] && exec "{python}" "$@"  # the sweep's bookkeeping runs for real
 name=""; prev=""
 for a in "$@"; do [ "$prev" = "--name" ] && name=$a; prev=$a; done
 echo "$name $(taskset -cp $$ | sed 's/.*: //') $*" >> "{log}"
@@ -48,7 +48,7 @@ def test_two_lanes_share_the_variants_each_on_its_own_cores(tmp_path):
 
 
 def test_a_run_held_by_another_process_is_skipped_and_a_rerun_resumes_what_has_checkpoints(tmp_path):
-    from experiments.paper import lock_path
+    from experiments.paper.runs import lock_path
 
     (tmp_path / "runs").mkdir()
     with open(lock_path(tmp_path / "runs", "no_stability"), "w") as held:  # the lock paper.status reads
@@ -96,6 +96,16 @@ def _fake_run(run_dir, variant, step, rows=0):
     (run_dir / "metrics.jsonl").write_text("".join(f'{{"update": {u}, "seed": 0}}\n' for u in range(1, rows + 1)))
 
 
+def _real_run(run_dir, variant, step, rows=0):
+    """A run directory that a copy verifies: the shipped run of ``variant`` (config, checkpoint),
+    its checkpoint renumbered ``step``, and ``rows`` metric lines."""
+    shipped = ROOT / "experiments" / "checkpoints" / f"{variant}_n5"
+    (run_dir / "checkpoints").mkdir(parents=True)
+    shutil.copy2(shipped / "config.json", run_dir / "config.json")
+    shutil.copytree(shipped / "checkpoints" / "625", run_dir / "checkpoints" / str(step))
+    (run_dir / "metrics.jsonl").write_text("".join(f'{{"update": {u}, "seed": 0}}\n' for u in range(1, rows + 1)))
+
+
 def test_a_variant_shipped_at_its_budget_is_not_trained_again_unless_asked(tmp_path):
     """On a fresh clone (no runs) a variant whose finished run is shipped is done; RETRAIN=1 trains it."""
     _fake_run(tmp_path / "shipped" / "mad_gnn_n5", "mad_gnn", 625)
@@ -113,22 +123,25 @@ def test_parked_runs_are_put_back_and_resumed_and_never_overwrite_a_newer_run(tm
     """A parked run (``make paper-park``, committed) outlives the machine: the sweep puts it back into
     an empty runs directory and resumes it. Where the runs directory is ahead, it stays as it is;
     where it is behind, the parked copy replaces it."""
-    from experiments import paper
+    from experiments.paper import runs as paper
 
     runs, parked = tmp_path / "runs", tmp_path / "parked"
-    _fake_run(runs / "paper_mad_gnn_n5_s5", "mad_gnn", 40, rows=42)  # 2 rows past its checkpoint
-    _fake_run(runs / "paper_no_stability_n5_s5", "no_stability", 30)
+    _real_run(runs / "paper_mad_gnn_n5_s5", "mad_gnn", 40, rows=42)  # 2 rows past its checkpoint
+    _real_run(runs / "paper_no_stability_n5_s5", "no_stability", 30)
     assert paper.park(runs, parked=parked, log=lambda _: None) == [parked / "paper_mad_gnn_n5_s5",
                                                                     parked / "paper_no_stability_n5_s5"]
     assert paper.park(runs, parked=parked, log=lambda _: None) == []  # nothing newer to park
     assert (parked / "paper_mad_gnn_n5_s5" / "metrics.jsonl").read_text().count("\n") == 40
-    assert (parked / "paper_mad_gnn_n5_s5" / "checkpoints" / "40" / "state").read_text() == "mad_gnn at 40"
+    manifest = "checkpoints/40/default/manifest.ocdbt"
+    assert (parked / "paper_mad_gnn_n5_s5" / manifest).read_bytes() == (ROOT / "experiments" / "checkpoints" /
+                                                                        "mad_gnn_n5" / "checkpoints" / "625" /
+                                                                        "default" / "manifest.ocdbt").read_bytes()
 
     shutil.rmtree(runs / "paper_mad_gnn_n5_s5")  # the machine lost this run
     shutil.rmtree(runs / "paper_no_stability_n5_s5")
-    _fake_run(runs / "paper_no_stability_n5_s5", "no_stability", 35)  # and trained this one on, past the parked 30
-    _fake_run(parked / "paper_mlp_critic_n5_s5", "mlp_critic", 20)
-    _fake_run(runs / "paper_mlp_critic_n5_s5", "mlp_critic", 10)  # behind its parked copy
+    _real_run(runs / "paper_no_stability_n5_s5", "no_stability", 35)  # and trained this one on, past the parked 30
+    _real_run(parked / "paper_mlp_critic_n5_s5", "mlp_critic", 20)
+    _real_run(runs / "paper_mlp_critic_n5_s5", "mlp_critic", 10)  # behind its parked copy
     res, calls = sweep(tmp_path, VARIANTS="mad_gnn no_stability mlp_critic")
     assert res.returncode == 0, res.stderr
     assert [(c[0], "--resume" in c[2]) for c in calls] == [("paper_mad_gnn_n5_s5", True),
@@ -141,7 +154,7 @@ def test_parked_runs_are_put_back_and_resumed_and_never_overwrite_a_newer_run(tm
 
 
 def test_a_parked_run_is_not_put_back_over_a_run_in_training(tmp_path):
-    from experiments import paper
+    from experiments.paper import runs as paper
 
     runs, parked = tmp_path / "runs", tmp_path / "parked"
     _fake_run(parked / "paper_mad_gnn_n5_s5", "mad_gnn", 40)

@@ -84,7 +84,7 @@ def test_default_config_at_n5_keeps_up_with_the_original_implementation():
     With team credit and an initial magnitude of 1x the CLI's seed 0 was at +30 and +28 there; with
     the defaults, +26 and +185 (docs/design_choices.md). This test's own key has not been run with
     the current defaults."""
-    from experiments.compare_reference import at, reference_curves
+    from experiments.paper.reference import at, reference_curves
     from mad_gnn.config import TrainConfig
 
     config = TrainConfig(num_agents=5, total_env_steps=64 * 3200)

@@ -1,0 +1,87 @@
+"""`make bench-eval`: wall time to evaluate deterministic episodes at large team sizes.
+
+For each graph mode and N, ``--episodes`` deterministic 25-step episodes of the MAD-GNN actor
+(the disturbance on, as Table 1) run as one jitted program (``lax.map`` over chunks of
+episodes, each chunk vmapped), compiled ahead of time so compile and run times are apart; the
+run time is the median of ``--repeats`` calls. The parameters are an initialisation: the cost
+does not depend on their values. The ego mode's per-agent graphs cost O(N E^2) memory per
+step, so it is skipped above ``--ego-max-n``. The JSON is rewritten after every row. Prints a table, writes
+experiments/results/bench_eval.json.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+
+from experiments.benchmarks.timing import time_median
+from experiments.common import machine, print_table, write_json
+from mad_gnn.config import TrainConfig
+from mad_gnn.evaluate import make_rollout
+from mad_gnn.policy import make_policy
+
+# bytes of one (E, E, hidden) float32 message tensor budgeted per chunk of episodes
+_CHUNK_BYTES = 3e8
+
+
+def chunk_size(n: int, graph: str, config: TrainConfig, episodes: int) -> int:
+    e = 2 * n + config.env.num_obstacles
+    per_env = e * e * config.policy.msg_hidden * 4 * (n if graph == "ego" else 1)
+    return int(max(1, min(episodes, _CHUNK_BYTES // per_env)))
+
+
+def bench(config: TrainConfig, n: int, episodes: int, repeats: int):
+    params = make_policy(config.policy, config.network_system.spec(config.env.replace(max_agents=n))).init(jax.random.PRNGKey(0))
+    rollout = make_rollout(config, n)
+    chunk = chunk_size(n, config.policy.graph, config, episodes)
+    keys = jax.random.split(jax.random.PRNGKey(1), episodes)
+
+    @jax.jit
+    def run(params, keys):
+        out = jax.lax.map(lambda k: rollout(params, k, n), keys, batch_size=chunk)
+        return out["team_return"]
+
+    t0 = time.perf_counter()
+    compiled = run.lower(params, keys).compile()
+    compile_s = time.perf_counter() - t0
+    _, med, runs = time_median(compiled, params, keys, repeats=repeats)
+    returns = jax.device_get(compiled(params, keys))
+    return {"graph": config.policy.graph, "N": n, "episodes": episodes, "chunk": chunk, "run_s": med,
+            "ms_per_episode": med / episodes * 1e3, "compile_s": compile_s, "runs_s": runs,
+            "finite": bool(jnp.isfinite(returns).all())}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, nargs="+", default=[5, 20, 50, 100, 200])
+    ap.add_argument("--graph", nargs="+", default=["scene", "ego"], choices=["scene", "ego"])
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--ego-max-n", type=int, default=20,
+                    help="largest N run in the ego mode (at N=50 one call takes about 7 minutes here)")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    rows = []
+    for graph in args.graph:
+        for n in args.n:
+            if graph == "ego" and n > args.ego_max_n:
+                print(f"graph=ego N={n}: skipped (> --ego-max-n {args.ego_max_n})", flush=True)
+                continue
+            config = TrainConfig().replace(**{"policy.graph": graph, "num_agents": n, "env.max_agents": n})
+            rows.append(bench(config, n, args.episodes, args.repeats))
+            r = rows[-1]
+            print(f"graph={graph} N={n}: {r['run_s']:.2f} s for {args.episodes} episodes "
+                  f"(compile {r['compile_s']:.1f} s)", flush=True)
+            write_json("bench_eval", {"machine": machine(), "rows": rows, "complete": False}, args.out)
+    info = machine()
+    print(f"\nmachine: {info}")
+    print_table(rows, [("graph", "graph"), ("N", "N"), ("episodes", "episodes"), ("run_s", "s (median)"),
+                       ("ms_per_episode", "ms / episode"), ("compile_s", "compile s")])
+    print(f"wrote {write_json('bench_eval', {'machine': info, 'rows': rows, 'complete': True}, args.out)}")
+
+
+if __name__ == "__main__":
+    main()

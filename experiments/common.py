@@ -1,0 +1,55 @@
+"""What every kind of script shares: where results go, how results name a run, the machine a
+number was measured on, JSON and Markdown-table output."""
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import platform
+
+import jax
+
+RESULTS = pathlib.Path(__file__).resolve().parent / "results"
+REPO = RESULTS.parents[1]
+
+
+def run_label(run_dir) -> str:
+    """How results name a run: its path inside the repository (a shipped checkpoint), else the run
+    directory's name, never a machine's absolute path (results regenerate the same anywhere)."""
+    path = pathlib.Path(run_dir).expanduser().resolve()
+    try:
+        return path.relative_to(REPO).as_posix()
+    except ValueError:
+        return path.name
+
+
+def machine() -> dict:
+    dev = jax.devices()[0]
+    return {
+        "platform": dev.platform,
+        "device": getattr(dev, "device_kind", str(dev)),
+        "num_devices": jax.device_count(),
+        "cpu_count": os.cpu_count(),
+        "processor": platform.processor() or platform.machine(),
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+    }
+
+
+def write_json(name: str, payload: dict, out: str | None = None) -> pathlib.Path:
+    path = pathlib.Path(out) if out else RESULTS / f"{name}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(payload, indent=2))
+    return path
+
+
+def print_table(rows: list[dict], columns: list[tuple[str, str]]) -> None:
+    """Markdown table: columns are (key, header); floats get thousands separators."""
+    def fmt(v):
+        if isinstance(v, float):
+            return f"{v:,.0f}" if abs(v) >= 100 else f"{v:.3g}"
+        return str(v)
+    print("| " + " | ".join(h for _, h in columns) + " |")
+    print("|" + "|".join("---" for _ in columns) + "|")
+    for r in rows:
+        print("| " + " | ".join(fmt(r[k]) for k, _ in columns) + " |")

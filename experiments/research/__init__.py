@@ -1,0 +1,1 @@
+"""Research probes: one question each about how the method learns; README.md says what each found."""
