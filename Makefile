@@ -25,6 +25,7 @@ help:
 	@echo "make bench-train   training-loop env steps/s, both graph modes, writes experiments/results/bench_train.json"
 	@echo "make bench-eval    s to evaluate 100 episodes at N = 5..200, writes experiments/results/bench_eval.json"
 	@echo "make profile-update  where one PPO update's time goes, writes experiments/results/profile_update.json"
+	@echo "make flops         FLOPs and bytes per env step and update (XLA cost analysis), rates vs a matmul, writes experiments/results/flops.json"
 	@echo "make test-slow     the slow tests excluded from the default suite"
 	@echo "make paper         train the paper runs (PAPER_STEPS=) and regenerate experiments/RESULTS.md figures and tables"
 	@echo "make paper-eval | paper-report | paper-stability | paper-gifs   one part of it, from the runs already trained"
@@ -66,6 +67,10 @@ bench-eval: $(STAMP)
 
 profile-update: $(STAMP)
 	$(RUN) -m experiments.benchmarks.profile_update $(ARGS)
+
+.PHONY: flops
+flops: $(STAMP)
+	$(RUN) -m experiments.benchmarks.flops $(ARGS)
 
 evaluate: $(STAMP)
 	$(RUN) -m mad_gnn evaluate --run $(RUN_DIR) --n $(EVAL_N) --episodes $(EPISODES)
