@@ -14,7 +14,7 @@ RUN_DIR ?= runs/mad_gnn_n5_s1
 EVAL_N ?= 5 7 10 20 50
 EPISODES ?= 100
 
-.PHONY: help venv test test-slow train sweep evaluate bench-env bench-train bench-eval profile-update clean
+.PHONY: help venv test test-slow train sweep evaluate bench-env bench-train bench-eval profile-update bench-startup clean
 
 help:
 	@echo "make test          create .venv if needed, install, run the test suite on the CPU"
@@ -25,6 +25,7 @@ help:
 	@echo "make bench-train   training-loop env steps/s, both graph modes, writes experiments/results/bench_train.json"
 	@echo "make bench-eval    s to evaluate 100 episodes at N = 5..200, writes experiments/results/bench_eval.json"
 	@echo "make profile-update  where one PPO update's time goes, writes experiments/results/profile_update.json"
+	@echo "make bench-startup s to the first update, compilation cache cold and warm, writes experiments/results/bench_startup.json"
 	@echo "make flops         FLOPs and bytes per env step and update (XLA cost analysis), rates vs a matmul, writes experiments/results/flops.json"
 	@echo "make test-slow     the slow tests excluded from the default suite"
 	@echo "make paper         train the paper runs (PAPER_STEPS=) and regenerate experiments/RESULTS.md figures and tables"
@@ -57,7 +58,7 @@ bench-env: $(STAMP)
 	$(RUN) -m experiments.benchmarks.env $(ARGS)
 
 clean:
-	rm -rf $(VENV) .pytest_cache .hypothesis $(HOME)/.cache/mad_gnn/xla-tests
+	rm -rf $(VENV) .pytest_cache .hypothesis $(HOME)/.cache/mad_gnn/xla-tests $(HOME)/.cache/mad_gnn/xla
 
 bench-train: $(STAMP)
 	$(RUN) -m experiments.benchmarks.train $(ARGS)
@@ -67,6 +68,9 @@ bench-eval: $(STAMP)
 
 profile-update: $(STAMP)
 	$(RUN) -m experiments.benchmarks.profile_update $(ARGS)
+
+bench-startup: $(STAMP)
+	$(RUN) -m experiments.benchmarks.startup $(ARGS)
 
 .PHONY: flops
 flops: $(STAMP)
