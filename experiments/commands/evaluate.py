@@ -1,6 +1,6 @@
 """Evaluate a trained run on other team sizes, as one vmapped program.
 
-``python -m experiments.commands.evaluate --run runs/<name> --n 5 7 10 20 50 --episodes 100
+``mad-gnn evaluate --run runs/<name> --n 5 7 10 20 50 --episodes 100
 [--env.comm-radius 0.25 --env.link-drop-prob 0.1]``
 
 The system's parameters can be set apart from the run's (``--env.<field> value``, the flags of

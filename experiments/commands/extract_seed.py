@@ -1,6 +1,6 @@
 """Write one seed of a multi-seed run as a run directory of its own (how the shipped policies are made).
 
-``python -m experiments.commands.extract_seed --run ~/runs/paper_mad_gnn_n5_s5 --seed 0 --out experiments/checkpoints/mad_gnn_n5``
+``mad-gnn extract-seed --run ~/runs/paper_mad_gnn_n5_s5 --seed 0 --out experiments/checkpoints/mad_gnn_n5``
 
 The new directory holds that seed's latest checkpoint (or ``--step``), its metrics and the config with
 ``num_seeds`` 1, so ``make evaluate RUN_DIR=...``, ``--resume`` and the paper scripts take it as they

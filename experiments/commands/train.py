@@ -1,4 +1,4 @@
-"""Train a policy: ``python -m experiments.commands.train --n 5 --seeds 3 [--variant no_stability] [--lr 3e-4 ...]``.
+"""Train a policy: ``mad-gnn train --n 5 --seeds 3 [--variant no_stability] [--lr 3e-4 ...]``.
 
 Writes ``runs/<name>/``: config.json, metrics.jsonl, checkpoints/, learning_curve.png (and
 tensorboard/ if tensorboardX is installed). ``--resume`` continues a killed run from its last
