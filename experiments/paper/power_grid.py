@@ -17,8 +17,15 @@ every training seed of it in one vmapped program.
 * **Training curves**: the team return of the training batches (sampled actions) against env
   steps, mean ± std over seeds, both variants; ``power_grid_training.png`` and the compact curves
   in ``power_grid_training.json``.
+* **A baseline from the power-systems literature**: the monotone per-bus controller of Cui, Shi,
+  Zhang and Low (2022, "Reinforcement learning for optimal primary frequency control: a Lyapunov
+  approach"), ``u_i = phi(u_base,i)`` with ``phi`` a stacked-ReLU function that is increasing and
+  zero at zero (``monotone_phi``), so ``u_i = -g(omega_i)`` with ``g`` increasing through the origin:
+  stable by their Lyapunov argument for any parameters. One ``phi`` shared by every bus (so it
+  transfers to any N), trained as they train it, by gradient descent through the swing dynamics,
+  on the run's training grids (``train_monotone``; about a minute).
 * **Comparison** (Table-1 style): ours, no-stability, the droop base controller alone
-  (``u = u_base``) and the centralized LQR of the linearised grid (``envs.power_grid.lqr_gain``,
+  (``u = u_base``), the monotone controller and the centralized LQR of the linearised grid (``envs.power_grid.lqr_gain``,
   solved per episode for that episode's grid; it reads every bus's state) on synthetic grids at
   each of ``--sizes`` (``--episodes`` episodes up to N = 50, ``--episodes-large`` above) and on
   the ieee39 instance (10 generators, ``--episodes``). Deterministic actions (``y = mu``), the
@@ -64,8 +71,9 @@ SYSTEM = pg.PowerGrid()
 VARIANTS = ("mad_gnn", "no_stability")
 RUN_NAMES = {v: f"power_grid_{v}_n10_s3" for v in VARIANTS}
 LABELS = {"mad_gnn": "ours (MAD-GNN)", "no_stability": "no stability", "droop": "droop alone (u_base)",
-          "lqr": "centralized LQR"}
-COLOURS = {"mad_gnn": "tab:blue", "no_stability": "tab:red", "droop": "0.35", "lqr": "tab:green"}
+          "monotone": "monotone per-bus (Cui et al.)", "lqr": "centralized LQR"}
+COLOURS = {"mad_gnn": "tab:blue", "no_stability": "tab:red", "droop": "0.35", "monotone": "tab:purple",
+           "lqr": "tab:green"}
 EVAL_SEED = 1234
 CONVERGED = 0.05  # final ||e_T|| below this fraction of ||e_0||: the episode converged
 DROPS = (0.3, 0.7, 1.0)
@@ -108,6 +116,76 @@ def lqr_act(params, carry, obs, key):
     return carry, _record(jnp.where(obs.agent_mask[:, None], u, 0.0), obs.u_base)
 
 
+# the monotone per-bus controller (Cui et al. 2022): phi(z) = sum_k s+_k relu(z - b+_k) - sum_k s-_k relu(-z - b-_k)
+MONOTONE_UNITS = 8  # ReLUs per side
+MONOTONE_STEPS, MONOTONE_BATCH, MONOTONE_LR, MONOTONE_SEED = 200, 32, 0.02, 0
+
+
+def _softplus_inv(y):
+    return float(np.log(np.expm1(y)))
+
+
+def monotone_init(units: int = MONOTONE_UNITS) -> dict:
+    """Parameters of ``monotone_phi`` that start as droop (``phi(z) = z``): the first slope of each
+    side 1, the others 1e-3, thresholds 0.05 apart (``u_base`` is of order 0.1 on these grids)."""
+    slope = jnp.full((2, units), _softplus_inv(1e-3)).at[:, 0].set(_softplus_inv(1.0))
+    return {"slope": slope, "gap": jnp.full((2, units - 1), _softplus_inv(0.05))}
+
+
+def monotone_shape(params) -> tuple[jax.Array, jax.Array]:
+    """``(slopes (2, K) >= 0, thresholds (2, K) >= 0, the first 0)`` of both sides."""
+    slopes = jax.nn.softplus(params["slope"])
+    gaps = jnp.cumsum(jax.nn.softplus(params["gap"]), axis=-1)
+    return slopes, jnp.concatenate([jnp.zeros_like(gaps[:, :1]), gaps], axis=-1)
+
+
+def monotone_phi(params, z):
+    """Cui et al.'s stacked ReLU: increasing in ``z`` (every slope ``softplus(.) >= 0``), ``phi(0) = 0``
+    (every threshold >= 0), odd-shaped but with its own slopes on each side."""
+    s, b = monotone_shape(params)
+    return ((s[0] * jax.nn.relu(z[..., None] - b[0])).sum(-1)
+            - (s[1] * jax.nn.relu(-z[..., None] - b[1])).sum(-1))
+
+
+def monotone_act(params, carry, obs, key):
+    """``u_i = phi(u_base,i) = phi(-k_i omega_i)``: each bus reads its own frequency only."""
+    u = jnp.where(obs.agent_mask[:, None], monotone_phi(params, obs.u_base), 0.0)
+    return carry, _record(u, obs.u_base)
+
+
+def train_monotone(base_env, n: int = FAULT_N, steps: int = MONOTONE_STEPS, batch: int = MONOTONE_BATCH,
+                   lr: float = MONOTONE_LR, seed: int = MONOTONE_SEED, log=print) -> tuple[dict, list[float]]:
+    """Fit ``monotone_phi`` by Adam on the mean team cost of ``batch`` episodes per step, its gradient
+    taken through the swing dynamics (deterministic episodes of the run's training grids at ``n``
+    buses, fresh ones every step, from a key apart from the evaluation's). Returns the parameters and
+    the cost of each step's batch."""
+    import optax
+
+    env = scenario(base_env, n)
+
+    def cost(p, keys):
+        def one(k):
+            traj, _ = rollout(SYSTEM, env, NoPolicy(), p, k, n, deterministic=True, act=monotone_act)
+            return -traj.team_reward.sum()
+        return jax.vmap(one)(keys).mean()
+
+    opt = optax.adam(lr)
+
+    @jax.jit
+    def update(p, state, key):
+        c, g = jax.value_and_grad(cost)(p, jax.random.split(key, batch))
+        change, state = opt.update(g, state)
+        return optax.apply_updates(p, change), state, c
+
+    p = monotone_init()
+    state, costs = opt.init(p), []
+    for key in jax.random.split(jax.random.PRNGKey(seed), steps):
+        p, state, c = update(p, state, key)
+        costs.append(float(c))
+    log(f"  monotone controller: batch cost {costs[0]:.3f} -> {costs[-1]:.3f} in {steps} steps")
+    return jax.device_get(p), costs
+
+
 def reset_state(key, env, num_agents):
     """The state ``rollout(..., key, ...)`` starts from (its reset key is ``split(key)[0]``)."""
     return SYSTEM.reset(jax.random.split(key)[0], env, num_agents)[1]
@@ -130,11 +208,12 @@ def make_episode(controller: str = "policy", policy=None) -> Callable:
     ``mean_abs_control``), ``initial_error_norm`` (at the reset), ``error_ratio`` (final/initial)
     and ``wrapped_ratio`` (the same with the final angles taken modulo 2 pi, ``wrapped_norm``).
 
-    ``controller``: ``"policy"`` (``policy`` acts deterministically on ``params``), ``"droop"`` or
-    ``"lqr"`` (the gain solved for the episode's own grid at its reset; ``params`` unused). The key
-    fixes the grid, start and disturbance, whatever acts."""
-    if controller not in ("policy", "droop", "lqr"):
-        raise ValueError(f"controller must be policy, droop or lqr, got {controller!r}")
+    ``controller``: ``"policy"`` (``policy`` acts deterministically on ``params``), ``"droop"``,
+    ``"monotone"`` (``monotone_act`` on ``params``) or ``"lqr"`` (the gain solved for the episode's
+    own grid at its reset; ``params`` unused). The key fixes the grid, start and disturbance,
+    whatever acts."""
+    if controller not in ("policy", "droop", "monotone", "lqr"):
+        raise ValueError(f"controller must be policy, droop, monotone or lqr, got {controller!r}")
     if controller == "policy" and policy is None:
         raise ValueError("controller 'policy' needs the policy")
 
@@ -142,6 +221,8 @@ def make_episode(controller: str = "policy", policy=None) -> Callable:
         act, p, pol = None, params, policy
         if controller == "droop":
             act, p, pol = droop_act, {}, NoPolicy()
+        elif controller == "monotone":
+            act, pol = monotone_act, NoPolicy()
         elif controller == "lqr":
             act, p, pol = lqr_act, {"gain": pg.lqr_gain(reset_state(key, env, n), env)}, NoPolicy()
         traj, (_, start) = rollout(SYSTEM, env, pol, p, key, n, deterministic=True, act=act,
@@ -262,8 +343,10 @@ def eval_keys(episodes: int, seed: int = EVAL_SEED):
 
 
 def comparison(runs: dict, base_env, sizes: Sequence[int], episodes_for: Callable[[int], int],
-               ieee39_episodes: int, chunk: int = 64, log=print, fast_compile_max_n: int = FAST_COMPILE_MAX_N) -> list[dict]:
-    """Rows ``{instance, N, controller, ...summarize}`` for every size (synthetic) and ieee39."""
+               ieee39_episodes: int, chunk: int = 64, log=print, fast_compile_max_n: int = FAST_COMPILE_MAX_N,
+               monotone: dict | None = None) -> list[dict]:
+    """Rows ``{instance, N, controller, ...summarize}`` for every size (synthetic) and ieee39; the
+    monotone controller's rows where its parameters are given."""
     cases = [("synthetic", int(n), episodes_for(int(n))) for n in sizes]
     if ieee39_episodes > 0:
         cases.append(("ieee39", 10, ieee39_episodes))
@@ -271,15 +354,15 @@ def comparison(runs: dict, base_env, sizes: Sequence[int], episodes_for: Callabl
     for instance, n, episodes in cases:
         env = scenario(base_env, n, instance)
         keys = eval_keys(episodes)
-        for name in (*runs, "droop", "lqr"):
+        for name in (*runs, "droop", *(("monotone",) if monotone is not None else ()), "lqr"):
             timing = {}
             if name in runs:
                 out = run_episodes(make_episode("policy", policy_for(runs[name], env)), env, runs[name]["params"],
                                    keys, n, stacked=True, chunk=chunk, timing=timing, fast_compile_max_n=fast_compile_max_n)
             else:
-                fast = 10**9 if name == "droop" else fast_compile_max_n
-                out = run_episodes(make_episode(name), env, {}, keys, n, stacked=False, chunk=chunk, timing=timing,
-                                   fast_compile_max_n=fast)
+                fast = 10**9 if name in ("droop", "monotone") else fast_compile_max_n
+                out = run_episodes(make_episode(name), env, monotone if name == "monotone" else {}, keys, n,
+                                   stacked=False, chunk=chunk, timing=timing, fast_compile_max_n=fast)
             row = {"instance": instance, "controller": name, **summarize(out, n), **timing}
             rows.append(row)
             log(f"  {instance} N={n} {name}: return {row['return_mean']:.3f} ± {row['return_std_seeds']:.3f}, "
@@ -308,11 +391,12 @@ def fault_cases() -> list[dict]:
 
 
 def faults(runs: dict, base_env, episodes: int, chunk: int = 64, log=print, n: int = FAULT_N, cases=None,
-           reuse: Sequence[dict] = ()) -> list[dict]:
+           reuse: Sequence[dict] = (), monotone: dict | None = None) -> list[dict]:
     """Rows ``{instance, fault, value, label, controller, ...summarize}`` of ``cases`` (default
     ``fault_cases()``) at ``n`` buses (ieee39: its 10): the leaf faults of one instance in one
     program per controller (vmapped over the values, nominal included), each static one in its own;
-    droop only where nothing but a static fault changes it. A nominal row whose episodes ``reuse``
+    droop and the monotone controller (``monotone``: its parameters) only where nothing but a static
+    fault changes them (they read their own bus alone). A nominal row whose episodes ``reuse``
     (comparison rows) already holds is taken from there instead of being run again."""
     keys = eval_keys(episodes)
     cases = fault_cases() if cases is None else cases
@@ -329,7 +413,7 @@ def faults(runs: dict, base_env, episodes: int, chunk: int = 64, log=print, n: i
             log(f"  {instance} {dict(static)}: skipped ({e})")
             rows += [{**_case(c), "controller": None, "skipped": str(e)} for c in group]
             continue
-        for name in (*runs, "droop"):
+        for name in (*runs, "droop", *(("monotone",) if monotone is not None else ())):
             todo = [c for c in group if name in runs or not c["leaf"]]
             if not todo:
                 continue
@@ -344,7 +428,7 @@ def faults(runs: dict, base_env, episodes: int, chunk: int = 64, log=print, n: i
             if name in runs:
                 ep, params, stacked = make_episode("policy", policy_for(runs[name], env)), runs[name]["params"], True
             else:
-                ep, params, stacked = make_episode("droop"), {}, False
+                ep, params, stacked = make_episode(name), monotone if name == "monotone" else {}, False
             out = run_episodes(ep, env, params, keys, size, stacked=stacked, chunk=chunk, settings=settings,
                                timing=timing)
             for i, c in enumerate(todo):
@@ -440,6 +524,11 @@ def markdown(result: dict) -> str:
     for v, r in result["runs"].items():
         lines.append(f"- {LABELS[v]}: `{r['run']}`, update {r['update']} ({r['env_steps']:,} of "
                      f"{r['total_env_steps']:,} env steps), {r['seeds']} seeds, trained at N = {r['train_n']}")
+    if result.get("monotone"):
+        mono = result["monotone"]
+        lines += [f"- {LABELS['monotone']}: `phi` trained by Adam through the swing dynamics, {mono['steps']} steps "
+                  f"of {mono['batch']} episodes at N = {mono['n']}; batch cost {mono['costs'][0]:.3f} -> "
+                  f"{mono['costs'][-1]:.3f}; slope at 0: {mono['slope_at_0']:.3f} (droop: 1)"]
     lines += ["", "## Comparison", "",
               f"Deterministic actions, disturbance on, evaluation seed {EVAL_SEED}; the same episodes for every "
               "row. Return: mean over seeds of each seed's mean team return ± std over seeds (droop and LQR "
@@ -456,19 +545,22 @@ def markdown(result: dict) -> str:
               f"N = {FAULT_N} (synthetic) and ieee39, {result['fault_episodes']} episodes per seed. Converged: "
               f"share of episodes (all seeds) with ‖e_T‖ < {CONVERGED:g} ‖e_0‖, in brackets where it differs "
               "with the final angles taken modulo 2π (a pole slip: the grid resynchronised with buses 2π apart); "
-              "ratio: mean ‖e_T‖ / ‖e_0‖ (worst episode in brackets). Droop reads neither the graph nor the "
-              "model: only trips change it.",
-              "", "| fault | ours: converged | ours: ratio | no stability: converged | no stability: ratio | "
-              "droop: converged | droop: ratio |", "|---|---|---|---|---|---|---|"]
+              "ratio: mean ‖e_T‖ / ‖e_0‖ (worst episode in brackets). Droop and the monotone controller read "
+              "neither the graph nor the model: only trips change them.", ""]
+    fault_cols = [c for c in ("mad_gnn", "no_stability", "droop", "monotone")
+                  if any(r["controller"] == c for r in result["faults"])]
+    short = {"mad_gnn": "ours", "no_stability": "no stability", "droop": "droop", "monotone": "monotone"}
+    lines += ["| fault | " + " | ".join(f"{short[c]}: converged | {short[c]}: ratio" for c in fault_cols) + " |",
+              "|---|" + "---|---|" * len(fault_cols)]
     by = {}
     for r in result["faults"]:
         by.setdefault(r["label"], {})[r["controller"]] = r
     for label, cells in by.items():
         if None in cells:
-            lines.append(f"| {label} | skipped: {cells[None]['skipped']} | | | | | |")
+            lines.append(f"| {label} | skipped: {cells[None]['skipped']} |" + " |" * (2 * len(fault_cols) - 1))
             continue
         row = [label]
-        for c in ("mad_gnn", "no_stability", "droop"):
+        for c in fault_cols:
             r = cells.get(c)
             if r is None:
                 row += ["—", "—"]
@@ -496,6 +588,8 @@ def main(argv=None) -> int:
     ap.add_argument("--fault-episodes", type=int, default=None, help="episodes per fault (default --episodes)")
     ap.add_argument("--no-ieee39", action="store_true", help="leave the ieee39 rows out")
     ap.add_argument("--no-faults", action="store_true")
+    ap.add_argument("--monotone-steps", type=int, default=MONOTONE_STEPS,
+                    help="gradient steps of the monotone per-bus controller (0 leaves it out)")
     ap.add_argument("--chunk", type=int, default=64, help="episodes per vectorised chunk (memory bound)")
     ap.add_argument("--fast-compile-max-n", type=int, default=FAST_COMPILE_MAX_N,
                     help="compile without XLA's backend optimisation up to this N (compiling dominates there)")
@@ -527,13 +621,22 @@ def main(argv=None) -> int:
               f"{r['seeds']} seeds", flush=True)
 
     t0 = time.perf_counter()
+    mono, mono_info = None, None
+    if args.monotone_steps > 0:
+        mono, costs = train_monotone(base_env, n=runs["mad_gnn"]["train_n"], steps=args.monotone_steps,
+                                     log=lambda s: print(s, flush=True))
+        slopes, thresholds = monotone_shape(mono)
+        mono_info = {"steps": args.monotone_steps, "batch": MONOTONE_BATCH, "lr": MONOTONE_LR,
+                     "n": runs["mad_gnn"]["train_n"], "costs": [round(c, 5) for c in costs],
+                     "slopes": np.asarray(slopes).tolist(), "thresholds": np.asarray(thresholds).tolist(),
+                     "slope_at_0": float(np.asarray(slopes)[:, 0].mean()), "wall_s": time.perf_counter() - t0}
     table = comparison(runs, base_env, args.sizes, lambda n: args.episodes if n <= 50 else args.episodes_large,
                        0 if args.no_ieee39 else args.episodes, chunk=args.chunk,
-                       log=lambda s: print(s, flush=True), fast_compile_max_n=args.fast_compile_max_n)
+                       log=lambda s: print(s, flush=True), fast_compile_max_n=args.fast_compile_max_n, monotone=mono)
     t_table = time.perf_counter() - t0
     t0 = time.perf_counter()
     fault_rows = [] if args.no_faults else faults(runs, base_env, fault_episodes, chunk=args.chunk,
-                                                  log=lambda s: print(s, flush=True), reuse=table)
+                                                  log=lambda s: print(s, flush=True), reuse=table, monotone=mono)
     t_faults = time.perf_counter() - t0
 
     from experiments.common import machine
@@ -541,7 +644,7 @@ def main(argv=None) -> int:
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     refs = {r["controller"]: r["return_mean"] for r in table
-            if r["instance"] == "synthetic" and r["N"] == runs["mad_gnn"]["train_n"] and r["controller"] in ("droop", "lqr")}
+            if r["instance"] == "synthetic" and r["N"] == runs["mad_gnn"]["train_n"] and r["controller"] in ("droop", "monotone", "lqr")}
     plot_training(curves, out / "power_grid_training.png", refs)
     (out / "power_grid_training.json").write_text(json.dumps(curves))
     result = {"date": datetime.date.today().isoformat(), "machine": machine(),
@@ -549,7 +652,7 @@ def main(argv=None) -> int:
                        for v, r in runs.items()},
               "eval_seed": EVAL_SEED, "converged_threshold": CONVERGED, "sizes": args.sizes, "episodes": args.episodes,
               "episodes_large": args.episodes_large, "fault_episodes": fault_episodes,
-              "comparison": table, "faults": fault_rows,
+              "monotone": mono_info, "comparison": table, "faults": fault_rows,
               "wall_s": time.perf_counter() - t_all, "wall_s_comparison": t_table, "wall_s_faults": t_faults}
     (out / "power_grid.json").write_text(json.dumps(result, indent=1))
     md = markdown(result)
