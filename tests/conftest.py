@@ -16,9 +16,14 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
 # Reruns load what an earlier run compiled: JAX's persistent compilation cache, keyed by the
 # program, the flags and the jax version, kept outside the checkout (shared by the xdist workers
 # and the subprocesses the tests start). A fresh machine compiles everything once.
-# MAD_GNN_TEST_CACHE=0 turns it off; JAX_COMPILATION_CACHE_DIR picks another place.
+# MAD_GNN_TEST_CACHE=0 turns it off; JAX_COMPILATION_CACHE_DIR picks another place. Off, it is off
+# for the commands too: importing ``experiments`` (as many tests do, and the subprocesses they start)
+# turns on the commands' own cache (~/.cache/mad_gnn/xla) unless MAD_GNN_CACHE=0, which would make a
+# "cold" run load what an earlier one compiled.
 if os.environ.get("MAD_GNN_TEST_CACHE", "1") != "0":
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(pathlib.Path.home() / ".cache" / "mad_gnn" / "xla-tests"))
+else:
+    os.environ["MAD_GNN_CACHE"] = "0"
 from mad_gnn.xla import use_safe_cpu_scheduler  # noqa: E402
 
 use_safe_cpu_scheduler()  # before any test starts JAX
@@ -44,17 +49,30 @@ def reference_episodes():
     return load_reference()
 
 
-# xdist (``--dist loadfile --no-loadscope-reorder``, pyproject.toml) hands the test files to the
-# two workers in collection order as each frees up. Longest first keeps their ends together
-# (LPT scheduling): xdist's own reorder, by number of tests, put the 2-test, 70-s test_training
-# last. The costs are summed test times of a cold run (seconds); a file not listed
-# goes after them, in the order pytest collects it.
+# xdist (``--dist loadgroup --no-loadscope-reorder``, pyproject.toml) hands the groups of test files
+# below (a file is a group of its own unless GROUPS names it) to the two workers in collection order
+# as each frees up; a group's files run one after another in one worker. The files of a group share
+# compiled programs through tests/tiny.py (the policies' initialisations), which a worker compiles
+# once. Longest first keeps the workers' ends together (LPT scheduling): xdist's own reorder, by
+# number of tests, put the 2-test, 70-s test_training last. The costs are summed test times of a
+# cold run (seconds); a file not listed goes after them, in the order pytest collects it.
 COLD_SECONDS = {"test_ppo.py": 169, "test_policy.py": 102, "test_stability.py": 92, "test_training.py": 77,
                 "test_networks.py": 70, "test_env.py": 46, "test_robustness.py": 45, "test_gnn.py": 22,
                 "test_distributed.py": 20, "test_experiments_stability.py": 19, "test_env_conformance.py": 17,
                 "test_lru.py": 9, "test_shipped_checkpoints.py": 9, "test_sweep.py": 12, "test_render.py": 3,
                 "test_damaged_runs.py": 60, "test_docs.py": 60, "test_power_grid.py": 30, "test_system_protocol.py": 30}
+GROUPS = {"test_policy.py": "policies", "test_networks.py": "policies", "test_stability.py": "policies"}
 
 
 def pytest_collection_modifyitems(items):
-    items.sort(key=lambda item: -COLD_SECONDS.get(item.path.name, 0))  # stable: a file's own order stays
+    group = {}
+    for item in items:
+        name = item.path.name
+        group[name] = GROUPS.get(name, name)
+        item.add_marker(pytest.mark.xdist_group(group[name]))
+    cost = {}
+    for name, g in group.items():
+        cost[g] = cost.get(g, 0) + COLD_SECONDS.get(name, 0)
+    # stable: a file's own order stays, and a group's files follow one another, the longest first
+    items.sort(key=lambda item: (-cost[group[item.path.name]], group[item.path.name],
+                                 -COLD_SECONDS.get(item.path.name, 0), item.path.name))

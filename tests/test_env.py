@@ -1,5 +1,6 @@
 """Properties of the padded navigation environment beyond the recorded episodes."""
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -81,12 +82,18 @@ def test_padded_slots_do_not_change_active_agents():
     small, big = EnvParams(max_agents=3), EnvParams(max_agents=7)
     _, s_small = reset(key, small, 3)
     _, s_big = reset_to(big, s_small.agent_pos, s_small.goal_pos, s_small.obstacle_pos)
-    for t, k in enumerate(jax.random.split(key, 25)):
+
+    @jax.jit  # one program per step of both; op by op is slower
+    def both(k, t, s_small, s_big):
         a = jax.random.normal(k, (3, 2)) * 3
         w = nav.sample_disturbance(k, small, t + 1, (3, 4))
         _, s_small, r_small, *_ = step(k, s_small, a, small, disturbance=w)
         _, s_big, r_big, *_ = step(k, s_big, jnp.pad(a, ((0, 4), (0, 0)), constant_values=9.0), big,
-                                          disturbance=jnp.pad(w, ((0, 4), (0, 0)), constant_values=9.0))
+                                   disturbance=jnp.pad(w, ((0, 4), (0, 0)), constant_values=9.0))
+        return s_small, r_small, s_big, r_big
+
+    for t, k in enumerate(jax.random.split(key, 25)):
+        s_small, r_small, s_big, r_big = both(k, t, s_small, s_big)
         np.testing.assert_allclose(s_big.agent_pos[:3], s_small.agent_pos, atol=1e-6)
         np.testing.assert_allclose(r_big[:3], r_small, atol=1e-5)
         np.testing.assert_allclose(r_big.sum(), r_small.sum(), atol=1e-4)  # the team reward
@@ -229,14 +236,22 @@ def test_bad_arguments_name_the_argument():
         reset_to(params, np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((2, 2)))
 
 
+@functools.lru_cache(maxsize=None)
+def _graph_view(params):
+    """A reset's observation and its jraph view of one ego, one program for every team and ego."""
+    def view(key, n, ego):
+        obs, _ = reset(key, params, n)
+        return obs, nav.to_graphs_tuple(obs, ego)
+    return jax.jit(view)
+
+
 @settings(max_examples=15, deadline=None)
 @given(n=st.integers(1, 6), ego=st.integers(0, 5), seed=st.integers(0, 2**16))
 def test_graphs_tuple_view_matches_dense(n, ego, seed):
     """The jraph view carries exactly the dense edges, and padding never leaks into segment sums."""
     ego = ego % n
     params = EnvParams(max_agents=6, num_obstacles=2)
-    obs, _ = reset(jax.random.PRNGKey(seed), params, n)
-    g = nav.to_graphs_tuple(obs, ego)
+    obs, g = _graph_view(params)(jax.random.PRNGKey(seed), n, ego)
     E = params.num_entities
     node_mask = np.asarray(jraph.get_node_padding_mask(g))
     edge_mask = np.asarray(jraph.get_edge_padding_mask(g))

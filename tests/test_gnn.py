@@ -54,7 +54,8 @@ def padded_edges(g, self_loops=False, with_dist=True):
 def direction_gnn():
     g = random_graph(0, 8)
     model = DirectionGNN()
-    params = model.init(jax.random.PRNGKey(0), g["x"], g["types"], g["dist"], g["adj"], g["mask"])
+    # jitted: op by op is slower
+    params = fast_jit(model.init)(jax.random.PRNGKey(0), g["x"], g["types"], g["dist"], g["adj"], g["mask"])
     raw = lambda p, g: model.apply(p, g["x"], g["types"], g["dist"], g["adj"], g["mask"])
     dense = fast_jit(raw)
     dense.raw = raw
@@ -69,7 +70,7 @@ def magnitude_gnn():
     out = {}
     for loops in (True, False):
         model = MagnitudeGNN(features=(16, 16), heads=2, self_loops=loops)
-        params = model.init(jax.random.PRNGKey(1), g["x"][0, :, :4], g["adj"], g["mask"])
+        params = fast_jit(model.init)(jax.random.PRNGKey(1), g["x"][0, :, :4], g["adj"], g["mask"])
         raw = lambda p, w, adj, mask, model=model: model.apply(p, w, adj, mask)
         dense = fast_jit(raw)
         dense.raw = raw

@@ -21,6 +21,7 @@ from envs.navigation import EnvParams, observe, reset_to
 from mad_gnn.networks import direction_gnn, graph_embeddings
 from mad_gnn.policy import PolicyConfig, make_policy
 from tests.data import make_ego_regression
+from tests.tiny import cut_to, fresh_params
 
 ENV = EnvParams(max_agents=4, num_obstacles=3)
 REGRESSION = pathlib.Path(__file__).parent / "data" / "ego_regression.npz"
@@ -40,7 +41,7 @@ def scene(seed, n=4, env=ENV):
 @pytest.fixture(scope="module")
 def scene_policy():
     policy = make_policy(PolicyConfig(graph="scene"), nav.spec(ENV))
-    params = jax.jit(policy.init)(jax.random.PRNGKey(0))
+    params = fresh_params(policy.config, 0)  # policy.init(PRNGKey(0)), compiled once per worker
     # larger direction means, so the tests compare more than the tiny initial head (gain 0.01)
     head = params["actor"]["direction"]["mean"]
     params["actor"]["direction"]["mean"] = dict(head, kernel=head["kernel"] * 100.0)
@@ -91,7 +92,8 @@ def test_scene_gnn_and_critic_are_invariant_to_a_shift_of_the_world(scene_policy
     np.testing.assert_allclose(embed(moved), embed(state), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(outputs(params, moved)["value"], outputs(params, state)["value"], rtol=1e-4, atol=1e-5)
     blind = make_policy(PolicyConfig(graph="scene", concat_agent_obs=False), nav.spec(ENV))
-    p = jax.jit(blind.init)(jax.random.PRNGKey(3))
+    # the scene policy's parameters without the direction MLP's weights on the agent's own observation
+    p = cut_to(fresh_params(PolicyConfig(graph="scene"), 3), jax.eval_shape(blind.init, jax.random.PRNGKey(3)))
     mean = jax.jit(lambda s: blind.step(p, blind.initial_carry(), observe(s, ENV))[1].mean)
     means = [mean(s) for s in (state, moved)]
     np.testing.assert_allclose(means[1], means[0], rtol=1e-4, atol=1e-6)
@@ -125,7 +127,7 @@ def test_padded_env_equals_unpadded_env(graph):
     small_state = small_state.replace(agent_vel=state.agent_vel[:3], disturbance=state.disturbance[:3])
     cfg = PolicyConfig(graph=graph)
     pol_big, pol_small = make_policy(cfg, nav.spec(big)), make_policy(cfg, nav.spec(small))
-    params = jax.jit(pol_big.init)(jax.random.PRNGKey(4))
+    params = fresh_params(cfg, 4)
 
     def run(pol, env, s):
         def f(s):
@@ -163,9 +165,14 @@ def test_critic_time_input_is_the_only_difference(variant):
     without it the same observation at another t has the same value."""
     state = scene(3)
     values = {}
-    for timed in (False, True):
+    for timed in (True, False):
         pol = make_policy(PolicyConfig(variant=variant, critic_time=timed), nav.spec(ENV))
-        params = {"critic": jax.jit(pol.critic_module.init)(jax.random.PRNGKey(6), observe(state, ENV))["params"]}
+        if timed:  # the default critic (mad_gnn's from the init compiled once per worker)
+            critic = (fresh_params(pol.config, 6)["critic"] if variant == "mad_gnn"
+                      else jax.jit(pol.critic_module.init)(jax.random.PRNGKey(6), observe(state, ENV))["params"])
+        else:  # the same critic without its weights on t / T
+            critic = cut_to(critic, jax.eval_shape(pol.critic_module.init, jax.random.PRNGKey(6), observe(state, ENV))["params"])
+        params = {"critic": critic}
         value = jax.jit(lambda s, t: pol.value(params, observe(s, ENV).replace(t=t)))
         values[timed] = [np.asarray(value(state, jnp.asarray(t, jnp.int32))) for t in (0, 12, 24)]
     np.testing.assert_array_equal(values[False][0], values[False][2])
@@ -178,11 +185,12 @@ def test_critic_layer_norm_normalises_the_mlp_input_and_leaves_the_actor_alone()
     blind to a common scale of its input, so GNN embeddings of scale ~5 cannot swamp t / T."""
     obs = observe(scene(3), ENV)
     plain, normed = (make_policy(PolicyConfig(critic_layer_norm=ln, critic_time=True), nav.spec(ENV)) for ln in (False, True))
-    c0 = plain.critic_module.init(jax.random.PRNGKey(0), obs)["params"]
-    c1 = normed.critic_module.init(jax.random.PRNGKey(0), obs)["params"]
+    assert normed.config == PolicyConfig()  # its critic is the default one, initialised once per worker
+    c0 = jax.eval_shape(plain.critic_module.init, jax.random.PRNGKey(0), obs)["params"]
+    c1 = fresh_params(normed.config, 0)["critic"]
     assert set(c1["mlp"]) == set(c0["mlp"]) | {"norm_in", "norm_0", "norm_1"}
     assert jax.tree.structure(c0["gnn"]) == jax.tree.structure(c1["gnn"])
-    v = np.asarray(normed.critic_module.apply({"params": c1}, obs))
+    v = np.asarray(jax.jit(normed.critic_module.apply)({"params": c1}, obs))
     assert np.isfinite(v).all() and np.all(v[~np.asarray(obs.agent_mask)] == 0)
     from mad_gnn.networks import MLP
     x = jax.random.normal(jax.random.PRNGKey(1), (4, 33))

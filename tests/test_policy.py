@@ -13,6 +13,7 @@ from envs import navigation as nav
 from envs.navigation import EnvParams, reset, reset_to, step
 from mad_gnn.policy import (VARIANTS, PolicyConfig, gaussian_entropy, log1m_tanh_sq, mad_action_entropy,
                             mad_log_det_jacobian, mad_log_prob, make_policy, parameter_counts, reconstruct_direction)
+from tests.tiny import cut_to, fresh_params
 
 # Tests run small programs: XLA's backend optimisation level 0 halves compile time.
 fast_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
@@ -64,8 +65,10 @@ def setups():
             obs0 = jax.tree_util.tree_map(lambda x: x[0], out["mad_gnn"]["obs"])
             critic = policy.critic_module.init(jax.random.PRNGKey(1), obs0)["params"]
             params = {"actor": out["mad_gnn"]["params"]["actor"], "critic": critic}
-        else:
+        elif variant == "centralized_actor":  # sized by the team: its own init
             params = fast_jit(policy.init)(jax.random.PRNGKey(0))
+        else:  # policy.init(PRNGKey(0)), compiled once per worker
+            params = fresh_params(policy.config, 0)
         s = dict(policy=policy, params=params, act=fast_jit(policy.act, static_argnames="deterministic"),
                  evaluate=fast_jit(policy.evaluate_sequence), value=fast_jit(policy.value))
         if variant in ROLLOUT_VARIANTS:
@@ -469,7 +472,9 @@ def test_no_stability_tanh_action_is_the_papers_m_equals_one():
     entropy adds exactly the tanh's log-det-Jacobian, log pi(u) = log N(y) - log|det|."""
     cfg = PolicyConfig(variant="no_stability", no_stability_action="tanh")
     policy = make_policy(cfg, nav.spec(ENV))
-    params = fast_jit(policy.init)(jax.random.PRNGKey(0))
+    # the squashing adds no parameter: the gaussian no_stability policy's initialisation is this one's
+    params = fresh_params(PolicyConfig(variant="no_stability"), 0)
+    assert jax.tree.structure(params) == jax.tree.structure(jax.eval_shape(policy.init, jax.random.PRNGKey(0)))
     # a wide Gaussian, so that some directions saturate
     params["actor"]["direction"]["log_std"] = jnp.array([0.7, 0.4])
     obs_seq, r = make_rollout(policy, ENV, ENV.max_agents - 1, horizon=12)(params, jax.random.PRNGKey(3))
@@ -603,7 +608,7 @@ def test_padded_env_equals_unpadded_env(setups):
 def test_params_from_n5_run_at_n50():
     env5, env50 = EnvParams(max_agents=5, num_obstacles=3), EnvParams(max_agents=50, num_obstacles=3)
     pol5 = make_policy(PolicyConfig(), nav.spec(env5))
-    params = fast_jit(pol5.init)(jax.random.PRNGKey(0))
+    params = fresh_params(pol5.config, 0)
     pol50 = make_policy(PolicyConfig(), nav.spec(env50))
     shapes50 = jax.eval_shape(pol50.init, jax.random.PRNGKey(0))
     assert jax.tree_util.tree_map(jnp.shape, params) == jax.tree_util.tree_map(lambda x: x.shape, shapes50)
@@ -699,7 +704,8 @@ def test_safe_norm_is_abs_for_one_output_and_has_a_zero_gradient_at_zero():
 def test_magnitude_is_the_saturated_norm_of_the_ssm_output(k):
     env = EnvParams(max_agents=3, num_obstacles=1)
     policy = make_policy(PolicyConfig(mag_out_dim=k), nav.spec(env))
-    params = policy.init(jax.random.PRNGKey(0))
+    # the first k of the default policy's 16 SSM outputs: its parameters, the output layers cut to k
+    params = cut_to(fresh_params(PolicyConfig(), 0), jax.eval_shape(policy.init, jax.random.PRNGKey(0)))
     obs, _ = reset(jax.random.PRNGKey(1), env, 3)
     carry = policy.initial_carry()
     _, s = fast_jit(policy.magnitude_unsaturated)(params, carry.lru, obs)  # jitted: op by op is slower
@@ -716,7 +722,7 @@ def test_probe_magnitude_scale_multiplies_the_ssm_output_and_keeps_the_rest():
 
     env = EnvParams(max_agents=3, num_obstacles=1)
     policy = make_policy(PolicyConfig(), nav.spec(env))
-    params = policy.init(jax.random.PRNGKey(0))
+    params = fresh_params(policy.config, 0)
     obs, _ = reset(jax.random.PRNGKey(1), env, 3)
     xi = policy.initial_carry().lru
     scaled = scale_magnitude(params, 1.7)

@@ -38,9 +38,12 @@ def fresh_run(variant: str, **policy):
             "update": 0, "env_steps": 0, "total_env_steps": 0, "seeds": SEEDS, "train_n": N}
 
 
-# ours with a direction far from 0 (a mean head 100x the default's initial gain): the guarantee
-# holds whatever the direction is, and a near-zero one would only test the base controller
-OURS = fresh_run("mad_gnn", mean_init_gain=1.0)
+@pytest.fixture(scope="module")
+def ours_run():
+    """Ours with a direction far from 0 (a mean head 100x the default's initial gain): the guarantee
+    holds whatever the direction is, and a near-zero one would only test the base controller.
+    A fixture, not a module constant: collection (in every xdist worker) compiles nothing."""
+    return fresh_run("mad_gnn", mean_init_gain=1.0)
 
 
 def test_droop_acts_u_base_and_lqr_is_the_envs_lqr():
@@ -66,8 +69,8 @@ def test_droop_acts_u_base_and_lqr_is_the_envs_lqr():
 
 
 @pytest.fixture(scope="module")
-def table():
-    return R.comparison({"mad_gnn": OURS}, ENV, [N], lambda n: EPISODES, 0, log=lambda s: None)
+def table(ours_run):
+    return R.comparison({"mad_gnn": ours_run}, ENV, [N], lambda n: EPISODES, 0, log=lambda s: None)
 
 
 def test_comparison_rows_and_lqr_beats_droop(table):
@@ -87,7 +90,7 @@ def test_comparison_rows_and_lqr_beats_droop(table):
     assert by["lqr"]["max_freq_dev_hz"] < by["droop"]["max_freq_dev_hz"]
 
 
-def test_ours_converges_under_every_link_fault(table):
+def test_ours_converges_under_every_link_fault(table, ours_run):
     """Corollary 1 holds on every communication graph: with link drops up to every link down, every
     episode of every seed of ours ends below ``CONVERGED`` of its initial error, whatever its
     direction (one program, vmapped over the values, with the model mismatch beside them). The
@@ -96,7 +99,7 @@ def test_ours_converges_under_every_link_fault(table):
     (the plant pre-stabilised), which converges."""
     leaf = [c for c in R.fault_cases() if c["instance"] == "synthetic" and not c["static"]]
     assert [c["fault"] for c in leaf] == ["nominal"] + ["link_drop_prob"] * 3 + ["nominal_inertia_scale"] * 2
-    rows = R.faults({"mad_gnn": OURS}, ENV, EPISODES, n=N, cases=leaf, log=lambda s: None, reuse=table)
+    rows = R.faults({"mad_gnn": ours_run}, ENV, EPISODES, n=N, cases=leaf, log=lambda s: None, reuse=table)
     by = {(r["label"], r["controller"]): r for r in rows}
     assert len(rows) == len(leaf) + 1 and ("nominal", "droop") in by  # droop's nominal row reused
     assert by[("nominal", "droop")]["return_mean"] == next(r for r in table if r["controller"] == "droop")["return_mean"]
@@ -116,7 +119,7 @@ def test_ours_converges_under_every_link_fault(table):
     assert row["controller"] == "droop" and row["converged"] == 1.0
 
 
-def test_training_curve_and_report(tmp_path, table):
+def test_training_curve_and_report(tmp_path, table, ours_run):
     run = tmp_path / "run"
     run.mkdir()
     lines = []
@@ -135,7 +138,7 @@ def test_training_curve_and_report(tmp_path, table):
     result = {"date": "2026-01-01", "machine": {"cpu_count": 2, "processor": "x86_64", "platform": "cpu", "jax": "0",
                                                   "python": "3"}, "wall_s": 1.0, "fault_episodes": 4,
               "runs": {v: {k: r[k] for k in ("run", "update", "env_steps", "total_env_steps", "seeds", "train_n")}
-                       for v, r in (("mad_gnn", OURS), ("no_stability", OURS))},
+                       for v, r in (("mad_gnn", ours_run), ("no_stability", ours_run))},
               "comparison": table, "faults": []}
     md = R.markdown(result)
     assert f"| synthetic | {N} | {EPISODES} | centralized LQR |" in md and "2026-01-01" in md

@@ -88,8 +88,9 @@ def test_one_program_serves_every_seed_and_team_size_and_seeds_do_not_interact(s
 def test_one_seed_runs_unbatched_and_matches_its_seed_in_a_sweep(sweep):
     """``programs(...).segment`` runs a single seed without vmap (faster on XLA:CPU); it computes
     the same update as that seed inside the 4-seed sweep, to float32 rounding (the batched and
-    unbatched programs may sum in another order: returns to 1e-4 relative, parameters far below
-    one Adam step of lr)."""
+    unbatched programs may sum in another order, and the one-seed program is compiled at
+    conftest's level 0, the sweep at RUN_LONG: returns to 1e-4 relative, parameters far below one
+    Adam step of lr)."""
     keys, (state, metrics) = sweep
     state1, metrics1 = run_sweep(keys[:1], SIZES[:1])
     np.testing.assert_allclose(metrics1["episode_return"], np.asarray(metrics["episode_return"])[:1],
@@ -373,9 +374,11 @@ def test_value_norm_round_trip_debiasing_and_mask():
 @pytest.fixture(scope="module")
 def batch():
     """One rollout of the TINY problem at N = 2 of 3 slots (one padded slot), its advantages, and
-    a first minibatch of 4 episodes."""
-    trainer = make_trainer(TINY)
-    state = trainer.init(jax.random.PRNGKey(3), 2)
+    a first minibatch of 4 episodes. The state is seed 1 (N = 2) of the sweep's initial states, from
+    the shared program's trainer: its init is compiled once, for the sweep."""
+    trainer, init, _ = tiny_programs(TINY)
+    state = jax.tree.map(lambda x: x[1], init(jax.random.split(jax.random.PRNGKey(0), 4), SIZES))
+    assert int(state.num_agents) == 2
     traj = jax.jit(trainer.rollout)(state.params, jax.random.PRNGKey(4), state.num_agents)
     adv, targets, vn, v = jax.jit(trainer.advantages)(state.params, traj, state.value_norm)
     idx = jnp.arange(4)
@@ -455,7 +458,7 @@ def test_ppo_loss_terms_signs_and_value_targets(batch):
                                rtol=1e-6)
     import optax
     from mad_gnn.ppo import masked_mean
-    v_pred = jax.vmap(jax.vmap(trainer.policy.value, in_axes=(None, 0)), in_axes=(None, 0))(state.params, traj.obs)
+    v_pred = jax.jit(jax.vmap(jax.vmap(trainer.policy.value, in_axes=(None, 0)), in_axes=(None, 0)))(state.params, traj.obs)
     want = masked_mean(optax.huber_loss(v_pred, vn.normalize(targets), delta=TINY.huber_delta), mask)
     np.testing.assert_allclose(st["v_loss"], want, rtol=1e-5)
     # the entropy bonus's sign: raising log sigma raises the entropy and lowers the loss

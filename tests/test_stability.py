@@ -17,6 +17,7 @@ from envs import navigation as nav
 from envs.navigation import EnvParams, error_state, reset, step
 from mad_gnn.lru import lru_max_modulus, nn_gain_bound
 from mad_gnn.policy import PolicyConfig, magnitude_gain_report, make_policy
+from tests.tiny import fresh_params
 
 # Tests run small programs: XLA's backend optimisation level 0 halves compile time.
 fast_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
@@ -42,6 +43,8 @@ def adversarial(params, scale, rho):
 
 
 GRAPHS = ("scene", "ego")  # every stability property is checked in both graph modes of the direction
+# The programs below take the parameters as data: a fresh policy's come from the init compiled once
+# per configuration (tests/tiny.py), which would otherwise be compiled into each of them.
 
 
 @pytest.fixture(scope="module", params=GRAPHS)
@@ -59,9 +62,8 @@ def decay_run(mad20):
     t0, horizon = 5, 40
 
     @fast_jit
-    def run(key, n, scale, rho, zero_all):
-        k_init, k_env, k_w = jax.random.split(key, 3)
-        params = adversarial(policy.init(k_init), scale, rho)
+    def program(params, k_env, k_w, n, scale, rho, zero_all):
+        params = adversarial(params, scale, rho)
         obs, _ = reset(k_env, ENV20, n)
         w = jax.random.normal(k_w, (horizon, ENV20.max_agents, 4)) * obs.agent_mask[None, :, None]
         w = jnp.where((jnp.arange(horizon) <= t0)[:, None, None] & ~zero_all, w, 0.0)
@@ -76,6 +78,10 @@ def decay_run(mad20):
         c = ssm["lru"]["C_re"] + 1j * ssm["lru"]["C_im"]
         readout_gain = nn_gain_bound(ssm) * jnp.linalg.norm(c, 2)  # |s| <= this * ||xi|| when z = 0
         return recs, xi, lru_max_modulus(ssm["lru"]), readout_gain, obs.agent_mask
+
+    def run(key, n, scale, rho, zero_all):
+        k_init, k_env, k_w = jax.random.split(key, 3)
+        return program(fresh_params(policy.config, k_init), k_env, k_w, n, scale, rho, zero_all)
 
     return run, t0, horizon
 
@@ -128,11 +134,14 @@ def gain_run(mad20):
     policy = mad20
 
     @fast_jit
-    def run(key, n, scale, rho):
-        k_init, k_env, k_est = jax.random.split(key, 3)
-        params = adversarial(policy.init(k_init), scale, rho)
+    def program(params, k_env, k_est, n, scale, rho):
+        params = adversarial(params, scale, rho)
         obs, _ = reset(k_env, ENV20, n)
         return magnitude_gain_report(policy, params, obs, k_est, horizon=6, steps=40, lr=0.1, restarts=2)
+
+    def run(key, n, scale, rho):
+        k_init, k_env, k_est = jax.random.split(key, 3)
+        return program(fresh_params(policy.config, k_init), k_env, k_est, n, scale, rho)
 
     return run
 
@@ -154,13 +163,12 @@ def test_empirical_gain_never_exceeds_the_bound(gain_run, seed, n, scale, rho):
 def closed_loop(policy, env, horizon):
     """Roll out untrained policies (no episode resets) from random inits, one per run.
 
-    Returns a jitted ``f(keys (R,), n (R,), disturbance_scale, adversarial) -> (||e_t||, ||w_t||)``
-    per run, e = [p - g, v] stacked over agents, w_0 = e_0 (paper: w_0 = x_0). ``adversarial``
-    replaces the direction by |D| = 1 pointing away from the goal."""
+    Returns ``f(keys (R,), n (R,), disturbance_scale, adversarial) -> (||e_t||, ||w_t||)`` per run
+    (one compiled program for all runs, the initialisations beside it), e = [p - g, v] stacked over
+    agents, w_0 = e_0 (paper: w_0 = x_0). ``adversarial`` replaces the direction by |D| = 1 pointing
+    away from the goal."""
 
-    def run(key, n, scale, adversarial):
-        k_init, k_env, key = jax.random.split(key, 3)
-        params = policy.init(k_init)
+    def run(params, k_env, key, n, scale, adversarial):
         obs, state = reset(k_env, env, n)
 
         def body(c, k):
@@ -183,7 +191,14 @@ def closed_loop(policy, env, horizon):
         flat = lambda x: jnp.linalg.norm(x.reshape(x.shape[0], -1), axis=-1)
         return flat(e), flat(w)
 
-    return fast_jit(jax.vmap(run, in_axes=(0, 0, None, None)))
+    program = fast_jit(jax.vmap(run, in_axes=(0, 0, 0, 0, None, None)))
+
+    def runs(keys, n, scale, adversarial):
+        k_init, k_env, k_run = np.moveaxis(np.stack([np.asarray(jax.random.split(k, 3)) for k in keys]), 1, 0)
+        inits = [jax.device_get(fresh_params(policy.config, k)) for k in k_init]
+        return program(jax.tree.map(lambda *x: np.stack(x), *inits), k_env, k_run, n, scale, adversarial)
+
+    return runs
 
 
 RUNS = 12

@@ -15,15 +15,16 @@ STUB = """#!/usr/bin/env bash
 name=""; prev=""
 for a in "$@"; do [ "$prev" = "--name" ] && name=$a; prev=$a; done
 echo "$name $(taskset -cp $$ | sed 's/.*: //') $*" >> "{log}"
-sleep 1.5  # lanes start 0.5 s apart (LANE_STAGGER): each then finds the other's run still held
+sleep {seconds}
 mkdir -p "{runs}/$name/checkpoints"
 """
 
 
-def sweep(tmp_path, **env):
+def sweep(tmp_path, train_seconds=0, **env):
+    """Runs the sweep with the stub trainer, which "trains" for ``train_seconds``: (result, calls)."""
     runs, log = tmp_path / "runs", tmp_path / "calls.log"
     stub = tmp_path / "python"
-    stub.write_text(STUB.format(log=log, runs=runs, python=sys.executable))
+    stub.write_text(STUB.format(log=log, runs=runs, python=sys.executable, seconds=train_seconds))
     stub.chmod(0o755)
     # nothing shipped and nothing parked unless a test puts it there (the repository's own are real runs)
     res = subprocess.run([str(SWEEP)], cwd=ROOT, capture_output=True, text=True, timeout=120,
@@ -34,7 +35,8 @@ def sweep(tmp_path, **env):
 
 
 def test_two_lanes_share_the_variants_each_on_its_own_cores(tmp_path):
-    res, calls = sweep(tmp_path, LANES="2")
+    # lanes start 0.5 s apart (LANE_STAGGER): training 1.5 s, each then finds the other's run still held
+    res, calls = sweep(tmp_path, train_seconds=1.5, LANES="2")
     if os.cpu_count() < 2:  # a one-core machine refuses two lanes, naming the problem
         assert res.returncode == 2 and "more than the 1 cores" in res.stderr
         return

@@ -1,9 +1,15 @@
-"""The PPO tests' shared problem: 4 seeds of up to 3 agents in one compiled program."""
+"""Compiled programs shared by the test modules of a worker: the PPO tests' problem (4 seeds of up
+to 3 agents in one compiled program) and the navigation policies' initialisations."""
+import functools
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs import navigation as nav
 from envs.navigation import EnvParams
 from mad_gnn.config import TrainConfig
+from mad_gnn.policy import PolicyConfig, make_policy
 from mad_gnn.run import programs, train_run
 
 
@@ -19,26 +25,62 @@ def tiny(**kw):
 
 
 TINY = tiny()
-# For the programs that run for long: XLA:CPU's full optimisation instead of conftest's level 0. The
-# 40-update learning trainer compiles in 30 s instead of 22 s and runs in 8 s instead of 26 s; the
-# tiny segment, which test_ppo runs about 12 times, in 18 s instead of 12 s and 0.83 s instead of 2.5 s.
+# For the programs that run for long: XLA:CPU's full optimisation instead of conftest's level 0
+# (CPU seconds on the 2-core machine). The 40-update learning trainer compiles in 53 s instead of 24 s
+# and runs in 13 s instead of 39 s; the 4-seed tiny segment, which test_ppo runs about 17 times, in
+# 46 s instead of 15 s and 2.2 s instead of 7.1 s. The one-seed segment, which runs twice, stays at
+# level 0.
 RUN_LONG = {"xla_backend_optimization_level": 2, "xla_llvm_disable_expensive_passes": False}
 RATIO_ROUNDING = 1e-3  # |ratio - 1| at the first minibatch: float32 rounding (test_first_ratios_are_one...)
 SIZES = jnp.array([1, 2, 3, 2], jnp.int32)
 
 
-def tiny_programs(config=TINY):
-    """``programs(config)`` as the PPO tests compile it (``RUN_LONG``), shared by all of them."""
-    return programs(config, compiler_options=RUN_LONG)
+def _options(seeds: int):
+    return RUN_LONG if seeds > 1 else None
+
+
+def tiny_programs(config=TINY, seeds=None):
+    """``programs(config)`` as the PPO tests compile it for ``seeds`` (default ``config.num_seeds``)
+    seeds, shared by all of them."""
+    return programs(config, compiler_options=_options(config.num_seeds if seeds is None else seeds))
 
 
 def train_tiny(config, run_dir, **kw):
     """``train_run`` in the PPO tests' shared program (``tiny_programs``), quietly."""
-    return train_run(config, run_dir, progress=False, compiler_options=RUN_LONG, **{"log": lambda s: None, **kw})
+    return train_run(config, run_dir, progress=False, compiler_options=_options(config.num_seeds),
+                     **{"log": lambda s: None, **kw})
 
 
 def run_sweep(keys, sizes=SIZES, config=TINY):
     """(state, metrics) of 2 updates of ``len(keys)`` seeds in the shared compiled program."""
-    _, init, segment = tiny_programs(config)
+    _, init, segment = tiny_programs(config, len(keys))
     state = init(keys, sizes)
     return segment(2)(state, jnp.arange(len(keys)), np.int32(2))  # as train_run calls it: 2 of its 2 updates
+
+
+# A navigation policy's parameters do not depend on the numbers of agents and obstacles (its networks
+# are shared over agents and entities; only the centralized variants' and the MLP critic's are sized
+# by N): ``make_policy(config, nav.spec(env)).init(key)`` gives the same arrays for every ``env``, bit
+# for bit. Its init compiles for 10-20 s on XLA:CPU (some 30 random draws), so the tests initialise
+# through one policy per configuration, which compiles that program once per xdist worker.
+POLICY_ENV = EnvParams(max_agents=2, num_obstacles=1)
+
+
+@functools.lru_cache(maxsize=None)
+def _initialiser(config: PolicyConfig):
+    if config.variant in ("centralized_actor", "mlp_critic"):
+        raise ValueError(f"{config.variant}'s parameters are sized by the team: initialise its own policy")
+    return make_policy(config, nav.spec(POLICY_ENV))
+
+
+def fresh_params(config: PolicyConfig = PolicyConfig(), key=0):
+    """``policy.init(key)`` of a navigation policy of ``config`` (any world), compiled once per worker."""
+    return _initialiser(config).init(jax.random.PRNGKey(key) if isinstance(key, int) else key)
+
+
+def cut_to(params, shapes):
+    """The leading slices of ``params`` in the shapes of ``shapes`` (the same tree, e.g.
+    ``jax.eval_shape(policy.init, key)``): a layer with fewer inputs or outputs is the wider one
+    without its last ones, so a policy that differs from a shared one only in such widths (fewer
+    magnitude outputs, no own observation or time input) needs no init of its own."""
+    return jax.tree.map(lambda p, s: p[tuple(slice(0, n) for n in s.shape)], params, shapes)
