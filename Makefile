@@ -26,6 +26,8 @@ help:
 	@echo "make bench-eval    s to evaluate 100 episodes at N = 5..200, writes experiments/results/bench_eval.json"
 	@echo "make profile-update  where one PPO update's time goes, writes experiments/results/profile_update.json"
 	@echo "make bench-startup s to the first update, compilation cache cold and warm, writes experiments/results/bench_startup.json"
+	@echo "make bench-time-to-return  minutes for one seed to reach a return (compile included), per config, writes experiments/results/time_to_return.json"
+	@echo "make bench-compare BASE=<commit>  this tree's speed against a commit's, interleaved processes, writes experiments/results/compare_<commit>.json"
 	@echo "make flops         FLOPs and bytes per env step and update (XLA cost analysis), rates vs a matmul, writes experiments/results/flops.json"
 	@echo "make test-slow     the slow tests excluded from the default suite"
 	@echo "make paper         train the paper runs (PAPER_STEPS=) and regenerate experiments/RESULTS.md figures and tables"
@@ -71,6 +73,15 @@ profile-update: $(STAMP)
 
 bench-startup: $(STAMP)
 	$(RUN) -m experiments.benchmarks.startup $(ARGS)
+
+.PHONY: bench-time-to-return
+bench-time-to-return: $(STAMP)
+	$(RUN) -m experiments.benchmarks.time_to_return $(ARGS)
+
+.PHONY: bench-compare
+bench-compare: $(STAMP)
+	@test -n "$(BASE)" || { echo "usage: make bench-compare BASE=<commit> [ARGS='--cases train:5:1 eval:100']" >&2; exit 2; }
+	$(RUN) -m experiments.benchmarks.compare --base $(BASE) $(ARGS)
 
 .PHONY: flops
 flops: $(STAMP)

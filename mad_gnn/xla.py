@@ -38,8 +38,14 @@ def use_compilation_cache(directory=None):
     else ``~/.cache/mad_gnn/xla``) and return it, or ``None`` where ``MAD_GNN_CACHE=0`` turns it off.
     Entries are keyed by the program, the XLA flags, the backend and the jax version, so a stale one
     is never used; programs that compile in under a second are not kept. Call it before the first
-    compilation."""
+    compilation. ``MAD_GNN_CACHE=0`` turns JAX's cache off, even where an inherited
+    ``JAX_COMPILATION_CACHE_DIR`` would turn it on."""
     if os.environ.get("MAD_GNN_CACHE", "1") == "0":
+        # off, and off for JAX too: a cache directory inherited from a parent process would turn it on
+        if "jax" in sys.modules:
+            sys.modules["jax"].config.update("jax_enable_compilation_cache", False)
+        else:
+            os.environ["JAX_ENABLE_COMPILATION_CACHE"] = "false"
         return None
     directory = str(directory or os.environ.get("JAX_COMPILATION_CACHE_DIR") or DEFAULT_CACHE)
     if "jax" in sys.modules:
