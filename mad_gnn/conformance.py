@@ -10,8 +10,9 @@ and a user runs it on their own system before training on it:
   * the disturbance: ``w_0 = d(x_0)`` and ``w_t = d(x_t) - d(f_nom(x_{t-1}, u_{t-1}))`` with ``d`` the
     system's ``deviation`` (what the magnitude operator is fed, Corollary 1);
   * one compiled program serves every team size (``num_agents`` is data) under ``jit``/``vmap``;
-  * the MAD policy on this system: a zero disturbance history gives ``u = u_base`` exactly, and
-    garbage in the padded slots changes nothing of the active agents' actions.
+  * the MAD policy on this system, with arbitrary parameters: a zero disturbance history gives
+    ``u = u_base`` exactly, and garbage in the padded slots changes nothing of the active agents'
+    actions.
 """
 from __future__ import annotations
 
@@ -78,16 +79,19 @@ def check_disturbance(system, params, key, num_agents: int, steps: int = 3) -> N
     """``w_0 = d(x_0)`` and ``w_t = d(x_t) - d(f_nom(x_{t-1}, u_{t-1}))``, ``d = system.deviation``."""
     spec = system.spec(params)
     k0, k1 = jax.random.split(key)
-    obs, state = system.reset(k0, params, num_agents)
-    np.testing.assert_allclose(obs.disturbance, system.deviation(state, params), atol=1e-5,
-                               err_msg=f"{system.name}: w_0 must be the initial deviation x_0 - x*")
+    # jitted, each a program of its own: op by op is slower
+    reset = jax.jit(lambda k, n: system.reset(k, params, n))
+    deviation = jax.jit(lambda s: system.deviation(s, params))
+    predict = jax.jit(lambda s, a: system.deviation(system.nominal_model(s, a, params), params))
     step = jax.jit(lambda k, s, a: system.step(k, s, a, params))
+    obs, state = reset(k0, num_agents)
+    np.testing.assert_allclose(obs.disturbance, deviation(state), atol=1e-5,
+                               err_msg=f"{system.name}: w_0 must be the initial deviation x_0 - x*")
     for k in jax.random.split(k1, steps):
         action = jax.random.normal(k, (spec.max_agents, spec.action_dim)) * obs.agent_mask[:, None]
         prev = state
         obs, state, *_ = step(k, state, action)
-        predicted = system.deviation(system.nominal_model(prev, action, params), params)
-        w = system.deviation(state, params) - predicted
+        w = deviation(state) - predict(prev, action)
         np.testing.assert_allclose(obs.disturbance, w, atol=1e-4,
                                    err_msg=f"{system.name}: obs.disturbance is not e(x_t) - e(f_nom(x_t-1, u_t-1))")
 
@@ -126,18 +130,39 @@ def check_team_sizes(system, params, key, sizes: Sequence[int]) -> None:
     _expect(episode._cache_size() <= 2, f"{system.name}: a new team size compiled a new program")
 
 
+def any_parameters(policy, key, scale: float = 0.5):
+    """Parameters of ``policy`` drawn uniformly in ``[-scale, scale]``, leaf by leaf, in the shapes of
+    ``policy.init``: arbitrary parameters, for properties that hold for every parameter (Corollary 1's
+    ``u = u_base`` at ``w = 0``, padding). Cheap to compile, where the init's truncated normals
+    compile for 10-20 s on a CPU."""
+    leaves, tree = jax.tree.flatten(jax.eval_shape(policy.init, key))
+    ends = np.cumsum([x.size for x in leaves])
+
+    @jax.jit
+    def draw(key):  # one draw for all leaves, cut into them: one random-bits kernel to compile
+        flat = jax.random.uniform(key, (int(ends[-1]),), jnp.float32, -scale, scale)
+        return jax.tree.unflatten(tree, [flat[e - x.size:e].reshape(x.shape).astype(x.dtype)
+                                         for e, x in zip(ends, leaves)])
+
+    return draw(key)
+
+
 def check_policy(system, params, key, num_agents: int, steps: int = 4) -> None:
-    """The MAD policy on this system: ``w = 0`` gives ``u = u_base`` exactly, and padding is inert."""
+    """The MAD policy on this system, with arbitrary parameters (``any_parameters``): ``w = 0`` gives
+    ``u = u_base`` exactly, and padding is inert."""
     from mad_gnn.policy import PolicyConfig, make_policy
 
     spec = system.spec(params)
     policy = make_policy(PolicyConfig(), spec)
     k_init, k_reset, k_act = jax.random.split(key, 3)
-    theta = policy.init(k_init)
-    obs, _ = system.reset(k_reset, params, num_agents)
+    theta = any_parameters(policy, k_init)
+    obs, _ = jax.jit(lambda k, n: system.reset(k, params, n))(k_reset, num_agents)  # jitted: op by op is slower
 
-    @jax.jit
     def actions(obs_seq, key):
+        return _actions(theta, obs_seq, key)
+
+    @jax.jit  # the parameters as an argument, not constants folded into the program (slower to compile)
+    def _actions(theta, obs_seq, key):
         def body(carry, xs):
             o, k = xs
             carry, rec = policy.act(theta, carry, o, k)

@@ -1,8 +1,15 @@
-"""Run by test_ppo.test_sharded_sweep_equals_unsharded in a subprocess (the device count is fixed
-at JAX start-up): 2 updates of the tests' 4-seed sweep (tests/tiny.py), with the seed axis sharded over
-every device, printed as JSON. It runs one segment, so it compiles at conftest's level 0 (faster to
-compile) rather than at the sweep's ``RUN_LONG``."""
+"""Run by test_ppo's sharding tests in a subprocess (the device count is fixed at JAX start-up),
+printing JSON.
+
+* ``python -m tests.sharding_check``: 2 updates of the tests' 4-seed sweep (tests/tiny.py), with the
+  seed axis sharded over every device. It runs one segment, so it compiles at conftest's level 0
+  (faster to compile) rather than at the sweep's ``RUN_LONG``.
+* ``python -m tests.sharding_check --policy-step``: the fast proxy: one vmapped policy step of 4
+  seeds (the tiny problem's policy, every seed its own arbitrary parameters, team size and key), sharded over
+  every device and on one device, in this process; the largest difference of their actions.
+"""
 import json
+import sys
 
 import jax
 import numpy as np
@@ -15,7 +22,29 @@ def summary(state, metrics):
                                      1)[:, :2000].tolist()}
 
 
+def policy_step():
+    from envs import navigation as nav
+    from mad_gnn.conformance import any_parameters
+    from mad_gnn.policy import make_policy
+    from mad_gnn.run import seed_sharding
+    from tests.tiny import SIZES, TINY
+
+    policy = make_policy(TINY.policy, nav.spec(TINY.env))
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    params = jax.vmap(lambda k: any_parameters(policy, k))(keys)  # quick to compile, unlike the init
+    obs = jax.vmap(lambda k, n: nav.reset(k, TINY.env, n)[0])(keys, SIZES)
+    step = jax.jit(jax.vmap(lambda p, o, k: policy.act(p, policy.initial_carry(), o, k)[1].action))
+    one = np.asarray(step(params, obs, keys))
+    sharding = seed_sharding(4)
+    sharded = step(*jax.device_put((params, obs, keys), sharding))
+    print(json.dumps({"devices": jax.device_count(), "sharding": str(sharded.sharding),
+                      "max_abs_diff": float(np.abs(np.asarray(sharded) - one).max()),
+                      "max_abs_action": float(np.abs(one).max())}))
+
+
 def main():
+    if "--policy-step" in sys.argv[1:]:
+        return policy_step()
     import mad_gnn  # noqa: F401
     from mad_gnn.run import programs, seed_sharding
     from tests.tiny import SIZES, TINY

@@ -305,6 +305,27 @@ def test_config_round_trips_through_json_and_flat_overrides():
         TrainConfig().replace(**{"policy.no_stability_action": "tanh"})
 
 
+def sharding_check(*args):
+    """``python -m tests.sharding_check *args`` on 4 virtual CPU devices: its JSON."""
+    env = {**os.environ, "JAX_PLATFORMS": "cpu",
+           "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"}
+    res = subprocess.run([sys.executable, "-m", "tests.sharding_check", *args], cwd=ROOT, env=env, capture_output=True,
+                         text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def test_a_sharded_policy_step_equals_the_one_device_step():
+    """The fast proxy of the slow test below: with 4 (virtual CPU) devices, a vmapped policy step of 4
+    seeds (each its own parameters, team size and key) sharded one seed per device computes the
+    actions of the one-device program, to float32 rounding."""
+    out = sharding_check("--policy-step")
+    assert out["devices"] == 4 and "seeds" in out["sharding"]
+    assert out["max_abs_action"] > 0.1  # the actions are not trivially zero
+    assert out["max_abs_diff"] < 1e-5 * max(1.0, out["max_abs_action"]), out
+
+
+@pytest.mark.slow
 def test_sharded_sweep_equals_unsharded(sweep):
     """With 4 (virtual CPU) devices the seed axis is sharded, one seed per device; the same
     trainer runs unsharded here. They agree to float32 rounding, not bit for bit: the partitioned
@@ -313,13 +334,9 @@ def test_sharded_sweep_equals_unsharded(sweep):
     Measured over the first 2,000 parameters of each seed, both at level 0: the largest difference is 8.5e-5 lr
     (one Adam step is about lr), the median 0; two seeds' keys swapped give a median of 320 lr and
     move 98% of the coordinates by more than 0.1 lr. The bounds below sit 600x above the first and
-    far below the second."""
-    env = {**os.environ, "JAX_PLATFORMS": "cpu",
-           "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"}
-    res = subprocess.run([sys.executable, "-m", "tests.sharding_check"], cwd=ROOT, env=env, capture_output=True,
-                         text=True, timeout=600)
-    assert res.returncode == 0, res.stderr[-3000:]
-    sharded = json.loads(res.stdout.strip().splitlines()[-1])
+    far below the second. Slow (a benchmark-sized compile in a subprocess): the policy-step proxy
+    above runs in the default suite."""
+    sharded = sharding_check()
     assert sharded["devices"] == 4 and "seeds" in sharded["sharding"]
     _, (state, metrics) = sweep
     unsharded = summary(state, metrics)
