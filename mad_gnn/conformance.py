@@ -131,8 +131,8 @@ def check_team_sizes(system, params, key, sizes: Sequence[int]) -> None:
 
 
 def any_parameters(policy, key, scale: float = 0.5):
-    """Parameters of ``policy`` drawn uniformly in ``[-scale, scale]``, leaf by leaf, in the shapes of
-    ``policy.init``: arbitrary parameters, for properties that hold for every parameter (Corollary 1's
+    """Parameters of ``policy`` drawn uniformly in ``[-scale, scale]``, in the shapes of ``policy.init``
+    (which is traced, never compiled): arbitrary parameters, for properties that hold for every parameter (Corollary 1's
     ``u = u_base`` at ``w = 0``, padding). Cheap to compile, where the init's truncated normals
     compile for 10-20 s on a CPU."""
     leaves, tree = jax.tree.flatten(jax.eval_shape(policy.init, key))
