@@ -44,7 +44,7 @@ def load_reference():
             for e in range(int(data["num_episodes"]))]
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def reference_episodes():
     return load_reference()
 

@@ -1,8 +1,8 @@
 """The product describes the software; the git history keeps the story of its making.
 
-No tracked file (code, docs, scripts, result files' names) speaks of development sessions, issue
-numbers, rounds, commits as "HEAD <sha>" or "today's" state. Data files (JSON, images, arrays)
-are checked by name only.
+No tracked file (code, docs, scripts, result files' names) tells how or when the project was
+made: work periods, tracker numbers, rounds of work, commits named as the present state, or a
+state dated to the day of writing. Data files (JSON, images, arrays) are checked by name only.
 """
 import pathlib
 import re
@@ -10,8 +10,6 @@ import subprocess
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 HISTORY = re.compile(r"\bsessions?\b|\bissue [0-9]+|\bround [0-9]+|\bHEAD [0-9a-f]{7}|\btoday's\b", re.I)
-# what the words mean in code: pytest's fixture scope
-ALLOWED = re.compile(r'scope="session"')
 DATA = (".json", ".jsonl", ".png", ".gif", ".npz", ".csv", ".pdf")
 
 
@@ -32,6 +30,6 @@ def test_no_development_history_in_the_product():
         except UnicodeDecodeError:
             continue
         for i, line in enumerate(lines, 1):
-            if HISTORY.search(ALLOWED.sub("", line)):
+            if HISTORY.search(line):
                 found.append(f"{name}:{i}: {line.strip()[:100]}")
     assert not found, "development history in the product:\n" + "\n".join(found)
