@@ -2,10 +2,12 @@
 number was measured on, JSON and Markdown-table output."""
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import pathlib
 import platform
+import shlex
 
 import jax
 
@@ -34,6 +36,16 @@ def machine() -> dict:
         "jax": jax.__version__,
         "python": platform.python_version(),
     }
+
+
+def labelled_flags(text: str, option: str, reserved=()) -> tuple[str, list[str]]:
+    """``"LABEL='--flag value ...'"`` (a benchmark's side or config) -> ``(LABEL, [flags])``; empty
+    flags are the defaults. An ``argparse`` type: a bad one is reported naming ``option``."""
+    label, sep, flags = text.partition("=")
+    if not sep or not label or label in reserved:
+        taken = f" (LABEL not {' or '.join(reserved)})" if reserved else " (empty flags: the defaults)"
+        raise argparse.ArgumentTypeError(f"{option} {text!r}: expected LABEL='--flag value ...'{taken}")
+    return label, shlex.split(flags)
 
 
 def write_json(name: str, payload: dict, out: str | None = None) -> pathlib.Path:

@@ -131,10 +131,10 @@ def check_team_sizes(system, params, key, sizes: Sequence[int]) -> None:
 
 
 def any_parameters(policy, key, scale: float = 0.5):
-    """Parameters of ``policy`` drawn uniformly in ``[-scale, scale]``, in the shapes of ``policy.init``
-    (which is traced, never compiled): arbitrary parameters, for properties that hold for every parameter (Corollary 1's
-    ``u = u_base`` at ``w = 0``, padding). Cheap to compile, where the init's truncated normals
-    compile for 10-20 s on a CPU."""
+    """Parameters of ``policy`` drawn uniformly in ``[-scale, scale]``, in the shapes of
+    ``policy.init`` (which is traced, never compiled): arbitrary parameters, for properties that
+    hold for every parameter (Corollary 1's ``u = u_base`` at ``w = 0``, padding). Cheap to compile,
+    where the init's truncated normals compile for 10-20 s on a CPU."""
     leaves, tree = jax.tree.flatten(jax.eval_shape(policy.init, key))
     ends = np.cumsum([x.size for x in leaves])
 
@@ -158,11 +158,8 @@ def check_policy(system, params, key, num_agents: int, steps: int = 4) -> None:
     theta = any_parameters(policy, k_init)
     obs, _ = jax.jit(lambda k, n: system.reset(k, params, n))(k_reset, num_agents)  # jitted: op by op is slower
 
+    @jax.jit
     def actions(obs_seq, key):
-        return _actions(theta, obs_seq, key)
-
-    @jax.jit  # the parameters as an argument, not constants folded into the program (slower to compile)
-    def _actions(theta, obs_seq, key):
         def body(carry, xs):
             o, k = xs
             carry, rec = policy.act(theta, carry, o, k)

@@ -26,7 +26,6 @@ import argparse
 import json
 import os
 import pathlib
-import shlex
 import subprocess
 import sys
 import tempfile
@@ -34,7 +33,7 @@ import time
 
 import numpy as np
 
-from experiments.common import machine, print_table, write_json
+from experiments.common import labelled_flags, machine, print_table, write_json
 from mad_gnn.xla import SAFE_CPU_SCHEDULER
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
@@ -61,13 +60,6 @@ def module_of(tree: pathlib.Path, kind: str) -> str:
         if (tree / rel).exists():
             return rel[:-3].replace("/", ".")
     raise SystemExit(f"{tree}: no benchmark script for {kind!r} (looked for {', '.join(SCRIPTS[kind])})")
-
-
-def parse_variant(text: str) -> tuple[str, list[str]]:
-    label, sep, flags = text.partition("=")
-    if not sep or not label or label in ("base", "new"):
-        raise argparse.ArgumentTypeError(f"--variant {text!r}: expected LABEL='--flag value ...' (not base or new)")
-    return label, shlex.split(flags)
 
 
 def run_case(tree: pathlib.Path, case: dict, repeats: int, out: pathlib.Path, flags=()) -> dict:
@@ -107,7 +99,8 @@ def main(argv=None):
                     help=f"train:N:SEEDS or eval:N (default: {' '.join(DEFAULT_CASES)})")
     ap.add_argument("--rounds", type=int, default=3, help="base/new pairs of processes per case")
     ap.add_argument("--repeats", type=int, default=2, help="timed calls per process (after a warm one)")
-    ap.add_argument("--variant", action="append", type=parse_variant, default=[],
+    ap.add_argument("--variant", action="append", default=[],
+                    type=lambda t: labelled_flags(t, "--variant", reserved=("base", "new")),
                     help="LABEL='FLAGS': this tree's train benchmark with these flags, as a further side")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
@@ -134,17 +127,15 @@ def main(argv=None):
                         sides[side].append(run_case(tree, case, args.repeats, tmp / f"{side}.json", flags))
                         print(f"{case['case']} round {r + 1} {side}: speed {sides[side][-1]['speed']:.4g}, "
                               f"compile {sides[side][-1]['compile_s']:.1f} s", flush=True)
-                speed = {s: float(np.median([x["speed"] for x in v])) for s, v in sides.items()}
+                med = {s: {k: float(np.median([x[k] for x in v])) for k in ("speed", "compile_s")} for s, v in sides.items()}
                 row = {**case, "unit": "env-steps/s" if case["kind"] == "train" else "1/s (100 episodes)",
-                       "base_speed": speed["base"], "new_speed": speed["new"], "ratio": speed["new"] / speed["base"],
+                       "base_speed": med["base"]["speed"], "new_speed": med["new"]["speed"],
+                       "ratio": med["new"]["speed"] / med["base"]["speed"],
                        "pair_ratios": [n["speed"] / b["speed"] for b, n in zip(sides["base"], sides["new"])],
-                       "base_compile_s": float(np.median([x["compile_s"] for x in sides["base"]])),
-                       "new_compile_s": float(np.median([x["compile_s"] for x in sides["new"]])),
+                       "base_compile_s": med["base"]["compile_s"], "new_compile_s": med["new"]["compile_s"],
                        "runs": sides,
-                       "variants": {label: {"flags": " ".join(flags),
-                                            "speed": float(np.median([x["speed"] for x in sides[label]])),
-                                            "ratio": float(np.median([x["speed"] for x in sides[label]])) / speed["base"],
-                                            "compile_s": float(np.median([x["compile_s"] for x in sides[label]]))}
+                       "variants": {label: {"flags": " ".join(flags), **med[label],
+                                            "ratio": med[label]["speed"] / med["base"]["speed"]}
                                     for label, flags in args.variant if label in sides}}
                 result["cases"].append(row)
                 write_json(f"compare_{sha[:7]}", {**result, "complete": False}, args.out)

@@ -21,7 +21,6 @@ import argparse
 import json
 import os
 import pathlib
-import shlex
 import subprocess
 import sys
 import tempfile
@@ -29,20 +28,13 @@ import time
 
 import numpy as np
 
-from experiments.common import machine, print_table, write_json
+from experiments.common import labelled_flags, machine, print_table, write_json
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
-def parse_config(text: str) -> tuple[str, list[str]]:
-    label, sep, flags = text.partition("=")
-    if not sep or not label:
-        raise argparse.ArgumentTypeError(f"--config {text!r}: expected LABEL='--flag value ...' (empty for the defaults)")
-    return label, shlex.split(flags)
-
-
 def first_reach(rows: list[dict], target: float):
-    """(update, seconds) of the first update whose return reaches ``target``, or None.
+    """(the first row whose return reaches ``target``, its seconds), or None.
 
     The trainer logs one row per update (one seed) at the end of each segment, with the segment's
     end time; an update inside a segment is placed by the segment's own time per update (the first
@@ -58,7 +50,7 @@ def first_reach(rows: list[dict], target: float):
         for i, r in enumerate(seg):
             if r["episode_return"] >= target:
                 t = end if prev_end is None else prev_end + (end - prev_end) * (i + 1) / len(seg)
-                return r["update"], t
+                return r, t
         prev_end = end
     return None
 
@@ -68,9 +60,8 @@ def run_one(label: str, flags: list[str], args, tmp: pathlib.Path) -> dict:
     cmd = [sys.executable, "-m", "mad_gnn", "train", "--n", str(args.n), "--seeds", "1", "--runs-dir", str(runs),
            "--name", "run", "--no-progress", "--total-env-steps", str(args.max_env_steps),
            "--checkpoint-every", str(args.segment), "--keep-checkpoints", "1", "--system", args.system, *flags]
-    # a cold start: no persistent compilation cache (not even one whose directory this process inherited)
-    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
-    env.update(MAD_GNN_CACHE="0", JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"))
+    # a cold start: MAD_GNN_CACHE=0 turns the persistent compilation cache off (mad_gnn.xla)
+    env = {**os.environ, "MAD_GNN_CACHE": "0", "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu")}
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     metrics = runs / "run" / "metrics.jsonl"
@@ -96,24 +87,15 @@ def run_one(label: str, flags: list[str], args, tmp: pathlib.Path) -> dict:
     out = {"label": label, "flags": " ".join(flags), "reached": bool(reached), "startup_s": startup,
            "updates_run": max((r["update"] for r in rows), default=0)}
     if reached:
-        u, t = reached
-        out.update(update=u, env_steps=u * steps_per_update(flags, args), trainer_s=t,
+        r, t = reached
+        out.update(update=r["update"], env_steps=r["env_steps"], trainer_s=t,
                    minutes=(t + (startup or 0.0)) / 60)
     return out
 
 
-def steps_per_update(flags: list[str], args) -> int:
-    from mad_gnn.config import TrainConfig
-    config = TrainConfig().replace(system=args.system, num_agents=args.n)
-    num_envs = config.num_envs
-    if "--num-envs" in flags:
-        num_envs = int(flags[flags.index("--num-envs") + 1])
-    return num_envs * config.env.episode_length
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--config", action="append", type=parse_config, dest="configs",
+    ap.add_argument("--config", action="append", type=lambda t: labelled_flags(t, "--config"), dest="configs",
                     help="LABEL='--update-epochs 2 ...' (repeatable; default: the defaults alone, as 'default=')")
     ap.add_argument("--target", type=float, default=220.0, help="mean team return of one update")
     ap.add_argument("--n", type=int, default=5)
