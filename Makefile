@@ -113,6 +113,8 @@ gifs: $(STAMP)
 # `make paper-runs PAPER_RUNS_DIR=~/runs`, and pass the same PAPER_RUNS_DIR to the other paper targets.
 # Where a variant has no run there (a fresh clone), they use the checkpoint shipped for it in
 # experiments/checkpoints/<variant>_n5 and the curves in experiments/results/paper_curves.json.
+# The sweep trains with the shipped runs' schedule, 4 epochs x 8 minibatches; `EPOCHS=2 MINIBATCHES=16
+# make paper-runs` trains with the library's default (1.7x faster per update).
 PAPER_STEPS ?= 2000000
 PAPER_RUNS_DIR ?= runs
 # runs trained at once, each on its own cores (experiments/paper/sweep_cpu.sh); 2 on the 2-core CPU trains 1.67x faster

@@ -37,10 +37,11 @@ class TrainConfig:
     policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
     total_env_steps: int = 2_000_000
     num_envs: int = 128
-    # 4 epochs of minibatches of 16 episodes reach the return of the reference's 10 epochs at the
-    # same env steps on the learning test, with 2.5x less gradient compute (README, "Training")
-    update_epochs: int = 4
-    num_minibatches: int = 8
+    # 2 epochs of 16 minibatches (8 episodes each): the 32 Adam steps of 4 x 8 at half its
+    # gradient work, 1.7-1.8x faster per update; at N=5 (5 seeds) level with 4 x 8 from 240k env
+    # steps and above it at 500k (docs/design_choices.md, "Epochs and minibatches")
+    update_epochs: int = 2
+    num_minibatches: int = 16
     lr: float = 7e-4
     # with policy.critic_layer_norm, the critic explains the held-out return faster at 3e-3 (0.11
     # against 0.04 after 800 steps, experiments/research/critic.py), and at N=5 the return held at

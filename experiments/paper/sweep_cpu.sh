@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The paper's runs: 4 variants x 5 seeds at N=5, one vmapped program per
-# variant, with the defaults (128 episodes per update, 4 epochs x 8 minibatches) and STEPS env
-# steps per seed (default the paper's 2M). Resumable: rerun it to continue every unfinished run
+# variant, with the schedule of the runs shipped in experiments/checkpoints/ (128 episodes per
+# update, EPOCHS=4 epochs x MINIBATCHES=8 minibatches; the library's default is now 2 x 16,
+# EPOCHS=2 MINIBATCHES=16 trains with it) and STEPS env steps per seed (default the paper's 2M). Resumable: rerun it to continue every unfinished run
 # from its last checkpoint. Runs go to RUNS_DIR/paper_<variant>_n5_s5 (keep RUNS_DIR outside
 # the checkout for long runs).
 # On a GPU: JAX_PLATFORMS=cuda experiments/paper/sweep_cpu.sh.
@@ -38,7 +39,7 @@ train() {  # one variant's run: started, resumed, or skipped if another process 
   local resume
   resume=$([ -d "$RUNS_DIR/$name/checkpoints" ] && echo --resume || true)
   JAX_PLATFORMS=${JAX_PLATFORMS:-cpu} $PY -m experiments.commands.train --n 5 --seeds 5 --variant "$1" --name "$name" --runs-dir "$RUNS_DIR" \
-    --num-envs "$ENVS" --num-minibatches "$MINIBATCHES" --total-env-steps "$STEPS" --checkpoint-every 5 --no-progress --on-nonfinite continue $resume
+    --num-envs "$ENVS" --update-epochs "$EPOCHS" --num-minibatches "$MINIBATCHES" --total-env-steps "$STEPS" --checkpoint-every 5 --no-progress --on-nonfinite continue $resume
 }
 
 # Everything runs inside main, which bash parses whole before it starts: a running sweep is not
@@ -46,6 +47,7 @@ train() {  # one variant's run: started, resumed, or skipped if another process 
 main() {
   STEPS=${STEPS:-2000000}
   ENVS=${ENVS:-128}
+  EPOCHS=${EPOCHS:-4}
   MINIBATCHES=${MINIBATCHES:-8}
   RUNS_DIR=${RUNS_DIR:-runs}
   PY=${PY:-.venv/bin/python}
