@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from envs.navigation import EnvParams
+from mad_gnn.policy import PolicyConfig
 from mad_gnn.ppo import make_train, make_trainer
 from tests.tiny import RATIO_ROUNDING, RUN_LONG, tiny
 
@@ -15,7 +16,7 @@ def test_ppo_learns_on_a_tiny_problem():
     """PPO improves the return by a clear margin on N=2 without obstacles (no-stability variant,
     whose untrained policy starts far from the goal-seeking base controller, so learning shows)."""
     config = tiny(variant="no_stability", num_agents=2, env=EnvParams(max_agents=2, num_obstacles=0), num_envs=32,
-                  num_minibatches=4, update_epochs=10, total_env_steps=32 * 25 * 30)
+                  num_minibatches=4, update_epochs=10, total_env_steps=32 * 25 * 30, policy=PolicyConfig())
     _, metrics = jax.jit(make_train(config), compiler_options=RUN_LONG)(jax.random.PRNGKey(0))
     ret = np.asarray(metrics["episode_return"])
     first, last = ret[:5].mean(), ret[-5:].mean()
@@ -34,7 +35,7 @@ def test_ppo_learns_the_mad_policy_on_a_tiny_problem():
     conftest's level 0 the numbers are -1, +41, 0.94, 0.57, 0.022). The fast proxy of the slow N=5
     test below."""
     config = tiny(num_agents=1, env=EnvParams(max_agents=1, num_obstacles=0), num_envs=32, update_epochs=4,
-                  num_minibatches=2, total_env_steps=32 * 25 * 40)
+                  num_minibatches=2, total_env_steps=32 * 25 * 40, policy=PolicyConfig())
     _, metrics = jax.jit(make_train(config), compiler_options=RUN_LONG)(jax.random.PRNGKey(0))
     ret = np.asarray(metrics["episode_return"])
     first, last = ret[:5].mean(), ret[-5:].mean()
@@ -68,7 +69,7 @@ def test_mad_updates_stay_proximal():
     log M: with the scalar |s| magnitude, clip 1e-6 and a full magnitude step, this setting measured
     approx KL 0.9-2.6 and clip fraction 0.3-0.56 per update; with the defaults 0.002-0.007 and <= 0.04)."""
     config = tiny(env=EnvParams(max_agents=2, num_obstacles=1), num_envs=16, update_epochs=4, num_minibatches=2,
-                  total_env_steps=16 * 25 * 4)
+                  total_env_steps=16 * 25 * 4, policy=PolicyConfig())
     _, m = jax.jit(make_train(config))(jax.random.PRNGKey(0))
     assert float(np.max(m["approx_kl"])) < 0.05, m["approx_kl"]
     assert float(np.max(m["clip_frac"])) < 0.15, m["clip_frac"]

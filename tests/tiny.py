@@ -13,13 +13,21 @@ from mad_gnn.policy import PolicyConfig, make_policy
 from mad_gnn.run import programs, train_run
 
 
+# The mechanics tests' policy: the MAD-GNN policy class at a smaller size (one attention layer, no
+# hidden message layer, one magnitude-GNN layer, one-layer MLPs of 32). Checkpoints, resumes, sweeps
+# and the pieces of the PPO loss do not depend on the sizes, and its programs compile about a
+# quarter faster (docs/performance.md, "The test suite"). The learning tests train the default policy.
+SMALL_POLICY = PolicyConfig(gnn_attention_layers=1, msg_hidden_layers=0, mag_gnn_features=(16,), actor_mlp=(32,),
+                            critic_mlp=(32,))
+
+
 def tiny(**kw):
     """The mechanics tests' problem: 4 seeds of up to 3 agents, 8 episodes per update, 2 x 2 gradient
-    steps. The mechanics tests of test_ppo all run the one compiled program
+    steps, the ``SMALL_POLICY``. The mechanics tests of test_ppo all run the one compiled program
     ``tiny_programs(TINY).segment(2)`` (2 updates, or fewer: its ``active`` is data), with the team sizes as data (sharding_check
     compiles the same config for 4 devices in a process of its own)."""
     base = dict(num_agents=2, env=EnvParams(max_agents=3, num_obstacles=1), num_envs=8, num_minibatches=2,
-                update_epochs=2, total_env_steps=8 * 25 * 2, checkpoint_every=2, num_seeds=4)
+                update_epochs=2, total_env_steps=8 * 25 * 2, checkpoint_every=2, num_seeds=4, policy=SMALL_POLICY)
     base.update(kw)
     return TrainConfig(**base)
 
@@ -28,7 +36,7 @@ TINY = tiny()
 # For the programs that run for long: XLA:CPU's full optimisation instead of conftest's level 0
 # (CPU seconds on the 2-core machine). The 40-update learning trainer compiles in 53 s instead of 24 s
 # and runs in 13 s instead of 39 s; the 4-seed tiny segment, which test_ppo runs about 17 times, in
-# 46 s instead of 15 s and 2.2 s instead of 7.1 s. The one-seed segment, which runs twice, stays at
+# 34 s instead of 21 s and 0.6 s instead of 2.4 s. The one-seed segment, which runs twice, stays at
 # level 0.
 RUN_LONG = {"xla_backend_optimization_level": 2, "xla_llvm_disable_expensive_passes": False}
 RATIO_ROUNDING = 1e-3  # |ratio - 1| at the first minibatch: float32 rounding (test_first_ratios_are_one...)
