@@ -55,16 +55,17 @@ def reference_episodes():
 # compiled programs through tests/tiny.py (the policies' initialisations), which a worker compiles
 # once. Longest first keeps the workers' ends together (LPT scheduling): xdist's own reorder, by
 # number of tests, put the 2-test, 70-s test_training last. The costs are summed test times of a
-# cold run (seconds; 361 tests, an empty cache, nothing else running: 1,181 s over the two workers,
-# 626 s of wall time); a file not listed goes after them, in the order pytest collects it.
-COLD_SECONDS = {"test_ppo.py": 215, "test_policy.py": 124, "test_training.py": 105, "test_damaged_runs.py": 91,
-                "test_stability.py": 80, "test_docs.py": 78, "test_robustness.py": 69, "test_networks.py": 46,
-                "test_env.py": 41, "test_sweep.py": 41, "test_gnn.py": 41, "test_power_grid_results.py": 39,
-                "test_power_grid.py": 29, "test_distributed.py": 26, "test_system_protocol.py": 23,
-                "test_shipped_checkpoints.py": 22, "test_env_conformance.py": 21,
-                "test_experiments_stability.py": 19, "test_paper_eval.py": 17, "test_power_grid_monotone.py": 16,
-                "test_lru.py": 15, "test_xla.py": 11, "test_paper_report.py": 5, "test_flops.py": 4,
-                "test_render.py": 2, "test_layout.py": 2, "test_docs_commands.py": 1}
+# cold run (seconds; 361 tests, an empty cache, nothing else running: 1,138 s over the two workers,
+# 589 s of wall time); a file not listed goes after them, in the order pytest collects it.
+COLD_SECONDS = {"test_ppo.py": 164, "test_policy.py": 121, "test_training.py": 96, "test_robustness.py": 83,
+                "test_damaged_runs.py": 83, "test_stability.py": 79, "test_docs.py": 78,
+                "test_networks.py": 50, "test_env.py": 49, "test_power_grid.py": 43, "test_sweep.py": 42,
+                "test_power_grid_results.py": 41, "test_gnn.py": 31, "test_distributed.py": 28,
+                "test_env_conformance.py": 24, "test_system_protocol.py": 24,
+                "test_experiments_stability.py": 18, "test_paper_eval.py": 18,
+                "test_shipped_checkpoints.py": 16, "test_lru.py": 14, "test_power_grid_monotone.py": 13,
+                "test_xla.py": 11, "test_paper_report.py": 4, "test_flops.py": 3, "test_render.py": 2,
+                "test_layout.py": 1, "test_docs_commands.py": 1}
 GROUPS = {"test_policy.py": "policies", "test_networks.py": "policies", "test_stability.py": "policies"}
 
 
