@@ -83,8 +83,9 @@ def test_default_config_at_n5_keeps_up_with_the_original_implementation():
     100k and of 200k is at least the original implementation's mean over its seeds there
     (../shared/reference/authors_learning_curves.csv: -43 and +27), and no update is non-finite.
     With team credit and an initial magnitude of 1x the CLI's seed 0 was at +30 and +28 there; with
-    the defaults, +26 and +185 (docs/design_choices.md). This test's own key has not been run with
-    the current defaults."""
+    the other defaults and 4 epochs x 8 minibatches, +26 and +185 (docs/design_choices.md); the
+    default 2 x 16's 5-seed mean was +40 and +216. This test's own key has not been run with the
+    current defaults."""
     from experiments.paper.reference import at, reference_curves
     from mad_gnn.config import TrainConfig
 

@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # The paper's runs: 4 variants x 5 seeds at N=5, one vmapped program per
 # variant, with the schedule of the runs shipped in experiments/checkpoints/ (128 episodes per
-# update, EPOCHS=4 epochs x MINIBATCHES=8 minibatches; the library's default is now 2 x 16,
-# EPOCHS=2 MINIBATCHES=16 trains with it) and STEPS env steps per seed (default the paper's 2M). Resumable: rerun it to continue every unfinished run
-# from its last checkpoint. Runs go to RUNS_DIR/paper_<variant>_n5_s5 (keep RUNS_DIR outside
-# the checkout for long runs).
+# update, EPOCHS=4 epochs x MINIBATCHES=8 minibatches; EPOCHS=2 MINIBATCHES=16 trains with the
+# library's default schedule) and STEPS env steps per seed (default the paper's 2M). Resumable:
+# rerun it to continue every unfinished run from its last checkpoint. Runs go to
+# RUNS_DIR/paper_<variant>_n5_s5 (keep RUNS_DIR outside the checkout for long runs).
 # On a GPU: JAX_PLATFORMS=cuda experiments/paper/sweep_cpu.sh.
 #
 # Runs that have their STEPS already are left alone (`python -m experiments.paper.runs todo`), and so
