@@ -29,17 +29,16 @@ from experiments.commands import copy_run, evaluate, extract_seed, gif as gifs, 
 from experiments.paper import robustness
 from mad_gnn import checkpoint as ckpt
 from mad_gnn.run import load_run
+from tests.tiny import policy_flags
 
 ROOT = pathlib.Path(__file__).parents[1]
 SHIPPED = ROOT / "experiments" / "checkpoints" / "mad_gnn_n5"
 # N=2 without obstacles, 2 episodes per update, one gradient step, 2 updates of one seed. The policy is
-# a smaller one of the same class (one attention layer, no hidden message layer, one magnitude-GNN
-# layer, one-layer MLPs): what is tested is the run directory, and its trainer compiles in 23 s
-# instead of the default policy's 31 s (docs/performance.md, "The test suite"); it is trained twice.
+# tests/tiny.py's SMALL_POLICY, a smaller one of the same class: what is tested is the run directory,
+# and its trainer compiles in 23 s instead of the default policy's 31 s (docs/performance.md, "The
+# test suite"); it is trained twice.
 TINY = ["--n", "2", "--env.num-obstacles", "0", "--num-envs", "2", "--num-minibatches", "1", "--update-epochs", "1",
-        "--total-env-steps", str(2 * 25 * 2), "--checkpoint-every", "1", "--no-progress",
-        "--policy.gnn-attention-layers", "1", "--policy.msg-hidden-layers", "0", "--policy.mag-gnn-features", "16",
-        "--policy.actor-mlp", "32", "--policy.critic-mlp", "32"]
+        "--total-env-steps", str(2 * 25 * 2), "--checkpoint-every", "1", "--no-progress", *policy_flags()]
 
 
 def digest(run: pathlib.Path) -> dict:

@@ -18,19 +18,15 @@ import time
 import pytest
 
 from mad_gnn import distributed as dist
-from mad_gnn.config import TrainConfig
-from tests.tiny import TINY
+from tests.tiny import TINY, policy_flags
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 STEPS = TINY.steps_per_update
 # the tiny problem as flags (one team size for every seed: the command line has one num_agents)
-_FLAT, _DEFAULT = TINY.to_flat(), TrainConfig().to_flat()
-_POLICY = [k for k in _FLAT if k.startswith("policy.") and _FLAT[k] != _DEFAULT[k]]  # tests/tiny.py's SMALL_POLICY
 TINY_FLAGS = [f for k in ("num_agents", "env.max_agents", "env.num_obstacles", "num_envs", "num_minibatches",
-                          "update_epochs", "num_seeds", *_POLICY)
-              for f in ("--" + k.replace("_", "-"),
-                        ",".join(map(str, _FLAT[k])) if isinstance(_FLAT[k], (tuple, list)) else str(_FLAT[k]))] + \
-    ["--checkpoint-every", "1"]
+                          "update_epochs", "num_seeds")
+              for f in ("--" + k.replace("_", "-"), str(TINY.to_flat()[k]))] + \
+    policy_flags(TINY.policy) + ["--checkpoint-every", "1"]
 LIMIT_S = 600  # per launch: generous for a loaded 2-core machine; a hang fails here instead of blocking
 
 

@@ -1,5 +1,6 @@
 """Compiled programs shared by the test modules of a worker: the PPO tests' problem (4 seeds of up
 to 3 agents in one compiled program) and the navigation policies' initialisations."""
+import dataclasses
 import functools
 
 import jax
@@ -19,6 +20,18 @@ from mad_gnn.run import programs, train_run
 # quarter faster (docs/performance.md, "The test suite"). The learning tests train the default policy.
 SMALL_POLICY = PolicyConfig(gnn_attention_layers=1, msg_hidden_layers=0, mag_gnn_features=(16,), actor_mlp=(32,),
                             critic_mlp=(32,))
+
+
+def policy_flags(policy: PolicyConfig = SMALL_POLICY) -> list[str]:
+    """The command line's ``--policy.*`` flags for the fields of ``policy`` that differ from the
+    defaults (a sequence as comma-separated ints, as ``mad_gnn.cli`` reads it)."""
+    default = dataclasses.asdict(PolicyConfig())
+    flags = []
+    for name, value in dataclasses.asdict(policy).items():
+        if value != default[name]:
+            text = ",".join(map(str, value)) if isinstance(value, (tuple, list)) else str(value)
+            flags += ["--policy." + name.replace("_", "-"), text]
+    return flags
 
 
 def tiny(**kw):
