@@ -28,6 +28,22 @@ from mad_gnn.xla import use_safe_cpu_scheduler  # noqa: E402
 
 use_safe_cpu_scheduler()  # before any test starts JAX
 
+
+def _pin_worker_to_its_cores():
+    """Give each xdist worker its own share of the cores, before JAX starts. XLA:CPU sizes its
+    thread pool by the cores a process may run on, so two unpinned workers on two cores run four
+    busy threads that take the cores from each other's compiles; pinned, each runs one."""
+    worker, count = os.environ.get("PYTEST_XDIST_WORKER"), int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if not worker or count < 2 or os.environ.get("MAD_GNN_TEST_PIN", "1") == "0" or not hasattr(os, "sched_setaffinity"):
+        return
+    cores = sorted(os.sched_getaffinity(0))
+    if len(cores) >= count:
+        os.environ["MAD_GNN_TEST_CORES"] = ",".join(map(str, cores))  # for a test that needs the machine's cores
+        os.sched_setaffinity(0, cores[int(worker.removeprefix("gw")) % count::count])
+
+
+_pin_worker_to_its_cores()
+
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 

@@ -18,6 +18,9 @@ echo "$name $(taskset -cp $$ | sed 's/.*: //') $*" >> "{log}"
 sleep {seconds}
 mkdir -p "{runs}/$name/checkpoints"
 """
+# the sweep sees every core of the machine, as `make paper-runs` does, not this xdist worker's share
+# of them (tests/conftest.py pins each worker)
+MACHINE_CORES = [int(c) for c in os.environ.get("MAD_GNN_TEST_CORES", "").split(",") if c] or sorted(os.sched_getaffinity(0))
 
 
 def sweep(tmp_path, train_seconds=0, **env):
@@ -28,6 +31,7 @@ def sweep(tmp_path, train_seconds=0, **env):
     stub.chmod(0o755)
     # nothing shipped and nothing parked unless a test puts it there (the repository's own are real runs)
     res = subprocess.run([str(SWEEP)], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                         preexec_fn=lambda: os.sched_setaffinity(0, MACHINE_CORES),
                          env={**os.environ, "PY": str(stub), "RUNS_DIR": str(runs), "LANE_STAGGER": "0.5",
                               "SHIPPED": str(tmp_path / "shipped"), "PARKED": str(tmp_path / "parked"), **env})
     calls = [line.split(" ", 2) for line in log.read_text().splitlines()] if log.exists() else []
@@ -37,7 +41,7 @@ def sweep(tmp_path, train_seconds=0, **env):
 def test_two_lanes_share_the_variants_each_on_its_own_cores(tmp_path):
     # lanes start 0.5 s apart (LANE_STAGGER): training 1.5 s, each then finds the other's run still held
     res, calls = sweep(tmp_path, train_seconds=1.5, LANES="2")
-    if os.cpu_count() < 2:  # a one-core machine refuses two lanes, naming the problem
+    if len(MACHINE_CORES) < 2:  # a one-core machine refuses two lanes, naming the problem
         assert res.returncode == 2 and "more than the 1 cores" in res.stderr
         return
     assert res.returncode == 0, res.stderr
@@ -80,8 +84,9 @@ def test_finished_runs_are_left_alone_and_no_lane_starts_without_a_run(tmp_path)
     assert res.returncode == 0, res.stderr
     assert "to train: no_stability (1 lane(s))" in res.stdout
     assert [(c[0], "--resume" in c[2]) for c in calls] == [("paper_no_stability_n5_s5", True)]
-    assert calls[0][1] == subprocess.run(["taskset", "-cp", str(os.getpid())], capture_output=True,
-                                         text=True).stdout.split(": ")[1].strip()  # not pinned: every core
+    every_core = subprocess.run(["sh", "-c", "taskset -cp $$"], capture_output=True, text=True,
+                                preexec_fn=lambda: os.sched_setaffinity(0, MACHINE_CORES)).stdout
+    assert calls[0][1] == every_core.split(": ")[1].strip()  # not pinned: every core
     (runs / "paper_no_stability_n5_s5" / "checkpoints" / "625").mkdir()
     res, again = sweep(tmp_path, LANES="2", VARIANTS="mad_gnn no_stability")
     assert res.returncode == 0 and again == calls and "every paper run" in res.stdout
