@@ -31,8 +31,9 @@ use_safe_cpu_scheduler()  # before any test starts JAX
 
 def _pin_worker_to_its_cores():
     """Give each xdist worker its own share of the cores, before JAX starts. XLA:CPU sizes its
-    thread pool by the cores a process may run on, so two unpinned workers on two cores run four
-    busy threads that take the cores from each other's compiles; pinned, each runs one."""
+    thread pool by the cores a process may run on, so two free workers on two cores run four busy
+    threads; pinned, the cold suite took 0.96x the wall time of free workers in two back-to-back
+    pairs (docs/performance.md, "The test suite")."""
     worker, count = os.environ.get("PYTEST_XDIST_WORKER"), int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
     if not worker or count < 2 or os.environ.get("MAD_GNN_TEST_PIN", "1") == "0" or not hasattr(os, "sched_setaffinity"):
         return
