@@ -23,6 +23,11 @@ mkdir -p "{runs}/$name/checkpoints"
 MACHINE_CORES = [int(c) for c in os.environ.get("MAD_GNN_TEST_CORES", "").split(",") if c] or sorted(os.sched_getaffinity(0))
 
 
+def on_every_core():
+    """``preexec_fn`` of a subprocess that runs on MACHINE_CORES."""
+    os.sched_setaffinity(0, MACHINE_CORES)
+
+
 def sweep(tmp_path, train_seconds=0, **env):
     """Runs the sweep with the stub trainer, which "trains" for ``train_seconds``: (result, calls)."""
     runs, log = tmp_path / "runs", tmp_path / "calls.log"
@@ -31,7 +36,7 @@ def sweep(tmp_path, train_seconds=0, **env):
     stub.chmod(0o755)
     # nothing shipped and nothing parked unless a test puts it there (the repository's own are real runs)
     res = subprocess.run([str(SWEEP)], cwd=ROOT, capture_output=True, text=True, timeout=120,
-                         preexec_fn=lambda: os.sched_setaffinity(0, MACHINE_CORES),
+                         preexec_fn=on_every_core,
                          env={**os.environ, "PY": str(stub), "RUNS_DIR": str(runs), "LANE_STAGGER": "0.5",
                               "SHIPPED": str(tmp_path / "shipped"), "PARKED": str(tmp_path / "parked"), **env})
     calls = [line.split(" ", 2) for line in log.read_text().splitlines()] if log.exists() else []
@@ -85,7 +90,7 @@ def test_finished_runs_are_left_alone_and_no_lane_starts_without_a_run(tmp_path)
     assert "to train: no_stability (1 lane(s))" in res.stdout
     assert [(c[0], "--resume" in c[2]) for c in calls] == [("paper_no_stability_n5_s5", True)]
     every_core = subprocess.run(["sh", "-c", "taskset -cp $$"], capture_output=True, text=True,
-                                preexec_fn=lambda: os.sched_setaffinity(0, MACHINE_CORES)).stdout
+                                preexec_fn=on_every_core).stdout
     assert calls[0][1] == every_core.split(": ")[1].strip()  # not pinned: every core
     (runs / "paper_no_stability_n5_s5" / "checkpoints" / "625").mkdir()
     res, again = sweep(tmp_path, LANES="2", VARIANTS="mad_gnn no_stability")
