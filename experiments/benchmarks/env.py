@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from envs import registry
+from experiments.benchmarks import compile_cold
 from experiments.benchmarks.timing import time_median
 from experiments.common import machine, print_table, write_json
 
@@ -44,6 +45,7 @@ def make_rollout(system, params, batch: int, steps: int):
 
 
 def main(argv=None):
+    compile_cold()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, nargs="+", default=[5, 10, 20, 50])
     ap.add_argument("--batch", type=int, nargs="+", default=[1, 1024, 4096])

@@ -17,6 +17,7 @@ import time
 import jax
 import jax.numpy as jnp
 
+from experiments.benchmarks import compile_cold
 from experiments.benchmarks.timing import time_median
 from experiments.common import machine, print_table, write_json
 from mad_gnn.config import TrainConfig
@@ -55,6 +56,7 @@ def bench(config: TrainConfig, n: int, episodes: int, repeats: int):
 
 
 def main(argv=None):
+    compile_cold()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, nargs="+", default=[5, 20, 50, 100, 200])
     ap.add_argument("--graph", nargs="+", default=["scene", "ego"], choices=["scene", "ego"])

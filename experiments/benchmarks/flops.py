@@ -48,6 +48,7 @@ from jax._src.interpreters import partial_eval as pe
 from jax.extend.core import ClosedJaxpr, jaxpr_as_fun, jaxprs_in_params
 
 from envs import registry
+from experiments.benchmarks import compile_cold
 from experiments.benchmarks.timing import time_median
 from experiments.common import machine, print_table, write_json
 from mad_gnn.config import TrainConfig
@@ -373,6 +374,7 @@ COLUMNS = [("part", "part"), ("count", "per update"), ("gflop_raw", "GFLOP (XLA 
 
 
 def main(argv=None):
+    compile_cold()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--system", default="navigation", choices=registry.names(), help="the network system")
     ap.add_argument("--n", type=int, default=5, help="team size (and env.max_agents)")

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 
 from envs import navigation as nav
 from envs.navigation import EnvParams, reset
+from experiments.benchmarks import compile_cold
 from experiments.benchmarks.timing import time_median
 from experiments.common import machine, print_table, write_json
 from mad_gnn.networks import direction_gnn, graph_embeddings
@@ -44,6 +45,7 @@ def bench(graph: str, envs: int, n: int, repeats: int) -> dict:
 
 
 def main(argv=None):
+    compile_cold()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--envs", type=int, default=400)
     ap.add_argument("--n", type=int, default=5)

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from experiments.benchmarks import compile_cold
 from experiments.benchmarks.timing import time_median
 from experiments.common import machine, print_table, write_json
 from mad_gnn.cli import add_config_flags, config_overrides
@@ -103,6 +104,7 @@ def profile(config: TrainConfig, repeats: int):
 
 
 def main(argv=None):
+    compile_cold()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=5)
     ap.add_argument("--graph", nargs="+", default=["scene", "ego"], choices=["scene", "ego"])

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.benchmarks import compile_cold
 from experiments.benchmarks.timing import time_median
 from experiments.common import machine, print_table, write_json
 from mad_gnn.config import TrainConfig
@@ -24,6 +25,7 @@ from mad_gnn.run import programs
 
 
 def main(argv=None):
+    compile_cold()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, nargs="+", default=[5, 10])
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 8])
