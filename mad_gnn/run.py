@@ -2,8 +2,10 @@
 
 The compiled program is ``jax.vmap(trainer.run)`` over seeds, sharded over ``jax.devices()``
 along the seed axis. The host runs it in segments of ``checkpoint_every`` updates and saves an
-orbax checkpoint after each, so a killed run resumes from its last complete segment and, on the
-same machine, continues bit-identically (the PRNG key is part of the checkpointed state).
+orbax checkpoint after each, written while the next segment trains (``checkpoint.Saver``), so a
+killed run resumes from its last complete checkpoint (the last segment's, or the one before it if
+that one's write was under way) and, on the same machine, continues bit-identically (the PRNG key
+is part of the checkpointed state); the metrics logged past that checkpoint are dropped on resume.
 
 Multi-process (several hosts, or processes on one): every process runs the same script after
 ``mad_gnn.distributed.initialize`` (``--distributed`` on the command line). ``jax.devices()`` then
@@ -35,6 +37,8 @@ from mad_gnn.config import TrainConfig
 from mad_gnn.ppo import make_trainer
 
 CURVE_METRICS = ("episode_return", "goal_reach_rate", "collisions_per_agent", "approx_kl")
+# learning_curve.png is redrawn at most this often (and at the end): a redraw costs about 0.35 s
+PLOT_EVERY_S = 30.0
 
 
 class Progress:
@@ -102,9 +106,9 @@ def plot_learning_curve(rows: list[dict], path: pathlib.Path, title: str = "") -
         return
     # the system's episode metrics are drawn where it reports them (navigation's goal reach and collisions)
     keys = [k for k in CURVE_METRICS if k in rows[0]]
-    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.4))
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.4), squeeze=False)
     steps = sorted({r["env_steps"] for r in rows})
-    for ax, key in zip(axes, keys):
+    for ax, key in zip(axes[0], keys):
         by = {s: [r[key] for r in rows if r["env_steps"] == s] for s in steps}
         mean = np.array([np.mean(by[s]) for s in steps])
         std = np.array([np.std(by[s]) for s in steps])
@@ -329,53 +333,60 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
     # wall_time counts on from the last logged update, so a resumed run's minutes to a return stay right
     t_start = time.perf_counter() - (rows[-1].get("wall_time", 0.0) if rows else 0.0)
     u = start
-    while u < total:
-        length = min(config.checkpoint_every, total - u)
-        what = f"updates {u + 1}..{u + length}"
-        try:  # one program for every segment: the last, shorter one runs `length` of its updates
-            state, metrics = segment_fn(config.checkpoint_every)(state, run_ids, np.int32(length))
-            jax.block_until_ready(state)
-        except Exception as e:  # noqa: BLE001 - a dead peer fails the program's transfers
+    plotted = -np.inf
+    # One process writes each checkpoint while the next segment trains (a write is about 0.9 s of
+    # orbax's work, a 2-update segment at N = 5 about 4 s); several processes write in step, so that
+    # a lost peer fails the save that waits for it.
+    with ckpt.Saver(run_dir, config.keep_checkpoints, background=not multi) as saver:
+        while u < total:
+            length = min(config.checkpoint_every, total - u)
+            what = f"updates {u + 1}..{u + length}"
+            try:  # one program for every segment: the last, shorter one runs `length` of its updates
+                state, metrics = segment_fn(config.checkpoint_every)(state, run_ids, np.int32(length))
+                jax.block_until_ready(state)
+            except Exception as e:  # noqa: BLE001 - a dead peer fails the program's transfers
+                if multi:
+                    raise dist.lost_contact(what, e) from e
+                raise
+            u += length
             if multi:
-                raise dist.lost_contact(what, e) from e
-            raise
-        u += length
-        if multi:
-            metrics = dist.gather(metrics, f"the gather of the metrics of {what}")
-        new_rows = metrics_rows(metrics, S, time.perf_counter() - t_start, updates=length)
-        if multi:
-            bar.done, bar.last_return = u, float(np.mean([r["episode_return"] for r in new_rows[-S:]]))
-            bar.render()
-        bad = sorted({r["seed"] for r in new_rows if r["nonfinite"]})
-        if bad:
-            say(f"warning: non-finite loss or parameters in {what}, seed(s) {bad}")
-        if primary:
-            ckpt.append_metrics(run_dir, new_rows)
-        rows += new_rows
-        if bad and on_nonfinite == "stop":
-            bar.render(final=True)
-            last = ckpt.latest_step(run_dir)
-            raise NonFiniteError(
-                f"seed(s) {bad} of {run_dir} became non-finite in {what}; their metrics are logged and this "
-                f"segment's state was not saved, so the last checkpoint is "
-                f"{'none' if last is None else f'update {last}'}. Look at approx_kl and entropy before it. "
-                f"--on-nonfinite continue keeps the other seeds going, but then the non-finite state is "
-                f"checkpointed and rotates the older checkpoints away (keep_checkpoints)")
-        try:
-            ckpt.save(run_dir, u, state, keep=config.keep_checkpoints)
-        except Exception as e:  # noqa: BLE001 - orbax's barriers fail when a peer has died
+                metrics = dist.gather(metrics, f"the gather of the metrics of {what}")
+            new_rows = metrics_rows(metrics, S, time.perf_counter() - t_start, updates=length)
             if multi:
-                raise dist.lost_contact(f"the checkpoint of update {u}", e) from e
-            raise
-        if writer is not None:
-            for r in new_rows:
-                if r["seed"] == 0:
-                    for k, v in r.items():
-                        if isinstance(v, (int, float)):
-                            writer.add_scalar(k, v, r["env_steps"])
-            writer.flush()
-        if primary:
-            plot_learning_curve(rows, run_dir / "learning_curve.png", title=f"{config.variant}, N={config.num_agents}")
+                bar.done, bar.last_return = u, float(np.mean([r["episode_return"] for r in new_rows[-S:]]))
+                bar.render()
+            bad = sorted({r["seed"] for r in new_rows if r["nonfinite"]})
+            if bad:
+                say(f"warning: non-finite loss or parameters in {what}, seed(s) {bad}")
+            if primary:
+                ckpt.append_metrics(run_dir, new_rows)
+            rows += new_rows
+            if bad and on_nonfinite == "stop":
+                bar.render(final=True)
+                saver.wait()  # the previous segment's checkpoint, if still being written, is the last one
+                last = ckpt.latest_step(run_dir)
+                raise NonFiniteError(
+                    f"seed(s) {bad} of {run_dir} became non-finite in {what}; their metrics are logged and this "
+                    f"segment's state was not saved, so the last checkpoint is "
+                    f"{'none' if last is None else f'update {last}'}. Look at approx_kl and entropy before it. "
+                    f"--on-nonfinite continue keeps the other seeds going, but then the non-finite state is "
+                    f"checkpointed and rotates the older checkpoints away (keep_checkpoints)")
+            try:
+                saver.save(u, state)
+            except Exception as e:  # noqa: BLE001 - orbax's barriers fail when a peer has died
+                if multi:
+                    raise dist.lost_contact(f"the checkpoint of update {u}", e) from e
+                raise
+            if writer is not None:
+                for r in new_rows:
+                    if r["seed"] == 0:
+                        for k, v in r.items():
+                            if isinstance(v, (int, float)):
+                                writer.add_scalar(k, v, r["env_steps"])
+                writer.flush()
+            if primary and (u >= total or time.perf_counter() - plotted >= PLOT_EVERY_S):
+                plot_learning_curve(rows, run_dir / "learning_curve.png", title=f"{config.variant}, N={config.num_agents}")
+                plotted = time.perf_counter()
     bar.render(final=True)
     return state, rows
 

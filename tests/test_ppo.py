@@ -254,6 +254,24 @@ def test_a_seed_that_turns_nonfinite_stops_the_run_before_its_state_is_saved(tmp
     assert ckpt.latest_step(tmp_path / "run") == 4 and rows[-1]["update"] == 4
 
 
+def test_a_background_save_is_whole_when_the_saver_closes_also_after_an_error(tmp_path):
+    """``Saver`` writes while the caller goes on; leaving its block waits for the write, also when the
+    block raises, so a run never stops with a checkpoint half-written; a save waits for the previous one."""
+    state = {"w": jnp.arange(4.0), "n": jnp.int32(7)}
+    with ckpt.Saver(tmp_path / "run", keep=3) as saver:
+        saver.save(1, state)
+        saver.save(2, jax.tree.map(lambda x: x + 1, state))
+    assert ckpt.all_steps(tmp_path / "run") == [1, 2]
+    with pytest.raises(RuntimeError, match="the segment failed"):
+        with ckpt.Saver(tmp_path / "run", keep=3) as saver:
+            saver.save(3, jax.tree.map(lambda x: x + 2, state))
+            raise RuntimeError("the segment failed")
+    assert ckpt.all_steps(tmp_path / "run") == [1, 2, 3]
+    _, back = ckpt.restore(tmp_path / "run", state, 3, check=False)
+    np.testing.assert_array_equal(back["w"], np.arange(4.0) + 2)
+    assert int(back["n"]) == 9
+
+
 def test_checkpoint_refuses_an_incompatible_config(tmp_path):
     config = TINY
     train_tiny(config, tmp_path / "run")
