@@ -25,6 +25,7 @@ help:
 	@echo "make bench-train   training-loop env steps/s, both graph modes, writes experiments/results/bench_train.json"
 	@echo "make bench-eval    s to evaluate 100 episodes at N = 5..200, writes experiments/results/bench_eval.json"
 	@echo "make profile-update  where one PPO update's time goes, writes experiments/results/profile_update.json"
+	@echo "make bench-host    s of host work per segment (imports, a checkpoint, a plot), writes experiments/results/bench_host.json"
 	@echo "make bench-startup s to the first update, compilation cache cold and warm, writes experiments/results/bench_startup.json"
 	@echo "make bench-time-to-return  minutes for one seed to reach a return (compile included), per config, writes experiments/results/time_to_return.json"
 	@echo "make bench-compare BASE=<commit>  this tree's speed against a commit's, interleaved processes, writes experiments/results/compare_<commit>.json"
@@ -73,6 +74,10 @@ profile-update: $(STAMP)
 
 bench-startup: $(STAMP)
 	$(RUN) -m experiments.benchmarks.startup $(ARGS)
+
+.PHONY: bench-host
+bench-host: $(STAMP)
+	$(RUN) -m experiments.benchmarks.host $(ARGS)
 
 .PHONY: bench-time-to-return
 bench-time-to-return: $(STAMP)
