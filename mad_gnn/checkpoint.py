@@ -222,39 +222,46 @@ def latest_step(run_dir: pathlib.Path) -> int | None:
 
 def save(run_dir: pathlib.Path, step: int, state: Any, keep: int = 3) -> None:
     """Write checkpoint ``step`` of ``state`` and return once it is complete."""
-    with Saver(run_dir, keep, background=False) as saver:
-        saver.save(step, state)
+    Saver(run_dir, keep, background=False).save(step, state)
 
 
 class Saver:
-    """A run's checkpoints, written through one orbax manager. With ``background=True`` a save returns
-    once ``state`` is copied to the host (about 0.1 s) and the write (about 0.9 s for a one-seed
-    N = 5 state, mostly orbax's own work) goes on while the next segment trains; a save waits for
-    the write before it. ``wait()`` returns once every write is complete, as leaving the ``with``
-    block does, also on an exception, so a run never stops with a write under way. A process
-    killed mid-write leaves the checkpoint before it as the latest complete one (orbax renames a
-    checkpoint into place only once it is whole)."""
+    """A run's checkpoints. With ``background=True`` (one orbax manager for the run) a save returns
+    once ``state`` is copied to the host (0.1 s) and the write (0.6-0.9 s for a one-seed N = 5
+    state, mostly orbax's own work) goes on while the next segment trains; a save waits for the
+    write before it, and ``wait()`` or leaving the ``with`` block waits for every write, also on
+    an exception, so a run never stops with a write under way. With ``background=False`` each save
+    is whole when it returns and leaves no manager open (a multi-process run: a peer that dies
+    fails the save that waits for it, and nothing is left to wait on afterwards). A process killed
+    mid-write keeps the checkpoint before as its latest complete one: orbax renames a checkpoint
+    into place only once it is whole."""
 
     def __init__(self, run_dir: pathlib.Path, keep: int = 3, background: bool = True):
-        self._mngr, self.background = _manager(pathlib.Path(run_dir), keep), background
+        self.run_dir, self.keep = pathlib.Path(run_dir), keep
+        self._mngr = _manager(self.run_dir, keep) if background else None
 
     def save(self, step: int, state: Any) -> None:
+        if self._mngr is None:
+            with _manager(self.run_dir, self.keep) as mngr:
+                mngr.save(step, args=ocp.args.StandardSave(state))
+                mngr.wait_until_finished()
+            return
         self._mngr.wait_until_finished()  # one write at a time; an earlier write's error surfaces here
         self._mngr.save(step, args=ocp.args.StandardSave(state))
-        if not self.background:
-            self._mngr.wait_until_finished()
 
     def wait(self) -> None:
-        self._mngr.wait_until_finished()
+        if self._mngr is not None:
+            self._mngr.wait_until_finished()
 
     def __enter__(self) -> "Saver":
         return self
 
     def __exit__(self, *exc) -> None:
-        try:
-            self._mngr.wait_until_finished()
-        finally:
-            self._mngr.close()
+        if self._mngr is not None:
+            try:
+                self._mngr.wait_until_finished()
+            finally:
+                self._mngr.close()
 
 
 def set_aside(run_dir: pathlib.Path, steps: list[int], resumed: int) -> pathlib.Path:

@@ -37,7 +37,7 @@ from mad_gnn.config import TrainConfig
 from mad_gnn.ppo import make_trainer
 
 CURVE_METRICS = ("episode_return", "goal_reach_rate", "collisions_per_agent", "approx_kl")
-# learning_curve.png is redrawn at most this often (and at the end): a redraw costs about 0.35 s
+# learning_curve.png is redrawn at most this often (and at the end): a redraw costs 0.35-0.4 s
 PLOT_EVERY_S = 30.0
 
 
@@ -334,9 +334,9 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
     t_start = time.perf_counter() - (rows[-1].get("wall_time", 0.0) if rows else 0.0)
     u = start
     plotted = -np.inf
-    # One process writes each checkpoint while the next segment trains (a write is about 0.9 s of
-    # orbax's work, a 2-update segment at N = 5 about 4 s); several processes write in step, so that
-    # a lost peer fails the save that waits for it.
+    # One process writes each checkpoint while the next segment trains (a write is 0.6-0.9 s of
+    # orbax's work, a 2-update segment at N = 5 4-5 s); several processes write in the foreground, so
+    # that a lost peer fails the save that waits for it and no write is left open behind an error.
     with ckpt.Saver(run_dir, config.keep_checkpoints, background=not multi) as saver:
         while u < total:
             length = min(config.checkpoint_every, total - u)
