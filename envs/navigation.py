@@ -581,6 +581,16 @@ class Navigation(NetworkSystem):
 
     name = "navigation"
     params_class = EnvParams
+    curve_metrics = ("goal_reach_rate", "collisions_per_agent")
+
+    def run_prefix(self) -> str:
+        return ""  # the paper's system: its runs are named as the paper's variants
+
+    def draw_episode(self, states, params, num_agents, stem, title=""):
+        """Agents, goals, obstacles and links at every step (``envs.render.save_gif``)."""
+        from envs.render import save_gif
+
+        return [save_gif(states, params, f"{stem}.gif", title=title)]
 
     def params_from_dict(self, d: dict) -> EnvParams:
         d = dict(d)

@@ -75,6 +75,11 @@ The centralized LQR of the linearised grid for the reward's cost (``lqr_gain``, 
 a reference baseline: the Jacobian of the nominal one-step map at the equilibrium (jax.jacfwd) in
 the error coordinates, where the common mode is an eigenvalue 0, and the discrete Riccati equation
 solved in pure JAX by the structure-preserving doubling algorithm.
+
+Reference controllers (``PowerGrid.reference_controllers``, ``mad-gnn evaluate --controller``):
+``lqr``, that LQR with its gain solved at each episode's reset for that episode's grid, and
+``monotone``, the monotone per-bus controller of Cui et al. (2022) (``envs.monotone``), ``u_i =
+phi(u_base,i)``, fitted on the scenario by Adam through the swing dynamics.
 """
 from __future__ import annotations
 
@@ -86,8 +91,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs import ieee39
-from envs.system import GraphObs, NetworkSystem, SystemSpec, check_field, is_concrete
+from envs import ieee39, monotone
+from envs.system import GraphObs, NetworkSystem, ReferenceController, SystemSpec, check_field, is_concrete
 
 ACTION_DIM = 1
 DIST_DIM = 2  # [w_delta, w_omega]
@@ -801,6 +806,7 @@ class PowerGrid(NetworkSystem):
 
     name = "power_grid"
     params_class = PowerGridParams
+    curve_metrics = ("max_freq_dev_hz", "final_error_norm")
 
     def spec(self, params: PowerGridParams) -> SystemSpec:
         return SystemSpec(action_dim=ACTION_DIM, obs_dim=OBS_DIM, node_dim=NODE_DIM, edge_dim=EDGE_DIM,
@@ -838,8 +844,27 @@ class PowerGrid(NetworkSystem):
                 "final_error_norm": info.error_norm[-1],
                 "mean_abs_control": info.control.sum() / (n * steps)}
 
+    def reference_controllers(self) -> dict[str, ReferenceController]:
+        return {
+            "lqr": ReferenceController(
+                description="centralized LQR of the linearised grid (reads every bus's state)",
+                setup=lambda fitted, start, params: lqr_gain(start, params),
+                act=lambda gain, state, params: jnp.where(state.agent_mask[:, None],
+                                                          lqr_action(state, params, gain), 0.0)),
+            "monotone": ReferenceController(
+                description="monotone per-bus controller (Cui et al. 2022), fitted on the scenario",
+                fit=lambda key, params, num_agents: monotone.fit(self, key, params, num_agents)[0],
+                setup=lambda fitted, start, params: fitted,
+                act=lambda phi, state, params: monotone.act(self, phi, state, params)),
+        }
+
     lqr_gain = staticmethod(lqr_gain)
     lqr_action = staticmethod(lqr_action)
+
+    def draw_episode(self, states, params, num_agents, stem, title=""):
+        """The frequencies of every bus over the episode: animated (``.gif``) and whole (``.png``)."""
+        return [plot_episode(states, params, f"{stem}.gif", title=title),
+                plot_episode(states, params, f"{stem}.png", title=title)]
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,4 +1,5 @@
-"""Drawing states and writing trajectories as animated GIFs (matplotlib, headless)."""
+"""Drawing navigation's states and writing its trajectories as animated GIFs (matplotlib,
+headless); ``envs.navigation.EnvState`` and ``EnvParams`` are the types drawn (read by field)."""
 from __future__ import annotations
 
 import matplotlib
@@ -9,18 +10,16 @@ import numpy as np  # noqa: E402
 from matplotlib import animation  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 
-from envs.navigation import EnvParams, EnvState  # noqa: E402
-
 _AGENT_COLOURS = plt.get_cmap("tab10")
 
 
-def _unstack(states: EnvState) -> list[EnvState]:
+def _unstack(states) -> list:
     t = np.asarray(states.agent_pos).shape[0]
     leaves = {k: np.asarray(getattr(states, k)) for k in states.__dataclass_fields__}
-    return [EnvState(**{k: v[i] for k, v in leaves.items()}) for i in range(t)]
+    return [type(states)(**{k: v[i] for k, v in leaves.items()}) for i in range(t)]
 
 
-def draw_state(state: EnvState, params: EnvParams, ax=None, show_edges: bool = True, title: str | None = None):
+def draw_state(state, params, ax=None, show_edges: bool = True, title: str | None = None):
     """Draw agents (filled), goals (rings), obstacles (grey) and communication edges of one state."""
     if ax is None:
         _, ax = plt.subplots(figsize=(5, 5))
@@ -51,7 +50,7 @@ def draw_state(state: EnvState, params: EnvParams, ax=None, show_edges: bool = T
     return ax
 
 
-def save_gif(states: EnvState, params: EnvParams, path: str, fps: int = 8, trail: bool = True, title: str = "") -> str:
+def save_gif(states, params, path: str, fps: int = 8, trail: bool = True, title: str = "") -> str:
     """Write a trajectory (an ``EnvState`` whose leaves have a leading time axis) as a GIF."""
     frames = _unstack(states)
     fig, ax = plt.subplots(figsize=(5, 5))

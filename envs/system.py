@@ -28,7 +28,7 @@ The tutorial in ``docs/bring_your_own_system.md`` writes one in under 80 lines.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, Callable, Optional
 
 import jax
 import jax.numpy as jnp
@@ -65,6 +65,24 @@ class SystemSpec:
         if self.num_nodes < self.max_agents:
             raise ValueError(f"SystemSpec.num_nodes ({self.num_nodes}) must be >= max_agents ({self.max_agents}): "
                              "every agent is a node of the graph")
+
+
+@dataclasses.dataclass(frozen=True)
+class ReferenceController:
+    """A controller a system offers for comparison (``NetworkSystem.reference_controllers``), acting
+    on the plant's state instead of a policy: a centralized LQR, a tuned per-agent law.
+
+    ``act(ctrl, state, params) -> (max_agents, action_dim)`` is pure and zero in padded slots.
+    ``ctrl`` is what ``setup(fitted, start_state, params)`` returns at an episode's reset (pure; the
+    LQR gain of that episode's grid), from ``fitted``, what ``fit(key, params, num_agents)`` returned
+    once on the host before any episode (parameters tuned on training scenarios; ``None`` without a
+    ``fit``). ``description`` is the line ``mad-gnn evaluate --help`` lists it with.
+    """
+
+    description: str
+    act: Callable[[Any, Any, Any], jax.Array]
+    setup: Optional[Callable[[Any, Any, Any], Any]] = None
+    fit: Optional[Callable[[jax.Array, Any, int], Any]] = None
 
 
 @struct.dataclass
@@ -119,6 +137,12 @@ class NetworkSystem:
 
     name: str = ""
     params_class: type = None
+    # the episode metrics a learning curve draws beside the return; None: every one of them
+    curve_metrics: Optional[tuple[str, ...]] = None
+
+    def run_prefix(self) -> str:
+        """How a run's default name starts (``<prefix><variant>_n<N>_s<seeds>``)."""
+        return f"{self.name}_"
 
     # -- parameters ----------------------------------------------------------------------------
     def default_params(self, **overrides):
@@ -176,6 +200,32 @@ class NetworkSystem:
     def episode_metrics(self, info, num_agents) -> dict:
         """Scalars of one episode from its ``info`` stacked over time (``(T, ...)``), e.g. the
         goal-reach rate; reported by training and evaluation beside the return."""
+        return {}
+
+    def draw_episode(self, states, params, num_agents: int, stem: str, title: str = "") -> list[str]:
+        """Draw one recorded episode of ``num_agents`` agents (``states`` stacked over time, the reset
+        first) into files ``<stem>.<ext>``; returns their paths (``mad-gnn gif``). The default
+        animates the norm of each agent's error state (``envs.error_plot``); a system overrides it
+        with its own picture."""
+        from envs.error_plot import plot_errors
+
+        errors = np.asarray(jax.vmap(lambda s: self.error_state(s, params))(states))
+        return [plot_errors(errors, int(num_agents), f"{stem}.gif", title=title)]
+
+    def episode_metric_names(self, params) -> tuple[str, ...]:
+        """The names ``episode_metrics`` reports, from a traced reset and step (nothing runs)."""
+        spec = self.spec(params)
+
+        def one(key):
+            _, state = self.reset(key, params, 1)
+            info = self.step(key, state, jnp.zeros((spec.max_agents, spec.action_dim)), params)[4]
+            return self.episode_metrics(jax.tree.map(lambda x: x[None], info), 1)
+
+        return tuple(jax.eval_shape(one, jax.random.PRNGKey(0)))
+
+    def reference_controllers(self) -> dict[str, ReferenceController]:
+        """Controllers to compare a policy with, by name (``mad-gnn evaluate --controller NAME``),
+        beside ``base``, the base controller alone, which every system has."""
         return {}
 
     # -- boundary checks -----------------------------------------------------------------------

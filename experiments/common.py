@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import pathlib
-import platform
 import shlex
 
-import jax
+from mad_gnn.cli.output import machine, print_table  # noqa: F401 - the scripts' reports use them too
 
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 REPO = RESULTS.parents[1]
@@ -23,19 +21,6 @@ def run_label(run_dir) -> str:
         return path.relative_to(REPO).as_posix()
     except ValueError:
         return path.name
-
-
-def machine() -> dict:
-    dev = jax.devices()[0]
-    return {
-        "platform": dev.platform,
-        "device": getattr(dev, "device_kind", str(dev)),
-        "num_devices": jax.device_count(),
-        "cpu_count": os.cpu_count(),
-        "processor": platform.processor() or platform.machine(),
-        "jax": jax.__version__,
-        "python": platform.python_version(),
-    }
 
 
 def labelled_flags(text: str, option: str, reserved=()) -> tuple[str, list[str]]:
@@ -53,15 +38,3 @@ def write_json(name: str, payload: dict, out: str | None = None) -> pathlib.Path
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(payload, indent=2))
     return path
-
-
-def print_table(rows: list[dict], columns: list[tuple[str, str]]) -> None:
-    """Markdown table: columns are (key, header); floats get thousands separators."""
-    def fmt(v):
-        if isinstance(v, float):
-            return f"{v:,.0f}" if abs(v) >= 100 else f"{v:.3g}"
-        return str(v)
-    print("| " + " | ".join(h for _, h in columns) + " |")
-    print("|" + "|".join("---" for _ in columns) + "|")
-    for r in rows:
-        print("| " + " | ".join(fmt(r[k]) for k, _ in columns) + " |")

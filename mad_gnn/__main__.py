@@ -1,7 +1,6 @@
-"""``python -m mad_gnn <command>``: the same program as the ``mad-gnn`` console script
-(``experiments.commands.cli``)."""
+"""``python -m mad_gnn <command>``: the same program as the ``mad-gnn`` console script (``mad_gnn.cli``)."""
 import sys
 
-from experiments.commands.cli import main
+from mad_gnn.cli import main
 
 sys.exit(main())

@@ -31,7 +31,9 @@ class TrainConfig:
     """
 
     variant: str = "mad_gnn"
-    system: str = "navigation"  # the network system (envs.registry): "navigation", "power_grid", or registered
+    # the network system (envs.registry): "navigation", "power_grid", a registered or installed name,
+    # "module:CLASS" or "path/to/file.py:CLASS"
+    system: str = "navigation"
     num_agents: int = 5  # team size trained on (the default of train(key)); data, not a shape
     env: Any = None  # the system's parameters (None: its defaults; a dict is read as their JSON form)
     policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
@@ -82,6 +84,7 @@ class TrainConfig:
     def __post_init__(self):
         if not isinstance(self.system, str):
             raise ValueError(f"TrainConfig.system must be a system's name, got {self.system!r}")
+        object.__setattr__(self, "system", registry.canonical(self.system))
         try:
             system = registry.get(self.system)
         except ValueError as e:

@@ -4,21 +4,35 @@
 first property that fails; the test suite runs it for every built-in system and the tutorial's,
 and a user runs it on their own system before training on it:
 
-  * shapes and dtypes of ``reset``/``step`` against ``system.spec(params)``;
-  * masks: padded agents earn nothing, see nothing and get no base action; the graph links only
-    active nodes, without self loops; every active agent sits on an active node;
-  * the disturbance: ``w_0 = d(x_0)`` and ``w_t = d(x_t) - d(f_nom(x_{t-1}, u_{t-1}))`` with ``d`` the
-    system's ``deviation`` (what the magnitude operator is fed, Corollary 1);
+  * Assumption 1 (``check_base_controller``): from 8 reset states at the largest team size tried,
+    the nominal model under the base controller alone, ``x_{t+1} = f_nom(x_t, u_base(x_t))``,
+    takes every start's error-state norm below half its initial value in ``max(100, 4 T)`` steps
+    (``T`` the episode length), finite all along;
+  * shapes and dtypes of the observations of ``reset`` and ``step``, and of the reward, against
+    ``system.spec(params)``: at every team size tried, at reset and after an episode's first and
+    last steps;
+  * masks, at the same sizes and times: padded agents earn nothing, see nothing (zero
+    ``agent_obs`` and ``disturbance``) and get no base action; the graph links only active nodes,
+    without self loops, and has no edge features off it; inactive nodes have zero features; every
+    active agent sits on an active node of its own; node types are in range; every observed array
+    and the reward are finite; ``done`` is true at the last step only;
+  * the disturbance, at reset and over 3 steps at the largest size: ``w_0 = d(x_0)`` and
+    ``w_t = d(x_t) - d(f_nom(x_{t-1}, u_{t-1}))`` with ``d`` the system's ``deviation`` (what the
+    magnitude operator is fed, Corollary 1); ``obs.u_base`` is ``base_controller`` of the state,
+    and the error state is zero in padded slots;
   * one compiled program serves every team size (``num_agents`` is data) under ``jit``/``vmap``;
   * the MAD policy on this system, with arbitrary parameters: a zero disturbance history gives
     ``u = u_base`` exactly, and garbage in the padded slots changes nothing of the active agents'
     actions.
+
+``check_spec(system, params)``, the shapes and dtypes of the first observation only, from
+``jax.eval_shape`` (nothing compiles), raises ``ValueError``; ``mad_gnn.ppo.make_trainer`` runs it
+before it builds the networks from the spec.
 """
 from __future__ import annotations
 
 from typing import Sequence
 
-import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -31,23 +45,48 @@ def _expect(cond, what: str):
         raise AssertionError(what)
 
 
+# GraphObs field -> its shape in the spec's fields
+_SPEC_SHAPES = {"agent_obs": ("max_agents", "obs_dim"), "nodes": ("num_nodes", "node_dim"), "node_type": ("num_nodes",),
+                "node_mask": ("num_nodes",), "adj": ("num_nodes", "num_nodes"),
+                "edges": ("num_nodes", "num_nodes", "edge_dim"), "frame": ("num_nodes", "node_dim"),
+                "agent_node": ("max_agents",), "agent_mask": ("max_agents",),
+                "disturbance": ("max_agents", "disturbance_dim"), "u_base": ("max_agents", "action_dim"), "t": ()}
+
+
 def check_shapes(system, params, obs: GraphObs, reward=None) -> None:
+    """Every ``GraphObs`` field (arrays or ``jax.ShapeDtypeStruct``s) has the shape that
+    ``system.spec(params)`` sets, masks are bool and indices int; ``reward`` is ``(max_agents,)``."""
     spec = system.spec(params)
-    A, E = spec.max_agents, spec.num_nodes
-    want = {"agent_obs": (A, spec.obs_dim), "nodes": (E, spec.node_dim), "node_type": (E,), "node_mask": (E,),
-            "adj": (E, E), "edges": (E, E, spec.edge_dim), "frame": (E, spec.node_dim), "agent_node": (A,),
-            "agent_mask": (A,), "disturbance": (A, spec.disturbance_dim), "u_base": (A, spec.action_dim), "t": ()}
-    for name, shape in want.items():
-        try:
-            chex.assert_shape(getattr(obs, name), shape)
-        except AssertionError as e:
-            raise AssertionError(f"{system.name}: GraphObs.{name} does not have the spec's shape: {e}") from None
+    for name, dims in _SPEC_SHAPES.items():
+        got, want = tuple(getattr(obs, name).shape), tuple(int(getattr(spec, d)) for d in dims)
+        _expect(got == want, f"{system.name}: GraphObs.{name} has shape {got}, but system.spec(params) gives "
+                             f"{want} = ({', '.join(dims)}{',' if len(dims) == 1 else ''})")
     for name in ("node_mask", "adj", "agent_mask"):
-        _expect(getattr(obs, name).dtype == jnp.bool_, f"{system.name}: GraphObs.{name} must be bool")
+        dtype = getattr(obs, name).dtype
+        _expect(dtype == jnp.bool_, f"{system.name}: GraphObs.{name} must be bool, got {dtype}")
     for name in ("node_type", "agent_node", "t"):
-        _expect(jnp.issubdtype(getattr(obs, name).dtype, jnp.integer), f"{system.name}: GraphObs.{name} must be int")
+        dtype = getattr(obs, name).dtype
+        _expect(jnp.issubdtype(dtype, jnp.integer), f"{system.name}: GraphObs.{name} must be int, got {dtype}")
     if reward is not None:
-        _expect(tuple(reward.shape) == (A,), f"{system.name}: step's reward has shape {reward.shape}, want ({A},)")
+        _expect(tuple(reward.shape) == (spec.max_agents,),
+                f"{system.name}: step's reward has shape {tuple(reward.shape)}, want ({spec.max_agents},)")
+
+
+def check_spec(system, params) -> None:
+    """The spec against the first observation, before anything is built from the spec: the shapes
+    and dtypes of ``system.reset``'s observation (``jax.eval_shape``: traced, nothing compiles)
+    against ``system.spec(params)``, as ``check_shapes`` checks them. Raises ``ValueError`` naming
+    the field, the spec's shape and the observed one."""
+    check_system(system)
+    spec = system.spec(params)
+    key = jax.eval_shape(lambda: jax.random.PRNGKey(0))
+    n = jax.ShapeDtypeStruct((), jnp.int32)  # traced, as in training: any team size up to max_agents
+    obs, _ = jax.eval_shape(lambda k, n: system.reset(k, params, n), key, n)
+    try:
+        check_shapes(system, params, obs)
+    except AssertionError as e:
+        raise ValueError(f"{e} (the first observation, system.reset, does not match the spec the networks "
+                         f"are built from: fix {type(system).__name__}.spec or the observation)") from None
 
 
 def check_masks(system, params, obs: GraphObs, reward=None) -> None:
@@ -76,7 +115,8 @@ def check_masks(system, params, obs: GraphObs, reward=None) -> None:
 
 
 def check_disturbance(system, params, key, num_agents: int, steps: int = 3) -> None:
-    """``w_0 = d(x_0)`` and ``w_t = d(x_t) - d(f_nom(x_{t-1}, u_{t-1}))``, ``d = system.deviation``."""
+    """``w_0 = d(x_0)`` and ``w_t = d(x_t) - d(f_nom(x_{t-1}, u_{t-1}))``, ``d = system.deviation``;
+    ``obs.u_base`` is ``system.base_controller`` of the state, the error state zero in padded slots."""
     spec = system.spec(params)
     k0, k1 = jax.random.split(key)
     # jitted, each a program of its own: op by op is slower
@@ -84,20 +124,32 @@ def check_disturbance(system, params, key, num_agents: int, steps: int = 3) -> N
     deviation = jax.jit(lambda s: system.deviation(s, params))
     predict = jax.jit(lambda s, a: system.deviation(system.nominal_model(s, a, params), params))
     step = jax.jit(lambda k, s, a: system.step(k, s, a, params))
+    base_and_error = jax.jit(lambda s: (system.base_controller(s, params), system.error_state(s, params)))
+
+    def check_state(obs, state, when):
+        u, e = base_and_error(state)
+        np.testing.assert_allclose(obs.u_base, u, atol=1e-5, err_msg=f"{system.name}: obs.u_base {when} is not "
+                                   "system.base_controller(state, params), the controller Assumption 1 is about")
+        _expect(np.all(np.asarray(e)[~np.asarray(obs.agent_mask)] == 0),
+                f"{system.name}: the error state {when} is nonzero in padded slots")
+
     obs, state = reset(k0, num_agents)
     np.testing.assert_allclose(obs.disturbance, deviation(state), atol=1e-5,
                                err_msg=f"{system.name}: w_0 must be the initial deviation x_0 - x*")
-    for k in jax.random.split(k1, steps):
+    check_state(obs, state, "at reset")
+    for i, k in enumerate(jax.random.split(k1, steps)):
         action = jax.random.normal(k, (spec.max_agents, spec.action_dim)) * obs.agent_mask[:, None]
         prev = state
         obs, state, *_ = step(k, state, action)
         w = deviation(state) - predict(prev, action)
         np.testing.assert_allclose(obs.disturbance, w, atol=1e-4,
                                    err_msg=f"{system.name}: obs.disturbance is not e(x_t) - e(f_nom(x_t-1, u_t-1))")
+        check_state(obs, state, f"after step {i + 1}")
 
 
 def check_team_sizes(system, params, key, sizes: Sequence[int]) -> None:
-    """One compiled program serves every team size; padded agents stay inert through an episode."""
+    """One compiled program serves every team size; shapes and masks hold at reset and through an
+    episode (padded agents stay inert)."""
     spec = system.spec(params)
 
     @jax.jit
@@ -111,23 +163,86 @@ def check_team_sizes(system, params, key, sizes: Sequence[int]) -> None:
             obs, state, r, done, _ = system.step(k, state, a, params)
             return (obs, state), (obs, r, done)
 
-        return jax.lax.scan(body, (obs, state), jax.random.split(k1, spec.episode_length))[1]
+        return obs, jax.lax.scan(body, (obs, state), jax.random.split(k1, spec.episode_length))[1]
 
     keys = jax.random.split(key, len(sizes))
-    batched = jax.vmap(episode)(keys, jnp.asarray(sizes, jnp.int32))
+    batched = jax.device_get(jax.vmap(episode)(keys, jnp.asarray(sizes, jnp.int32)))
     for i, n in enumerate(sizes):
-        obs_t, r_t, done_t = jax.tree.map(lambda x: x[i], batched)
-        _expect(int(obs_t.agent_mask[0].sum()) == n, f"{system.name}: {n} agents requested, "
-                                                     f"{int(obs_t.agent_mask[0].sum())} active")
+        obs_0, (obs_t, r_t, done_t) = jax.tree.map(lambda x: x[i], batched)
+        for o, when in ((obs_0, "at reset"), (jax.tree.map(lambda x: x[0], obs_t), "after a step")):
+            _expect(int(o.agent_mask.sum()) == n, f"{system.name}: {n} agents requested, "
+                                                  f"{int(o.agent_mask.sum())} active {when}")
+        try:
+            check_shapes(system, params, obs_0)
+            check_masks(system, params, obs_0)
+        except AssertionError as e:
+            raise AssertionError(f"{e} (the reset observation, {n} of {spec.max_agents} agents)") from None
         for t in (0, spec.episode_length - 1):
             one = jax.tree.map(lambda x: x[t], (obs_t, r_t))
-            check_shapes(system, params, one[0], one[1])
-            check_masks(system, params, one[0], one[1])
+            try:
+                check_shapes(system, params, one[0], one[1])
+                check_masks(system, params, one[0], one[1])
+            except AssertionError as e:
+                raise AssertionError(f"{e} (after step {t + 1}, {n} of {spec.max_agents} agents)") from None
         d = np.asarray(done_t)
         _expect(d[-1] and not d[:-1].any(), f"{system.name}: done must be true at the last step only")
     for n in sizes:  # unbatched, the same program for every size
         episode(keys[0], jnp.int32(n))
     _expect(episode._cache_size() <= 2, f"{system.name}: a new team size compiled a new program")
+
+
+BASE_STARTS = 8  # reset states the base controller is tried from
+BASE_MAX_RATIO = 0.5  # the error state's norm must fall below this fraction of its initial value ...
+
+
+def base_horizon(spec) -> int:
+    """... within this many steps: four episodes, at least 100 steps."""
+    return max(100, 4 * spec.episode_length)
+
+
+def check_base_controller(system, params, key, num_agents: int, num_starts: int = BASE_STARTS,
+                          horizon: int | None = None, max_ratio: float = BASE_MAX_RATIO) -> float:
+    """Assumption 1: the base controller alone stabilises the nominal plant. From ``num_starts``
+    reset states of ``num_agents`` agents (vmapped), ``x_{t+1} = f_nom(x_t, u_base(x_t))`` (the
+    disturbance off) for ``horizon`` steps (default ``base_horizon``) must bring every start's
+    error-state norm ``||e(x_T)|| / ||e(x_0)||`` below ``max_ratio``, finite at every step. One
+    compiled program (a ``lax.scan``). Returns the worst start's ratio."""
+    spec = system.spec(params)
+    horizon = base_horizon(spec) if horizon is None else int(horizon)
+
+    @jax.jit
+    def decay(keys, n):
+        def one(k):
+            _, state = system.reset(k, params, n)
+            norm = lambda s: jnp.linalg.norm(system.error_state(s, params))  # noqa: E731
+
+            def body(c, _):
+                s, finite = c
+                s = system.nominal_model(s, system.base_controller(s, params), params)
+                return (s, finite & jnp.isfinite(norm(s))), None
+
+            (end, finite), _ = jax.lax.scan(body, (state, jnp.isfinite(norm(state))), None, length=horizon)
+            return norm(state), norm(end), finite
+
+        return jax.vmap(one)(keys)
+
+    e0, e1, finite = jax.device_get(decay(jax.random.split(key, num_starts), jnp.int32(num_agents)))
+    e0, e1 = np.asarray(e0, np.float64), np.asarray(e1, np.float64)
+    # ||e(x_T)|| / ||e(x_0)||; a start at e = 0 must stay there; a non-finite step fails the start
+    ratio = np.divide(e1, e0, out=np.where(e1 == 0, 0.0, np.inf), where=e0 > 0)
+    ratio = np.where(np.asarray(finite, bool), ratio, np.nan)
+    worst = float(np.max(ratio))  # nan if any start went non-finite
+    what = (f"{system.name}: the base controller does not stabilise the nominal plant (Assumption 1): under "
+            f"x_t+1 = nominal_model(x_t, base_controller(x_t)), from {num_starts} reset states of {num_agents} "
+            f"agents, ")
+    why = ("; the guarantee (Corollary 1: the MAD policy is stable because the base controller stabilises the "
+           "plant) needs a base controller that brings the error state to 0 on its own")
+    bad = int(np.sum(np.isnan(ratio)))
+    _expect(bad == 0, what + f"the error state became non-finite (inf/nan) within T = {horizon} steps in {bad} "
+                             f"of them (the loop diverges)" + why)
+    _expect(worst < max_ratio, what + f"the error state's norm ||e(x_T)|| / ||e(x_0)|| reached {worst:.3g} after "
+                                      f"T = {horizon} steps (it must fall below {max_ratio})" + why)
+    return worst
 
 
 def any_parameters(policy, key, scale: float = 0.5):
@@ -183,13 +298,15 @@ def check_policy(system, params, key, num_agents: int, steps: int = 4) -> None:
 
 
 def check_conformance(system, params=None, sizes: Sequence[int] | None = None, seed: int = 0) -> None:
-    """Every check above; ``sizes`` (default: 1, a middle size and ``max_agents``) are the team sizes tried."""
+    """Every check above; ``sizes`` (default: 1, a middle size and ``max_agents``) are the team sizes
+    tried. The base controller is checked first: one cheap program, and what the guarantee rests on."""
     check_system(system)
     params = system.default_params() if params is None else params
     spec = system.spec(params)
     A = spec.max_agents
     sizes = sorted({1, max(1, A // 2), A}) if sizes is None else list(sizes)
     keys = jax.random.split(jax.random.PRNGKey(seed), 3)
+    check_base_controller(system, params, jax.random.fold_in(jax.random.PRNGKey(seed), 3), max(sizes))
     check_team_sizes(system, params, keys[0], sizes)
     check_disturbance(system, params, keys[1], sizes[-1])
     check_policy(system, params, keys[2], sizes[0] if len(sizes) == 1 else sizes[-2])

@@ -89,7 +89,7 @@ def initialize(coordinator: Optional[str] = None, num_processes: Optional[int] =
     a JAX backend. Raises ``DistributedError`` if the processes are not all connected within
     ``timeout_s``, naming the problem; JAX's own connect goes on blocking in a daemon thread and
     aborts the whole process about ``_JAX_GRACE_S`` (15 s) later, so the caller cannot retry: it
-    should report the error and exit at once, as ``experiments.commands.train`` does (``os._exit``).
+    should report the error and exit at once, as ``mad_gnn.cli.train`` does (``os._exit``).
     """
     num_processes = env_int(ENV_NUM_PROCESSES) if num_processes is None else num_processes
     process_id = env_int(ENV_PROCESS_ID) if process_id is None else process_id

@@ -8,15 +8,18 @@ chunks (``lax.map`` with ``batch_size``) to bound memory at large N.
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from typing import Optional, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs.system import ReferenceController
 from mad_gnn.config import TrainConfig
 from mad_gnn.policy import make_policy
+from mad_gnn.rollout import NO_POLICY
 from mad_gnn.rollout import rollout as run_episode
+from mad_gnn.xla import check_cpu_scheduler
 
 
 def actor_config(config: TrainConfig):
@@ -38,26 +41,75 @@ def check_sizes(config: TrainConfig, sizes: Sequence[int]) -> None:
         raise ValueError(f"team sizes must be >= 1, got {list(sizes)}")
 
 
+CONVERGED = 0.05  # an episode converged where its final error is below this fraction of its initial one
+BASE = "base"  # the base controller alone, a reference every system has
+
+
+def reference_controllers(system) -> dict:
+    """Every reference controller of ``system`` by name: ``base`` (the base controller alone, ``u =
+    u_base``) and the system's own (``NetworkSystem.reference_controllers``)."""
+    base = ReferenceController(description="the base controller alone (u = u_base)",
+                               act=lambda ctrl, state, params: system.base_controller(state, params))
+    return {BASE: base, **system.reference_controllers()}
+
+
+def reference_controller(system, name: str) -> ReferenceController:
+    known = reference_controllers(system)
+    if name not in known:
+        raise ValueError(f"system {system.name!r} has no reference controller {name!r}; it has {sorted(known)}")
+    return known[name]
+
+
+def fit_controller(config: TrainConfig, name: str, seed: int = 0, system=None):
+    """What ``name``'s ``fit`` returns on the run's training scenario (its team size), or ``None``."""
+    system = config.network_system if system is None else system
+    ref = reference_controller(system, name)
+    if ref.fit is None:
+        return None
+    env = system.with_max_agents(config.env, config.num_agents)
+    return ref.fit(jax.random.PRNGKey(seed), env, config.num_agents)
+
+
 def make_rollout(config: TrainConfig, max_agents: int, deterministic: bool = True, record_states: bool = False,
-                 system=None):
+                 system=None, controller: Optional[str] = None):
     """``rollout(params, key, num_agents) -> dict`` of one episode of the system padded to ``max_agents``:
-    the team return, the system's episode metrics and the error-state norm after every step."""
+    the team return, the system's episode metrics, the error-state norm after every step, its ratio
+    ``error_ratio`` (final over initial) and ``converged`` (that ratio below ``CONVERGED``).
+
+    ``controller``: ``None``, the policy acts (``params`` its ``{"actor": ...}``); else the name of a
+    reference controller (``reference_controllers``) that acts instead, ``params`` then what its
+    ``fit`` returned (``fit_controller``). The key fixes the start and the disturbance whatever
+    acts: a policy and a controller given the same key run the same episode."""
     system = config.network_system if system is None else system
     env_params = system.with_max_agents(config.env, max_agents)
-    pcfg = actor_config(config)
-    if pcfg.centralized_actor:
-        pcfg = dataclasses.replace(pcfg, num_agents=max_agents)
-    policy = make_policy(pcfg, system.spec(env_params))
+    if controller is None:
+        pcfg = actor_config(config)
+        if pcfg.centralized_actor:
+            pcfg = dataclasses.replace(pcfg, num_agents=max_agents)
+        policy = make_policy(pcfg, system.spec(env_params))
+    else:
+        ref, policy = reference_controller(system, controller), NO_POLICY
 
     def kept(state, obs):
         out = {"error_norm": jnp.linalg.norm(system.error_state(state, env_params))}
         return {**out, "state": state} if record_states else out
 
     def rollout(params, key, num_agents):
+        act = None
+        if controller is not None:  # set up at the state the episode's reset gives (rollout's reset key)
+            start = system.reset(jax.random.split(key)[0], env_params, num_agents)[1]
+            ctrl = params if ref.setup is None else ref.setup(params, start, env_params)
+
+            def act(state):
+                return ref.act(ctrl, state, env_params)
+
         traj, (_, start) = run_episode(system, env_params, policy, params, key, num_agents,
-                                       deterministic=deterministic, extra=kept)
+                                       deterministic=deterministic, extra=kept, controller=act)
+        e0 = jnp.linalg.norm(system.error_state(start, env_params))
+        ratio = traj.extra["error_norm"][-1] / jnp.maximum(e0, jnp.finfo(e0.dtype).tiny)
         result = {"team_return": traj.team_reward.sum(), **system.episode_metrics(traj.info, num_agents),
-                  "error_norm": traj.extra["error_norm"]}
+                  "error_norm": traj.extra["error_norm"], "error_ratio": ratio,
+                  "converged": (ratio < CONVERGED).astype(jnp.float32)}
         if record_states:
             result["states"] = traj.extra["state"]
             result["initial_state"] = start
@@ -67,24 +119,38 @@ def make_rollout(config: TrainConfig, max_agents: int, deterministic: bool = Tru
 
 
 def evaluate(config: TrainConfig, params, sizes: Sequence[int], episodes: int = 100, seed: int = 0,
-             chunk: int = 64, stacked: bool = False, system=None):
-    """Per team size: mean and std of the team return per episode, and the mean of each of the
-    system's episode metrics (navigation: goal-reach rate, collisions per agent).
+             chunk: int = 64, stacked: bool = False, system=None, controller: Optional[str] = None):
+    """Per team size: mean and std of the team return per episode, the return per agent, the share
+    of episodes that converged (final error below ``CONVERGED`` of the initial), the mean and worst
+    final/initial error ratio, and the mean of each of the system's episode metrics (navigation:
+    goal-reach rate, collisions per agent; the grid: the frequency deviation).
 
     ``params`` holds ``{"actor": ...}`` (a critic, if present, is ignored). With ``stacked=True``
     its leaves have a leading seed axis: all seeds run in the same program (vmapped) and the
-    result is a list with one dict per seed; otherwise one dict ``{N: {...}}``.
+    result is a list with one dict per seed; otherwise one dict ``{N: {...}}``. ``controller``
+    names a reference controller that acts instead of the policy (``params`` is then unused, and
+    the result is that of one "seed"), on the same episodes: the same ``seed`` gives the same
+    starts and disturbances.
     """
+    check_cpu_scheduler("mad_gnn.evaluate.evaluate")
     sizes = [int(n) for n in sizes]
-    check_sizes(config, sizes)
+    if controller is None:
+        check_sizes(config, sizes)
+    elif any(n < 1 for n in sizes):
+        raise ValueError(f"team sizes must be >= 1, got {sizes}")
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
-    rollout = make_rollout(config, max(sizes), system=system)
+    rollout = make_rollout(config, max(sizes), system=system, controller=controller)
     n_arr = jnp.repeat(jnp.asarray(sizes, jnp.int32), episodes)
     keys = jax.random.split(jax.random.PRNGKey(seed), len(sizes) * episodes)
-    actor = {"actor": params["actor"]}
-    if not stacked:
-        actor = jax.tree.map(lambda x: x[None], actor)
+    if controller is None:
+        actor = {"actor": params["actor"]}
+        if not stacked:
+            actor = jax.tree.map(lambda x: x[None], actor)
+    else:  # one "seed": what the controller's fit returned (a placeholder leaf where it has none)
+        fitted = fit_controller(config, controller, seed=seed, system=system)
+        actor = jax.tree.map(lambda x: jnp.asarray(x)[None], jnp.zeros(()) if fitted is None else fitted)
+        stacked = True
 
     @jax.jit
     def run(actor, keys, n_arr):
@@ -99,11 +165,40 @@ def evaluate(config: TrainConfig, params, sizes: Sequence[int], episodes: int = 
         for i, n in enumerate(sizes):
             sl = slice(i * episodes, (i + 1) * episodes)
             ret = np.asarray(out["team_return"][s, sl], np.float64)
+            ratio = np.asarray(out["error_ratio"][s, sl], np.float64)
             results[n] = {
                 "N": n, "episodes": episodes,
                 "return_mean": float(ret.mean()), "return_std": float(ret.std()),
                 "return_per_agent": float(ret.mean() / n),
-                **{k: float(np.mean(v[s, sl])) for k, v in out.items() if k not in ("team_return", "error_norm")},
+                "error_ratio_mean": float(np.mean(ratio)), "error_ratio_max": float(np.max(ratio)),
+                **{k: float(np.mean(v[s, sl])) for k, v in out.items()
+                   if k not in ("team_return", "error_norm", "error_ratio")},
             }
         per_seed.append(results)
     return per_seed if stacked else per_seed[0]
+
+
+SPREAD_KEYS = ("N", "episodes", "return_mean", "return_std", "return_per_agent")
+
+
+def summarize_seeds(per_seed: list[dict], n: int) -> dict:
+    """Across training seeds at team size ``n``: the mean of the per-seed mean returns and their std
+    (Table 1's spread), the mean episode std, the per-agent return and its spread, the worst error
+    ratio of any seed, and the mean over seeds of every other metric (``converged``, the system's
+    episode metrics)."""
+    r = [ps[n] for ps in per_seed]
+    means = np.array([x["return_mean"] for x in r])
+    out = {
+        "N": n, "episodes": r[0]["episodes"], "seeds": len(r),
+        "return_mean": float(means.mean()), "return_std_seeds": float(means.std()),
+        "return_std_episodes": float(np.mean([x["return_std"] for x in r])),
+        "return_per_agent": float(means.mean() / n),
+        "return_per_agent_std_seeds": float(means.std() / n),
+    }
+    for key in r[0]:
+        if key in SPREAD_KEYS or key in out:
+            continue
+        values = [x[key] for x in r]
+        out[key] = float(np.max(values)) if key == "error_ratio_max" else float(np.mean(values))
+    out["per_seed_return"] = [float(m) for m in means]
+    return out

@@ -67,6 +67,7 @@ from mad_gnn.gnn import magnitude_gnn_gain_bound
 from mad_gnn.lru import ssm_gain_bound
 from envs.system import GraphObs, SystemSpec
 from mad_gnn.networks import GRAPH_MODES, Actor, Encoding, GNNCritic, MLPCritic, PolicyCarry, StepOutput, safe_norm
+from mad_gnn.xla import check_cpu_scheduler
 
 __all__ = ["VARIANTS", "GRAPH_MODES", "PolicyConfig", "Policy", "PolicyCarry", "StepOutput", "Encoding",
            "ActionRecord", "make_policy", "NO_STABILITY_ACTIONS", "tanh_log_prob", "mad_log_prob", "mad_action_entropy", "gaussian_log_prob", "reconstruct_direction",
@@ -414,6 +415,7 @@ def make_policy(config: PolicyConfig, spec: SystemSpec) -> Policy:
     Parameters do not depend on N for the GNN variants: params from a policy made at N=5 work with
     the functions of a policy made at N=50 (and the functions infer N from the observation).
     """
+    check_cpu_scheduler("mad_gnn.policy.make_policy")
     if not isinstance(config, PolicyConfig):
         raise TypeError(f"config must be a PolicyConfig, got {type(config).__name__}")
     if not isinstance(spec, SystemSpec):

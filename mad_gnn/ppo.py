@@ -41,8 +41,10 @@ from flax import struct
 
 from envs.system import NetworkSystem, check_system
 from mad_gnn.config import TrainConfig
+from mad_gnn.conformance import check_spec
 from mad_gnn.policy import make_policy
 from mad_gnn.rollout import Transition, rollout as run_episode
+from mad_gnn.xla import check_cpu_scheduler
 
 
 # --------------------------------------------------------------------------------------------
@@ -172,8 +174,10 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None,
     """Build the pure pieces of a run. ``callback(run_id, update, metrics)``, if given, is called on
     the host once per update and run (``jax.debug.callback``), e.g. for a progress bar. ``system``
     (default: ``config.system`` from the registry) is the network system trained on."""
+    check_cpu_scheduler("mad_gnn.ppo.make_trainer")
     system = config.network_system if system is None else system
     check_system(system)
+    check_spec(system, config.env)  # the spec against the first observation, before the networks are built from it
     env_params = config.env
     policy = make_policy(config.policy, system.spec(env_params))
     B, T = config.num_envs, env_params.episode_length
@@ -336,6 +340,7 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None,
 def make_train(config: TrainConfig, callback: Optional[Callable] = None, system: Optional[NetworkSystem] = None):
     """PureJaxRL-style: a pure ``train(key, num_agents=None, run_id=0) -> (RunnerState, metrics)``
     covering the whole run; ``jax.jit(jax.vmap(train))(keys)`` sweeps seeds (and team sizes)."""
+    check_cpu_scheduler("mad_gnn.ppo.make_train")
     trainer = make_trainer(config, callback, system)
 
     def train(key, num_agents=None, run_id=0):

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 
 from envs.system import GraphObs, NetworkSystem
 from mad_gnn.policy import ActionRecord, Policy
+from mad_gnn.xla import check_cpu_scheduler
 
 
 class Transition(NamedTuple):
@@ -35,17 +36,23 @@ class Transition(NamedTuple):
 
 def rollout(system: NetworkSystem, env_params, policy: Policy, params, key: jax.Array, num_agents,
             num_envs: Optional[int] = None, deterministic: bool = False, length: Optional[int] = None,
-            act: Optional[Callable] = None, extra: Optional[Callable] = None):
+            act: Optional[Callable] = None, extra: Optional[Callable] = None,
+            controller: Optional[Callable] = None):
     """``(traj, start)``: one episode of ``length`` steps (default the system's episode length).
 
     ``params``: the policy's parameters (``{"actor": ...}`` suffices). ``num_envs``: ``None`` runs
     one environment unbatched, ``B`` runs B in one program (``traj`` leaves gain a B axis after
     time). ``act(params, carry, obs, key) -> (carry, ActionRecord)`` replaces the policy's sampling
     (a probe's action rule; default ``policy.act`` with ``deterministic``). ``extra(state, obs)``
-    computes what a caller keeps of each new state (e.g. the error norm). ``start`` is the
-    ``(obs, state)`` of the reset.
+    computes what a caller keeps of each new state (e.g. the error norm). ``controller(state) ->
+    action`` acts on the plant's state instead (a reference controller, ``envs.system.
+    ReferenceController``; ``policy`` then only needs an ``initial_carry``, e.g. ``NO_POLICY``).
+    ``start`` is the ``(obs, state)`` of the reset.
     """
-    if act is None:
+    check_cpu_scheduler("mad_gnn.rollout.rollout")
+    if controller is not None:
+        act = None  # replaced below: the controller reads the state, not the observation
+    elif act is None:
         def act(p, carry, obs, k):
             return policy.act(p, carry, obs, k, deterministic=deterministic)
     length = system.spec(env_params).episode_length if length is None else length
@@ -68,7 +75,10 @@ def rollout(system: NetworkSystem, env_params, policy: Policy, params, key: jax.
     def body(c, k):
         state, obs, carry = c
         k_act, k_env = jax.random.split(k)
-        carry, record = act_all(params, carry, obs, split(k_act))
+        if controller is None:
+            carry, record = act_all(params, carry, obs, split(k_act))
+        else:
+            record = state_record(over_envs(controller, 0)(state), obs)
         next_obs, state, reward, done, info = step_all(split(k_env), state, record.action)
         kept = None if extra_all is None else extra_all(state, next_obs)
         return (state, next_obs, carry), Transition(obs=obs, record=record, reward=reward, done=done, info=info,
@@ -76,6 +86,26 @@ def rollout(system: NetworkSystem, env_params, policy: Policy, params, key: jax.
 
     _, traj = jax.lax.scan(body, (state, obs, carry), jax.random.split(k_steps, length))
     return traj, (obs, state)
+
+
+class _NoPolicy:
+    """What ``rollout`` needs of a policy when a controller acts instead: an empty recurrent carry."""
+
+    @staticmethod
+    def initial_carry(batch_shape=(), num_agents=None):
+        return ()
+
+
+NO_POLICY = _NoPolicy()
+
+
+def state_record(action: jax.Array, obs: GraphObs) -> ActionRecord:
+    """The ``ActionRecord`` of an action that no policy sampled (a reference controller's): the
+    action and ``u_base``, zeros elsewhere."""
+    action = jnp.where(obs.agent_mask[..., None], action, 0.0).astype(obs.u_base.dtype)
+    z1, z = jnp.zeros(action.shape[:-1], action.dtype), jnp.zeros_like(action)
+    return ActionRecord(action=action, log_prob=z1, u_base=obs.u_base, magnitude=z1, direction=z, entropy=z1,
+                        mean=z, noise=z)
 
 
 def states(system: NetworkSystem, env_params, policy: Policy, params, key: jax.Array, num_agents,

@@ -17,6 +17,7 @@ shards of each orbax checkpoint, so the run directory must be on a filesystem al
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import pathlib
@@ -33,10 +34,10 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from mad_gnn import checkpoint as ckpt
 from mad_gnn import distributed as dist
+from mad_gnn import run_lock
 from mad_gnn.config import TrainConfig
 from mad_gnn.ppo import make_trainer
 
-CURVE_METRICS = ("episode_return", "goal_reach_rate", "collisions_per_agent", "approx_kl")
 # learning_curve.png is redrawn at most this often (and at the end): a redraw costs 0.35-0.4 s
 PLOT_EVERY_S = 30.0
 
@@ -96,7 +97,18 @@ def metrics_rows(metrics: dict, num_seeds: int, wall_time: float, updates: Optio
     return rows
 
 
-def plot_learning_curve(rows: list[dict], path: pathlib.Path, title: str = "") -> None:
+def curve_metrics(config: TrainConfig) -> tuple[str, ...]:
+    """What a run's learning curve draws: the return, the system's ``curve_metrics`` (default every
+    episode metric it reports) and the approximate KL."""
+    system = config.network_system
+    own = system.curve_metrics
+    if own is None:
+        own = system.episode_metric_names(config.env)
+    return ("episode_return", *own, "approx_kl")
+
+
+def plot_learning_curve(rows: list[dict], path: pathlib.Path, title: str = "",
+                        metrics: tuple[str, ...] = ("episode_return", "approx_kl")) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -104,8 +116,7 @@ def plot_learning_curve(rows: list[dict], path: pathlib.Path, title: str = "") -
 
     if not rows:
         return
-    # the system's episode metrics are drawn where it reports them (navigation's goal reach and collisions)
-    keys = [k for k in CURVE_METRICS if k in rows[0]]
+    keys = [k for k in metrics if k in rows[0]]
     fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.4), squeeze=False)
     steps = sorted({r["env_steps"] for r in rows})
     for ax, key in zip(axes[0], keys):
@@ -227,6 +238,18 @@ class NonFiniteError(RuntimeError):
     """A seed's loss or parameters became NaN/inf; the run stopped before checkpointing that state."""
 
 
+def _one_writer(train):
+    """``train`` (``train_run``) holding its run directory's lock (``run_lock.hold``) for the whole
+    run, taken before anything in the directory is read or written; in a multi-process run, by
+    process 0 alone (every process of it is the same run)."""
+    @functools.wraps(train)
+    def holding(config, run_dir, *args, **kwargs):
+        with run_lock.hold(run_dir) if dist.is_primary() else contextlib.nullcontext():
+            return train(config, run_dir, *args, **kwargs)
+    return holding
+
+
+@_one_writer
 def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool = True,
               num_agents: Optional[np.ndarray] = None, log: Callable[[str], None] = print,
               stop_after_updates: Optional[int] = None, on_nonfinite: str = "stop",
@@ -250,6 +273,9 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
     processes the state is a global array, of which each process holds its devices' seeds, and
     every process returns all rows). A multi-process run whose processes disagree, or that loses
     one of them, raises ``distributed.DistributedError``.
+
+    One process at a time trains into ``run_dir``: another that holds it (``run_lock``) is named by
+    a ``run_lock.RunLockedError`` (a ``CheckpointError``), raised before anything is read or written.
     """
     run_dir = pathlib.Path(run_dir)
     if on_nonfinite not in ("stop", "continue"):
@@ -334,6 +360,7 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
     t_start = time.perf_counter() - (rows[-1].get("wall_time", 0.0) if rows else 0.0)
     u = start
     plotted = -np.inf
+    curves = curve_metrics(config) if primary else ()
     # One process writes each checkpoint while the next segment trains (a write is 0.6-0.9 s of
     # orbax's work, a 2-update segment at N = 5 4-5 s); several processes write in the foreground, so
     # that a lost peer fails the save that waits for it and no write is left open behind an error.
@@ -385,7 +412,8 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
                                 writer.add_scalar(k, v, r["env_steps"])
                 writer.flush()
             if primary and (u >= total or time.perf_counter() - plotted >= PLOT_EVERY_S):
-                plot_learning_curve(rows, run_dir / "learning_curve.png", title=f"{config.variant}, N={config.num_agents}")
+                plot_learning_curve(rows, run_dir / "learning_curve.png", title=f"{config.variant}, N={config.num_agents}",
+                                    metrics=curves)
                 plotted = time.perf_counter()
     bar.render(final=True)
     return state, rows
@@ -436,7 +464,7 @@ def extract_seed(run_dir, seed: int, out_dir, step: Optional[int] = None) -> pat
     ckpt.write_config(out_dir, config)
     ckpt.write_metrics(out_dir, rows)
     ckpt.save(out_dir, step, one, keep=1)
-    plot_learning_curve(rows, out_dir / "learning_curve.png",
+    plot_learning_curve(rows, out_dir / "learning_curve.png", metrics=curve_metrics(config),
                         title=f"{config.variant}, N={n}, seed {seed} of {run_dir.name}")
     return out_dir
 

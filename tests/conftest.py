@@ -82,7 +82,7 @@ COLD_SECONDS = {"test_ppo.py": 164, "test_policy.py": 121, "test_training.py": 9
                 "test_experiments_stability.py": 18, "test_paper_eval.py": 18,
                 "test_shipped_checkpoints.py": 16, "test_lru.py": 14, "test_power_grid_monotone.py": 13,
                 "test_xla.py": 11, "test_paper_report.py": 4, "test_flops.py": 3, "test_render.py": 2,
-                "test_layout.py": 1, "test_docs_commands.py": 1}
+                "test_layout.py": 1, "test_docs_commands.py": 1, "test_commands.py": 45, "test_run_lock.py": 26}
 GROUPS = {"test_policy.py": "policies", "test_networks.py": "policies", "test_stability.py": "policies"}
 
 

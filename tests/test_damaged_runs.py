@@ -5,7 +5,7 @@ whose latest checkpoint is damaged names the newest complete one, which ``--resu
 continues; a run killed inside a checkpoint's write resumes from the last complete one.
 
 One tiny run (2 updates, a checkpoint after each) is trained once for the module, through
-``experiments.commands.train``: a process SIGKILLed inside its write of checkpoint 2, then resumed in this
+``mad_gnn.cli.train``: a process SIGKILLed inside its write of checkpoint 2, then resumed in this
 one. The tests damage copies of it. The commands run in-process (``main(argv)``) except where a
 real process is the point: the kill, and orbax's shutdown noise."""
 import contextlib
@@ -25,7 +25,7 @@ import jax
 import numpy as np
 import pytest
 
-from experiments.commands import copy_run, evaluate, extract_seed, gif as gifs, train
+from mad_gnn.cli import copy_run, evaluate, extract_seed, gif as gifs, train
 from experiments.paper import robustness
 from mad_gnn import checkpoint as ckpt
 from mad_gnn.run import load_run
@@ -82,14 +82,14 @@ KILLED_IN_WRITE = textwrap.dedent("""
         return await finalize(self, *args, **kwargs)
 
     atomicity.AtomicRenameTemporaryPath.finalize = pause_before_the_commit_of_2
-    from experiments.commands import train
+    from mad_gnn.cli import train
     sys.exit(train.main(sys.argv[2:]))
 """)
 
 
 @pytest.fixture(scope="module")
 def killed(tmp_path_factory) -> tuple[pathlib.Path, pathlib.Path]:
-    """``python -m experiments.commands.train`` of the tiny run, SIGKILLed inside its write of checkpoint 2:
+    """``python -m mad_gnn.cli.train`` of the tiny run, SIGKILLed inside its write of checkpoint 2:
     (the run directory, checkpoint 2's temporary directory)."""
     runs = tmp_path_factory.mktemp("killed")
     marker = runs / "writing"
@@ -324,7 +324,7 @@ def test_a_run_killed_inside_a_checkpoint_write_resumes_from_the_last_complete_o
 
 
 def test_the_command_line_prints_one_line_and_no_shutdown_noise(tmp_path):
-    """``python -m experiments.commands.evaluate`` on a shipped policy whose largest data file is cut to 100
+    """``python -m mad_gnn.cli.evaluate`` on a shipped policy whose largest data file is cut to 100
     bytes: before, orbax's failed read left reads in flight that hit its closed event loop
     ("RuntimeError: Event loop is closed", printed as tracebacks at exit)."""
     run = tmp_path / SHIPPED.name
@@ -332,7 +332,7 @@ def test_the_command_line_prints_one_line_and_no_shutdown_noise(tmp_path):
     file = data_file(run, 625)
     cut(file, 100)
     before = digest(run)
-    done = subprocess.run([sys.executable, "-m", "experiments.commands.evaluate", "--run", str(run), "--n", "5", "--episodes", "2"],
+    done = subprocess.run([sys.executable, "-m", "mad_gnn.cli.evaluate", "--run", str(run), "--n", "5", "--episodes", "2"],
                           cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 2 and done.stdout == ""
     assert done.stderr == (f"error: checkpoint 625 of {run} is damaged: data file {file.relative_to(run).as_posix()} "

@@ -1,4 +1,4 @@
-"""Multi-process training, really run: two ``experiments.commands.train --distributed`` processes on this
+"""Multi-process training, really run: two ``mad_gnn.cli.train --distributed`` processes on this
 machine, joined by JAX's own runtime (``jax.distributed``, CPU collectives over gloo), each with 2
 virtual CPU devices, training the 4 seeds of the tests' tiny problem (tests/tiny.py).
 
@@ -48,12 +48,12 @@ def environment(devices: int, cache) -> dict:
 
 
 class Proc:
-    """One ``experiments.commands.train`` process, its output in files (pipes could fill and block it)."""
+    """One ``mad_gnn.cli.train`` process, its output in files (pipes could fill and block it)."""
 
     def __init__(self, tmp, label, args, devices=2, cwd=ROOT):
         self.out, self.err = tmp / f"{label}.out", tmp / f"{label}.err"
         with open(self.out, "w") as out, open(self.err, "w") as err:
-            self.p = subprocess.Popen([sys.executable, "-m", "experiments.commands.train", *args], cwd=cwd, stdout=out,
+            self.p = subprocess.Popen([sys.executable, "-m", "mad_gnn.cli.train", *args], cwd=cwd, stdout=out,
                                       stderr=err, env=environment(devices, tmp / "jax_cache"))
         self.t0 = time.monotonic()
 
@@ -191,7 +191,7 @@ def test_a_multi_process_launch_without_distributed_is_refused_before_it_writes(
                                                                                 flags, environ):
     """N copies of the command without --distributed would each train into the same run directory;
     the command line refuses at once, naming what it saw, and writes nothing."""
-    from experiments.commands import train
+    from mad_gnn.cli import train
 
     for name in ("JAX_NUM_PROCESSES", "JAX_PROCESS_ID", "SLURM_STEP_NUM_TASKS", "OMPI_COMM_WORLD_SIZE", "PMI_SIZE",
                  "JAX_COORDINATOR_ADDRESS"):

@@ -28,3 +28,9 @@ def test_page_code_runs(page, monkeypatch):
             exec(compile(code, f"{page.name}[block {i}]", "exec"), namespace)
         except Exception as e:
             raise AssertionError(f"{page.name}, code block {i} failed: {type(e).__name__}: {e}") from e
+
+
+def test_the_tutorials_system_is_its_example_file():
+    """The tutorial's first block is ``docs/examples/ring.py``, the file its command lines train."""
+    page = ROOT / "docs" / "bring_your_own_system.md"
+    assert blocks(page)[0] == (ROOT / "docs" / "examples" / "ring.py").read_text()

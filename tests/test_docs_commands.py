@@ -86,7 +86,7 @@ def check_parses(module: str, argv: list[str], monkeypatch) -> None:
         raise Parsed(original(self, args, namespace))
 
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", parse_and_stop)
-    main = importlib.import_module("experiments.commands.cli" if module == "mad_gnn" else module).main
+    main = importlib.import_module("mad_gnn.cli" if module == "mad_gnn" else module).main
     try:
         main(list(argv))
     except Parsed:

@@ -93,3 +93,117 @@ def test_reference_covers_collisions(reference_episodes):
     """The fixture's collision episodes really exercise the contact penalty."""
     penalised = [ep for ep in reference_episodes if (ep["agent_reward"] < -4).any()]
     assert len(penalised) >= 2
+
+
+# --------------------------------------------------------------------------------------------
+# mad_gnn.conformance refuses what the guarantee cannot hold for (the built-in systems pass it:
+# tests/test_system_protocol.py; the tutorial's ring: tests/test_docs.py)
+
+import dataclasses  # noqa: E402
+import pathlib  # noqa: E402
+import re  # noqa: E402
+import time  # noqa: E402
+
+from envs import registry  # noqa: E402
+from mad_gnn.config import TrainConfig  # noqa: E402
+from mad_gnn.conformance import check_base_controller, check_conformance, check_spec  # noqa: E402
+from mad_gnn.ppo import make_train  # noqa: E402
+
+SMALL = {"navigation": dict(max_agents=4, num_obstacles=2, episode_length=6),
+         "power_grid": dict(max_agents=5, episode_length=6, substeps=4)}
+
+
+@functools.lru_cache(maxsize=None)
+def tutorial():
+    """The tutorial's ``Ring`` and ``RingParams`` (docs/bring_your_own_system.md, its first code block)."""
+    page = pathlib.Path(__file__).resolve().parents[1] / "docs" / "bring_your_own_system.md"
+    namespace = {"__name__": "docs.bring_your_own_system"}
+    exec(re.search(r"^```python\n(.*?)^```", page.read_text(), re.M | re.S).group(1), namespace)
+    return namespace["Ring"], namespace["RingParams"]
+
+
+def flipped(base):
+    """``base`` with its base controller's sign flipped (``-u_base``): the plant is then unstable.
+    ``GraphObs.u_base`` stays the method's: negated here where the system fills it by a function of
+    its module (the built-in systems), left alone where it calls the method (the ring)."""
+    calls_method = base.__name__ == "Ring"
+
+    class Flipped(base):
+        name = f"flipped_{base.name}"
+
+        def base_controller(self, state, params):
+            return -super().base_controller(state, params)
+
+        def reset(self, key, params, num_agents):
+            obs, state = super().reset(key, params, num_agents)
+            return (obs if calls_method else obs.replace(u_base=-obs.u_base)), state
+
+        def step(self, key, state, action, params):
+            obs, *rest = super().step(key, state, action, params)
+            return (obs if calls_method else obs.replace(u_base=-obs.u_base), *rest)
+
+    return Flipped()
+
+
+def systems():
+    ring, ring_params = tutorial()
+    yield "ring", ring, ring_params()
+    for name, kw in SMALL.items():
+        system = registry.get(name)
+        yield name, type(system), system.default_params(**kw)
+
+
+@pytest.mark.parametrize("name", ["ring", *SMALL])
+def test_a_sign_flipped_base_controller_is_refused(name):
+    """Assumption 1: the base controller alone must bring the nominal plant's error state to 0; with
+    ``-u_base`` the plant is unstable and ``check_conformance`` refuses it, naming what fails."""
+    cls, params = next((c, p) for n, c, p in systems() if n == name)
+    good = check_base_controller(cls(), params, jax.random.PRNGKey(0), 4)
+    assert good < 0.05, good  # measured (worst of 8 starts): ring 2e-4, navigation 3e-6, power grid 7e-5
+    with pytest.raises(AssertionError, match=r"flipped_.*does not stabilise the nominal plant \(Assumption 1\).*"
+                                             r"(reached \d+(\.\d+)?(e\+\d+)? after T = \d+ steps|non-finite)"):
+        check_conformance(flipped(cls), params, sizes=(1, 4))
+
+
+def test_ieee39_base_controller_stabilises():
+    pg = registry.get("power_grid")
+    assert check_base_controller(pg, pg.default_params(instance="ieee39"), jax.random.PRNGKey(0), 10) < 0.05
+
+
+def test_a_diverging_base_controller_is_refused_not_passed():
+    """A loop that overflows to inf/nan fails the check (nan < 0.5 is false, but so is its negation)."""
+    ring, ring_params = tutorial()
+    with pytest.raises(AssertionError, match="non-finite"):
+        check_base_controller(flipped(ring), ring_params(), jax.random.PRNGKey(0), 4, horizon=4000)
+
+
+def test_a_reset_with_nonzero_padding_is_refused():
+    """The masks are checked on the reset observation too, not only after a step."""
+    ring, ring_params = tutorial()
+
+    class Leaky(ring):
+        def reset(self, key, params, num_agents):
+            obs, state = super().reset(key, params, num_agents)
+            return obs.replace(agent_obs=obs.agent_obs.at[-1].set(1.0)), state  # the last slot, padded below max
+
+    with pytest.raises(AssertionError, match=r"padded agents have nonzero agent_obs \(the reset observation, 1 of 6"):
+        check_conformance(Leaky(), ring_params(), sizes=(1, 6))
+
+
+def test_a_wrong_spec_is_refused_before_anything_compiles():
+    """``make_train`` checks the spec against the first observation (``jax.eval_shape``) before it
+    builds the networks: a clear ValueError instead of Flax's ``ScopeParamShapeError``."""
+    nav_cls = type(registry.get("navigation"))
+
+    class Wrong(nav_cls):
+        def spec(self, params):
+            return dataclasses.replace(super().spec(params), obs_dim=7)
+
+    params = EnvParams(max_agents=3, num_obstacles=1)
+    config = TrainConfig(env=params, num_agents=2, num_envs=4, num_minibatches=2, total_env_steps=4 * 25)
+    start = time.perf_counter()
+    with pytest.raises(ValueError, match=r"GraphObs.agent_obs has shape \(3, 6\), but system.spec\(params\) gives "
+                                         r"\(3, 7\) = \(max_agents, obs_dim\)"):
+        make_train(config, system=Wrong())
+    assert time.perf_counter() - start < 5  # traced, not compiled (the trainer compiles for 20 s or more)
+    check_spec(nav_cls(), params)  # the right spec passes

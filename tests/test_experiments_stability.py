@@ -11,7 +11,7 @@ from PIL import Image
 
 from envs.navigation import EnvParams
 from experiments.paper.fig_stability import stability_curves, stability_norms, summary, untrained
-from experiments.commands.gif import episode_states, write_episode_gif
+from mad_gnn.cli.gif import episode_states, write_episode_gif
 
 ENV10 = EnvParams(max_agents=10)
 NS = (1, 5, 10)

@@ -1,6 +1,6 @@
-"""The layout of ``experiments/`` holds: the user commands import no benchmark, probe or paper
-script, and no module of ``experiments``, ``mad_gnn`` or ``envs`` is in an import cycle (imports
-inside functions count: they run too)."""
+"""The layers hold: the library (its command line included) and the systems import no script of
+``experiments/``, the systems import nothing of the library, and no module of ``experiments``,
+``mad_gnn`` or ``envs`` is in an import cycle (imports inside functions count: they run too)."""
 import ast
 import pathlib
 
@@ -34,18 +34,10 @@ def _graph() -> dict[str, set[str]]:
     return {_module(p): _imports(p, modules) - {_module(p)} for p in files}
 
 
-def test_commands_import_no_benchmark_probe_or_paper_script():
-    graph = _graph()
-    bad = {m: sorted(d for d in deps if d.startswith(("experiments.benchmarks", "experiments.research",
-                                                       "experiments.paper")))
-           for m, deps in graph.items() if m.startswith("experiments.commands")}
-    assert not {m: d for m, d in bad.items() if d}, bad
-
-
 def test_the_library_and_the_systems_import_no_script():
     graph = _graph()
     bad = {m: sorted(d for d in deps if d.startswith("experiments"))
-           for m, deps in graph.items() if m.startswith(("mad_gnn", "envs")) and m != "mad_gnn.__main__"}
+           for m, deps in graph.items() if m.startswith(("mad_gnn", "envs"))}
     assert not {m: d for m, d in bad.items() if d}, bad
     # envs knows nothing of the library
     assert not {m: sorted(d) for m, d in graph.items() if m.startswith("envs") and any(x.startswith("mad_gnn") for x in d)}

@@ -5,7 +5,7 @@ import shutil
 import numpy as np
 import pytest
 
-from experiments.commands.evaluate import summarize_seeds
+from mad_gnn.evaluate import summarize_seeds
 from experiments.paper.report import PAPER_TABLE1, curve, smooth, tables
 
 SHIPPED_RUN = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "checkpoints" / "mad_gnn_n5"

@@ -17,7 +17,7 @@ import pytest
 from envs import power_grid as pg
 from experiments.paper import power_grid as R
 from mad_gnn.policy import PolicyConfig, make_policy
-from mad_gnn.rollout import rollout
+from mad_gnn.rollout import NO_POLICY, rollout
 
 N = 5
 # 50 steps of 0.1 s (4 RK4 substeps each): the base controller's error falls to ~1% of the initial
@@ -49,22 +49,24 @@ def ours_run():
 def test_droop_acts_u_base_and_lqr_is_the_envs_lqr():
     env = dataclasses.replace(ENV, episode_length=4)
     key = jax.random.PRNGKey(5)
+    lqr = R.REFERENCES["lqr"]
 
     @jax.jit
     def go(key):
-        traj, (obs0, s0) = rollout(R.SYSTEM, env, R.NoPolicy(), {}, key, 4, act=R.droop_act,
-                                   extra=lambda s, o: s)
-        gain = pg.lqr_gain(s0, env)
-        _, rec = R.lqr_act({"gain": gain}, (), obs0, key)
-        return traj, s0, rec.action, pg.lqr_action(s0, env, gain), R.reset_state(key, env, 4)
+        traj, (obs0, s0) = rollout(R.SYSTEM, env, NO_POLICY, {}, key, 4,
+                                   controller=lambda s: R.SYSTEM.base_controller(s, env), extra=lambda s, o: s)
+        gain = lqr.setup(None, s0, env)
+        return traj, s0, gain, pg.lqr_gain(s0, env), lqr.act(gain, s0, env), R.reset_state(key, env, 4)
 
-    traj, s0, lqr_u, lqr_ref, s_again = go(key)
+    traj, s0, gain, gain_ref, lqr_u, s_again = go(key)
     states = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b[:-1]]), s0, traj.extra)  # x_0 .. x_{T-1}
     u_base = jax.vmap(lambda s: pg.base_controller(s, env))(states)
     np.testing.assert_array_equal(traj.record.action, traj.obs.u_base)
     np.testing.assert_allclose(traj.record.action, u_base, rtol=1e-6, atol=1e-9)
     assert np.abs(u_base[:, :4]).max() > 0 and np.all(u_base[:, 4:] == 0)  # active buses act, the padded one not
-    np.testing.assert_allclose(lqr_u, lqr_ref, rtol=1e-5, atol=1e-8)  # lqr_act is pg.lqr_action
+    assert set(R.REFERENCES) == {"lqr", "monotone"} and R.REFERENCES["monotone"].fit is not None
+    np.testing.assert_allclose(gain, gain_ref, rtol=1e-6, atol=1e-9)  # the grid's lqr is pg.lqr_gain at the reset ...
+    np.testing.assert_allclose(lqr_u, pg.lqr_action(s0, env, gain_ref), rtol=1e-6, atol=1e-9)  # ... and lqr_action
     np.testing.assert_array_equal(s_again.delta, s0.delta)  # reset_state is rollout's start
 
 

@@ -311,7 +311,7 @@ def test_config_round_trips_through_json_and_flat_overrides():
         c.replace(**{"env.bogus": 1})
     # a policy field that depends on the variant, set together with it as flags are
     import argparse
-    from mad_gnn.cli import add_config_flags, config_from_args
+    from mad_gnn.cli.flags import add_config_flags, config_from_args
 
     ap = argparse.ArgumentParser()
     add_config_flags(ap)

@@ -10,7 +10,7 @@ import sys
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SWEEP = ROOT / "experiments" / "paper" / "sweep_cpu.sh"
 STUB = """#!/usr/bin/env bash
-# stands in for `python -m experiments.commands.train ...`: records the call, "trains" for a moment
+# stands in for `python -m mad_gnn.cli.train ...`: records the call, "trains" for a moment
 [ "$2" = "experiments.paper.runs" ] && exec "{python}" "$@"  # the sweep's bookkeeping runs for real
 name=""; prev=""
 for a in "$@"; do [ "$prev" = "--name" ] && name=$a; prev=$a; done

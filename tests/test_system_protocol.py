@@ -1,6 +1,8 @@
 """Every built-in network system passes the protocol's conformance checks, and the boundary refuses
 what does not (``envs.system``, ``mad_gnn.conformance``). The tutorial's system is checked by its
 own page (tests/test_docs.py)."""
+import pathlib
+
 import jax
 import pytest
 
@@ -66,3 +68,39 @@ def test_config_names_the_system_of_a_bad_env_field():
     assert config.env.max_agents == 12 and type(config.env).__name__ == "PowerGridParams"
     again = TrainConfig.from_dict(config.to_dict())
     assert again == config  # a saved run of either system reads back as it was
+
+
+def test_a_system_is_named_by_module_file_or_installed_entry_point(tmp_path, monkeypatch):
+    """``module:CLASS`` on the path, ``path/to/file.py:CLASS`` anywhere, and an entry point of the
+    group ``mad_gnn.systems`` of an installed distribution (a real ``*.dist-info`` on the path, as
+    pip writes it) all name the tutorial's ring; a file is recorded with its absolute path."""
+    ring = pathlib.Path(__file__).resolve().parents[1] / "docs" / "examples" / "ring.py"
+    (tmp_path / "ring_example_mod.py").write_text(ring.read_text())
+    info = tmp_path / "ring_example_pkg-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: ring-example-pkg\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text("[mad_gnn.systems]\nring_example = ring_example_mod:Ring\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert "ring_example" in registry.names()
+    for name in ("ring_example", "ring_example_mod:Ring", f"{ring}:Ring"):
+        system = registry.get(name)
+        assert system.name == "ring" and system.spec(system.default_params()).action_dim == 1
+    monkeypatch.chdir(ring.parent)
+    assert registry.canonical("ring.py:Ring") == f"{ring}:Ring"
+    from mad_gnn.config import TrainConfig
+
+    config = TrainConfig(system="ring_example_mod:Ring", num_agents=3)
+    assert TrainConfig.from_dict(config.to_dict()) == config  # what config.json holds loads again
+
+
+def test_a_system_that_cannot_be_loaded_is_named(tmp_path):
+    bad = tmp_path / "broken_system.py"
+    bad.write_text("raise RuntimeError('boom')\n")
+    with pytest.raises(ValueError, match=r"cannot import file .*broken_system.py.*RuntimeError: boom"):
+        registry.get(f"{bad}:Thing")
+    with pytest.raises(ValueError, match=r"cannot import module 'no_such_module_anywhere'"):
+        registry.get("no_such_module_anywhere:Thing")
+    with pytest.raises(ValueError, match=r"has no attribute 'Nope'"):
+        registry.get("envs.navigation:Nope")
+    with pytest.raises(ValueError, match="unknown system 'nowhere'.*module:CLASS"):
+        registry.get("nowhere")

@@ -2,7 +2,7 @@
 
 ``python -m experiments.benchmarks.host [--n 5] [--seeds 1] [--repeats 5]``
 
-- **import**: a fresh ``python -c "import experiments.commands.train"`` (what every command and
+- **import**: a fresh ``python -c "import mad_gnn.cli.train"`` (what every command and
   every subprocess of the tests pays before its first line runs);
 - **checkpoint**: one ``checkpoint.Saver.save`` of a fresh trainer state of ``--seeds`` seeds at N
   = ``--n``, written in the foreground (``background=False``, the whole write) and in the
@@ -29,7 +29,7 @@ from experiments.common import machine, print_table, write_json
 from mad_gnn import checkpoint as ckpt
 from mad_gnn.config import TrainConfig
 from mad_gnn.ppo import make_trainer
-from mad_gnn.run import CURVE_METRICS, plot_learning_curve
+from mad_gnn.run import curve_metrics, plot_learning_curve
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 
@@ -52,13 +52,14 @@ def main(argv=None):
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
 
-    imports = seconds(lambda _: subprocess.run([sys.executable, "-c", "import experiments.commands.train"], cwd=ROOT,
+    imports = seconds(lambda _: subprocess.run([sys.executable, "-c", "import mad_gnn.cli.train"], cwd=ROOT,
                                                check=True), args.repeats)
     trainer = make_trainer(TrainConfig(num_agents=args.n))
     state = jax.block_until_ready(jax.jit(jax.vmap(trainer.init))(
         jax.random.split(jax.random.PRNGKey(0), args.seeds), jnp.full((args.seeds,), args.n, jnp.int32)))
+    curves = curve_metrics(TrainConfig(num_agents=args.n))
     rows = [{"update": u, "seed": 0, "env_steps": 3200 * u, "wall_time": 2.0 * u,
-             **{k: float(np.sin(u)) for k in CURVE_METRICS}} for u in range(1, 81)]
+             **{k: float(np.sin(u)) for k in curves}} for u in range(1, 81)]
     with tempfile.TemporaryDirectory(prefix="mad_gnn_host_") as tmp:
         tmp = pathlib.Path(tmp)
         with ckpt.Saver(tmp / "fg", keep=1, background=False) as fg:
@@ -70,10 +71,10 @@ def main(argv=None):
                 bg.save(i + 1, state)
                 background.append(time.perf_counter() - t0)
                 time.sleep(2.0)  # a segment training while the write goes on
-        plot_learning_curve(rows, tmp / "warm.png")  # pyplot's import, once per process
-        plots = seconds(lambda _: plot_learning_curve(rows, tmp / "lc.png", title="x"), args.repeats)
+        plot_learning_curve(rows, tmp / "warm.png", metrics=curves)  # pyplot's import, once per process
+        plots = seconds(lambda _: plot_learning_curve(rows, tmp / "lc.png", title="x", metrics=curves), args.repeats)
     state_mb = sum(x.nbytes for x in jax.tree.leaves(state)) / 1e6
-    table = [{"what": "import experiments.commands.train (fresh process)", "s": float(np.median(imports))},
+    table = [{"what": "import mad_gnn.cli.train (fresh process)", "s": float(np.median(imports))},
              {"what": f"checkpoint of {state_mb:.2f} MB, foreground (the whole write)", "s": float(np.median(foreground))},
              {"what": "checkpoint, background (what the loop waits for)", "s": float(np.median(background))},
              {"what": "learning_curve.png redraw, 80 updates", "s": float(np.median(plots))}]

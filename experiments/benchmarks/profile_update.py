@@ -24,7 +24,7 @@ import optax
 from experiments.benchmarks import compile_cold
 from experiments.benchmarks.timing import time_median
 from experiments.common import machine, print_table, write_json
-from mad_gnn.cli import add_config_flags, config_overrides
+from mad_gnn.cli.flags import add_config_flags, config_overrides
 from mad_gnn.config import TrainConfig
 from mad_gnn.policy import reset_carry
 from mad_gnn.ppo import _optimizer, make_trainer

@@ -31,7 +31,7 @@ import time
 import jax
 
 from experiments.common import RESULTS, machine, run_label
-from experiments.commands.evaluate import summarize_seeds
+from mad_gnn.evaluate import summarize_seeds
 from experiments.paper.runs import SHIPPED, VARIANTS, has_checkpoint, resolve, run_name
 from mad_gnn.run import load_run
 from mad_gnn.evaluate import evaluate

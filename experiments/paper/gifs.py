@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from experiments.commands import gif
+from mad_gnn.cli import gif
 from experiments.paper.runs import resolve
 
 

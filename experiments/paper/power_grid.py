@@ -20,13 +20,15 @@ every training seed of it in one vmapped program.
 * **A baseline from the power-systems literature**: the monotone per-bus controller of Cui, Shi,
   Zhang and Low (2022, "Reinforcement learning for optimal primary frequency control: a Lyapunov
   approach"), ``u_i = phi(u_base,i)`` with ``phi`` a stacked-ReLU function that is increasing and
-  zero at zero (``monotone_phi``), so ``u_i = -g(omega_i)`` with ``g`` increasing through the origin:
+  zero at zero (``envs.monotone.phi``), so ``u_i = -g(omega_i)`` with ``g`` increasing through the origin:
   stable by their Lyapunov argument for any parameters. One ``phi`` shared by every bus (so it
   transfers to any N), trained as they train it, by gradient descent through the swing dynamics,
-  on the run's training grids (``train_monotone``; about a minute).
+  on the run's training grids (``train_monotone``, ``envs.monotone.fit``: the grid's reference
+  controller ``monotone``; about a minute).
 * **Comparison** (Table-1 style): ours, no-stability, the droop base controller alone
-  (``u = u_base``), the monotone controller and the centralized LQR of the linearised grid (``envs.power_grid.lqr_gain``,
-  solved per episode for that episode's grid; it reads every bus's state) on synthetic grids at
+  (``u = u_base``), the monotone controller and the centralized LQR of the linearised grid (the grid's reference
+  controller ``lqr``, ``envs.power_grid.lqr_gain`` solved per episode for that episode's grid; it
+  reads every bus's state) on synthetic grids at
   each of ``--sizes`` (``--episodes`` episodes up to N = 50, ``--episodes-large`` above) and on
   the ieee39 instance (10 generators, ``--episodes``). Deterministic actions (``y = mu``), the
   disturbance on, evaluation seed 1234: the same episodes (grids, starts, disturbances) for every
@@ -63,9 +65,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs import monotone
 from envs import power_grid as pg
-from mad_gnn.policy import ActionRecord
-from mad_gnn.rollout import rollout
+from mad_gnn.rollout import NO_POLICY, rollout
 
 SYSTEM = pg.PowerGrid()
 VARIANTS = ("mad_gnn", "no_stability")
@@ -83,107 +85,23 @@ FAULT_N = 10
 
 
 # --------------------------------------------------------------------------------------------
-# controllers without a policy: act functions for mad_gnn.rollout
+# the reference controllers: the droop base controller alone, and the grid's own (envs.power_grid:
+# PowerGrid.reference_controllers) "lqr" and "monotone" (Cui et al.'s, envs.monotone)
 
-
-class NoPolicy:
-    """What ``rollout`` needs of a policy when ``act`` replaces it: an (empty) recurrent carry."""
-
-    @staticmethod
-    def initial_carry(batch_shape=(), num_agents=None):
-        return ()
-
-
-def _record(action, u_base) -> ActionRecord:
-    z1 = jnp.zeros(action.shape[:1], action.dtype)
-    z = jnp.zeros_like(action)
-    return ActionRecord(action=action, log_prob=z1, u_base=u_base, magnitude=z1, direction=z, entropy=z1,
-                        mean=z, noise=z)
-
-
-def droop_act(params, carry, obs, key):
-    """The base controller alone: ``u = u_base`` (droop, ``-k_i omega_i``)."""
-    u = jnp.where(obs.agent_mask[:, None], obs.u_base, 0.0)
-    return carry, _record(u, u)
-
-
-def lqr_act(params, carry, obs, key):
-    """``u = -K e`` with ``params["gain"]`` of ``pg.lqr_gain``: ``e = obs.nodes[:, :2]``, each bus's
-    angle error about the model's equilibrium and centre of inertia and its frequency, exactly the
-    ``e`` of ``pg.lqr_action`` (the LQR reads the whole grid's state)."""
-    e = jnp.where(obs.agent_mask[:, None], obs.nodes[:, :2], 0.0)
-    u = -jnp.einsum("ijk,jk->i", params["gain"], e)[:, None]
-    return carry, _record(jnp.where(obs.agent_mask[:, None], u, 0.0), obs.u_base)
-
-
-# the monotone per-bus controller (Cui et al. 2022): phi(z) = sum_k s+_k relu(z - b+_k) - sum_k s-_k relu(-z - b-_k)
-MONOTONE_UNITS = 8  # ReLUs per side
-MONOTONE_STEPS, MONOTONE_BATCH, MONOTONE_LR, MONOTONE_SEED = 200, 32, 0.02, 0
-
-
-def _softplus_inv(y):
-    return float(np.log(np.expm1(y)))
-
-
-def monotone_init(units: int = MONOTONE_UNITS) -> dict:
-    """Parameters of ``monotone_phi`` that start as droop (``phi(z) = z``): the first slope of each
-    side 1, the others 1e-3, thresholds 0.05 apart (``u_base`` is of order 0.1 on these grids)."""
-    slope = jnp.full((2, units), _softplus_inv(1e-3)).at[:, 0].set(_softplus_inv(1.0))
-    return {"slope": slope, "gap": jnp.full((2, units - 1), _softplus_inv(0.05))}
-
-
-def monotone_shape(params) -> tuple[jax.Array, jax.Array]:
-    """``(slopes (2, K) >= 0, thresholds (2, K) >= 0, the first 0)`` of both sides."""
-    slopes = jax.nn.softplus(params["slope"])
-    gaps = jnp.cumsum(jax.nn.softplus(params["gap"]), axis=-1)
-    return slopes, jnp.concatenate([jnp.zeros_like(gaps[:, :1]), gaps], axis=-1)
-
-
-def monotone_phi(params, z):
-    """Cui et al.'s stacked ReLU: increasing in ``z`` (every slope ``softplus(.) >= 0``), ``phi(0) = 0``
-    (every threshold >= 0), odd-shaped but with its own slopes on each side."""
-    s, b = monotone_shape(params)
-    return ((s[0] * jax.nn.relu(z[..., None] - b[0])).sum(-1)
-            - (s[1] * jax.nn.relu(-z[..., None] - b[1])).sum(-1))
-
-
-def monotone_act(params, carry, obs, key):
-    """``u_i = phi(u_base,i) = phi(-k_i omega_i)``: each bus reads its own frequency only."""
-    u = jnp.where(obs.agent_mask[:, None], monotone_phi(params, obs.u_base), 0.0)
-    return carry, _record(u, obs.u_base)
+REFERENCES = SYSTEM.reference_controllers()
+MONOTONE_STEPS, MONOTONE_BATCH, MONOTONE_LR, MONOTONE_SEED = monotone.STEPS, monotone.BATCH, monotone.LR, 0
 
 
 def train_monotone(base_env, n: int = FAULT_N, steps: int = MONOTONE_STEPS, batch: int = MONOTONE_BATCH,
                    lr: float = MONOTONE_LR, seed: int = MONOTONE_SEED, log=print) -> tuple[dict, list[float]]:
-    """Fit ``monotone_phi`` by Adam on the mean team cost of ``batch`` episodes per step, its gradient
-    taken through the swing dynamics (deterministic episodes of the run's training grids at ``n``
-    buses, fresh ones every step, from a key apart from the evaluation's). Returns the parameters and
-    the cost of each step's batch."""
-    import optax
-
-    env = scenario(base_env, n)
-
-    def cost(p, keys):
-        def one(k):
-            traj, _ = rollout(SYSTEM, env, NoPolicy(), p, k, n, deterministic=True, act=monotone_act)
-            return -traj.team_reward.sum()
-        return jax.vmap(one)(keys).mean()
-
-    opt = optax.adam(lr)
-
-    @jax.jit
-    def update(p, state, key):
-        c, g = jax.value_and_grad(cost)(p, jax.random.split(key, batch))
-        change, state = opt.update(g, state)
-        return optax.apply_updates(p, change), state, c
-
-    p = monotone_init()
-    state, costs = opt.init(p), []
-    for key in jax.random.split(jax.random.PRNGKey(seed), steps):
-        p, state, c = update(p, state, key)
-        costs.append(float(c))
+    """Fit ``envs.monotone.phi`` by Adam on the mean team cost of ``batch`` episodes per step, its
+    gradient taken through the swing dynamics (``envs.monotone.fit``: deterministic episodes of the
+    run's training grids at ``n`` buses, fresh ones every step, from a key apart from the
+    evaluation's). Returns the parameters and the cost of each step's batch."""
+    p, costs = monotone.fit(SYSTEM, jax.random.PRNGKey(seed), scenario(base_env, n), n, steps=steps, batch=batch,
+                            lr=lr)
     log(f"  monotone controller: batch cost {costs[0]:.3f} -> {costs[-1]:.3f} in {steps} steps")
-    return jax.device_get(p), costs
+    return p, costs
 
 
 def reset_state(key, env, num_agents):
@@ -208,24 +126,25 @@ def make_episode(controller: str = "policy", policy=None) -> Callable:
     ``mean_abs_control``), ``initial_error_norm`` (at the reset), ``error_ratio`` (final/initial)
     and ``wrapped_ratio`` (the same with the final angles taken modulo 2 pi, ``wrapped_norm``).
 
-    ``controller``: ``"policy"`` (``policy`` acts deterministically on ``params``), ``"droop"``,
-    ``"monotone"`` (``monotone_act`` on ``params``) or ``"lqr"`` (the gain solved for the episode's
-    own grid at its reset; ``params`` unused). The key fixes the grid, start and disturbance,
-    whatever acts."""
-    if controller not in ("policy", "droop", "monotone", "lqr"):
-        raise ValueError(f"controller must be policy, droop, monotone or lqr, got {controller!r}")
+    ``controller``: ``"policy"`` (``policy`` acts deterministically on ``params``), ``"droop"`` (the
+    base controller alone, ``u = u_base``), or a reference controller of the grid
+    (``PowerGrid.reference_controllers``): ``"monotone"`` (``params`` its fitted ``phi``) or ``"lqr"``
+    (the gain solved for the episode's own grid at its reset; ``params`` unused). The key fixes the
+    grid, start and disturbance, whatever acts."""
+    if controller not in ("policy", "droop", *REFERENCES):
+        raise ValueError(f"controller must be policy, droop, {', '.join(REFERENCES)}, got {controller!r}")
     if controller == "policy" and policy is None:
         raise ValueError("controller 'policy' needs the policy")
 
     def episode(env, params, key, n):
-        act, p, pol = None, params, policy
+        pol, p, act = policy, params, None
         if controller == "droop":
-            act, p, pol = droop_act, {}, NoPolicy()
-        elif controller == "monotone":
-            act, pol = monotone_act, NoPolicy()
-        elif controller == "lqr":
-            act, p, pol = lqr_act, {"gain": pg.lqr_gain(reset_state(key, env, n), env)}, NoPolicy()
-        traj, (_, start) = rollout(SYSTEM, env, pol, p, key, n, deterministic=True, act=act,
+            pol, p, act = NO_POLICY, {}, lambda s: SYSTEM.base_controller(s, env)
+        elif controller != "policy":
+            ref = REFERENCES[controller]
+            ctrl = params if ref.setup is None else ref.setup(params, reset_state(key, env, n), env)
+            pol, p, act = NO_POLICY, {}, lambda s: ref.act(ctrl, s, env)
+        traj, (_, start) = rollout(SYSTEM, env, pol, p, key, n, deterministic=True, controller=act,
                                    extra=lambda s, o: SYSTEM.error_state(s, env))
         e0 = jnp.linalg.norm(SYSTEM.error_state(start, env))
         out = {"team_return": traj.team_reward.sum(), **SYSTEM.episode_metrics(traj.info, n),
@@ -625,7 +544,7 @@ def main(argv=None) -> int:
     if args.monotone_steps > 0:
         mono, costs = train_monotone(base_env, n=runs["mad_gnn"]["train_n"], steps=args.monotone_steps,
                                      log=lambda s: print(s, flush=True))
-        slopes, thresholds = monotone_shape(mono)
+        slopes, thresholds = monotone.shape(mono)
         mono_info = {"steps": args.monotone_steps, "batch": MONOTONE_BATCH, "lr": MONOTONE_LR,
                      "n": runs["mad_gnn"]["train_n"], "costs": [round(c, 5) for c in costs],
                      "slopes": np.asarray(slopes).tolist(), "thresholds": np.asarray(thresholds).tolist(),

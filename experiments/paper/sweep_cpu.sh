@@ -38,7 +38,7 @@ train() {  # one variant's run: started, resumed, or skipped if another process 
   fi
   local resume
   resume=$([ -d "$RUNS_DIR/$name/checkpoints" ] && echo --resume || true)
-  JAX_PLATFORMS=${JAX_PLATFORMS:-cpu} $PY -m experiments.commands.train --n 5 --seeds 5 --variant "$1" --name "$name" --runs-dir "$RUNS_DIR" \
+  JAX_PLATFORMS=${JAX_PLATFORMS:-cpu} $PY -m mad_gnn.cli.train --n 5 --seeds 5 --variant "$1" --name "$name" --runs-dir "$RUNS_DIR" \
     --num-envs "$ENVS" --update-epochs "$EPOCHS" --num-minibatches "$MINIBATCHES" --total-env-steps "$STEPS" --checkpoint-every 5 --no-progress --on-nonfinite continue $resume
 }
 

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mad_gnn.cli import add_config_flags, config_overrides
+from mad_gnn.cli.flags import add_config_flags, config_overrides
 from mad_gnn.run import load_run
 from mad_gnn.config import TrainConfig
 from mad_gnn.ppo import ValueNorm, explained_variance, gae, make_trainer, masked_mean

@@ -25,7 +25,7 @@ import numpy as np
 
 import envs.navigation as nav
 from experiments.common import write_json
-from mad_gnn.cli import add_config_flags, config_overrides
+from mad_gnn.cli.flags import add_config_flags, config_overrides
 from mad_gnn.run import load_run
 from mad_gnn.config import TrainConfig
 from mad_gnn.evaluate import actor_config

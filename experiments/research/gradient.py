@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.common import write_json
-from mad_gnn.cli import add_config_flags, config_overrides
+from mad_gnn.cli.flags import add_config_flags, config_overrides
 from mad_gnn.config import TrainConfig
 from mad_gnn.evaluate import make_rollout
 from mad_gnn.ppo import make_trainer

@@ -11,10 +11,12 @@ from __future__ import annotations
 import argparse
 import sys
 
+from mad_gnn.cli import prepare
 from mad_gnn.run import extract_seed
 
 
 def main(argv=None):
+    prepare()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", required=True, help="the multi-seed run directory")
     ap.add_argument("--seed", type=int, default=0, help="which of its seeds (default 0)")

@@ -30,32 +30,49 @@ def _parser_for(tp):
     return str
 
 
-def add_config_flags(parser: argparse.ArgumentParser) -> None:
-    """A ``--flag`` for every field of ``TrainConfig``; the ``--env.*`` flags of every built-in
-    system (a flag that is not a field of the chosen ``--system``'s parameters is refused by name).
+def add_config_flags(parser: argparse.ArgumentParser, systems=()) -> None:
+    """A ``--flag`` for every field of ``TrainConfig``; the ``--env.*`` flags of every system known
+    by name (``envs.registry.names``) and of ``systems`` (e.g. the ``module:CLASS`` of a command
+    line's ``--system``, or a run's recorded system, whose loading errors are raised); a flag that
+    is not a field of the chosen system's parameters is refused by name when the config is built.
     A flag the parser already has (a command's own ``--seed``) is left to the command."""
     group = parser.add_argument_group("config fields (see mad_gnn/config.py, mad_gnn/policy.py and the "
                                       "system's parameters in envs/)")
-    seen = {}
-    for system in registry.names():
+    defaults = TrainConfig().to_flat()
+    seen = {name: (tp, [repr(defaults[name])]) for name, tp in field_types("navigation").items()
+            if not name.startswith("env.")}
+    asked = [s for s in systems if s]
+    for system in [*registry.names(), *asked]:
         try:
-            types = field_types(system)
-            defaults = TrainConfig(system=system).to_flat()
-        except (ImportError, ValueError):  # a registered system that cannot be built here
+            env_types = {k: v for k, v in field_types(system).items() if k.startswith("env.")}
+            env = registry.get(system).default_params()
+        except (ImportError, ValueError, TypeError):  # a known system that cannot be built here
+            if system in asked:
+                raise
             continue
-        for name, tp in types.items():
+        label = registry.get(system).name or system
+        for name, tp in env_types.items():
+            value = f"{label} {getattr(env, name[4:])!r}"
             if name in seen:
-                seen[name][2].append(f"{system} {defaults[name]!r}")
+                if value not in seen[name][1]:
+                    seen[name][1].append(value)
                 continue
-            where = f"{system} " if name.startswith("env.") else ""
-            seen[name] = (tp, name, [f"{where}{defaults[name]!r}"])
+            seen[name] = (tp, [value])
     taken = set(parser._option_string_actions)  # a command's own flag (e.g. its --seed) keeps its meaning
-    for name, (tp, _, defaults) in seen.items():
+    for name, (tp, values) in seen.items():
         flag = "--" + name.replace("_", "-")
         if flag in taken:
             continue
         group.add_argument(flag, dest="cfg:" + name, type=_parser_for(tp), default=None, metavar=type_name(tp),
-                           help="default " + ", ".join(defaults))
+                           help="default " + ", ".join(values))
+
+
+def system_arg(argv) -> str | None:
+    """The value of ``--system`` in a command line, read before its parser is built (the flags of a
+    ``module:CLASS`` system are known only once it is loaded)."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--system", default=None)
+    return pre.parse_known_args(argv)[0].system
 
 
 def type_name(tp) -> str:

@@ -1,5 +1,11 @@
 """Train a policy: ``mad-gnn train --n 5 --seeds 3 [--variant no_stability] [--lr 3e-4 ...]``.
 
+``--system`` names the network system: ``navigation`` (default), ``power_grid``, an installed
+package's entry point of the group ``mad_gnn.systems``, or a system of your own as
+``module:CLASS`` (an importable module) or ``path/to/file.py:CLASS``; its ``--env.*`` flags are
+its parameters' fields. The run directory records the system, so ``evaluate``, ``gif``,
+``extract-seed``, ``copy-run`` and ``--resume`` load it again.
+
 Writes ``runs/<name>/``: config.json, metrics.jsonl, checkpoints/, learning_curve.png (and
 tensorboard/ if tensorboardX is installed). ``--resume`` continues a killed run from its last
 checkpoint. Every field of ``TrainConfig`` (and of its ``env.`` and ``policy.`` parts) is a flag.
@@ -20,16 +26,19 @@ on a cluster".
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import pathlib
 import sys
 import time
 import traceback
 
 import jax
 
-from mad_gnn.checkpoint import CheckpointError, read_config
 from mad_gnn import distributed as dist
-from mad_gnn.cli import add_config_flags, config_from_args
+from mad_gnn.checkpoint import CheckpointError, read_config
+from mad_gnn.cli import prepare
+from mad_gnn.cli.flags import add_config_flags, config_from_args, system_arg
 from mad_gnn.config import TrainConfig
 from mad_gnn.run import NonFiniteError, train_run
 
@@ -49,7 +58,29 @@ def build_config(args) -> TrainConfig:
     return config_from_args(args, base)
 
 
+def run_name(config: TrainConfig) -> str:
+    """``<system prefix><variant>_n<N>_s<seeds>``; the prefix is the system's (``NetworkSystem.run_prefix``)."""
+    return f"{config.network_system.run_prefix()}{config.variant}_n{config.num_agents}_s{config.num_seeds}"
+
+
+def recorded_system(argv) -> str | None:
+    """The system of the run a ``--resume`` command line continues, if its config.json is there."""
+    pre = argparse.ArgumentParser(add_help=False)
+    for flag in ("--name", "--runs-dir", "--resume-from"):
+        pre.add_argument(flag, default=None)
+    pre.add_argument("--resume", action="store_true")
+    known = pre.parse_known_args(argv)[0]
+    if not (known.resume or known.resume_from) or not known.name:
+        return None
+    try:
+        return json.loads((pathlib.Path(known.runs_dir or "runs") / known.name / "config.json").read_text())["system"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None  # no run yet, or a damaged one: the resume itself reports it
+
+
 def main(argv=None):
+    prepare()
+    argv = list(sys.argv[1:] if argv is None else argv)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=None, help="team size to train on (sets num_agents and env.max_agents)")
     ap.add_argument("--seeds", type=int, default=None, help="number of seeds, vmapped in one program")
@@ -75,13 +106,16 @@ def main(argv=None):
                        help="seconds to wait for every process to connect (default 300)")
     group.add_argument("--heartbeat-timeout", type=int, default=100, metavar="S",
                        help="seconds without a heartbeat after which a process counts as dead (default 100)")
-    add_config_flags(ap)
+    try:
+        add_config_flags(ap, systems=[s for s in (system_arg(argv), recorded_system(argv)) if s])
+    except (ValueError, TypeError) as e:  # a system of the user's that cannot be loaded
+        print(f"error: --system: {e}", file=sys.stderr)
+        return 2
     args = ap.parse_args(argv)
     resume = args.resume or args.resume_from is not None
     try:
         config = build_config(args)
-        prefix = "" if config.system == "navigation" else f"{config.system}_"
-        name = args.name or f"{prefix}{config.variant}_n{config.num_agents}_s{config.num_seeds}"
+        name = args.name or run_name(config)
         run_dir = f"{args.runs_dir}/{name}"
         if resume and os.path.exists(f"{run_dir}/config.json"):  # else --resume starts the run
             # resume keeps the saved config, with this command line's flags on top

@@ -14,10 +14,12 @@ from __future__ import annotations
 import argparse
 import sys
 
+from mad_gnn.cli import prepare
 from mad_gnn.run import copy_run
 
 
 def main(argv=None) -> int:
+    prepare()
     ap = argparse.ArgumentParser(prog="mad-gnn copy-run", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run", help="the run directory to copy")
