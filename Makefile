@@ -14,10 +14,11 @@ RUN_DIR ?= runs/mad_gnn_n5_s1
 EVAL_N ?= 5 7 10 20 50
 EPISODES ?= 100
 
-.PHONY: help venv test test-slow train sweep evaluate bench-env bench-train bench-eval profile-update bench-startup clean
+.PHONY: help venv test lint format test-slow train sweep evaluate bench-env bench-train bench-eval profile-update bench-startup clean
 
 help:
-	@echo "make test          create .venv if needed, install, run the test suite on the CPU"
+	@echo "make test          create .venv if needed, install, lint (ruff), run the test suite on the CPU"
+	@echo "make lint | format ruff's checks | ruff format and its fixes"
 	@echo "make train N=5     train the MAD-GNN policy (SYSTEM=power_grid, SEEDS=, ARGS='--key value ...')"
 	@echo "make sweep N=5     the 4 variants x 5 seeds of the training-curve figure"
 	@echo "make evaluate RUN_DIR=runs/<name>   evaluate a run at N = EVAL_N (default 5 7 10 20 50)"
@@ -48,8 +49,17 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
-test: $(STAMP)
+test: $(STAMP) lint
 	JAX_PLATFORMS=cpu $(BIN)/python -m pytest
+
+# ruff, configured in pyproject.toml: the linter and the formatter's check (`make format` applies it)
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: $(STAMP)
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
 
 test-slow: $(STAMP)
 	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -m slow

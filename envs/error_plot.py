@@ -1,12 +1,12 @@
 """The picture any network system has: the norm of each agent's error state over an episode
 (``NetworkSystem.error_state``), drawn as it goes (matplotlib, headless)."""
+
 from __future__ import annotations
 
 import numpy as np
 
 
-def plot_errors(errors: np.ndarray, num_agents: int, path: str, dt: float = 1.0, title: str = "",
-                fps: int = 8) -> str:
+def plot_errors(errors: np.ndarray, num_agents: int, path: str, dt: float = 1.0, title: str = "", fps: int = 8) -> str:
     """``errors (T + 1, A, n)``, t = 0 first: ``||e_i(t)||`` of the first ``num_agents`` agents on a
     log scale, animated into ``path`` where it ends in ``.gif``, else saved as a figure."""
     import matplotlib

@@ -12,6 +12,7 @@ its gradient taken through the dynamics (``NetworkSystem.step`` in a ``lax.scan`
 of ``mad_gnn.rollout.rollout``, so its episodes are that function's for the same key. The power
 grid offers it as its reference controller ``monotone`` (``PowerGrid.reference_controllers``).
 """
+
 from __future__ import annotations
 
 import jax
@@ -46,8 +47,7 @@ def phi(params, z):
     increasing in ``z`` (every slope ``softplus(.) >= 0``), ``phi(0) = 0`` (every threshold >= 0),
     odd-shaped but with its own slopes on each side."""
     s, b = shape(params)
-    return ((s[0] * jax.nn.relu(z[..., None] - b[0])).sum(-1)
-            - (s[1] * jax.nn.relu(-z[..., None] - b[1])).sum(-1))
+    return (s[0] * jax.nn.relu(z[..., None] - b[0])).sum(-1) - (s[1] * jax.nn.relu(-z[..., None] - b[1])).sum(-1)
 
 
 def act(system, params, state, env_params) -> jax.Array:
@@ -72,11 +72,13 @@ def episode_cost(system, params, key: jax.Array, env_params, num_agents) -> jax.
     return -team_reward.sum()
 
 
-def fit(system, key: jax.Array, env_params, num_agents, steps: int = STEPS, batch: int = BATCH,
-        lr: float = LR) -> tuple[dict, list[float]]:
+def fit(
+    system, key: jax.Array, env_params, num_agents, steps: int = STEPS, batch: int = BATCH, lr: float = LR
+) -> tuple[dict, list[float]]:
     """``(params, costs)``: ``phi`` fitted by Adam from ``init()`` on the mean ``episode_cost`` of
     ``batch`` episodes per step (step s's episodes from ``split(split(key, steps)[s], batch)``, fresh
     ones every step), and the mean cost of each step's batch. On the host; one jit."""
+
     def cost(p, keys):
         return jax.vmap(lambda k: episode_cost(system, p, k, env_params, num_agents))(keys).mean()
 

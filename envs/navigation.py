@@ -17,8 +17,7 @@ Graph form (``envs.system.GraphObs``). The GNNs of ``mad_gnn`` consume the *dens
 ``nodes[j] - frame[i]`` with ``frame = [v_i, p_i, p_i]``: the sender in the receiver's frame,
 ``[v_j - v_i, p_j - p_i, g_j - p_i]``; for an agent receiver exactly its ego graph
 (``GraphObs.ego_nodes``, the reference's ``node_obs``). Dense masked attention over <= ~100
-nodes is far faster on CPU and GPU than edge-list segment ops; ``to_graphs_tuple`` gives the
-equivalent padded ``jraph.GraphsTuple`` for library users.
+nodes is far faster on CPU and GPU than edge-list segment ops.
 
 API (gymnax order, observation first): ``obs, state = reset(key, params, num_agents)``,
 ``obs, state, rewards, done, info = step(key, state, action, params)``; ``Navigation()`` is the
@@ -33,19 +32,30 @@ Order of operations in ``step`` (matching the original numpy implementation):
 Communication faults (``EnvParams.comm_radius``, ``link_drop_prob``) act on the graph the policy
 sees (``GraphObs.adj``), never on the physics: the paper's support matrix ``S_c`` changes
 (Theorem 2's ``Delta S``), the plant does not. Dropped links are drawn from a key derived from
-the key ``reset``/``step`` receive (``link_key``), so the functions stay pure.
+the key ``reset``/``step`` receive (``link_key``, ``envs.links``), so the functions stay pure.
 """
+
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs.system import GraphObs, NetworkSystem, SystemSpec, check_field, is_concrete as _is_concrete
+# dropped_links and link_key: also this module's API (nav.dropped_links)
+from envs.links import drop_links, dropped_links, graph_key, link_key  # noqa: F401
+from envs.system import (
+    GraphObs,
+    NetworkSystem,
+    SystemSpec,
+    check_field,
+    check_num_agents,
+    need,
+    safe_sqrt,
+)
+from envs.system import is_concrete as _is_concrete
 
 AGENT, GOAL, OBSTACLE = 0, 1, 2
 NUM_TYPES = 3
@@ -53,7 +63,7 @@ ACTION_DIM = 2  # a force direction in the plane
 OBS_DIM = 6  # [v, p, g - p]
 NODE_DIM = 6  # [v, p, g] of every entity (its type is GraphObs.node_type)
 EDGE_DIM = 1  # the distance
-DIST_DIM = 4  # [p - g, v]
+DISTURBANCE_DIM = 4  # [p - g, v]
 
 
 def _static(default):
@@ -109,35 +119,56 @@ class EnvParams:
     nominal_sensitivity: float | None = None
 
     def __post_init__(self):
-        def need(cond, name, what):
-            if not cond:
-                raise ValueError(f"EnvParams.{name} {what}, got {getattr(self, name)!r}")
-
         for name in ("max_agents", "num_obstacles", "episode_length", "placement_candidates"):
-            need(isinstance(getattr(self, name), (int, np.integer)) and not isinstance(getattr(self, name), bool),
-                 name, "must be an int")
-        need(self.max_agents >= 1, "max_agents", "must be >= 1")
-        need(self.num_obstacles >= 0, "num_obstacles", "must be >= 0")
-        need(self.episode_length >= 1, "episode_length", "must be >= 1")
-        need(self.placement_candidates >= 1, "placement_candidates", "must be >= 1")
-        need(isinstance(self.link_drop_symmetric, (bool, np.bool_)), "link_drop_symmetric", "must be a bool")
+            need(
+                self,
+                isinstance(getattr(self, name), (int, np.integer)) and not isinstance(getattr(self, name), bool),
+                name,
+                "must be an int",
+            )
+        need(self, self.max_agents >= 1, "max_agents", "must be >= 1")
+        need(self, self.num_obstacles >= 0, "num_obstacles", "must be >= 0")
+        need(self, self.episode_length >= 1, "episode_length", "must be >= 1")
+        need(self, self.placement_candidates >= 1, "placement_candidates", "must be >= 1")
+        need(self, isinstance(self.link_drop_symmetric, (bool, np.bool_)), "link_drop_symmetric", "must be a bool")
         # the leaves are checked where they are concrete (a vmapped sweep checks its values when made)
-        positive = ("world_size", "agent_radius", "goal_radius", "obstacle_radius", "mass", "dt",
-                    "max_speed", "contact_margin", "comm_radius")
+        positive = (
+            "world_size",
+            "agent_radius",
+            "goal_radius",
+            "obstacle_radius",
+            "mass",
+            "dt",
+            "max_speed",
+            "contact_margin",
+            "comm_radius",
+        )
         for name in positive:
             check_field(self, name, lambda v: _numbers(v) and np.all(v > 0), "must be a finite number > 0")
-        nonneg = ("damping", "sensitivity", "contact_force", "goal_threshold", "disturbance_std",
-                  "disturbance_decay", "goal_reward", "collision_penalty")
+        nonneg = (
+            "damping",
+            "sensitivity",
+            "contact_force",
+            "goal_threshold",
+            "disturbance_std",
+            "disturbance_decay",
+            "goal_reward",
+            "collision_penalty",
+        )
         for name in nonneg:
             check_field(self, name, lambda v: _numbers(v) and np.all(v >= 0), "must be a finite number >= 0")
         check_field(self, "damping", lambda v: np.all(np.asarray(v) <= 1), "must be in [0, 1]")
         check_field(self, "spawn_fraction", lambda v: _numbers(v) and np.all((0 < v) & (v <= 1)), "must be in (0, 1]")
-        check_field(self, "link_drop_prob", lambda v: _numbers(v) and np.all((0 <= v) & (v <= 1)),
-                    "must be a number in [0, 1]")
+        check_field(
+            self, "link_drop_prob", lambda v: _numbers(v) and np.all((0 <= v) & (v <= 1)), "must be a number in [0, 1]"
+        )
         for name in ("nominal_mass", "nominal_damping", "nominal_sensitivity"):
-            check_field(self, name, lambda v, name=name: _numbers(v) and np.all(v >= 0)
-                        and (name != "nominal_mass" or np.all(v > 0)),
-                        "must be None or a finite number >= 0 (> 0 for mass)")
+            check_field(
+                self,
+                name,
+                lambda v, name=name: _numbers(v) and np.all(v >= 0) and (name != "nominal_mass" or np.all(v > 0)),
+                "must be None or a finite number >= 0 (> 0 for mass)",
+            )
 
     @property
     def num_entities(self) -> int:
@@ -151,7 +182,9 @@ class EnvParams:
             mass=self.mass if self.nominal_mass is None else self.nominal_mass,
             damping=self.damping if self.nominal_damping is None else self.nominal_damping,
             sensitivity=self.sensitivity if self.nominal_sensitivity is None else self.nominal_sensitivity,
-            nominal_mass=None, nominal_damping=None, nominal_sensitivity=None,
+            nominal_mass=None,
+            nominal_damping=None,
+            nominal_sensitivity=None,
         )
 
     @property
@@ -197,35 +230,27 @@ class StepInfo:
 # --------------------------------------------------------------------------------------------
 # helpers
 
+
 def _float_dtype():
     return jnp.zeros(()).dtype  # float32, or float64 under jax_enable_x64
-
-
-def _safe_sqrt(sq: jax.Array) -> jax.Array:
-    """sqrt with a finite gradient at 0."""
-    pos = sq > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
 
 def _safe_norm(x: jax.Array) -> jax.Array:
     """||x|| over a trailing axis of size 2, written by components: XLA:CPU vectorises a
     reduction over a size-2 minor axis poorly (measured ~3.5x slower in the env step)."""
-    return _safe_sqrt(x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1])
+    return safe_sqrt(x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1])
 
 
 def _pairwise(a: jax.Array, b: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Pairwise ``a_i - b_j`` by components and its norm: (dx, dy, dist), each (len(a), len(b))."""
     dx = a[:, 0][:, None] - b[:, 0][None, :]
     dy = a[:, 1][:, None] - b[:, 1][None, :]
-    return dx, dy, _safe_sqrt(dx * dx + dy * dy)
-
-
-def _check_num_agents(num_agents, params: EnvParams):
-    return NetworkSystem.check_num_agents(None, num_agents, params)
+    return dx, dy, safe_sqrt(dx * dx + dy * dy)
 
 
 # --------------------------------------------------------------------------------------------
 # reset
+
 
 def _place(key, count, half_width, radius, fixed_pos, fixed_radius, fixed_mask, active, num_candidates):
     """Place ``count`` disks sequentially, each clear of ``fixed`` disks and of earlier ones.
@@ -261,7 +286,7 @@ def reset(key: jax.Array, params: EnvParams, num_agents) -> tuple[GraphObs, EnvS
     2. agents uniform in the world, not overlapping obstacles or each other;
     3. goals uniform in ``spawn_fraction`` of the world, not overlapping obstacles or each other.
     """
-    n = _check_num_agents(num_agents, params)
+    n = check_num_agents(num_agents, params.max_agents)
     A, M, dtype = params.max_agents, params.num_obstacles, _float_dtype()
     k_obs, k_agent, k_goal = jax.random.split(key, 3)
     inner = params.world_size * params.spawn_fraction
@@ -269,15 +294,26 @@ def reset(key: jax.Array, params: EnvParams, num_agents) -> tuple[GraphObs, EnvS
     obs_r = jnp.full((M,), params.obstacle_radius, dtype)
     obs_m = jnp.ones((M,), bool)
     active = jnp.arange(A) < n
-    agent_pos = _place(k_agent, A, params.world_size, params.agent_radius, obstacle_pos, obs_r, obs_m,
-                       active, params.placement_candidates)
-    goal_pos = _place(k_goal, A, inner, params.goal_radius, obstacle_pos, obs_r, obs_m,
-                      active, params.placement_candidates)
+    agent_pos = _place(
+        k_agent,
+        A,
+        params.world_size,
+        params.agent_radius,
+        obstacle_pos,
+        obs_r,
+        obs_m,
+        active,
+        params.placement_candidates,
+    )
+    goal_pos = _place(
+        k_goal, A, inner, params.goal_radius, obstacle_pos, obs_r, obs_m, active, params.placement_candidates
+    )
     return _initial_state(params, agent_pos, goal_pos, obstacle_pos, n, key)
 
 
-def reset_to(params: EnvParams, agent_pos, goal_pos, obstacle_pos, num_agents=None,
-             key: jax.Array | None = None) -> tuple[GraphObs, EnvState]:
+def reset_to(
+    params: EnvParams, agent_pos, goal_pos, obstacle_pos, num_agents=None, key: jax.Array | None = None
+) -> tuple[GraphObs, EnvState]:
     """A state from given positions, with zero velocities.
 
     ``agent_pos`` and ``goal_pos`` are ``(N, 2)`` with N <= max_agents (padded here), or, when
@@ -303,7 +339,7 @@ def reset_to(params: EnvParams, agent_pos, goal_pos, obstacle_pos, num_agents=No
         num_agents = N
     elif agent_pos.shape[0] != A:
         raise ValueError(f"with num_agents given, agent_pos must be padded to ({A}, 2), got {agent_pos.shape}")
-    n = _check_num_agents(num_agents, params)
+    n = check_num_agents(num_agents, params.max_agents)
     mask = (jnp.arange(A) < n)[:, None]
     return _initial_state(params, agent_pos * mask, goal_pos * mask, obstacle_pos, n, key)
 
@@ -313,13 +349,21 @@ def _initial_state(params, agent_pos, goal_pos, obstacle_pos, n, key=None):
     vel = jnp.zeros_like(agent_pos)
     mask = (jnp.arange(A) < n)[:, None]
     w0 = jnp.concatenate([agent_pos - goal_pos, vel], axis=-1) * mask  # w_0 = e_0
-    state = EnvState(agent_pos=agent_pos, agent_vel=vel, goal_pos=goal_pos, obstacle_pos=obstacle_pos,
-                     num_agents=jnp.asarray(n, jnp.int32), t=jnp.zeros((), jnp.int32), disturbance=w0)
-    return observe(state, params, _graph_key(key, params)), state
+    state = EnvState(
+        agent_pos=agent_pos,
+        agent_vel=vel,
+        goal_pos=goal_pos,
+        obstacle_pos=obstacle_pos,
+        num_agents=jnp.asarray(n, jnp.int32),
+        t=jnp.zeros((), jnp.int32),
+        disturbance=w0,
+    )
+    return observe(state, params, graph_key(key, params.link_drop_prob)), state
 
 
 # --------------------------------------------------------------------------------------------
 # dynamics
+
 
 def _contact_forces(params: EnvParams, agent_pos, obstacle_pos, agent_mask):
     """Softplus-penetration contact force on every agent from other agents and obstacles."""
@@ -328,8 +372,9 @@ def _contact_forces(params: EnvParams, agent_pos, obstacle_pos, agent_mask):
     others = jnp.concatenate([agent_pos, obstacle_pos])  # the entities that collide
     dx, dy, dist = _pairwise(agent_pos, others)
     M = obstacle_pos.shape[0]
-    dist_min = jnp.concatenate([jnp.full((A,), 2 * params.agent_radius),
-                                jnp.full((M,), params.agent_radius + params.obstacle_radius)]).astype(dist.dtype)
+    dist_min = jnp.concatenate(
+        [jnp.full((A,), 2 * params.agent_radius), jnp.full((M,), params.agent_radius + params.obstacle_radius)]
+    ).astype(dist.dtype)
     other_mask = jnp.concatenate([agent_mask, jnp.ones((M,), bool)])
     valid = agent_mask[:, None] & other_mask[None, :] & ~jnp.eye(A, A + M, dtype=bool)
     penetration = jax.nn.softplus(-(dist - dist_min[None]) / k) * k
@@ -337,8 +382,9 @@ def _contact_forces(params: EnvParams, agent_pos, obstacle_pos, agent_mask):
     return jnp.stack([(scale * dx).sum(axis=1), (scale * dy).sum(axis=1)], axis=-1)
 
 
-def physics(params: EnvParams, state: EnvState, action: jax.Array, mass=None, damping=None,
-            sensitivity=None) -> tuple[jax.Array, jax.Array]:
+def physics(
+    params: EnvParams, state: EnvState, action: jax.Array, mass=None, damping=None, sensitivity=None
+) -> tuple[jax.Array, jax.Array]:
     """The noise-free map ``(p, v), u -> (p', v')``: f in the paper's eq. (1).
 
     ``mass``, ``damping``, ``sensitivity`` (may be traced) replace the values of ``params``: a
@@ -390,11 +436,11 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams, 
     mask = state.agent_mask
     t = state.t + 1
     if disturbance is None:
-        disturbance = sample_disturbance(key, params, t, (A, DIST_DIM))
+        disturbance = sample_disturbance(key, params, t, (A, DISTURBANCE_DIM))
     else:
         disturbance = jnp.asarray(disturbance, state.agent_pos.dtype)
-        if disturbance.shape != (A, DIST_DIM):
-            raise ValueError(f"disturbance must have shape ({A}, {DIST_DIM}), got {disturbance.shape}")
+        if disturbance.shape != (A, DISTURBANCE_DIM):
+            raise ValueError(f"disturbance must have shape ({A}, {DISTURBANCE_DIM}), got {disturbance.shape}")
     disturbance = disturbance * mask[:, None]
 
     pos, vel = physics(params, state, action)
@@ -409,7 +455,7 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams, 
     rewards, info = _rewards(params, new_state)
     info = info.replace(nonfinite_action=nonfinite & mask)
     done = t >= params.episode_length
-    return observe(new_state, params, _graph_key(key, params)), new_state, rewards, done, info
+    return observe(new_state, params, graph_key(key, params.link_drop_prob)), new_state, rewards, done, info
 
 
 def _rewards(params: EnvParams, state: EnvState) -> tuple[jax.Array, StepInfo]:
@@ -427,13 +473,18 @@ def _rewards(params: EnvParams, state: EnvState) -> tuple[jax.Array, StepInfo]:
         hit_obstacle = jnp.zeros((A,), bool)
     r = jnp.where(reached, params.goal_reward, -goal_dist)
     r = r - params.collision_penalty * n_contacts - params.collision_penalty * hit_obstacle
-    info = StepInfo(goal_reached=reached & mask, agent_collisions=n_contacts, obstacle_collisions=hit_obstacle,
-                    nonfinite_action=jnp.zeros((A,), bool))
+    info = StepInfo(
+        goal_reached=reached & mask,
+        agent_collisions=n_contacts,
+        obstacle_collisions=hit_obstacle,
+        nonfinite_action=jnp.zeros((A,), bool),
+    )
     return jnp.where(mask, r, 0.0), info
 
 
 # --------------------------------------------------------------------------------------------
 # observations and graphs
+
 
 def entity_arrays(state: EnvState, params: EnvParams):
     """Positions, velocities, "goals", types and mask of all E entities [agents, goals, obstacles]."""
@@ -447,35 +498,9 @@ def entity_arrays(state: EnvState, params: EnvParams):
     return pos, vel, goal, etype, emask
 
 
-# ``fold_in`` salt of the link-drop stream. A large constant: ``split(key, n)`` hashes small
-# counters, so ``fold_in(key, 3)`` would share a word with ``split(key, 3)[0]``.
-_LINK_SALT = 0x4C494E4B  # "LINK"
-
-
-def link_key(key: jax.Array) -> jax.Array:
-    """The key of the dropped links, derived from the key of ``reset``/``step``: the disturbance
-    and the placements are drawn from ``key`` exactly as without faults."""
-    return jax.random.fold_in(key, _LINK_SALT)
-
-
-def _graph_key(key, params: EnvParams):
-    p = params.link_drop_prob
-    may_drop = not _is_concrete(p) or float(np.max(np.asarray(p))) > 0  # a traced probability (a sweep) may be > 0
-    return link_key(key) if key is not None and may_drop else None
-
-
-def dropped_links(key: jax.Array, num_entities: int, prob, symmetric=True) -> jax.Array:
-    """``(E, E)`` bool, true where the link ``j -> i`` is down: each link independently with
-    probability ``prob``; with ``symmetric`` the pair ``i <-> j`` shares one draw. ``prob`` and
-    ``symmetric`` may be traced (a sweep over them is one program); ``prob = 1`` drops every link."""
-    u = jax.random.uniform(key, (num_entities, num_entities))  # in [0, 1): u < 0 never, u < 1 always
-    upper = jnp.triu(jnp.ones((num_entities, num_entities), bool), 1)
-    u = jnp.where(symmetric, jnp.where(upper, u, u.T), u)
-    return u < prob
-
-
-def communication_graph(pos: jax.Array, entity_mask: jax.Array, comm_radius, link_drop_prob=0.0, key=None,
-                        symmetric=True) -> tuple[jax.Array, jax.Array]:
+def communication_graph(
+    pos: jax.Array, entity_mask: jax.Array, comm_radius, link_drop_prob=0.0, key=None, symmetric=True
+) -> tuple[jax.Array, jax.Array]:
     """The communication graph ``G_c`` the policy sees: ``(adj, edge_dist)``, both ``(E, E)``.
 
     ``adj[i, j]``: i hears j, i.e. two distinct active entities closer than ``comm_radius`` whose
@@ -485,10 +510,7 @@ def communication_graph(pos: jax.Array, entity_mask: jax.Array, comm_radius, lin
     """
     *_, dist = _pairwise(pos, pos)
     adj = (dist > 0) & (dist < comm_radius) & entity_mask[:, None] & entity_mask[None, :]
-    if not (_is_concrete(link_drop_prob) and float(np.asarray(link_drop_prob)) == 0.0):
-        if key is None:
-            raise ValueError("a key is needed to drop links (link_drop_prob > 0): pass the key of reset/step")
-        adj = adj & ~dropped_links(key, pos.shape[0], link_drop_prob, symmetric)
+    adj = drop_links(adj, key, link_drop_prob, symmetric)
     return adj, jnp.where(adj, dist, 0.0)
 
 
@@ -501,14 +523,25 @@ def observe(state: EnvState, params: EnvParams, key: jax.Array | None = None) ->
     mask = state.agent_mask
     pos, vel, goal, etype, emask = entity_arrays(state, params)
     feats = jnp.where(emask[:, None], jnp.concatenate([vel, pos, goal], axis=-1), 0.0)
-    adj, edge_dist = communication_graph(pos, emask, params.comm_radius, params.link_drop_prob, key,
-                                         params.link_drop_symmetric)
+    adj, edge_dist = communication_graph(
+        pos, emask, params.comm_radius, params.link_drop_prob, key, params.link_drop_symmetric
+    )
     agent_obs = jnp.concatenate([state.agent_vel, state.agent_pos, state.goal_pos - state.agent_pos], -1)
     agent_obs = jnp.where(mask[:, None], agent_obs, 0.0)
     return GraphObs(
-        agent_obs=agent_obs, nodes=feats, node_type=etype, node_mask=emask, adj=adj, edges=edge_dist[..., None],
-        frame=receiver_frame(feats), agent_node=jnp.arange(params.max_agents, dtype=jnp.int32), agent_mask=mask,
-        disturbance=state.disturbance, u_base=base_controller(state), t=state.t)
+        agent_obs=agent_obs,
+        nodes=feats,
+        node_type=etype,
+        node_mask=emask,
+        adj=adj,
+        edges=edge_dist[..., None],
+        frame=receiver_frame(feats),
+        agent_node=jnp.arange(params.max_agents, dtype=jnp.int32),
+        agent_mask=mask,
+        disturbance=state.disturbance,
+        u_base=base_controller(state),
+        t=state.t,
+    )
 
 
 def receiver_frame(nodes: jax.Array) -> jax.Array:
@@ -531,45 +564,6 @@ def error_state(state: EnvState) -> jax.Array:
     """Stacked error coordinates ``e = [p - g, v]`` of every agent, zero in padded slots: (A, 4)."""
     e = jnp.concatenate([state.agent_pos - state.goal_pos, state.agent_vel], axis=-1)
     return e * state.agent_mask[:, None]
-
-
-def to_graphs_tuple(obs: GraphObs, ego: int | jax.Array, node_features: Any = None):
-    """The ego graph of agent ``ego`` as a padded ``jraph.GraphsTuple``.
-
-    Graph 0 holds the active entities and the edges between them; graph 1 is jraph's padding
-    graph: the inactive entities, plus one extra node that every unused edge slot points at, so
-    ``jraph.get_node_padding_mask``/``get_edge_padding_mask`` separate padding exactly and
-    padding can never leak into segment ops. Shapes are static (E + 1 nodes, E * E edges).
-    ``nodes`` is a dict with ``features`` (E + 1, 7) and ``entity`` (the original entity index,
-    -1 for the extra node); ``edges`` holds the distance ``d``.
-    """
-    import jraph
-
-    feats = node_features
-    if feats is None:
-        feats = jnp.concatenate([obs.ego_nodes[ego], obs.node_type.astype(obs.nodes.dtype)[:, None]], axis=-1)
-    E = obs.node_mask.shape[0]
-    order = jnp.argsort(~obs.node_mask, stable=True)  # active entities first, original order kept
-    rank = jnp.argsort(order)  # entity index -> node index
-    n_active = obs.node_mask.sum()
-    snd, rcv = jnp.meshgrid(jnp.arange(E), jnp.arange(E), indexing="ij")
-    snd, rcv = snd.reshape(-1), rcv.reshape(-1)
-    valid = obs.adj.reshape(-1)
-    edge_order = jnp.argsort(~valid, stable=True)
-    valid_sorted = valid[edge_order]
-    senders = jnp.where(valid_sorted, rank[snd[edge_order]], E)
-    receivers = jnp.where(valid_sorted, rank[rcv[edge_order]], E)
-    dist = jnp.where(valid_sorted, obs.edges[..., 0].reshape(-1)[edge_order], 0.0)
-    nodes = {
-        "features": jnp.concatenate([feats[order], jnp.zeros((1, feats.shape[-1]), feats.dtype)]),
-        "entity": jnp.concatenate([order, jnp.array([-1])]).astype(jnp.int32),
-    }
-    n_edge = valid.sum()
-    return jraph.GraphsTuple(
-        nodes=nodes, edges={"d": dist[:, None]}, senders=senders.astype(jnp.int32),
-        receivers=receivers.astype(jnp.int32),
-        n_node=jnp.stack([n_active, E + 1 - n_active]).astype(jnp.int32),
-        n_edge=jnp.stack([n_edge, E * E - n_edge]).astype(jnp.int32), globals=None)
 
 
 # --------------------------------------------------------------------------------------------
@@ -599,9 +593,17 @@ class Navigation(NetworkSystem):
         return super().params_from_dict(d)
 
     def spec(self, params: EnvParams) -> SystemSpec:
-        return SystemSpec(action_dim=ACTION_DIM, obs_dim=OBS_DIM, node_dim=NODE_DIM, edge_dim=EDGE_DIM,
-                          disturbance_dim=DIST_DIM, num_node_types=NUM_TYPES, max_agents=params.max_agents,
-                          num_nodes=params.num_entities, episode_length=params.episode_length)
+        return SystemSpec(
+            action_dim=ACTION_DIM,
+            obs_dim=OBS_DIM,
+            node_dim=NODE_DIM,
+            edge_dim=EDGE_DIM,
+            disturbance_dim=DISTURBANCE_DIM,
+            num_node_types=NUM_TYPES,
+            max_agents=params.max_agents,
+            num_nodes=params.num_entities,
+            episode_length=params.episode_length,
+        )
 
     def reset(self, key, params, num_agents):
         return reset(key, params, num_agents)

@@ -17,8 +17,8 @@ from impulses of ``init_impulse_std``).
 
 G_d is the lines (b_ij > 0). G_c is the lines too (``comm_graph="lines"``), or the buses closer
 than ``comm_radius`` (``"radius"``); ``link_drop_prob`` drops links at every step from a key
-derived from the step key (``link_key``), exactly as navigation does. Communication faults act
-only on the graph the policy sees, never on the physics.
+derived from the step key (``envs.links``, the stream navigation draws from too). Communication
+faults act only on the graph the policy sees, never on the physics.
 
 Angles' common mode. The dynamics depend on angle differences only: shifting every angle by the
 same constant is again a solution, and after a disturbance the absolute angles settle at the
@@ -81,6 +81,7 @@ Reference controllers (``PowerGrid.reference_controllers``, ``mad-gnn evaluate -
 ``monotone``, the monotone per-bus controller of Cui et al. (2022) (``envs.monotone``), ``u_i =
 phi(u_base,i)``, fitted on the scenario by Adam through the swing dynamics.
 """
+
 from __future__ import annotations
 
 import functools
@@ -91,11 +92,20 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs import ieee39, monotone
-from envs.system import GraphObs, NetworkSystem, ReferenceController, SystemSpec, check_field, is_concrete
+from envs import ieee39, links, monotone
+from envs.system import (
+    GraphObs,
+    NetworkSystem,
+    ReferenceController,
+    SystemSpec,
+    check_field,
+    check_num_agents,
+    is_concrete,
+    need,
+)
 
 ACTION_DIM = 1
-DIST_DIM = 2  # [w_delta, w_omega]
+DISTURBANCE_DIM = 2  # [w_delta, w_omega]
 OBS_DIM = 6  # [omega, power imbalance, P, M, D, k]
 NODE_DIM = 7  # [angle error, omega, power imbalance, P, M, D, k]
 EDGE_DIM = 2  # [b_ij, b_ij cos(delta*_i - delta*_j)]
@@ -114,12 +124,14 @@ _VALUE_TYPES = (int, float, np.number, np.ndarray, jax.Array, str)
 
 def _all(pred):
     """A check of a leaf (or a tuple of leaves): numbers only; an array is checked elementwise."""
+
     def ok(v):
         try:
             x = np.asarray(v, float)
         except (TypeError, ValueError):
             return False
         return bool(np.all(np.isfinite(x)) and np.all(pred(x)))
+
     return ok
 
 
@@ -130,6 +142,7 @@ def _range_ok(lo_ok):
         except (TypeError, ValueError):
             return False
         return np.isfinite(lo) and np.isfinite(hi) and lo_ok(lo) and lo <= hi
+
     return ok
 
 
@@ -190,7 +203,6 @@ class PowerGridParams:
     nominal_damping_scale: float = 1.0  # the model's D is the plant's times this
 
     def __post_init__(self):
-        name = type(self).__name__
         for f in ("inertia_range", "damping_range", "susceptance_range"):  # JSON gives lists
             if isinstance(getattr(self, f), list):
                 object.__setattr__(self, f, tuple(getattr(self, f)))
@@ -199,18 +211,18 @@ class PowerGridParams:
             if v is not None and not isinstance(v, tuple):
                 object.__setattr__(self, f, _as_tuple(v))
 
-        def need(cond, field, what):
-            if not cond:
-                raise ValueError(f"{name}.{field} {what}, got {getattr(self, field)!r}")
-
-        need(self.instance in INSTANCES, "instance", f"must be one of {INSTANCES}")
-        need(self.comm_graph in COMM_GRAPHS, "comm_graph", f"must be one of {COMM_GRAPHS}")
+        need(self, self.instance in INSTANCES, "instance", f"must be one of {INSTANCES}")
+        need(self, self.comm_graph in COMM_GRAPHS, "comm_graph", f"must be one of {COMM_GRAPHS}")
         for f in ("max_agents", "episode_length", "substeps", "num_line_trips"):
             v = getattr(self, f)
             least = 0 if f == "num_line_trips" else 1
-            need(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= least, f,
-                 f"must be an int >= {least}")
-        self._check_fixed_grid(need)
+            need(
+                self,
+                isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= least,
+                f,
+                f"must be an int >= {least}",
+            )
+        self._check_fixed_grid()
 
         def check(field, ok, what):
             v = getattr(self, field)
@@ -221,8 +233,18 @@ class PowerGridParams:
         positive = ("dt", "comm_radius", "nominal_inertia_scale", "nominal_damping_scale", "extra_line_radius")
         for f in positive:
             check(f, _all(lambda x: x > 0), "must be a finite number > 0")
-        nonneg = ("droop", "delta_star_std", "ieee39_damping", "init_angle_std", "init_impulse_std",
-                  "disturbance_std", "disturbance_decay", "q_freq", "q_angle", "q_control")
+        nonneg = (
+            "droop",
+            "delta_star_std",
+            "ieee39_damping",
+            "init_angle_std",
+            "init_impulse_std",
+            "disturbance_std",
+            "disturbance_decay",
+            "q_freq",
+            "q_angle",
+            "q_control",
+        )
         for f in nonneg:
             check(f, _all(lambda x: x >= 0), "must be a finite number >= 0")
         for f in ("link_drop_prob", "extra_line_prob"):
@@ -230,42 +252,68 @@ class PowerGridParams:
         for f in ("inertia_range", "damping_range", "susceptance_range"):
             check(f, _range_ok(lambda lo: lo > 0), "must be (low, high) with 0 < low <= high")
         v = self.link_drop_symmetric
-        need(not isinstance(v, (int, float, str)) or isinstance(v, bool), "link_drop_symmetric", "must be a bool")
+        need(self, not isinstance(v, (int, float, str)) or isinstance(v, bool), "link_drop_symmetric", "must be a bool")
 
-    def _check_fixed_grid(self, need):
+    def _check_fixed_grid(self):
         if self.instance == "ieee39":
-            need(self.max_agents >= len(ieee39.GEN_BUS), "max_agents",
-                 f"must be >= {len(ieee39.GEN_BUS)} for instance='ieee39' (its generators)")
+            need(
+                self,
+                self.max_agents >= len(ieee39.GEN_BUS),
+                "max_agents",
+                f"must be >= {len(ieee39.GEN_BUS)} for instance='ieee39' (its generators)",
+            )
         if self.instance != "explicit":
             for f in ("grid_b", "grid_inertia", "grid_damping", "grid_delta", "grid_positions"):
-                need(getattr(self, f) is None, f, "is only for instance='explicit'")
+                need(self, getattr(self, f) is None, f, "is only for instance='explicit'")
         else:
             for f in ("grid_b", "grid_inertia", "grid_damping", "grid_delta"):
-                need(getattr(self, f) is not None, f, "must be given for instance='explicit'")
+                need(self, getattr(self, f) is not None, f, "must be given for instance='explicit'")
             b = np.asarray(self.grid_b, float)
-            need(b.ndim == 2 and b.shape[0] == b.shape[1] and b.shape[0] >= 1, "grid_b", "must be a square matrix")
+            need(
+                self, b.ndim == 2 and b.shape[0] == b.shape[1] and b.shape[0] >= 1, "grid_b", "must be a square matrix"
+            )
             n = b.shape[0]
-            need(np.all(np.isfinite(b)) and np.all(b >= 0) and np.allclose(b, b.T) and np.all(np.diag(b) == 0),
-                 "grid_b", "must be symmetric, finite, >= 0 with a zero diagonal")
-            need(self.max_agents >= n, "max_agents", f"must be >= the explicit grid's {n} buses")
+            need(
+                self,
+                np.all(np.isfinite(b)) and np.all(b >= 0) and np.allclose(b, b.T) and np.all(np.diag(b) == 0),
+                "grid_b",
+                "must be symmetric, finite, >= 0 with a zero diagonal",
+            )
+            need(self, self.max_agents >= n, "max_agents", f"must be >= the explicit grid's {n} buses")
             for f, lo in (("grid_inertia", 0.0), ("grid_damping", 0.0)):
                 x = np.asarray(getattr(self, f), float)
-                need(x.shape == (n,) and np.all(np.isfinite(x)) and np.all(x > lo), f,
-                     f"must be {n} finite numbers > 0")
+                need(
+                    self,
+                    x.shape == (n,) and np.all(np.isfinite(x)) and np.all(x > lo),
+                    f,
+                    f"must be {n} finite numbers > 0",
+                )
             x = np.asarray(self.grid_delta, float)
-            need(x.shape == (n,) and np.all(np.isfinite(x)), "grid_delta", f"must be {n} finite angles")
+            need(self, x.shape == (n,) and np.all(np.isfinite(x)), "grid_delta", f"must be {n} finite angles")
             if self.grid_positions is not None:
                 x = np.asarray(self.grid_positions, float)
-                need(x.shape == (n, 2) and np.all(np.isfinite(x)), "grid_positions", f"must have shape ({n}, 2)")
-            need(self.comm_graph != "radius" or self.grid_positions is not None, "grid_positions",
-                 "must be given for comm_graph='radius'")
+                need(self, x.shape == (n, 2) and np.all(np.isfinite(x)), "grid_positions", f"must have shape ({n}, 2)")
+            need(
+                self,
+                self.comm_graph != "radius" or self.grid_positions is not None,
+                "grid_positions",
+                "must be given for comm_graph='radius'",
+            )
         if self.instance != "synthetic":
             b = _fixed_arrays(self)["b"]
-            need(_connected(tuple(map(tuple, b > 0))), "grid_b" if self.instance == "explicit" else "instance",
-                 "must be a connected grid (every bus reachable over lines)")
+            need(
+                self,
+                _connected(tuple(map(tuple, b > 0))),
+                "grid_b" if self.instance == "explicit" else "instance",
+                "must be a connected grid (every bus reachable over lines)",
+            )
             n_lines, n = int((np.triu(b, 1) > 0).sum()), b.shape[0]
-            need(self.num_line_trips <= n_lines - (n - 1), "num_line_trips",
-                 f"must leave a spanning tree: at most {n_lines - (n - 1)} of this grid's {n_lines} lines")
+            need(
+                self,
+                self.num_line_trips <= n_lines - (n - 1),
+                "num_line_trips",
+                f"must leave a spanning tree: at most {n_lines - (n - 1)} of this grid's {n_lines} lines",
+            )
 
     @property
     def fixed_size(self) -> int | None:
@@ -291,17 +339,26 @@ def _as_tuple(x):
 def _fixed_arrays(params: PowerGridParams) -> dict:
     """numpy arrays of an ieee39/explicit grid, unpadded (damping of ieee39 without its scale)."""
     if params.instance == "ieee39":
-        return {"b": np.asarray(ieee39.B_RED, float), "inertia": ieee39.inertia(),
-                "delta": np.asarray(ieee39.DELTA_STAR, float), "positions": np.asarray(ieee39.POSITIONS, float)}
+        return {
+            "b": np.asarray(ieee39.B_RED, float),
+            "inertia": ieee39.inertia(),
+            "delta": np.asarray(ieee39.DELTA_STAR, float),
+            "positions": np.asarray(ieee39.POSITIONS, float),
+        }
     n = len(params.grid_b)
     pos = np.zeros((n, 2)) if params.grid_positions is None else np.asarray(params.grid_positions, float)
-    return {"b": np.asarray(params.grid_b, float), "inertia": np.asarray(params.grid_inertia, float),
-            "damping": np.asarray(params.grid_damping, float), "delta": np.asarray(params.grid_delta, float),
-            "positions": pos}
+    return {
+        "b": np.asarray(params.grid_b, float),
+        "inertia": np.asarray(params.grid_inertia, float),
+        "damping": np.asarray(params.grid_damping, float),
+        "delta": np.asarray(params.grid_delta, float),
+        "positions": pos,
+    }
 
 
 # --------------------------------------------------------------------------------------------
 # state
+
 
 @struct.dataclass
 class Grid:
@@ -344,6 +401,7 @@ class StepInfo:
 # --------------------------------------------------------------------------------------------
 # physics
 
+
 def _float():
     return jnp.zeros(()).dtype  # float32, or float64 under jax_enable_x64
 
@@ -369,8 +427,10 @@ def physics(delta, omega, u, b, inertia, damping, power, dt, substeps: int):
         k2 = swing(d + 0.5 * h * k1[0], w + 0.5 * h * k1[1], u, b, inertia, damping, power)
         k3 = swing(d + 0.5 * h * k2[0], w + 0.5 * h * k2[1], u, b, inertia, damping, power)
         k4 = swing(d + h * k3[0], w + h * k3[1], u, b, inertia, damping, power)
-        return (d + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]),
-                w + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]))
+        return (
+            d + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]),
+            w + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]),
+        )
 
     return jax.lax.fori_loop(0, substeps, rk4, (delta, omega))
 
@@ -431,6 +491,7 @@ def sample_disturbance(key, params: PowerGridParams, t, inertia) -> jax.Array:
 # --------------------------------------------------------------------------------------------
 # grids
 
+
 def _pairwise_dist(pos):
     dx = pos[:, 0][:, None] - pos[:, 0][None, :]
     dy = pos[:, 1][:, None] - pos[:, 1][None, :]
@@ -441,6 +502,7 @@ def _pairwise_dist(pos):
 # grid, noise and faults). Per-slot numbers are one draw of shape (A, ...), whose first N rows do
 # not depend on A (JAX's partitionable threefry, the default, counts each element on its own);
 # pair (i, j)'s number is element j of row i's draw from ``fold_in(key, i)``.
+
 
 def slot_uniform(key, a: int, shape=(), lo=0.0, hi=1.0) -> jax.Array:
     """``(a, *shape)`` uniform draws; slot i's do not depend on a."""
@@ -455,11 +517,6 @@ def slot_normal(key, a: int, shape=()) -> jax.Array:
 def pair_uniform(key, a: int, shape=(), lo=0.0, hi=1.0) -> jax.Array:
     """``(a, a, *shape)`` uniform draws; pair (i, j)'s do not depend on a."""
     return jax.vmap(lambda i: slot_uniform(jax.random.fold_in(key, i), a, shape, lo, hi))(jnp.arange(a))
-
-
-def _symmetric(u):
-    a = u.shape[0]
-    return jnp.where(jnp.triu(jnp.ones((a, a), bool), 1), u, u.T)
 
 
 def _normal(u):
@@ -501,7 +558,7 @@ def sample_synthetic(key, params: PowerGridParams, n) -> dict:
     dist = _pairwise_dist(pos)
     tree = spanning_tree(dist, jnp.ones((a, a), bool), mask)
     v = pair_uniform(k_pair, a, (2,))  # one draw per pair: the extra line's coin, b
-    coin, frac = _symmetric(v[..., 0]), _symmetric(v[..., 1])
+    coin, frac = links.symmetrize(v[..., 0]), links.symmetrize(v[..., 1])
     extra = (dist < params.extra_line_radius) & (coin < params.extra_line_prob)
     lines = (tree | extra) & pair
 
@@ -520,6 +577,7 @@ def fixed_grid(params: PowerGridParams) -> dict:
     f = _fixed_arrays(params)
     n, a = f["b"].shape[0], params.max_agents
     damping = params.ieee39_damping * f["inertia"] if params.instance == "ieee39" else f["damping"]
+
     def pad(x, value=0.0):
         return np.pad(x, [(0, a - n)] + [(0, 0)] * (x.ndim - 1), constant_values=value)
 
@@ -536,7 +594,7 @@ def trip_lines(key, b, mask, num_trips: int):
     a = mask.shape[0]
     v = pair_uniform(key, a, (2,))  # the random tree's weights, the trips' scores
     lines = b > 0
-    tree = spanning_tree(_symmetric(v[..., 0]), lines, mask)
+    tree = spanning_tree(links.symmetrize(v[..., 0]), lines, mask)
     cand = lines & ~tree & jnp.triu(jnp.ones((a, a), bool), 1)
     score = jnp.where(cand, v[..., 1], -jnp.inf).reshape(-1)
     val, idx = jax.lax.top_k(score, min(num_trips, a * a))  # -inf scores (no candidate left) trip nothing
@@ -575,28 +633,22 @@ def make_grid(key, params: PowerGridParams, n) -> Grid:
     else:
         b_plant, tripped = b, jnp.zeros(b.shape, bool)
         delta_eq, res = delta, jnp.zeros((), b.dtype)
-    return Grid(b=b_plant, b_nom=b, inertia=f["inertia"], damping=f["damping"], power=power, delta_star=delta,
-                delta_eq=delta_eq, positions=f["positions"], tripped=tripped, eq_residual=res)
+    return Grid(
+        b=b_plant,
+        b_nom=b,
+        inertia=f["inertia"],
+        damping=f["damping"],
+        power=power,
+        delta_star=delta,
+        delta_eq=delta_eq,
+        positions=f["positions"],
+        tripped=tripped,
+        eq_residual=res,
+    )
 
 
 # --------------------------------------------------------------------------------------------
 # graphs and observations
-
-_LINK_SALT = 0x4C494E4B  # "LINK": the same stream as navigation's link_key
-
-
-def link_key(key: jax.Array) -> jax.Array:
-    """The key of the dropped links, derived from the reset/step key: the grid and the disturbance
-    are drawn from ``key`` exactly as without communication faults."""
-    return jax.random.fold_in(key, _LINK_SALT)
-
-
-def dropped_links(key, a: int, prob, symmetric=True) -> jax.Array:
-    """``(A, A)`` bool, true where the link ``j -> i`` is down (each link with probability ``prob``;
-    ``symmetric`` drops both directions together)."""
-    u = pair_uniform(key, a)
-    u = jnp.where(symmetric, _symmetric(u), u)
-    return u < prob
 
 
 def communication_graph(grid: Grid, params: PowerGridParams, mask, key=None) -> jax.Array:
@@ -608,12 +660,7 @@ def communication_graph(grid: Grid, params: PowerGridParams, mask, key=None) -> 
         adj = (grid.b_nom > 0) & pair
     else:
         adj = (_pairwise_dist(grid.positions) < params.comm_radius) & pair
-    p = params.link_drop_prob
-    if not (is_concrete(p) and float(np.asarray(p)) == 0.0):
-        if key is None:
-            raise ValueError("a key is needed to drop links (link_drop_prob > 0): pass the key of reset/step")
-        adj = adj & ~dropped_links(key, a, p, params.link_drop_symmetric)
-    return adj
+    return links.drop_links(adj, key, params.link_drop_prob, params.link_drop_symmetric, uniform=pair_uniform)
 
 
 def observe(state: GridState, params: PowerGridParams, key=None) -> GraphObs:
@@ -639,27 +686,34 @@ def observe(state: GridState, params: PowerGridParams, key=None) -> GraphObs:
     stiffness = b_nom * jnp.cos(g.delta_star[:, None] - g.delta_star[None, :])
     edges = jnp.where(adj[..., None], jnp.stack([b_nom, stiffness], axis=-1), 0.0)
     a = params.max_agents
-    return GraphObs(agent_obs=own, nodes=nodes, node_type=jnp.zeros((a,), jnp.int32), node_mask=m, adj=adj,
-                    edges=edges, frame=jnp.concatenate([ang[:, None], jnp.zeros((a, NODE_DIM - 1), ang.dtype)], -1),
-                    agent_node=jnp.arange(a, dtype=jnp.int32), agent_mask=m, disturbance=state.disturbance,
-                    u_base=base_controller(state, params), t=state.t)
-
-
-def _graph_key(key, params):
-    p = params.link_drop_prob
-    return None if key is None or (is_concrete(p) and float(np.asarray(p)) == 0.0) else link_key(key)
+    return GraphObs(
+        agent_obs=own,
+        nodes=nodes,
+        node_type=jnp.zeros((a,), jnp.int32),
+        node_mask=m,
+        adj=adj,
+        edges=edges,
+        frame=jnp.concatenate([ang[:, None], jnp.zeros((a, NODE_DIM - 1), ang.dtype)], -1),
+        agent_node=jnp.arange(a, dtype=jnp.int32),
+        agent_mask=m,
+        disturbance=state.disturbance,
+        u_base=base_controller(state, params),
+        t=state.t,
+    )
 
 
 # --------------------------------------------------------------------------------------------
 # reset and step
 
+
 def _num_agents(num_agents, params: PowerGridParams):
     size = params.fixed_size
     if size is None:
-        return NetworkSystem().check_num_agents(num_agents, params)
+        return check_num_agents(num_agents, params.max_agents)
     if is_concrete(num_agents) and int(np.asarray(num_agents)) != size:
-        raise ValueError(f"num_agents must be {size} for instance={params.instance!r} (its buses), "
-                         f"got {int(np.asarray(num_agents))}")
+        raise ValueError(
+            f"num_agents must be {size} for instance={params.instance!r} (its buses), got {int(np.asarray(num_agents))}"
+        )
     return jnp.asarray(size, jnp.int32)  # a traced value cannot be checked; the grid sets it
 
 
@@ -675,15 +729,21 @@ def reset(key: jax.Array, params: PowerGridParams, num_agents) -> tuple[GraphObs
     z = slot_normal(k_init, a, (2,))
     d0 = coi_error(params.init_angle_std * z[:, 0], 0.0, grid.inertia, m)
     w0 = jnp.where(m, params.init_impulse_std * z[:, 1] / grid.inertia, 0.0)
-    state = GridState(delta=jnp.where(m, grid.delta_star + d0, 0.0), omega=w0, grid=grid, num_agents=n,
-                      t=jnp.zeros((), jnp.int32), disturbance=jnp.stack([d0, w0], axis=-1))
-    return observe(state, params, _graph_key(key, params)), state
+    state = GridState(
+        delta=jnp.where(m, grid.delta_star + d0, 0.0),
+        omega=w0,
+        grid=grid,
+        num_agents=n,
+        t=jnp.zeros((), jnp.int32),
+        disturbance=jnp.stack([d0, w0], axis=-1),
+    )
+    return observe(state, params, links.graph_key(key, params.link_drop_prob)), state
 
 
 def reward(state: GridState, u, params: PowerGridParams) -> jax.Array:
     """``-(q_freq omega^2 + q_angle e_delta^2 + q_control u^2)`` per bus, zero in padded slots."""
     e = error_state(state)
-    r = -(params.q_freq * e[:, 1] ** 2 + params.q_angle * e[:, 0] ** 2 + params.q_control * u ** 2)
+    r = -(params.q_freq * e[:, 1] ** 2 + params.q_angle * e[:, 0] ** 2 + params.q_control * u**2)
     return jnp.where(state.agent_mask, r, 0.0)
 
 
@@ -708,8 +768,8 @@ def step(key: jax.Array, state: GridState, action: jax.Array, params: PowerGridP
         w = jnp.stack([jnp.zeros((a,), _float()), sample_disturbance(key, params, t, state.grid.inertia)], -1)
     else:
         w = jnp.asarray(disturbance, state.omega.dtype)
-        if w.shape != (a, DIST_DIM):
-            raise ValueError(f"disturbance must have shape ({a}, {DIST_DIM}), got {w.shape}")
+        if w.shape != (a, DISTURBANCE_DIM):
+            raise ValueError(f"disturbance must have shape ({a}, {DISTURBANCE_DIM}), got {w.shape}")
     w = jnp.where(m[:, None], w, 0.0)
     d, om = plant_step(state, u, params)
     d, om = d + w[:, 0], om + w[:, 1]
@@ -720,14 +780,19 @@ def step(key: jax.Array, state: GridState, action: jax.Array, params: PowerGridP
         observed = jnp.where(m[:, None], jnp.stack([d - dn, om - omn], axis=-1), 0.0)
     new = state.replace(delta=d, omega=om, t=t, disturbance=observed)
     r = reward(new, u, params)
-    info = StepInfo(freq_dev=jnp.abs(om), control=jnp.abs(u), error_norm=jnp.linalg.norm(error_state(new)),
-                    nonfinite_action=nonfinite & m)
+    info = StepInfo(
+        freq_dev=jnp.abs(om),
+        control=jnp.abs(u),
+        error_norm=jnp.linalg.norm(error_state(new)),
+        nonfinite_action=nonfinite & m,
+    )
     done = t >= params.episode_length
-    return observe(new, params, _graph_key(key, params)), new, r, done, info
+    return observe(new, params, links.graph_key(key, params.link_drop_prob)), new, r, done, info
 
 
 # --------------------------------------------------------------------------------------------
 # the LQR reference
+
 
 def _error_map(grid: Grid, params: PowerGridParams, mask):
     """The model's one-step map in error coordinates, ``(e (A, 2), u (A,)) -> e'``."""
@@ -781,8 +846,7 @@ def lqr_gain(state: GridState, params: PowerGridParams, discount=1.0, iterations
     """``K (A, A, 2)``: the centralized discrete-time LQR of the linearised grid for the reward's
     quadratic cost, ``u_i = -sum_j K[i, j] . e_j`` (``lqr_action``); zero for padded slots."""
     if is_concrete(params.q_control) and float(np.asarray(params.q_control)) <= 0:
-        raise ValueError("PowerGridParams.q_control must be > 0 for the LQR (its R), got "
-                         f"{params.q_control!r}")
+        raise ValueError(f"PowerGridParams.q_control must be > 0 for the LQR (its R), got {params.q_control!r}")
     big_a, big_b, q, r = lqr_problem(state, params, discount)
     x = solve_dare(big_a, big_b, q, r, iterations)
     k = jnp.linalg.solve(r + big_b.T @ x @ big_b, big_b.T @ x @ big_a)
@@ -801,6 +865,7 @@ def lqr_action(state: GridState, params: PowerGridParams, gain: jax.Array) -> ja
 # --------------------------------------------------------------------------------------------
 # the system
 
+
 class PowerGrid(NetworkSystem):
     """Power-grid frequency control behind the protocol of ``envs.system``."""
 
@@ -809,9 +874,17 @@ class PowerGrid(NetworkSystem):
     curve_metrics = ("max_freq_dev_hz", "final_error_norm")
 
     def spec(self, params: PowerGridParams) -> SystemSpec:
-        return SystemSpec(action_dim=ACTION_DIM, obs_dim=OBS_DIM, node_dim=NODE_DIM, edge_dim=EDGE_DIM,
-                          disturbance_dim=DIST_DIM, num_node_types=NUM_TYPES, max_agents=params.max_agents,
-                          num_nodes=params.max_agents, episode_length=params.episode_length)
+        return SystemSpec(
+            action_dim=ACTION_DIM,
+            obs_dim=OBS_DIM,
+            node_dim=NODE_DIM,
+            edge_dim=EDGE_DIM,
+            disturbance_dim=DISTURBANCE_DIM,
+            num_node_types=NUM_TYPES,
+            max_agents=params.max_agents,
+            num_nodes=params.max_agents,
+            episode_length=params.episode_length,
+        )
 
     def reset(self, key, params, num_agents):
         return reset(key, params, num_agents)
@@ -840,22 +913,27 @@ class PowerGrid(NetworkSystem):
     def episode_metrics(self, info: StepInfo, num_agents) -> dict:
         n = jnp.asarray(num_agents, jnp.float32)
         steps = info.control.shape[0]
-        return {"max_freq_dev_hz": info.freq_dev.max() / (2 * jnp.pi),
-                "final_error_norm": info.error_norm[-1],
-                "mean_abs_control": info.control.sum() / (n * steps)}
+        return {
+            "max_freq_dev_hz": info.freq_dev.max() / (2 * jnp.pi),
+            "final_error_norm": info.error_norm[-1],
+            "mean_abs_control": info.control.sum() / (n * steps),
+        }
 
     def reference_controllers(self) -> dict[str, ReferenceController]:
         return {
             "lqr": ReferenceController(
                 description="centralized LQR of the linearised grid (reads every bus's state)",
                 setup=lambda fitted, start, params: lqr_gain(start, params),
-                act=lambda gain, state, params: jnp.where(state.agent_mask[:, None],
-                                                          lqr_action(state, params, gain), 0.0)),
+                act=lambda gain, state, params: jnp.where(
+                    state.agent_mask[:, None], lqr_action(state, params, gain), 0.0
+                ),
+            ),
             "monotone": ReferenceController(
                 description="monotone per-bus controller (Cui et al. 2022), fitted on the scenario",
                 fit=lambda key, params, num_agents: monotone.fit(self, key, params, num_agents)[0],
                 setup=lambda fitted, start, params: fitted,
-                act=lambda phi, state, params: monotone.act(self, phi, state, params)),
+                act=lambda phi, state, params: monotone.act(self, phi, state, params),
+            ),
         }
 
     lqr_gain = staticmethod(lqr_gain)
@@ -863,15 +941,17 @@ class PowerGrid(NetworkSystem):
 
     def draw_episode(self, states, params, num_agents, stem, title=""):
         """The frequencies of every bus over the episode: animated (``.gif``) and whole (``.png``)."""
-        return [plot_episode(states, params, f"{stem}.gif", title=title),
-                plot_episode(states, params, f"{stem}.png", title=title)]
+        return [
+            plot_episode(states, params, f"{stem}.gif", title=title),
+            plot_episode(states, params, f"{stem}.png", title=title),
+        ]
 
 
 # --------------------------------------------------------------------------------------------
 # drawing
 
-def plot_episode(states: GridState, params: PowerGridParams, path: str | None = None, title: str = "",
-                 fps: int = 8):
+
+def plot_episode(states: GridState, params: PowerGridParams, path: str | None = None, title: str = "", fps: int = 8):
     """Frequencies (Hz from 60) of every active bus over a recorded episode (``states`` with a
     leading time axis, t = 0 first). ``path`` ending in ``.gif`` animates the curves as they are
     drawn; any other path saves the figure; ``None`` returns it (matplotlib, imported here)."""

@@ -14,6 +14,7 @@ A system is named in one of four ways, tried in this order:
 A run records the name it was trained with (``config.json``'s ``system``), so every command loads
 the same system again; a ``path/to/file.py:ATTR`` is recorded with the file's absolute path.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -121,8 +122,10 @@ def get(name: str) -> NetworkSystem:
     else:
         points = _entry_points()
         if name not in points:
-            raise ValueError(f"unknown system {name!r}; known: {names()}, or name one as module:CLASS or "
-                             f"path/to/file.py:CLASS (entry points of the group {ENTRY_POINT_GROUP!r} add names)")
+            raise ValueError(
+                f"unknown system {name!r}; known: {names()}, or name one as module:CLASS or "
+                f"path/to/file.py:CLASS (entry points of the group {ENTRY_POINT_GROUP!r} add names)"
+            )
         system = _load_reference(points[name], name)
     check_system(system)  # TypeError naming what the object lacks
     _INSTANCES[name] = system

@@ -1,5 +1,6 @@
 """Drawing navigation's states and writing its trajectories as animated GIFs (matplotlib,
 headless); ``envs.navigation.EnvState`` and ``EnvParams`` are the types drawn (read by field)."""
+
 from __future__ import annotations
 
 import matplotlib

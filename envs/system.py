@@ -25,6 +25,7 @@ What the guarantee needs (Corollary 1), carried by every observation (``GraphObs
 A third system costs one file: subclass ``NetworkSystem``, then ``envs.registry.register`` it.
 The tutorial in ``docs/bring_your_own_system.md`` writes one in under 80 lines.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -63,8 +64,10 @@ class SystemSpec:
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"SystemSpec.{f.name} must be an int >= 1, got {v!r}")
         if self.num_nodes < self.max_agents:
-            raise ValueError(f"SystemSpec.num_nodes ({self.num_nodes}) must be >= max_agents ({self.max_agents}): "
-                             "every agent is a node of the graph")
+            raise ValueError(
+                f"SystemSpec.num_nodes ({self.num_nodes}) must be >= max_agents ({self.max_agents}): "
+                "every agent is a node of the graph"
+            )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -230,15 +233,9 @@ class NetworkSystem:
 
     # -- boundary checks -----------------------------------------------------------------------
     def check_num_agents(self, num_agents, params):
-        """``num_agents`` as int32; a concrete value outside ``[1, max_agents]`` is refused."""
-        if is_concrete(num_agents):
-            n = np.asarray(num_agents)
-            if n.ndim != 0 or not np.issubdtype(n.dtype, np.integer):
-                raise ValueError(f"num_agents must be an integer scalar, got {num_agents!r}")
-            if not 1 <= int(n) <= params.max_agents:
-                raise ValueError(f"num_agents must be in [1, max_agents={params.max_agents}], got {int(n)}")
-        # a traced value cannot be checked here; it is clipped into [1, max_agents]
-        return jnp.clip(jnp.asarray(num_agents, jnp.int32), 1, params.max_agents)
+        """``num_agents`` as int32; a concrete value outside ``[1, max_agents]`` is refused
+        (``envs.system.check_num_agents``, for a system's module-level functions)."""
+        return check_num_agents(num_agents, params.max_agents)
 
 
 def is_concrete(x) -> bool:
@@ -250,24 +247,54 @@ def is_concrete(x) -> bool:
         return False
 
 
+def check_num_agents(num_agents, max_agents: int):
+    """``num_agents`` as int32; a concrete value outside ``[1, max_agents]`` is refused."""
+    if is_concrete(num_agents):
+        n = np.asarray(num_agents)
+        if n.ndim != 0 or not np.issubdtype(n.dtype, np.integer):
+            raise ValueError(f"num_agents must be an integer scalar, got {num_agents!r}")
+        if not 1 <= int(n) <= max_agents:
+            raise ValueError(f"num_agents must be in [1, max_agents={max_agents}], got {int(n)}")
+    # a traced value cannot be checked here; it is clipped into [1, max_agents]
+    return jnp.clip(jnp.asarray(num_agents, jnp.int32), 1, max_agents)
+
+
+def need(obj, cond, name: str, what: str) -> None:
+    """Refuse a bad field of a configuration ``obj`` by name unless ``cond``: raises
+    ``ValueError("<Class>.<name> <what>, got <value>")``. The one validator of the systems'
+    parameters and of ``mad_gnn``'s configurations."""
+    if not cond:
+        raise ValueError(f"{type(obj).__name__}.{name} {what}, got {getattr(obj, name)!r}")
+
+
 def check_field(params, name: str, ok, what: str) -> None:
-    """Refuse a bad parameter by name. ``ok`` is called on the value only when it is concrete (a
-    traced field, inside a vmapped sweep, is checked where it was made)."""
+    """Refuse a bad parameter by name (``need``). ``ok`` is called on the value only when it is
+    concrete (a traced field, inside a vmapped sweep, is checked where it was made)."""
     v = getattr(params, name)
     if v is None or not all(is_concrete(x) for x in jax.tree.leaves(v)):
         return
-    if not ok(v):
-        raise ValueError(f"{type(params).__name__}.{name} {what}, got {v!r}")
+    need(params, ok(v), name, what)
+
+
+def safe_sqrt(sq: jax.Array) -> jax.Array:
+    """``sqrt`` of a squared norm ``sq >= 0`` with a zero (not NaN) gradient at 0."""
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
 
 def check_system(system) -> None:
     """Refuse an object that does not implement the protocol, naming what it lacks."""
     if not isinstance(system, NetworkSystem):
-        missing = [m for m in ("spec", "reset", "step", "nominal_model", "base_controller", "error_state")
-                   if not callable(getattr(system, m, None))]
+        missing = [
+            m
+            for m in ("spec", "reset", "step", "nominal_model", "base_controller", "error_state")
+            if not callable(getattr(system, m, None))
+        ]
         if missing:
-            raise TypeError(f"{type(system).__name__} does not implement the network-system protocol "
-                            f"(envs.system.NetworkSystem): missing {missing}")
+            raise TypeError(
+                f"{type(system).__name__} does not implement the network-system protocol "
+                f"(envs.system.NetworkSystem): missing {missing}"
+            )
     if getattr(system, "params_class", None) is None:
         raise TypeError(f"{type(system).__name__}.params_class is not set")
     for m in ("spec", "reset", "step", "nominal_model", "base_controller", "error_state"):

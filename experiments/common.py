@@ -1,5 +1,6 @@
 """What every kind of script shares: where results go, how results name a run, the machine a
 number was measured on, JSON and Markdown-table output."""
+
 from __future__ import annotations
 
 import argparse

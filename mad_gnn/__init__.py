@@ -8,6 +8,7 @@ leaves ``XLA_FLAGS`` as it is. Where the backend started without the flag (a pro
 before importing ``mad_gnn``), the entry points that build programs raise a ``RuntimeError`` naming
 the fix (``mad_gnn.xla.check_cpu_scheduler``). Nothing else changes on import.
 """
+
 import sys as _sys
 
 from mad_gnn import xla as _xla
@@ -19,6 +20,7 @@ def _backend_started() -> bool:
         return False
     try:
         from jax._src import xla_bridge
+
         return xla_bridge.backends_are_initialized()
     except (ImportError, AttributeError):  # a JAX without it, or one still being imported
         return False

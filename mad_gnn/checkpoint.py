@@ -11,6 +11,7 @@ and what is wrong; a damaged checkpoint raises its subclass ``DamagedCheckpointE
 tells it apart from a checkpoint that is whole but does not fit the model (``verify``). Reading
 never writes into the run directory.
 """
+
 from __future__ import annotations
 
 import collections.abc
@@ -68,10 +69,19 @@ def write_config(run_dir: pathlib.Path, config: TrainConfig) -> None:
 
 # fields that runs saved before they existed had, with the value they had then (filled in only
 # where this version has the field)
-LEGACY_VALUES = {"policy.graph": "ego", "policy.critic_time": False, "policy.critic_layer_norm": False,
-                 "entropy_bonus": "gaussian", "policy.mag_init_scale": 1.0, "policy.actor_layer_norm": False,
-                 "policy.bound_mean": False, "policy.no_stability_action": "gaussian",
-                 "env.link_drop_prob": 0.0, "env.link_drop_symmetric": True, "system": "navigation"}
+LEGACY_VALUES = {
+    "policy.graph": "ego",
+    "policy.critic_time": False,
+    "policy.critic_layer_norm": False,
+    "entropy_bonus": "gaussian",
+    "policy.mag_init_scale": 1.0,
+    "policy.actor_layer_norm": False,
+    "policy.bound_mean": False,
+    "policy.no_stability_action": "gaussian",
+    "env.link_drop_prob": 0.0,
+    "env.link_drop_symmetric": True,
+    "system": "navigation",
+}
 # fields renamed since, old name -> new name (same group, same meaning)
 RENAMED_FIELDS = {"env.edge_radius": "env.comm_radius"}
 
@@ -109,7 +119,8 @@ def _describe(tp) -> str:
         items = [a for a in typing.get_args(tp) if a is not Ellipsis]
         return f"a list of {_describe(items[0]).split(' ', 1)[-1]}s" if items else "a list"
     return {type(None): "null", bool: "true or false", int: "an int", float: "a number", str: "a string"}.get(
-        tp, getattr(tp, "__name__", str(tp)))
+        tp, getattr(tp, "__name__", str(tp))
+    )
 
 
 def _hints_of(cls, prefix: str) -> dict[str, Any]:
@@ -162,7 +173,9 @@ def read_config(run_dir: pathlib.Path, complete: bool = False) -> TrainConfig:
         raise CheckpointError(f"{path} holds a JSON {type(saved).__name__}, not an object of config fields")
     for group in ("env", "policy"):
         if not isinstance(saved.get(group, {}), dict):
-            raise CheckpointError(f"{path}: field {group!r} must be an object of fields, got {json.dumps(saved[group])[:60]}")
+            raise CheckpointError(
+                f"{path}: field {group!r} must be an object of fields, got {json.dumps(saved[group])[:60]}"
+            )
     for old, new in RENAMED_FIELDS.items():
         group, _, old_field = old.rpartition(".")
         holder = saved.get(group) if group else saved
@@ -187,7 +200,9 @@ def read_config(run_dir: pathlib.Path, complete: bool = False) -> TrainConfig:
         if field not in holder:
             missing.append(name)
         elif not _fits(holder[field], tp):
-            raise CheckpointError(f"{path}: field {name!r} must be {_describe(tp)}, got {json.dumps(holder[field])[:60]}")
+            raise CheckpointError(
+                f"{path}: field {name!r} must be {_describe(tp)}, got {json.dumps(holder[field])[:60]}"
+            )
     missing = [m for m in missing if m != "policy.variant"]  # the run's variant is the policy's
     if complete and missing:
         more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
@@ -196,8 +211,12 @@ def read_config(run_dir: pathlib.Path, complete: bool = False) -> TrainConfig:
         return TrainConfig.from_dict(saved)
     except (TypeError, ValueError) as e:
         unknown = _unknown_fields(e)
-        detail = (str(e) if not unknown else f"field {', '.join(map(repr, unknown))} is unknown to this version of "
-                  "mad_gnn (a config written by a newer or another version?)")
+        detail = (
+            str(e)
+            if not unknown
+            else f"field {', '.join(map(repr, unknown))} is unknown to this version of "
+            "mad_gnn (a config written by a newer or another version?)"
+        )
         raise CheckpointError(f"{path}: {detail}") from None
 
 
@@ -315,6 +334,7 @@ def _ocdbt_file(item: pathlib.Path, location: str) -> tuple[pathlib.Path, int]:
 def _check_ocdbt(run_dir: pathlib.Path, step: int, item: pathlib.Path, context) -> None:
     """Walk the OCDBT database of a checkpoint item: every B-tree node and every data file its
     values are in must be there, at least as long as the references into it reach."""
+
     def damaged(what):
         return DamagedCheckpointError(run_dir, step, what)
 
@@ -336,7 +356,9 @@ def _check_ocdbt(run_dir: pathlib.Path, step: int, item: pathlib.Path, context) 
             raise damaged(f"data file {rel(path)} is missing")
         size = path.stat().st_size
         if size < end:
-            raise damaged(f"data file {rel(path)} is truncated: {size} bytes, where the checkpoint reads up to byte {end}")
+            raise damaged(
+                f"data file {rel(path)} is truncated: {size} bytes, where the checkpoint reads up to byte {end}"
+            )
 
     todo = [versions[-1]["root"]["location"]] if versions and "location" in versions[-1]["root"] else []
     while todo:
@@ -381,19 +403,24 @@ def verify(run_dir: pathlib.Path, step: int, like: Any) -> None:
 
     if not step_dir.is_dir():
         steps = all_steps(run_dir)
-        raise CheckpointError(f"{run_dir} has no complete checkpoint {step} (complete: "
-                              f"{', '.join(map(str, steps)) if steps else 'none'})")
+        raise CheckpointError(
+            f"{run_dir} has no complete checkpoint {step} (complete: {', '.join(map(str, steps)) if steps else 'none'})"
+        )
     _read_json(run_dir, step_dir / "_CHECKPOINT_METADATA", damaged, required=False)
     if not item.is_dir():
         raise damaged(f"{rel(item)} is missing")
     meta = _read_json(run_dir, item / "_METADATA", damaged)
     tree = meta.get("tree_metadata") if isinstance(meta, dict) else None
     if not isinstance(tree, dict):
-        raise CheckpointError(f"checkpoint {step} of {run_dir} was written by an incompatible version of orbax: "
-                              f"{rel(item / '_METADATA')} has no tree_metadata, which orbax {ocp.__version__} reads")
+        raise CheckpointError(
+            f"checkpoint {step} of {run_dir} was written by an incompatible version of orbax: "
+            f"{rel(item / '_METADATA')} has no tree_metadata, which orbax {ocp.__version__} reads"
+        )
     if not meta.get("use_ocdbt"):
-        raise CheckpointError(f"checkpoint {step} of {run_dir} was written by an incompatible version of orbax: "
-                              f"{rel(item / '_METADATA')} says it is not in the OCDBT format, the only one mad_gnn reads")
+        raise CheckpointError(
+            f"checkpoint {step} of {run_dir} was written by an incompatible version of orbax: "
+            f"{rel(item / '_METADATA')} says it is not in the OCDBT format, the only one mad_gnn reads"
+        )
     saved = {}
     try:
         for entry in tree.values():
@@ -405,32 +432,52 @@ def verify(run_dir: pathlib.Path, step: int, like: Any) -> None:
 
     def mismatch(diffs: list[str]):
         more = f" (and {len(diffs) - 1} more differences)" if len(diffs) > 1 else ""
-        return CheckpointError(f"checkpoint {step} of {run_dir} does not match the model its config describes: "
-                               f"{diffs[0]}{more}; the config changed since the checkpoint was written, or another "
-                               "version of mad_gnn wrote it")
+        return CheckpointError(
+            f"checkpoint {step} of {run_dir} does not match the model its config describes: "
+            f"{diffs[0]}{more}; the config changed since the checkpoint was written, or another "
+            "version of mad_gnn wrote it"
+        )
 
-    diffs = ([f"parameter {_path_name(k)} is in the checkpoint but not in the model" for k in sorted(saved.keys() - want.keys())]
-             + [f"parameter {_path_name(k)} is in the model but not in the checkpoint" for k in sorted(want.keys() - saved.keys())]
-             + [f"parameter {_path_name(k)} is {'an array' if saved[k] else 'empty'} in the checkpoint and "
-                f"{'an array' if k in arrays else 'empty'} in the model" for k in sorted(saved.keys() & want.keys())
-                if saved[k] != (k in arrays)])
+    diffs = (
+        [
+            f"parameter {_path_name(k)} is in the checkpoint but not in the model"
+            for k in sorted(saved.keys() - want.keys())
+        ]
+        + [
+            f"parameter {_path_name(k)} is in the model but not in the checkpoint"
+            for k in sorted(want.keys() - saved.keys())
+        ]
+        + [
+            f"parameter {_path_name(k)} is {'an array' if saved[k] else 'empty'} in the checkpoint and "
+            f"{'an array' if k in arrays else 'empty'} in the model"
+            for k in sorted(saved.keys() & want.keys())
+            if saved[k] != (k in arrays)
+        ]
+    )
     if diffs:
         raise mismatch(diffs)
     context = ts.Context()
     _check_ocdbt(run_dir, step, item, context)
     kvstore = {"driver": "ocdbt", "base": f"file://{item.resolve()}/"}
     driver = "zarr3" if meta.get("use_zarr3") else "zarr"
-    opening = {k: ts.open({"driver": driver, "kvstore": {**kvstore, "path": ".".join(k) + "/"}},
-                          open=True, read=True, context=context) for k in arrays}
+    opening = {
+        k: ts.open(
+            {"driver": driver, "kvstore": {**kvstore, "path": ".".join(k) + "/"}}, open=True, read=True, context=context
+        )
+        for k in arrays
+    }
     opened = {}
     for k, future in opening.items():
         try:
             opened[k] = future.result()
         except Exception as e:  # noqa: BLE001
             raise damaged(f"the array of parameter {_path_name(k)} cannot be opened ({_one_line(e)})") from None
-    diffs = [f"parameter {_path_name(k)} has shape {tuple(a.shape)} and dtype {a.dtype.numpy_dtype} in the checkpoint, "
-             f"{tuple(arrays[k].shape)} and {np.dtype(arrays[k].dtype)} in the model" for k, a in opened.items()
-             if tuple(a.shape) != tuple(arrays[k].shape) or a.dtype.numpy_dtype != np.dtype(arrays[k].dtype)]
+    diffs = [
+        f"parameter {_path_name(k)} has shape {tuple(a.shape)} and dtype {a.dtype.numpy_dtype} in the checkpoint, "
+        f"{tuple(arrays[k].shape)} and {np.dtype(arrays[k].dtype)} in the model"
+        for k, a in opened.items()
+        if tuple(a.shape) != tuple(arrays[k].shape) or a.dtype.numpy_dtype != np.dtype(arrays[k].dtype)
+    ]
     if diffs:
         raise mismatch(diffs)
     reading = {k: a.read() for k, a in opened.items()}
@@ -467,15 +514,17 @@ def restore(run_dir: pathlib.Path, like: Any, step: int | None = None, check: bo
         verify(run_dir, step, abstract)
     with ocp.Checkpointer(ocp.StandardCheckpointHandler()) as checkpointer:
         try:
-            state = checkpointer.restore(run_dir.resolve() / "checkpoints" / str(step) / "default",
-                                         args=ocp.args.StandardRestore(abstract))
+            state = checkpointer.restore(
+                run_dir.resolve() / "checkpoints" / str(step) / "default", args=ocp.args.StandardRestore(abstract)
+            )
         except Exception as e:  # noqa: BLE001 - orbax raises several types
             raise CheckpointError(f"checkpoint {step} of {run_dir} could not be restored: {_one_line(e)}") from e
     # orbax may return leaves with other shapes if the tree matched by name only; verify
     for got, want in zip(jax.tree.leaves(state), jax.tree.leaves(like)):
         if np.shape(got) != np.shape(want):
-            raise CheckpointError(f"checkpoint {step} of {run_dir}: leaf shape {np.shape(got)} differs from "
-                                  f"expected {np.shape(want)}")
+            raise CheckpointError(
+                f"checkpoint {step} of {run_dir}: leaf shape {np.shape(got)} differs from expected {np.shape(want)}"
+            )
     return step, state
 
 
@@ -507,10 +556,14 @@ def read_metrics(run_dir: pathlib.Path, fields: tuple[str, ...] = ()) -> list[di
             if name not in row:
                 raise CheckpointError(f"{path} line {number} has no field {name!r}")
             if not isinstance(row[name], int) or isinstance(row[name], bool):
-                raise CheckpointError(f"{path} line {number}: field {name!r} must be an int, got {json.dumps(row[name])[:60]}")
+                raise CheckpointError(
+                    f"{path} line {number}: field {name!r} must be an int, got {json.dumps(row[name])[:60]}"
+                )
         wall = row.get("wall_time")
         if wall is not None and (not isinstance(wall, (int, float)) or isinstance(wall, bool)):
-            raise CheckpointError(f"{path} line {number}: field 'wall_time' must be a number, got {json.dumps(wall)[:60]}")
+            raise CheckpointError(
+                f"{path} line {number}: field 'wall_time' must be a number, got {json.dumps(wall)[:60]}"
+            )
         rows.append(row)
     return cumulative_wall_time(rows)
 

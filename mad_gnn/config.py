@@ -5,6 +5,7 @@ its parameters (``env``) and the policy's (``PolicyConfig``), so that a saved ru
 described by one JSON file. ``from_flat``/``to_flat`` map it to and from
 ``{"lr": ..., "env.num_obstacles": ..., "policy.kp": ...}`` for the command line.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -14,7 +15,10 @@ import typing
 from typing import Any
 
 from envs import registry
-from mad_gnn.policy import ENTROPIES, VARIANTS, PolicyConfig
+from envs.system import need
+from mad_gnn.distributions import ENTROPIES
+from mad_gnn.policy import VARIANTS, PolicyConfig
+from mad_gnn.variants import policy_parts
 
 # policy fields that the system's spec now sets (dropped when an older config.json is read)
 _SPEC_FIELDS = ("num_entity_types",)
@@ -94,45 +98,68 @@ class TrainConfig:
         elif isinstance(self.env, dict):
             object.__setattr__(self, "env", system.params_from_dict(self.env))
         elif not isinstance(self.env, system.params_class):
-            raise ValueError(f"TrainConfig.env must be {system.params_class.__name__} (the parameters of system "
-                             f"{self.system!r}), got {type(self.env).__name__}")
+            raise ValueError(
+                f"TrainConfig.env must be {system.params_class.__name__} (the parameters of system "
+                f"{self.system!r}), got {type(self.env).__name__}"
+            )
         if isinstance(self.policy, dict):  # built with the run's variant (fields like no_stability_action depend on it)
             object.__setattr__(self, "policy", PolicyConfig(**{**self.policy, "variant": self.variant}))
         # the policy's variant is the run's variant; one source of truth
         if self.policy.variant != self.variant:
             object.__setattr__(self, "policy", dataclasses.replace(self.policy, variant=self.variant))
 
-        def need(cond, name, what):
-            if not cond:
-                raise ValueError(f"TrainConfig.{name} {what}, got {getattr(self, name)!r}")
-
-        need(self.variant in VARIANTS, "variant", f"must be one of {VARIANTS}")
-        need(self.entropy_bonus in ENTROPIES, "entropy_bonus", f"must be one of {ENTROPIES}")
-        ints = ("num_agents", "total_env_steps", "num_envs", "update_epochs", "num_minibatches", "num_seeds",
-                "checkpoint_every", "keep_checkpoints")
+        need(self, self.variant in VARIANTS, "variant", f"must be one of {VARIANTS}")
+        need(self, self.entropy_bonus in ENTROPIES, "entropy_bonus", f"must be one of {ENTROPIES}")
+        ints = (
+            "num_agents",
+            "total_env_steps",
+            "num_envs",
+            "update_epochs",
+            "num_minibatches",
+            "num_seeds",
+            "checkpoint_every",
+            "keep_checkpoints",
+        )
         for name in ints:
             v = getattr(self, name)
-            need(isinstance(v, int) and not isinstance(v, bool) and v >= 1, name, "must be an int >= 1")
-        need(isinstance(self.seed, int) and self.seed >= 0, "seed", "must be an int >= 0")
-        need(self.num_agents <= self.env.max_agents, "num_agents",
-             f"must be <= env.max_agents ({self.env.max_agents})")
-        need(self.num_envs % self.num_minibatches == 0, "num_minibatches",
-             f"must divide num_envs ({self.num_envs})")
-        need(self.total_env_steps >= self.steps_per_update, "total_env_steps",
-             f"must be at least one update ({self.steps_per_update} env steps)")
+            need(self, isinstance(v, int) and not isinstance(v, bool) and v >= 1, name, "must be an int >= 1")
+        need(self, isinstance(self.seed, int) and self.seed >= 0, "seed", "must be an int >= 0")
+        need(
+            self,
+            self.num_agents <= self.env.max_agents,
+            "num_agents",
+            f"must be <= env.max_agents ({self.env.max_agents})",
+        )
+        need(
+            self,
+            self.num_envs % self.num_minibatches == 0,
+            "num_minibatches",
+            f"must divide num_envs ({self.num_envs})",
+        )
+        need(
+            self,
+            self.total_env_steps >= self.steps_per_update,
+            "total_env_steps",
+            f"must be at least one update ({self.steps_per_update} env steps)",
+        )
         for name in ("lr", "critic_lr", "adam_eps", "max_grad_norm", "clip_eps", "huber_delta"):
             v = getattr(self, name)
-            need(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, "must be a finite number > 0")
+            need(self, isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, "must be a finite number > 0")
         for name in ("ent_coef", "vf_coef", "magnitude_lr_scale", "target_kl"):
             v = getattr(self, name)
-            need(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, name, "must be a finite number >= 0")
+            need(
+                self, isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, name, "must be a finite number >= 0"
+            )
         for name in ("gamma", "gae_lambda"):
             v = getattr(self, name)
-            need(isinstance(v, (int, float)) and 0 <= v <= 1, name, "must be in [0, 1]")
-        need(0 < self.value_norm_beta < 1, "value_norm_beta", "must be in (0, 1)")
-        if self.variant == "centralized_actor" and self.num_agents != self.env.max_agents:
-            raise ValueError("TrainConfig.num_agents: the centralized actor only works at its training N, so "
-                             f"env.max_agents ({self.env.max_agents}) must equal num_agents ({self.num_agents})")
+            need(self, isinstance(v, (int, float)) and 0 <= v <= 1, name, "must be in [0, 1]")
+        need(self, 0 < self.value_norm_beta < 1, "value_norm_beta", "must be in (0, 1)")
+        team = policy_parts(self.policy, system.spec(self.env)).team_size
+        if team is not None and self.num_agents != team:
+            raise ValueError(
+                f"TrainConfig.num_agents: variant {self.variant!r} only works at its training N, so "
+                f"env.max_agents ({self.env.max_agents}) must equal num_agents ({self.num_agents})"
+            )
 
     # derived sizes ------------------------------------------------------------------------
     @property

@@ -29,6 +29,7 @@ and a user runs it on their own system before training on it:
 ``jax.eval_shape`` (nothing compiles), raises ``ValueError``; ``mad_gnn.ppo.make_trainer`` runs it
 before it builds the networks from the spec.
 """
+
 from __future__ import annotations
 
 from typing import Sequence
@@ -46,11 +47,20 @@ def _expect(cond, what: str):
 
 
 # GraphObs field -> its shape in the spec's fields
-_SPEC_SHAPES = {"agent_obs": ("max_agents", "obs_dim"), "nodes": ("num_nodes", "node_dim"), "node_type": ("num_nodes",),
-                "node_mask": ("num_nodes",), "adj": ("num_nodes", "num_nodes"),
-                "edges": ("num_nodes", "num_nodes", "edge_dim"), "frame": ("num_nodes", "node_dim"),
-                "agent_node": ("max_agents",), "agent_mask": ("max_agents",),
-                "disturbance": ("max_agents", "disturbance_dim"), "u_base": ("max_agents", "action_dim"), "t": ()}
+_SPEC_SHAPES = {
+    "agent_obs": ("max_agents", "obs_dim"),
+    "nodes": ("num_nodes", "node_dim"),
+    "node_type": ("num_nodes",),
+    "node_mask": ("num_nodes",),
+    "adj": ("num_nodes", "num_nodes"),
+    "edges": ("num_nodes", "num_nodes", "edge_dim"),
+    "frame": ("num_nodes", "node_dim"),
+    "agent_node": ("max_agents",),
+    "agent_mask": ("max_agents",),
+    "disturbance": ("max_agents", "disturbance_dim"),
+    "u_base": ("max_agents", "action_dim"),
+    "t": (),
+}
 
 
 def check_shapes(system, params, obs: GraphObs, reward=None) -> None:
@@ -59,8 +69,11 @@ def check_shapes(system, params, obs: GraphObs, reward=None) -> None:
     spec = system.spec(params)
     for name, dims in _SPEC_SHAPES.items():
         got, want = tuple(getattr(obs, name).shape), tuple(int(getattr(spec, d)) for d in dims)
-        _expect(got == want, f"{system.name}: GraphObs.{name} has shape {got}, but system.spec(params) gives "
-                             f"{want} = ({', '.join(dims)}{',' if len(dims) == 1 else ''})")
+        _expect(
+            got == want,
+            f"{system.name}: GraphObs.{name} has shape {got}, but system.spec(params) gives "
+            f"{want} = ({', '.join(dims)}{',' if len(dims) == 1 else ''})",
+        )
     for name in ("node_mask", "adj", "agent_mask"):
         dtype = getattr(obs, name).dtype
         _expect(dtype == jnp.bool_, f"{system.name}: GraphObs.{name} must be bool, got {dtype}")
@@ -68,8 +81,10 @@ def check_shapes(system, params, obs: GraphObs, reward=None) -> None:
         dtype = getattr(obs, name).dtype
         _expect(jnp.issubdtype(dtype, jnp.integer), f"{system.name}: GraphObs.{name} must be int, got {dtype}")
     if reward is not None:
-        _expect(tuple(reward.shape) == (spec.max_agents,),
-                f"{system.name}: step's reward has shape {tuple(reward.shape)}, want ({spec.max_agents},)")
+        _expect(
+            tuple(reward.shape) == (spec.max_agents,),
+            f"{system.name}: step's reward has shape {tuple(reward.shape)}, want ({spec.max_agents},)",
+        )
 
 
 def check_spec(system, params) -> None:
@@ -78,15 +93,17 @@ def check_spec(system, params) -> None:
     against ``system.spec(params)``, as ``check_shapes`` checks them. Raises ``ValueError`` naming
     the field, the spec's shape and the observed one."""
     check_system(system)
-    spec = system.spec(params)
+    system.spec(params)  # a spec that cannot be built says so by its own message
     key = jax.eval_shape(lambda: jax.random.PRNGKey(0))
     n = jax.ShapeDtypeStruct((), jnp.int32)  # traced, as in training: any team size up to max_agents
     obs, _ = jax.eval_shape(lambda k, n: system.reset(k, params, n), key, n)
     try:
         check_shapes(system, params, obs)
     except AssertionError as e:
-        raise ValueError(f"{e} (the first observation, system.reset, does not match the spec the networks "
-                         f"are built from: fix {type(system).__name__}.spec or the observation)") from None
+        raise ValueError(
+            f"{e} (the first observation, system.reset, does not match the spec the networks "
+            f"are built from: fix {type(system).__name__}.spec or the observation)"
+        ) from None
 
 
 def check_masks(system, params, obs: GraphObs, reward=None) -> None:
@@ -102,8 +119,10 @@ def check_masks(system, params, obs: GraphObs, reward=None) -> None:
     _expect(not np.diag(adj).any(), f"{system.name}: the graph has self loops (the GNNs add their own)")
     _expect(np.all(np.asarray(o.nodes)[~nm] == 0), f"{system.name}: inactive nodes have nonzero features")
     _expect(np.all(np.asarray(o.edges)[~adj] == 0), f"{system.name}: edge features off the graph are nonzero")
-    _expect(np.all((0 <= np.asarray(o.node_type)) & (np.asarray(o.node_type) < spec.num_node_types)),
-            f"{system.name}: node_type out of [0, num_node_types)")
+    _expect(
+        np.all((0 <= np.asarray(o.node_type)) & (np.asarray(o.node_type) < spec.num_node_types)),
+        f"{system.name}: node_type out of [0, num_node_types)",
+    )
     for name in ("agent_obs", "disturbance", "u_base"):
         _expect(np.all(np.asarray(getattr(o, name))[~am] == 0), f"{system.name}: padded agents have nonzero {name}")
     for name in ("agent_obs", "nodes", "edges", "frame", "disturbance", "u_base"):
@@ -128,22 +147,37 @@ def check_disturbance(system, params, key, num_agents: int, steps: int = 3) -> N
 
     def check_state(obs, state, when):
         u, e = base_and_error(state)
-        np.testing.assert_allclose(obs.u_base, u, atol=1e-5, err_msg=f"{system.name}: obs.u_base {when} is not "
-                                   "system.base_controller(state, params), the controller Assumption 1 is about")
-        _expect(np.all(np.asarray(e)[~np.asarray(obs.agent_mask)] == 0),
-                f"{system.name}: the error state {when} is nonzero in padded slots")
+        np.testing.assert_allclose(
+            obs.u_base,
+            u,
+            atol=1e-5,
+            err_msg=f"{system.name}: obs.u_base {when} is not "
+            "system.base_controller(state, params), the controller Assumption 1 is about",
+        )
+        _expect(
+            np.all(np.asarray(e)[~np.asarray(obs.agent_mask)] == 0),
+            f"{system.name}: the error state {when} is nonzero in padded slots",
+        )
 
     obs, state = reset(k0, num_agents)
-    np.testing.assert_allclose(obs.disturbance, deviation(state), atol=1e-5,
-                               err_msg=f"{system.name}: w_0 must be the initial deviation x_0 - x*")
+    np.testing.assert_allclose(
+        obs.disturbance,
+        deviation(state),
+        atol=1e-5,
+        err_msg=f"{system.name}: w_0 must be the initial deviation x_0 - x*",
+    )
     check_state(obs, state, "at reset")
     for i, k in enumerate(jax.random.split(k1, steps)):
         action = jax.random.normal(k, (spec.max_agents, spec.action_dim)) * obs.agent_mask[:, None]
         prev = state
         obs, state, *_ = step(k, state, action)
         w = deviation(state) - predict(prev, action)
-        np.testing.assert_allclose(obs.disturbance, w, atol=1e-4,
-                                   err_msg=f"{system.name}: obs.disturbance is not e(x_t) - e(f_nom(x_t-1, u_t-1))")
+        np.testing.assert_allclose(
+            obs.disturbance,
+            w,
+            atol=1e-4,
+            err_msg=f"{system.name}: obs.disturbance is not e(x_t) - e(f_nom(x_t-1, u_t-1))",
+        )
         check_state(obs, state, f"after step {i + 1}")
 
 
@@ -170,8 +204,10 @@ def check_team_sizes(system, params, key, sizes: Sequence[int]) -> None:
     for i, n in enumerate(sizes):
         obs_0, (obs_t, r_t, done_t) = jax.tree.map(lambda x: x[i], batched)
         for o, when in ((obs_0, "at reset"), (jax.tree.map(lambda x: x[0], obs_t), "after a step")):
-            _expect(int(o.agent_mask.sum()) == n, f"{system.name}: {n} agents requested, "
-                                                  f"{int(o.agent_mask.sum())} active {when}")
+            _expect(
+                int(o.agent_mask.sum()) == n,
+                f"{system.name}: {n} agents requested, {int(o.agent_mask.sum())} active {when}",
+            )
         try:
             check_shapes(system, params, obs_0)
             check_masks(system, params, obs_0)
@@ -200,8 +236,15 @@ def base_horizon(spec) -> int:
     return max(100, 4 * spec.episode_length)
 
 
-def check_base_controller(system, params, key, num_agents: int, num_starts: int = BASE_STARTS,
-                          horizon: int | None = None, max_ratio: float = BASE_MAX_RATIO) -> float:
+def check_base_controller(
+    system,
+    params,
+    key,
+    num_agents: int,
+    num_starts: int = BASE_STARTS,
+    horizon: int | None = None,
+    max_ratio: float = BASE_MAX_RATIO,
+) -> float:
     """Assumption 1: the base controller alone stabilises the nominal plant. From ``num_starts``
     reset states of ``num_agents`` agents (vmapped), ``x_{t+1} = f_nom(x_t, u_base(x_t))`` (the
     disturbance off) for ``horizon`` steps (default ``base_horizon``) must bring every start's
@@ -232,16 +275,26 @@ def check_base_controller(system, params, key, num_agents: int, num_starts: int 
     ratio = np.divide(e1, e0, out=np.where(e1 == 0, 0.0, np.inf), where=e0 > 0)
     ratio = np.where(np.asarray(finite, bool), ratio, np.nan)
     worst = float(np.max(ratio))  # nan if any start went non-finite
-    what = (f"{system.name}: the base controller does not stabilise the nominal plant (Assumption 1): under "
-            f"x_t+1 = nominal_model(x_t, base_controller(x_t)), from {num_starts} reset states of {num_agents} "
-            f"agents, ")
-    why = ("; the guarantee (Corollary 1: the MAD policy is stable because the base controller stabilises the "
-           "plant) needs a base controller that brings the error state to 0 on its own")
+    what = (
+        f"{system.name}: the base controller does not stabilise the nominal plant (Assumption 1): under "
+        f"x_t+1 = nominal_model(x_t, base_controller(x_t)), from {num_starts} reset states of {num_agents} "
+        f"agents, "
+    )
+    why = (
+        "; the guarantee (Corollary 1: the MAD policy is stable because the base controller stabilises the "
+        "plant) needs a base controller that brings the error state to 0 on its own"
+    )
     bad = int(np.sum(np.isnan(ratio)))
-    _expect(bad == 0, what + f"the error state became non-finite (inf/nan) within T = {horizon} steps in {bad} "
-                             f"of them (the loop diverges)" + why)
-    _expect(worst < max_ratio, what + f"the error state's norm ||e(x_T)|| / ||e(x_0)|| reached {worst:.3g} after "
-                                      f"T = {horizon} steps (it must fall below {max_ratio})" + why)
+    _expect(
+        bad == 0,
+        what + f"the error state became non-finite (inf/nan) within T = {horizon} steps in {bad} "
+        f"of them (the loop diverges)" + why,
+    )
+    _expect(
+        worst < max_ratio,
+        what + f"the error state's norm ||e(x_T)|| / ||e(x_0)|| reached {worst:.3g} after "
+        f"T = {horizon} steps (it must fall below {max_ratio})" + why,
+    )
     return worst
 
 
@@ -256,8 +309,9 @@ def any_parameters(policy, key, scale: float = 0.5):
     @jax.jit
     def draw(key):  # one draw for all leaves, cut into them: one random-bits kernel to compile
         flat = jax.random.uniform(key, (int(ends[-1]),), jnp.float32, -scale, scale)
-        return jax.tree.unflatten(tree, [flat[e - x.size:e].reshape(x.shape).astype(x.dtype)
-                                         for e, x in zip(ends, leaves)])
+        return jax.tree.unflatten(
+            tree, [flat[e - x.size : e].reshape(x.shape).astype(x.dtype) for e, x in zip(ends, leaves)]
+        )
 
     return draw(key)
 
@@ -279,22 +333,34 @@ def check_policy(system, params, key, num_agents: int, steps: int = 4) -> None:
             o, k = xs
             carry, rec = policy.act(theta, carry, o, k)
             return carry, rec
+
         return jax.lax.scan(body, policy.initial_carry(), (obs_seq, jax.random.split(key, steps)))[1]
 
     seq = jax.tree.map(lambda x: jnp.stack([x] * steps), obs)
     seq = seq.replace(t=jnp.arange(steps, dtype=jnp.int32))
     quiet = actions(seq.replace(disturbance=jnp.zeros_like(seq.disturbance)), k_act)
-    np.testing.assert_array_equal(np.asarray(quiet.action), np.asarray(policy.config.kp * seq.u_base),
-                                  err_msg=f"{system.name}: with w = 0 the action must be u_base exactly")
+    np.testing.assert_array_equal(
+        np.asarray(quiet.action),
+        np.asarray(policy.config.kp * seq.u_base),
+        err_msg=f"{system.name}: with w = 0 the action must be u_base exactly",
+    )
     # padding: garbage in every padded slot leaves the active agents' actions as they were
     am, nm = seq.agent_mask[..., None], seq.node_mask[..., None]
-    noisy = seq.replace(agent_obs=jnp.where(am, seq.agent_obs, 7.0), disturbance=jnp.where(am, seq.disturbance, -3.0),
-                        nodes=jnp.where(nm, seq.nodes, 5.0), frame=jnp.where(nm, seq.frame, 2.0),
-                        u_base=jnp.where(am, seq.u_base, 9.0))
+    noisy = seq.replace(
+        agent_obs=jnp.where(am, seq.agent_obs, 7.0),
+        disturbance=jnp.where(am, seq.disturbance, -3.0),
+        nodes=jnp.where(nm, seq.nodes, 5.0),
+        frame=jnp.where(nm, seq.frame, 2.0),
+        u_base=jnp.where(am, seq.u_base, 9.0),
+    )
     clean, dirty = actions(seq, k_act), actions(noisy, k_act)
     mask = np.asarray(seq.agent_mask)
-    np.testing.assert_allclose(np.asarray(dirty.action)[mask], np.asarray(clean.action)[mask], atol=1e-5,
-                               err_msg=f"{system.name}: padded slots leak into the active agents' actions")
+    np.testing.assert_allclose(
+        np.asarray(dirty.action)[mask],
+        np.asarray(clean.action)[mask],
+        atol=1e-5,
+        err_msg=f"{system.name}: padded slots leak into the active agents' actions",
+    )
 
 
 def check_conformance(system, params=None, sizes: Sequence[int] | None = None, seed: int = 0) -> None:

@@ -10,6 +10,7 @@ gather of the sharded metrics to the host.
 Failures surface as ``DistributedError``. The command line then leaves with ``os._exit``:
 a normal exit runs ``jax.distributed.shutdown``, whose barrier waits for processes that are dead.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -51,8 +52,9 @@ def env_int(name: str) -> Optional[int]:
         raise DistributedError(f"environment variable {name} must be an integer, got {value!r}") from None
 
 
-def multi_process_launch(num_processes: Optional[int] = None, process_id: Optional[int] = None,
-                         environ=os.environ) -> Optional[str]:
+def multi_process_launch(
+    num_processes: Optional[int] = None, process_id: Optional[int] = None, environ=os.environ
+) -> Optional[str]:
     """Why this process looks like one of several launched together, or ``None``.
 
     A launcher that starts N copies of a command (``srun``, ``mpirun``, a script that sets
@@ -68,9 +70,13 @@ def multi_process_launch(num_processes: Optional[int] = None, process_id: Option
         reasons.append(f"--process-id {process_id}")
     # (variable, its value in a one-process launch, whether a value that is not a number is refused:
     # JAX's own variables are only ever set to launch several processes, so a typo must not pass)
-    for name, single, strict in ((ENV_NUM_PROCESSES, 1, True), ("SLURM_STEP_NUM_TASKS", 1, False),
-                                 ("OMPI_COMM_WORLD_SIZE", 1, False), ("PMI_SIZE", 1, False),
-                                 (ENV_PROCESS_ID, 0, True)):
+    for name, single, strict in (
+        (ENV_NUM_PROCESSES, 1, True),
+        ("SLURM_STEP_NUM_TASKS", 1, False),
+        ("OMPI_COMM_WORLD_SIZE", 1, False),
+        ("PMI_SIZE", 1, False),
+        (ENV_PROCESS_ID, 0, True),
+    ):
         value = environ.get(name, "").strip()
         if value.isdigit() and int(value) > single:
             reasons.append(f"{name}={value}")
@@ -79,8 +85,13 @@ def multi_process_launch(num_processes: Optional[int] = None, process_id: Option
     return ", ".join(reasons) or None
 
 
-def initialize(coordinator: Optional[str] = None, num_processes: Optional[int] = None,
-               process_id: Optional[int] = None, timeout_s: int = 300, heartbeat_s: int = 100) -> None:
+def initialize(
+    coordinator: Optional[str] = None,
+    num_processes: Optional[int] = None,
+    process_id: Optional[int] = None,
+    timeout_s: int = 300,
+    heartbeat_s: int = 100,
+) -> None:
     """``jax.distributed.initialize`` with a deadline that names the problem.
 
     Unset arguments come from ``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES``, ``JAX_PROCESS_ID``,
@@ -100,9 +111,13 @@ def initialize(coordinator: Optional[str] = None, num_processes: Optional[int] =
 
     def connect():
         try:
-            jax.distributed.initialize(coordinator, num_processes, process_id,
-                                       initialization_timeout=timeout_s + _JAX_GRACE_S,
-                                       heartbeat_timeout_seconds=heartbeat_s)
+            jax.distributed.initialize(
+                coordinator,
+                num_processes,
+                process_id,
+                initialization_timeout=timeout_s + _JAX_GRACE_S,
+                heartbeat_timeout_seconds=heartbeat_s,
+            )
         except BaseException as e:  # noqa: BLE001 - re-raised in the caller's thread
             outcome["error"] = e
 
@@ -121,17 +136,23 @@ def initialize(coordinator: Optional[str] = None, num_processes: Optional[int] =
     who = "this process" if process_id is None else f"process {process_id} of {num_processes}"
     if thread.is_alive():
         if process_id == 0:
-            raise DistributedError(f"{who}: not every process connected to the {where} within {timeout_s} s "
-                                   "(--init-timeout); were they all started, with the same --num-processes "
-                                   "and coordinator address, and distinct process ids?")
-        raise DistributedError(f"{who}: could not reach the {where} within {timeout_s} s (--init-timeout); "
-                               "is process 0 running, and is the address reachable from this host?")
+            raise DistributedError(
+                f"{who}: not every process connected to the {where} within {timeout_s} s "
+                "(--init-timeout); were they all started, with the same --num-processes "
+                "and coordinator address, and distinct process ids?"
+            )
+        raise DistributedError(
+            f"{who}: could not reach the {where} within {timeout_s} s (--init-timeout); "
+            "is process 0 running, and is the address reachable from this host?"
+        )
     if "error" in outcome:
         e = outcome["error"]
-        raise DistributedError(f"{who}: jax.distributed.initialize failed ({where}): {e} (outside a cluster that "
-                               "JAX detects, such as SLURM or Open MPI, give --coordinator HOST:PORT, "
-                               "--num-processes and --process-id, or JAX_COORDINATOR_ADDRESS, "
-                               "JAX_NUM_PROCESSES and JAX_PROCESS_ID)") from e
+        raise DistributedError(
+            f"{who}: jax.distributed.initialize failed ({where}): {e} (outside a cluster that "
+            "JAX detects, such as SLURM or Open MPI, give --coordinator HOST:PORT, "
+            "--num-processes and --process-id, or JAX_COORDINATOR_ADDRESS, "
+            "JAX_NUM_PROCESSES and JAX_PROCESS_ID)"
+        ) from e
 
 
 def is_primary() -> bool:
@@ -168,9 +189,11 @@ def _is_global(tree) -> bool:
 
 
 def lost_contact(what: str, error: BaseException) -> DistributedError:
-    return DistributedError(f"process {jax.process_index()} of {jax.process_count()}: lost contact with the "
-                            f"other processes during {what} (most likely one of them died or was killed; "
-                            f"see its log): {str(error).strip().splitlines()[0] if str(error).strip() else error!r}")
+    return DistributedError(
+        f"process {jax.process_index()} of {jax.process_count()}: lost contact with the "
+        f"other processes during {what} (most likely one of them died or was killed; "
+        f"see its log): {str(error).strip().splitlines()[0] if str(error).strip() else error!r}"
+    )
 
 
 def check_agreement(fields: dict[str, Any], hints: Optional[dict[str, str]] = None) -> None:
@@ -185,14 +208,18 @@ def check_agreement(fields: dict[str, Any], hints: Optional[dict[str, str]] = No
     if len(jax.devices()) != jax.process_count() * jax.local_device_count():
         # a start-up problem like the ones below (checked before any collective, which would hang on
         # it); each process whose own count differs from the average raises, so the run never starts
-        raise StartupError(f"process {jax.process_index()} has {jax.local_device_count()} devices, but the "
-                           f"{jax.process_count()} processes have {len(jax.devices())} in all: every process "
-                           "needs the same number of devices")
+        raise StartupError(
+            f"process {jax.process_index()} has {jax.local_device_count()} devices, but the "
+            f"{jax.process_count()} processes have {len(jax.devices())} in all: every process "
+            "needs the same number of devices"
+        )
     names = sorted(fields)
     schema = gather(np.array([len(names), _digest(names)], np.uint32), "the start-up check of the config")
     if len({tuple(row) for row in schema.tolist()}) > 1:
-        raise StartupError(f"the processes have different config fields (field counts by process: "
-                               f"{schema[:, 0].tolist()}): is the same version of the code installed on every host?")
+        raise StartupError(
+            f"the processes have different config fields (field counts by process: "
+            f"{schema[:, 0].tolist()}): is the same version of the code installed on every host?"
+        )
     local = np.array([_digest(fields[k]) for k in names], np.uint32)
     every = gather(local, "the start-up check of the config")  # (processes, fields)
     differ = [k for j, k in enumerate(names) if len(set(every[:, j].tolist())) > 1]
@@ -202,7 +229,8 @@ def check_agreement(fields: dict[str, Any], hints: Optional[dict[str, str]] = No
             f"{k}: this process ({me}) has {fields[k]!r}, processes "
             f"{[p for p in range(every.shape[0]) if every[p, names.index(k)] != every[0, names.index(k)]]} "
             f"differ from process 0{(' (' + hints[k] + ')') if hints and k in hints else ''}"
-            for k in differ)
+            for k in differ
+        )
         raise StartupError(f"the processes disagree on the run's configuration (compared by hash): {detail}")
 
 
@@ -233,9 +261,11 @@ def check_shared_dir(path, wait_s: float = 10.0) -> None:
         probe.unlink(missing_ok=True)
     blind = [i for i, v in enumerate(seen.tolist()) if not v]
     if blind:
-        raise StartupError(f"process(es) {blind} do not see the file process 0 wrote into the run directory {path}: "
-                           "it must be on a filesystem every host shares (give every process the same --runs-dir "
-                           "on a shared disk; a relative path is relative to each process's own working directory)")
+        raise StartupError(
+            f"process(es) {blind} do not see the file process 0 wrote into the run directory {path}: "
+            "it must be on a filesystem every host shares (give every process the same --runs-dir "
+            "on a shared disk; a relative path is relative to each process's own working directory)"
+        )
 
 
 def global_array(host: np.ndarray, sharding) -> jax.Array:

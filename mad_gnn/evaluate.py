@@ -5,6 +5,7 @@ max(sizes)``: the team size is data, so all sizes share one compiled program. Ac
 deterministic (``y = mu``) and the disturbance is on, as in the paper's Table 1. Episodes run in
 chunks (``lax.map`` with ``batch_size``) to bound memory at large N.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -19,24 +20,32 @@ from mad_gnn.config import TrainConfig
 from mad_gnn.policy import make_policy
 from mad_gnn.rollout import NO_POLICY
 from mad_gnn.rollout import rollout as run_episode
+from mad_gnn.variants import policy_parts
 from mad_gnn.xla import check_cpu_scheduler
 
 
 def actor_config(config: TrainConfig):
-    """The policy config used to *act*: the MLP-critic ablation's actor is the MAD-GNN actor, and
-    evaluation never needs the critic, so that variant runs at any N."""
-    policy = config.policy
-    if policy.variant == "mlp_critic":
-        policy = dataclasses.replace(policy, variant="mad_gnn")
-    return policy
+    """The policy config that acts on a system padded to any team size: the run's, with its
+    team-sized parts sized by the system's ``max_agents`` (acting never needs the critic, so a
+    critic on the concatenated team, which only evaluates its training N, is never called)."""
+    return dataclasses.replace(config.policy, num_agents=None)
+
+
+def fixed_team_size(config: TrainConfig) -> Optional[int]:
+    """The one team size the run's actor runs at (a direction on the concatenated team), or ``None``."""
+    system = config.network_system
+    return policy_parts(config.policy, system.spec(system.with_max_agents(config.env, config.num_agents))).team_size
 
 
 def check_sizes(config: TrainConfig, sizes: Sequence[int]) -> None:
-    if config.variant == "centralized_actor":
-        bad = [n for n in sizes if n != config.num_agents]
+    team = fixed_team_size(config)
+    if team is not None:
+        bad = [n for n in sizes if n != team]
         if bad:
-            raise ValueError(f"the centralized actor concatenates the observations of exactly N={config.num_agents} "
-                             f"agents (its training N); it cannot run at N={bad}. Evaluate it at N={config.num_agents}.")
+            raise ValueError(
+                f"the centralized actor concatenates the observations of exactly N={team} "
+                f"agents (its training N); it cannot run at N={bad}. Evaluate it at N={team}."
+            )
     if any(int(n) < 1 for n in sizes):
         raise ValueError(f"team sizes must be >= 1, got {list(sizes)}")
 
@@ -48,8 +57,10 @@ BASE = "base"  # the base controller alone, a reference every system has
 def reference_controllers(system) -> dict:
     """Every reference controller of ``system`` by name: ``base`` (the base controller alone, ``u =
     u_base``) and the system's own (``NetworkSystem.reference_controllers``)."""
-    base = ReferenceController(description="the base controller alone (u = u_base)",
-                               act=lambda ctrl, state, params: system.base_controller(state, params))
+    base = ReferenceController(
+        description="the base controller alone (u = u_base)",
+        act=lambda ctrl, state, params: system.base_controller(state, params),
+    )
     return {BASE: base, **system.reference_controllers()}
 
 
@@ -70,8 +81,14 @@ def fit_controller(config: TrainConfig, name: str, seed: int = 0, system=None):
     return ref.fit(jax.random.PRNGKey(seed), env, config.num_agents)
 
 
-def make_rollout(config: TrainConfig, max_agents: int, deterministic: bool = True, record_states: bool = False,
-                 system=None, controller: Optional[str] = None):
+def make_rollout(
+    config: TrainConfig,
+    max_agents: int,
+    deterministic: bool = True,
+    record_states: bool = False,
+    system=None,
+    controller: Optional[str] = None,
+):
     """``rollout(params, key, num_agents) -> dict`` of one episode of the system padded to ``max_agents``:
     the team return, the system's episode metrics, the error-state norm after every step, its ratio
     ``error_ratio`` (final over initial) and ``converged`` (that ratio below ``CONVERGED``).
@@ -83,10 +100,7 @@ def make_rollout(config: TrainConfig, max_agents: int, deterministic: bool = Tru
     system = config.network_system if system is None else system
     env_params = system.with_max_agents(config.env, max_agents)
     if controller is None:
-        pcfg = actor_config(config)
-        if pcfg.centralized_actor:
-            pcfg = dataclasses.replace(pcfg, num_agents=max_agents)
-        policy = make_policy(pcfg, system.spec(env_params))
+        policy = make_policy(actor_config(config), system.spec(env_params))
     else:
         ref, policy = reference_controller(system, controller), NO_POLICY
 
@@ -103,13 +117,18 @@ def make_rollout(config: TrainConfig, max_agents: int, deterministic: bool = Tru
             def act(state):
                 return ref.act(ctrl, state, env_params)
 
-        traj, (_, start) = run_episode(system, env_params, policy, params, key, num_agents,
-                                       deterministic=deterministic, extra=kept, controller=act)
+        traj, (_, start) = run_episode(
+            system, env_params, policy, params, key, num_agents, deterministic=deterministic, extra=kept, controller=act
+        )
         e0 = jnp.linalg.norm(system.error_state(start, env_params))
         ratio = traj.extra["error_norm"][-1] / jnp.maximum(e0, jnp.finfo(e0.dtype).tiny)
-        result = {"team_return": traj.team_reward.sum(), **system.episode_metrics(traj.info, num_agents),
-                  "error_norm": traj.extra["error_norm"], "error_ratio": ratio,
-                  "converged": (ratio < CONVERGED).astype(jnp.float32)}
+        result = {
+            "team_return": traj.team_reward.sum(),
+            **system.episode_metrics(traj.info, num_agents),
+            "error_norm": traj.extra["error_norm"],
+            "error_ratio": ratio,
+            "converged": (ratio < CONVERGED).astype(jnp.float32),
+        }
         if record_states:
             result["states"] = traj.extra["state"]
             result["initial_state"] = start
@@ -118,8 +137,17 @@ def make_rollout(config: TrainConfig, max_agents: int, deterministic: bool = Tru
     return rollout
 
 
-def evaluate(config: TrainConfig, params, sizes: Sequence[int], episodes: int = 100, seed: int = 0,
-             chunk: int = 64, stacked: bool = False, system=None, controller: Optional[str] = None):
+def evaluate(
+    config: TrainConfig,
+    params,
+    sizes: Sequence[int],
+    episodes: int = 100,
+    seed: int = 0,
+    chunk: int = 64,
+    stacked: bool = False,
+    system=None,
+    controller: Optional[str] = None,
+):
     """Per team size: mean and std of the team return per episode, the return per agent, the share
     of episodes that converged (final error below ``CONVERGED`` of the initial), the mean and worst
     final/initial error ratio, and the mean of each of the system's episode metrics (navigation:
@@ -156,6 +184,7 @@ def evaluate(config: TrainConfig, params, sizes: Sequence[int], episodes: int = 
     def run(actor, keys, n_arr):
         def one_seed(p):
             return jax.lax.map(lambda kn: rollout(p, kn[0], kn[1]), (keys, n_arr), batch_size=min(chunk, len(keys)))
+
         return jax.vmap(one_seed)(actor)
 
     out = jax.device_get(run(actor, keys, n_arr))
@@ -167,12 +196,18 @@ def evaluate(config: TrainConfig, params, sizes: Sequence[int], episodes: int = 
             ret = np.asarray(out["team_return"][s, sl], np.float64)
             ratio = np.asarray(out["error_ratio"][s, sl], np.float64)
             results[n] = {
-                "N": n, "episodes": episodes,
-                "return_mean": float(ret.mean()), "return_std": float(ret.std()),
+                "N": n,
+                "episodes": episodes,
+                "return_mean": float(ret.mean()),
+                "return_std": float(ret.std()),
                 "return_per_agent": float(ret.mean() / n),
-                "error_ratio_mean": float(np.mean(ratio)), "error_ratio_max": float(np.max(ratio)),
-                **{k: float(np.mean(v[s, sl])) for k, v in out.items()
-                   if k not in ("team_return", "error_norm", "error_ratio")},
+                "error_ratio_mean": float(np.mean(ratio)),
+                "error_ratio_max": float(np.max(ratio)),
+                **{
+                    k: float(np.mean(v[s, sl]))
+                    for k, v in out.items()
+                    if k not in ("team_return", "error_norm", "error_ratio")
+                },
             }
         per_seed.append(results)
     return per_seed if stacked else per_seed[0]
@@ -189,8 +224,11 @@ def summarize_seeds(per_seed: list[dict], n: int) -> dict:
     r = [ps[n] for ps in per_seed]
     means = np.array([x["return_mean"] for x in r])
     out = {
-        "N": n, "episodes": r[0]["episodes"], "seeds": len(r),
-        "return_mean": float(means.mean()), "return_std_seeds": float(means.std()),
+        "N": n,
+        "episodes": r[0]["episodes"],
+        "seeds": len(r),
+        "return_mean": float(means.mean()),
+        "return_std_seeds": float(means.std()),
         "return_std_episodes": float(np.mean([x["return_std"] for x in r])),
         "return_per_agent": float(means.mean() / n),
         "return_per_agent_std_seeds": float(means.std() / n),

@@ -29,6 +29,7 @@ segment ops for graphs of <= ~100 nodes; every layer also has a ``*_segment`` me
 the same maths with ``jraph.segment_softmax`` / ``jraph.segment_sum`` on an edge list. The segment
 path is the reference the tests compare the dense path against; it shares the parameters.
 """
+
 from __future__ import annotations
 
 import math
@@ -77,31 +78,6 @@ def masked_mean(h: jax.Array, node_mask: jax.Array) -> jax.Array:
     m = node_mask.astype(h.dtype)[..., None]
     count = jnp.sum(m, axis=-2)
     return jnp.sum(h * m, axis=-2) / jnp.maximum(count, 1.0)
-
-
-def dense_to_edges(adj, node_mask, edge_feats=None, self_loops: bool = False):
-    """Edge list (senders, receivers, edge features) of the *active* part of a dense graph.
-
-    Reference/test helper, not jittable (the number of edges is data). Nodes are renumbered
-    ``0..n_active-1`` in their original order; returns ``(index, senders, receivers, e)`` where
-    ``index`` are the original indices of the active nodes.
-    """
-    import numpy as np
-
-    adj = np.asarray(adj, bool)
-    node_mask = np.asarray(node_mask, bool)
-    index = np.nonzero(node_mask)[0]
-    sub = adj[np.ix_(index, index)]
-    if self_loops:
-        sub = sub | np.eye(len(index), dtype=bool)
-    receivers, senders = np.nonzero(sub)
-    e = None
-    if edge_feats is not None:
-        ef = np.asarray(edge_feats)
-        if ef.ndim == 2:
-            ef = ef[..., None]
-        e = ef[np.ix_(index, index)][receivers, senders]
-    return index, jnp.asarray(senders, jnp.int32), jnp.asarray(receivers, jnp.int32), (None if e is None else jnp.asarray(e))
 
 
 class LayerNorm(nn.Module):
@@ -288,10 +264,12 @@ class DirectionGNN(nn.Module):
     edge_dim: int = 1
 
     def setup(self):
-        self.message = EmbedMessageLayer(self.msg_hidden, self.msg_hidden_layers, self.num_types, self.embed_dim,
-                                         self.edge_dim)
-        self.attention = [GraphTransformerLayer(self.hidden, self.heads, self.edge_dim)
-                          for _ in range(self.num_attention_layers)]
+        self.message = EmbedMessageLayer(
+            self.msg_hidden, self.msg_hidden_layers, self.num_types, self.embed_dim, self.edge_dim
+        )
+        self.attention = [
+            GraphTransformerLayer(self.hidden, self.heads, self.edge_dim) for _ in range(self.num_attention_layers)
+        ]
 
     def __call__(self, x, entity_type, edge_feats, adj, node_mask, offset=None):
         """Dense path. x (..., E, F), entity_type (E,), edge_feats (E, E) or (E, E, F_e), adj (E, E);
@@ -456,8 +434,9 @@ def _layer_norms(layer, heads: int):
     return w, b
 
 
-def magnitude_gnn_perturbation_terms(params, params_hat, max_degree, max_degree_hat=None, self_loops: bool = True,
-                                     heads: int = 1) -> dict:
+def magnitude_gnn_perturbation_terms(
+    params, params_hat, max_degree, max_degree_hat=None, self_loops: bool = True, heads: int = 1
+) -> dict:
     """Lemma 1's constants for two ``MagnitudeGNN``s ``Phi`` (``params``) and ``Phi_hat`` (``params_hat``).
 
     Paper, Lemma 1: ``||Phi(X) - Phi_hat(X)|| <= L_sigma^L ||X|| sum_i Delta_i prod_{j>i} rho_j
@@ -480,7 +459,9 @@ def magnitude_gnn_perturbation_terms(params, params_hat, max_degree, max_degree_
     """
     loops = 1.0 if self_loops else 0.0
     s = jnp.sqrt(jnp.maximum(jnp.asarray(max_degree, jnp.float32) + loops, 0.0))
-    s_hat = s if max_degree_hat is None else jnp.sqrt(jnp.maximum(jnp.asarray(max_degree_hat, jnp.float32) + loops, 0.0))
+    s_hat = (
+        s if max_degree_hat is None else jnp.sqrt(jnp.maximum(jnp.asarray(max_degree_hat, jnp.float32) + loops, 0.0))
+    )
     d_s = s + s_hat
     rho, zeta, delta = [], [], []
     i = 0
@@ -494,6 +475,11 @@ def magnitude_gnn_perturbation_terms(params, params_hat, max_degree, max_degree_
         zeta.append(s_hat * jnp.mean(w_hat) + b_hat)
         delta.append(jnp.mean(d_s * d_w + d_s * w + s * d_w) + d_b)
         i += 1
-    lemma = sum(delta[i] * math.prod(rho[i + 1:]) * math.prod(zeta[:i]) for i in range(len(delta)))
-    return {"rho": jnp.stack(rho), "zeta": jnp.stack(zeta), "delta": jnp.stack(delta), "lemma": lemma,
-            "gain_hat": math.prod(zeta)}
+    lemma = sum(delta[i] * math.prod(rho[i + 1 :]) * math.prod(zeta[:i]) for i in range(len(delta)))
+    return {
+        "rho": jnp.stack(rho),
+        "zeta": jnp.stack(zeta),
+        "delta": jnp.stack(delta),
+        "lemma": lemma,
+        "gain_hat": math.prod(zeta),
+    }

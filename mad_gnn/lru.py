@@ -16,10 +16,13 @@ learnable in log form, initialised at ``sqrt(1 - |lambda|^2)``. (We use Orvieto'
 
 so ``SSM(0) = 0`` exactly, and ``ssm_gain_bound`` bounds its l2 gain (Corollary 1's ``gamma(LRU)``).
 
-Two evaluation modes, agreeing to ~1e-6 in complex64: ``step`` (one time step; rollouts) and
-``__call__`` / ``scan`` (a whole sequence with ``jax.lax.associative_scan``, with episode-start
-resets: at a reset the state restarts from zero before the input of that step is added).
+Each module splits into ``state_update`` (``xi_t`` from ``xi_{t-1}`` and ``z_t``: the only part with
+memory, which the policy scans over time) and a memoryless readout (``LRU.output``,
+``StableSSM.readout``) that runs on a whole sequence of states at once. The tests check this
+against an independent sequence mode with ``jax.lax.associative_scan`` and episode-start resets
+(``tests/helpers_reference.py``).
 """
+
 from __future__ import annotations
 
 import math
@@ -64,13 +67,6 @@ def lambda_modulus(nu: jax.Array) -> jax.Array:
     return jnp.exp(-jnp.maximum(jnp.exp(nu), MIN_DECAY))
 
 
-def reset_binary_op(left, right):
-    """Associative operator of ``xi_t = a_t xi_{t-1} + b_t``: composition of affine maps."""
-    a_l, b_l = left
-    a_r, b_r = right
-    return a_r * a_l, a_r * b_l + b_r
-
-
 class LRU(nn.Module):
     """Diagonal complex LRU (Orvieto et al., 2023), the recurrent core of the magnitude term.
 
@@ -93,7 +89,8 @@ class LRU(nn.Module):
         self.theta = self.param("theta", theta_init(self.max_phase), (n,))
         # gamma = sqrt(1 - |lambda|^2) at initialisation, then free (log form).
         self.gamma_log = self.param(
-            "gamma_log", lambda key, shape: jnp.log(jnp.sqrt(1.0 - lambda_modulus(self.nu) ** 2)), (n,))
+            "gamma_log", lambda key, shape: jnp.log(jnp.sqrt(1.0 - lambda_modulus(self.nu) ** 2)), (n,)
+        )
 
         # B (complex, N x in) and D (real, out x in) are stored as bias-free Dense kernels
         # (transposed: (in, N) and (in, out)) so the input size is inferred at init.
@@ -103,8 +100,9 @@ class LRU(nn.Module):
         self.B_im = nn.Dense(n, use_bias=False, kernel_init=b_init)
         self.C_re = self.param("C_re", nn.initializers.normal(1.0 / math.sqrt(n)), (self.out_dim, n))
         self.C_im = self.param("C_im", nn.initializers.normal(1.0 / math.sqrt(n)), (self.out_dim, n))
-        self.D = nn.Dense(self.out_dim, use_bias=False,
-                          kernel_init=nn.initializers.variance_scaling(1.0, "fan_in", "normal"))
+        self.D = nn.Dense(
+            self.out_dim, use_bias=False, kernel_init=nn.initializers.variance_scaling(1.0, "fan_in", "normal")
+        )
 
     def eigenvalues(self) -> jax.Array:
         return lambda_from(self.nu, self.theta)
@@ -121,33 +119,6 @@ class LRU(nn.Module):
     def state_update(self, xi, z):
         """``xi_t = Lambda xi_{t-1} + Gamma B z_t``: the only part with memory."""
         return self.eigenvalues() * xi + self._input(z)
-
-    def step(self, xi, z):
-        """One step: ``xi (..., N)`` complex, ``z (..., in_dim)`` -> ``(xi_t, y_t)``."""
-        xi = self.state_update(xi, z)
-        return xi, self.output(xi, z)
-
-    def __call__(self, z, resets=None, xi0=None):
-        """Sequence mode with ``jax.lax.associative_scan`` over the leading (time) axis.
-
-        Args:
-          z: ``(T, ..., in_dim)`` real inputs.
-          resets: optional ``(T,)`` (or broadcastable to ``(T, ...)``) bool; where true the state
-            restarts from zero at that step (episode start), before ``z_t`` enters.
-          xi0: optional initial state ``(..., N)`` before step 0 (ignored where ``resets[0]``).
-
-        Returns ``(xi (T, ..., N), y (T, ..., out_dim))``.
-        """
-        bu = self._input(z)  # (T, ..., N)
-        lam = jnp.broadcast_to(self.eigenvalues(), bu.shape)
-        if resets is not None:
-            r = jnp.asarray(resets, bool)
-            r = r.reshape(r.shape + (1,) * (bu.ndim - r.ndim))
-            lam = jnp.where(r, jnp.zeros_like(lam), lam)
-        if xi0 is not None:
-            bu = bu.at[0].add(lam[0] * xi0)
-        _, xi = jax.lax.associative_scan(reset_binary_op, (lam, bu), axis=0)
-        return xi, self.output(xi, z)
 
     def initial_state(self, batch_shape=()):
         return jnp.zeros(tuple(batch_shape) + (self.state_dim,), jnp.complex64)
@@ -176,13 +147,9 @@ class StableSSM(nn.Module):
         self.lru = LRU(self.state_dim, self.lru_out, self.r_min, self.r_max, self.max_phase)
         self.nn1 = nn.Dense(self.hidden, use_bias=False)
         self.nn2 = nn.Dense(self.hidden, use_bias=False)
-        out_init = nn.initializers.variance_scaling(self.out_scale ** 2, "fan_in", "truncated_normal")
+        out_init = nn.initializers.variance_scaling(self.out_scale**2, "fan_in", "truncated_normal")
         self.nn3 = nn.Dense(self.out_dim, use_bias=False, kernel_init=out_init)
         self.skip = nn.Dense(self.out_dim, use_bias=False, kernel_init=out_init)
-
-    def _readout(self, y, z):
-        h = nn.relu(self.nn2(nn.silu(self.nn1(y))))
-        return self.nn3(h) + self.skip(z)
 
     def state_update(self, xi, z):
         """The LRU state update (see ``LRU.state_update``)."""
@@ -190,17 +157,8 @@ class StableSSM(nn.Module):
 
     def readout(self, xi, z):
         """``SSM(z)_t`` from the state ``xi_t`` and the input ``z_t`` (memoryless)."""
-        return self._readout(self.lru.output(xi, z), z)
-
-    def step(self, xi, z):
-        """One step: returns ``(xi_t, SSM(z)_t)``."""
-        xi = self.state_update(xi, z)
-        return xi, self.readout(xi, z)
-
-    def __call__(self, z, resets=None, xi0=None):
-        """Sequence mode (associative scan over the leading time axis); see ``LRU.__call__``."""
-        xi, y = self.lru(z, resets, xi0)
-        return xi, self._readout(y, z)
+        h = nn.relu(self.nn2(nn.silu(self.nn1(self.lru.output(xi, z)))))
+        return self.nn3(h) + self.skip(z)
 
     def initial_state(self, batch_shape=()):
         return jnp.zeros(tuple(batch_shape) + (self.state_dim,), jnp.complex64)
@@ -236,7 +194,8 @@ def nn_gain_bound(ssm_params) -> jax.Array:
 def ssm_gain_bound(ssm_params) -> jax.Array:
     """Upper bound on the l2 gain of ``StableSSM``: ``gamma(NN) gamma(LRU) + ||F||_2``."""
     return nn_gain_bound(ssm_params) * lru_gain_bound(ssm_params["lru"]) + jnp.linalg.norm(
-        ssm_params["skip"]["kernel"], 2)
+        ssm_params["skip"]["kernel"], 2
+    )
 
 
 # max_x d/dx [x sigmoid(x)] = 1.09984 (at x = 2.3994): SiLU's Lipschitz constant, > 1, unlike its
@@ -253,4 +212,5 @@ def ssm_lipschitz_bound(ssm_params) -> jax.Array:
     ``||SSM(z)||`` itself.
     """
     return SILU_LIPSCHITZ * nn_gain_bound(ssm_params) * lru_gain_bound(ssm_params["lru"]) + jnp.linalg.norm(
-        ssm_params["skip"]["kernel"], 2)
+        ssm_params["skip"]["kernel"], 2
+    )

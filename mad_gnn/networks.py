@@ -30,19 +30,20 @@ disturbance sizes, node types); nothing here knows a particular system.
 The magnitude GNN is ego-independent in both modes: it runs once per environment on the
 disturbance graph and each agent reads its own node.
 """
+
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from typing import Any, Optional, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs.system import SystemSpec
-from mad_gnn.gnn import DirectionGNN, LayerNorm, MagnitudeGNN, ego_readout, masked_mean
-from mad_gnn.lru import StableSSM
+from envs.system import SystemSpec, safe_sqrt
+from mad_gnn.gnn import DirectionGNN, LayerNorm, MagnitudeGNN, ego_readout, magnitude_gnn_gain_bound, masked_mean
+from mad_gnn.lru import StableSSM, ssm_gain_bound
 
 GRAPH_MODES = ("scene", "ego")
 
@@ -55,10 +56,10 @@ GRAPH_MODES = ("scene", "ego")
 class PolicyCarry:
     """Recurrent controller state ``s_t = (xi_t, h_t)`` (paper, after eq. ``direction_output``).
 
-    ``lru``: LRU state xi, complex64, ``(*batch, A, lru_states)`` (``(*batch, A, 0)``-sized for
-    ``no_stability``; ``(*batch, lru_states)`` for ``centralized_actor``, one SSM for the team).
-    ``gru``: GRU state h, ``(*batch, A, gru_hidden)`` (``(*batch, gru_hidden)`` for
-    ``centralized_actor``).
+    ``lru``: LRU state xi, complex64, ``(*batch, A, lru_states)`` (``(*batch, A, 0)``-sized without a
+    magnitude; ``(*batch, lru_states)`` for a team's magnitude, one SSM for the team).
+    ``gru``: GRU state h, ``(*batch, A, gru_hidden)`` (``(*batch, gru_hidden)`` for a team's
+    direction).
     """
 
     lru: jax.Array
@@ -69,14 +70,14 @@ class PolicyCarry:
 class Encoding:
     """The non-recurrent part of one actor step (per environment).
 
-    ``direction``: the GRU input (A, actor_mlp[-1]) (``(actor_mlp[-1],)`` centralized);
-    ``magnitude``: the LRU input z_t = Phi(W_t) (A, z) (the team's disturbances, centralized; an
-    empty (A, 0) array for ``no_stability``); ``u_base``: K_p times the system's base controller,
-    (A, m).
+    ``direction_features``: the GRU input (A, actor_mlp[-1]) (``(actor_mlp[-1],)`` for a team's
+    direction); ``lru_input``: the LRU input z_t = Phi(W_t) (A, z) (the team's disturbances for a
+    team's magnitude; an empty (A, 0) array without a magnitude); ``u_base``: K_p times the
+    system's base controller, (A, m) (zeros without one).
     """
 
-    direction: jax.Array
-    magnitude: jax.Array
+    direction_features: jax.Array
+    lru_input: jax.Array
     u_base: jax.Array
 
 
@@ -86,8 +87,8 @@ class StepOutput:
 
     mean: jax.Array  # (A, m) mu
     log_std: jax.Array  # (m,) state-independent log sigma
-    magnitude: jax.Array  # (A,) M_t = min(||SSM||, m_max)  (ones for no_stability)
-    u_base: jax.Array  # (A, m) K_p u_base(x)          (zeros for no_stability)
+    magnitude: jax.Array  # (A,) M_t = min(||SSM||, m_max)  (ones without a magnitude)
+    u_base: jax.Array  # (A, m) K_p u_base(x)          (zeros without a base controller)
 
 
 # --------------------------------------------------------------------------------------------
@@ -117,15 +118,31 @@ class MLP(nn.Module):
 
 
 def direction_gnn(cfg, spec: SystemSpec, name=None) -> DirectionGNN:
-    return DirectionGNN(hidden=cfg.gnn_hidden, heads=cfg.gnn_heads, num_attention_layers=cfg.gnn_attention_layers,
-                        msg_hidden=cfg.msg_hidden, msg_hidden_layers=cfg.msg_hidden_layers,
-                        num_types=spec.num_node_types, embed_dim=cfg.embed_dim, edge_dim=spec.edge_dim, name=name)
+    return DirectionGNN(
+        hidden=cfg.gnn_hidden,
+        heads=cfg.gnn_heads,
+        num_attention_layers=cfg.gnn_attention_layers,
+        msg_hidden=cfg.msg_hidden,
+        msg_hidden_layers=cfg.msg_hidden_layers,
+        num_types=spec.num_node_types,
+        embed_dim=cfg.embed_dim,
+        edge_dim=spec.edge_dim,
+        name=name,
+    )
 
 
 def stable_ssm(cfg, out_dim: int, name=None) -> StableSSM:
-    return StableSSM(state_dim=cfg.lru_states, lru_out=cfg.lru_out, hidden=cfg.ssm_hidden, out_dim=out_dim,
-                     r_min=cfg.lru_r_min, r_max=cfg.lru_r_max, max_phase=cfg.lru_max_phase,
-                     out_scale=cfg.mag_init_scale, name=name)
+    return StableSSM(
+        state_dim=cfg.lru_states,
+        lru_out=cfg.lru_out,
+        hidden=cfg.ssm_hidden,
+        out_dim=out_dim,
+        r_min=cfg.lru_r_min,
+        r_max=cfg.lru_r_max,
+        max_phase=cfg.lru_max_phase,
+        out_scale=cfg.mag_init_scale,
+        name=name,
+    )
 
 
 def graph_embeddings(gnn: DirectionGNN, graph: str, obs) -> jax.Array:
@@ -146,34 +163,11 @@ def agent_readout(h: jax.Array, graph: str, obs) -> jax.Array:
     return agent_nodes(h, obs) if graph == "scene" else ego_readout(h, obs.agent_node)
 
 
-def bounded_mean(raw, cfg):
-    """The Gaussian mean of a squashed direction, ``c tanh(raw / c)`` with ``c = atanh(1 - direction_clip)``.
-
-    A re-evaluated direction is clipped to ``+-(1 - direction_clip)`` before atanh, so the stored
-    ``y`` of a saturated sample is at most ``c`` (3.8 at the default clip). A mean far beyond ``c``
-    puts that point deep in the Gaussian's tail, where ``log N(c; mu, sigma)`` moves by
-    ``(mu - c) / sigma^2`` per unit of ``mu``: at N=5 one seed of three drifted to means of 9 with
-    sigma 0.38, its stored log-probs fell to -93, its PPO ratios overflowed and its parameters
-    became NaN after 430k env steps (experiments/RESULTS.md). Bounded at ``c``, the mean cannot
-    leave the range the clip resolves, and nothing is lost: ``tanh(c) = 1 - direction_clip``.
-    Near zero it is the identity (to ``raw^3 / 3c^2``), so the small initial means are unchanged.
-    Past ``c`` its slope ``1 - tanh^2(raw / c)`` fades (0.07 at ``raw = 2c``): a mean pinned there
-    learns slowly back, which is the price of the bound; the direction it gives is saturated anyway.
-    Off (``policy.bound_mean false``) and for the unsquashed ``no_stability`` action: ``raw``.
-    """
-    if not (cfg.bound_mean and cfg.squashed):
-        return raw
-    c = math.atanh(1.0 - cfg.direction_clip)
-    return c * jnp.tanh(raw / c)
-
-
 def safe_norm(s):
     """``||s||_2`` over the last axis with a zero (not NaN) gradient at ``s = 0``; ``|s|`` for one entry."""
     if s.shape[-1] == 1:
         return jnp.abs(s[..., 0])
-    sq = jnp.sum(s * s, axis=-1)
-    pos = sq > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+    return safe_sqrt(jnp.sum(s * s, axis=-1))
 
 
 # --------------------------------------------------------------------------------------------
@@ -191,8 +185,9 @@ class GNNDirection(nn.Module):
         self.gnn = direction_gnn(cfg, self.spec)
         self.mlp = MLP(cfg.actor_mlp, layer_norm=cfg.actor_layer_norm)
         self.gru = nn.GRUCell(cfg.gru_hidden)
-        self.mean = nn.Dense(m, kernel_init=nn.initializers.orthogonal(cfg.mean_init_gain),
-                             bias_init=nn.initializers.zeros)
+        self.mean = nn.Dense(
+            m, kernel_init=nn.initializers.orthogonal(cfg.mean_init_gain), bias_init=nn.initializers.zeros
+        )
         self.log_std = self.param("log_std", nn.initializers.constant(cfg.log_std_init), (m,))
 
     def encode(self, obs):
@@ -205,7 +200,8 @@ class GNNDirection(nn.Module):
         return self.gru(h, x)[0]
 
     def head(self, h):
-        return bounded_mean(self.mean(h), self.cfg), self.log_std
+        """The raw Gaussian mean (the distribution bounds it, ``bound_mean``) and ``log sigma``."""
+        return self.mean(h), self.log_std
 
 
 class CentralizedDirection(nn.Module):
@@ -219,8 +215,11 @@ class CentralizedDirection(nn.Module):
         cfg, m = self.cfg, self.spec.action_dim
         self.mlp = MLP(cfg.actor_mlp, layer_norm=cfg.actor_layer_norm)
         self.gru = nn.GRUCell(cfg.gru_hidden)
-        self.mean = nn.Dense(self.num_agents * m, kernel_init=nn.initializers.orthogonal(cfg.mean_init_gain),
-                             bias_init=nn.initializers.zeros)
+        self.mean = nn.Dense(
+            self.num_agents * m,
+            kernel_init=nn.initializers.orthogonal(cfg.mean_init_gain),
+            bias_init=nn.initializers.zeros,
+        )
         self.log_std = self.param("log_std", nn.initializers.constant(cfg.log_std_init), (m,))
 
     def encode(self, obs):
@@ -230,7 +229,7 @@ class CentralizedDirection(nn.Module):
         return self.gru(h, x)[0]
 
     def head(self, h):
-        return bounded_mean(self.mean(h).reshape(self.num_agents, self.spec.action_dim), self.cfg), self.log_std
+        return self.mean(h).reshape(self.num_agents, self.spec.action_dim), self.log_std
 
 
 # --------------------------------------------------------------------------------------------
@@ -260,6 +259,13 @@ class GNNMagnitude(nn.Module):
     def head(self, xi, z):
         return self.ssm.readout(xi, z)  # (A, mag_out_dim)
 
+    @staticmethod
+    def gain_bound(params, cfg, max_degree):
+        """``gamma(SSM) gamma(Phi)`` (Corollary 1), ``Phi``'s over graphs of nodes of degree <= ``max_degree``."""
+        return ssm_gain_bound(params["ssm"]) * magnitude_gnn_gain_bound(
+            params["gnn"], max_degree, cfg.mag_self_loops, cfg.mag_gnn_heads
+        )
+
 
 class CentralizedMagnitude(nn.Module):
     """Ablation 2 magnitude: the SSM on the concatenated disturbances of all N agents (no GNN)."""
@@ -279,68 +285,78 @@ class CentralizedMagnitude(nn.Module):
     def head(self, xi, z):
         return self.ssm.readout(xi, z).reshape(self.num_agents, self.cfg.mag_out_dim)
 
+    @staticmethod
+    def gain_bound(params, cfg, max_degree):
+        """``gamma(SSM)``: there is no graph network (``max_degree`` is unused)."""
+        return ssm_gain_bound(params["ssm"])
+
 
 # --------------------------------------------------------------------------------------------
 # the actor
 
 
 class Actor(nn.Module):
-    """One step of the policy for one environment, in three parts (see the module docstring)."""
+    """One step of the policy for one environment, in three parts (see the module docstring),
+    composed of a direction, a magnitude (or none) and the action distribution.
 
-    cfg: Any
-    spec: SystemSpec
-    num_agents: int  # training N (only used by the centralized actor)
+    ``direction``: ``encode(obs) -> features``, ``recur(h, features) -> h``, ``head(h) -> (raw mean,
+    log sigma)``; ``magnitude`` (``None``: the action has no magnitude and no base controller):
+    ``encode(obs) -> z``, ``recur(xi, z) -> xi``, ``head(xi, z) -> s``, with ``M = min(||s||,
+    m_max)``; ``distribution``: ``bound_mean(raw)`` (``mad_gnn.distributions``). ``team_size``: the
+    one team size the parts run at (a direction or magnitude on the concatenated team), else ``None``.
+    """
+
+    direction: nn.Module
+    magnitude: Optional[nn.Module]
+    distribution: Any
+    action_dim: int
+    m_max: float = 2.0
+    kp: float = 1.0
+    learn_kp: bool = False
+    team_size: Optional[int] = None
 
     def setup(self):
-        cfg = self.cfg
-        if cfg.centralized_actor:
-            self.direction = CentralizedDirection(cfg, self.spec, self.num_agents)
-            self.magnitude = CentralizedMagnitude(cfg, self.num_agents)
-        else:
-            self.direction = GNNDirection(cfg, self.spec)
-            if cfg.is_mad:
-                self.magnitude = GNNMagnitude(cfg)
-        if cfg.is_mad and cfg.learn_kp:
-            self.log_kp = self.param("log_kp", nn.initializers.constant(math.log(cfg.kp)), ())
+        if self.magnitude is not None and self.learn_kp:
+            self.log_kp = self.param("log_kp", nn.initializers.constant(math.log(self.kp)), ())
 
     def _check(self, obs):
         a = obs.agent_obs.shape[-2]
-        if self.cfg.centralized_actor and a != self.num_agents:
+        if self.team_size is not None and a != self.team_size:
             raise ValueError(
-                f"variant 'centralized_actor' was built for N={self.num_agents} agents (its MLP input is the "
-                f"concatenation of {self.num_agents} agents' observations) and cannot run with {a} agents; "
-                "use a GNN variant to change the number of agents")
+                f"this centralized actor was built for N={self.team_size} agents (its input is the concatenation "
+                f"of {self.team_size} agents' observations) and cannot run with {a} agents; use a GNN variant "
+                "to change the number of agents"
+            )
 
-    def kp(self):
-        if self.cfg.learn_kp:
+    def gain(self):
+        """``K_p``, the policy's gain on the system's base controller."""
+        if self.learn_kp:
             return jnp.exp(self.log_kp)
-        return jnp.asarray(self.cfg.kp, jnp.float32)
-
-    def base_controller(self, obs):
-        """``K_p u_base``: the system's base controller (``obs.u_base``) scaled by the policy's gain."""
-        return self.kp() * obs.u_base
+        return jnp.asarray(self.kp, jnp.float32)
 
     def encode(self, obs) -> Encoding:
         self._check(obs)
         x = self.direction.encode(obs)
-        if not self.cfg.is_mad:
+        if self.magnitude is None:
             a = obs.agent_obs.shape[-2]
-            return Encoding(direction=x, magnitude=jnp.zeros((a, 0), x.dtype), u_base=jnp.zeros((a, self.spec.action_dim)))
-        return Encoding(direction=x, magnitude=self.magnitude.encode(obs), u_base=self.base_controller(obs))
+            return Encoding(
+                direction_features=x, lru_input=jnp.zeros((a, 0), x.dtype), u_base=jnp.zeros((a, self.action_dim))
+            )
+        return Encoding(direction_features=x, lru_input=self.magnitude.encode(obs), u_base=self.gain() * obs.u_base)
 
     def recur(self, carry: PolicyCarry, enc: Encoding) -> PolicyCarry:
-        gru = self.direction.recur(carry.gru, enc.direction)
-        lru = self.magnitude.recur(carry.lru, enc.magnitude) if self.cfg.is_mad else carry.lru
+        gru = self.direction.recur(carry.gru, enc.direction_features)
+        lru = carry.lru if self.magnitude is None else self.magnitude.recur(carry.lru, enc.lru_input)
         return PolicyCarry(lru=lru, gru=gru)
 
     def heads(self, enc: Encoding, carry: PolicyCarry) -> StepOutput:
-        mean, log_std = self.direction.head(carry.gru)
-        if not self.cfg.is_mad:
-            return StepOutput(mean=mean, log_std=log_std, magnitude=jnp.ones(mean.shape[:-1], mean.dtype),
-                              u_base=enc.u_base)
-        s = self.magnitude.head(carry.lru, enc.magnitude)
-        return StepOutput(mean=mean, log_std=log_std, magnitude=jnp.minimum(safe_norm(s), self.cfg.m_max),
-                          u_base=enc.u_base)
+        raw, log_std = self.direction.head(carry.gru)
+        mean = self.distribution.bound_mean(raw)
+        if self.magnitude is None:
+            magnitude = jnp.ones(mean.shape[:-1], mean.dtype)
+        else:
+            magnitude = jnp.minimum(safe_norm(self.magnitude.head(carry.lru, enc.lru_input)), self.m_max)
+        return StepOutput(mean=mean, log_std=log_std, magnitude=magnitude, u_base=enc.u_base)
 
     def __call__(self, carry: PolicyCarry, obs):
         enc = self.encode(obs)
@@ -403,7 +419,8 @@ class MLPCritic(nn.Module):
         if a != self.num_agents:
             raise ValueError(
                 f"variant 'mlp_critic' has a centralized critic built for N={self.num_agents} agents and cannot "
-                f"evaluate {a} agents (the actor itself runs at any N)")
+                f"evaluate {a} agents (the actor itself runs at any N)"
+            )
         x = with_time(obs.agent_obs.reshape(-1), obs, self.cfg, self.spec.episode_length)
         v = nn.Dense(a, name="value")(MLP(self.cfg.critic_mlp, layer_norm=self.cfg.critic_layer_norm, name="mlp")(x))
         return jnp.where(obs.agent_mask, v, 0.0)

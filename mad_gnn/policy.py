@@ -16,32 +16,20 @@ over environments and, where needed, time):
     (mu_t, sigma) = psi(x_{t:0}) = Head(GRU(MLP(GNN(X_t)))) (direction, eq. ``direction_output``)
 
 By Corollary 1, with ``|D_t| <= 1`` (componentwise) and the finite gains of ``Phi`` (``mad_gnn.gnn``)
-and of the SSM (``mad_gnn.lru``), ``||u - u_base|| <= sqrt(m) gamma(SSM) gamma(Phi) ||w||`` (m the action size: ``||D_t||_2 <= sqrt(m)``)
+and of the SSM (``mad_gnn.lru``), ``||u - u_base|| <= sqrt(m) gamma(SSM) gamma(Phi) ||w||`` (m the action
+size: ``||D_t||_2 <= sqrt(m)``)
 (``Policy.magnitude_gain_bound``) for *every* parameter value, so the closed loop stays in l_p
 whatever the direction network does. No floor is added to the magnitude: ``u - u_base`` is exactly
 zero when the disturbance history is zero (epsilon appears only inside ``log(M + eps)``).
 
-Log-probability (PPO section): with ``D = (u - u_base)/M`` and ``y = atanh(D)``,
+Log-probability (PPO section): by change of variables through ``u = u_base + M tanh(y)``
+(``mad_gnn.distributions``); re-evaluation reconstructs the stored direction under the new
+magnitude, so at identical parameters the PPO ratio is 1 up to float32 rounding.
 
-    log pi(u) = log N(y; mu, sigma) - m log M - sum_k log(1 - tanh^2 y_k),
-    log(1 - tanh^2 y) = 2 (log 2 - y - softplus(-2 y))     (numerically stable form).
-
-Re-evaluation under new parameters reconstructs ``D_new = D_old * (M_old / M_new)`` from the stored
-record rather than forming ``u - u_base`` (no cancellation), clips it strictly inside (-1, 1) and
-inverts tanh stably. The sampled log-probability is computed by the *same* function (with
-``M_new = M_old``), so at identical parameters the PPO ratio is 1 up to float32 rounding.
-
-Variants (``PolicyConfig.variant``):
-  * ``"mad_gnn"``           -- ours: GNN direction, GNN+SSM magnitude, base controller, GNN critic.
-  * ``"no_stability"``      -- ablation 1 (= InforMARL): no base controller, no magnitude. The action
-                               is the direction network's Gaussian sample ``u = y`` (the original
-                               code's, ``no_stability_action "gaussian"``), or ``u = tanh(y)`` (the
-                               paper's ``M_t = 1``, ``"tanh"``). GNN critic.
-  * ``"centralized_actor"`` -- ablation 2: MAD with an MLP direction on the concatenated observations
-                               of all agents and the SSM magnitude on their concatenated disturbances
-                               (no GNN); base controller kept; only runs at its training N. GNN critic.
-  * ``"mlp_critic"``        -- ablation 3: the MAD actor with an MLP critic on the concatenated
-                               observations of all agents (value only at the training N).
+Variants (``PolicyConfig.variant``) are factories of the policy's parts (``mad_gnn.variants``): a
+direction, a magnitude (or none), a critic and an action distribution (``mad_gnn.distributions``,
+which owns sampling, the change-of-variables log-probability and the entropies). ``make_policy``
+assembles the parts and knows no variant by its name.
 
 Recurrent state (``PolicyCarry``): per-agent LRU state (complex64) and GRU state, zero at episode
 start. ``act`` resets the carry itself wherever ``obs.t == 0``; ``evaluate_sequence`` runs the
@@ -52,30 +40,43 @@ Graph mode (``PolicyConfig.graph``, see ``mad_gnn.networks``): ``"scene"`` (defa
 message-passing pass per environment, agent i reading node i of the communication graph;
 ``"ego"`` is InforMARL's per-agent ego graph.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Callable, NamedTuple, Optional, Sequence
+from typing import Callable, NamedTuple, Optional, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-from flax import struct
 
-from mad_gnn.gnn import magnitude_gnn_gain_bound
-from mad_gnn.lru import ssm_gain_bound
-from envs.system import GraphObs, SystemSpec
-from mad_gnn.networks import GRAPH_MODES, Actor, Encoding, GNNCritic, MLPCritic, PolicyCarry, StepOutput, safe_norm
+from envs.system import GraphObs, SystemSpec, need
+from mad_gnn import variants
+from mad_gnn.distributions import ENTROPIES, ActionRecord, check_entropy_kind, gaussian_entropy
+from mad_gnn.networks import GRAPH_MODES, Actor, Encoding, PolicyCarry, StepOutput
+from mad_gnn.variants import PolicyParts, policy_parts
 from mad_gnn.xla import check_cpu_scheduler
 
-__all__ = ["VARIANTS", "GRAPH_MODES", "PolicyConfig", "Policy", "PolicyCarry", "StepOutput", "Encoding",
-           "ActionRecord", "make_policy", "NO_STABILITY_ACTIONS", "tanh_log_prob", "mad_log_prob", "mad_action_entropy", "gaussian_log_prob", "reconstruct_direction",
-           "safe_norm", "parameter_counts", "dummy_observation"]
+__all__ = [
+    "VARIANTS",
+    "GRAPH_MODES",
+    "ENTROPIES",
+    "PolicyConfig",
+    "Policy",
+    "PolicyCarry",
+    "StepOutput",
+    "Encoding",
+    "ActionRecord",
+    "PolicyParts",
+    "make_policy",
+    "NO_STABILITY_ACTIONS",
+    "parameter_counts",
+    "dummy_observation",
+]
 
-VARIANTS = ("mad_gnn", "no_stability", "centralized_actor", "mlp_critic")
+VARIANTS = tuple(variants.VARIANTS)
 NO_STABILITY_ACTIONS = ("gaussian", "tanh")
-_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
 # --------------------------------------------------------------------------------------------
@@ -145,7 +146,7 @@ class PolicyConfig:
     direction_clip: float = 1e-3
     # bound the Gaussian mean of a squashed direction at atanh(1 - direction_clip) (3.8), the largest
     # y the clip resolves: an unbounded mean drifted to 9 in one seed of three at N=5 and its PPO
-    # ratios overflowed (mad_gnn.networks.bounded_mean)
+    # ratios overflowed (mad_gnn.distributions.TanhGaussianAction.bound_mean)
     bound_mean: bool = True
     # the no_stability action: "gaussian" samples u = y unbounded, as the original implementation's
     # code (and its InforMARL curves); "tanh" is u = tanh(y), the paper's reading of "M_t = 1" (the
@@ -169,182 +170,82 @@ class PolicyConfig:
         for name in ("actor_mlp", "mag_gnn_features", "critic_mlp"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
 
-        def need(cond, name, what):
-            if not cond:
-                raise ValueError(f"PolicyConfig.{name} {what}, got {getattr(self, name)!r}")
-
-        need(self.variant in VARIANTS, "variant", f"must be one of {VARIANTS}")
-        need(self.graph in GRAPH_MODES, "graph", f"must be one of {GRAPH_MODES}")
-        for name in ("gnn_hidden", "gnn_heads", "msg_hidden", "embed_dim", "gru_hidden",
-                     "mag_gnn_heads", "lru_states", "lru_out", "ssm_hidden", "mag_out_dim"):
+        need(self, self.variant in VARIANTS, "variant", f"must be one of {VARIANTS}")
+        need(self, self.graph in GRAPH_MODES, "graph", f"must be one of {GRAPH_MODES}")
+        for name in (
+            "gnn_hidden",
+            "gnn_heads",
+            "msg_hidden",
+            "embed_dim",
+            "gru_hidden",
+            "mag_gnn_heads",
+            "lru_states",
+            "lru_out",
+            "ssm_hidden",
+            "mag_out_dim",
+        ):
             v = getattr(self, name)
-            need(isinstance(v, int) and v >= 1, name, "must be a positive int")
+            need(self, isinstance(v, int) and v >= 1, name, "must be a positive int")
         for name in ("gnn_attention_layers", "msg_hidden_layers"):
             v = getattr(self, name)
-            need(isinstance(v, int) and v >= 0, name, "must be a non-negative int")
+            need(self, isinstance(v, int) and v >= 0, name, "must be a non-negative int")
         for name in ("actor_mlp", "critic_mlp", "mag_gnn_features"):
-            need(all(isinstance(v, int) and v >= 1 for v in getattr(self, name)), name,
-                 "must be a sequence of positive ints")
-        need(len(self.mag_gnn_features) >= 1, "mag_gnn_features", "must have at least one layer")
-        need(self.mean_init_gain > 0, "mean_init_gain", "must be > 0")
-        need(math.isfinite(self.log_std_init), "log_std_init", "must be finite")
-        need(0.0 < self.lru_r_min < self.lru_r_max < 1.0, "lru_r_min", "must satisfy 0 < lru_r_min < lru_r_max < 1")
-        need(self.lru_max_phase > 0, "lru_max_phase", "must be > 0")
-        need(self.m_max > 0 and math.isfinite(self.m_max), "m_max", "must be finite and > 0")
-        need(self.mag_init_scale > 0 and math.isfinite(self.mag_init_scale), "mag_init_scale",
-             "must be finite and > 0")
-        need(self.kp > 0 and math.isfinite(self.kp), "kp", "must be finite and > 0")
-        need(0.0 < self.eps < 1.0, "eps", "must be in (0, 1)")
-        need(0.0 < self.direction_clip < 1.0, "direction_clip", "must be in (0, 1)")
-        need(self.no_stability_action in NO_STABILITY_ACTIONS, "no_stability_action",
-             f"must be one of {NO_STABILITY_ACTIONS}")
-        need(self.no_stability_action == "gaussian" or self.variant == "no_stability", "no_stability_action",
-             "only applies to variant 'no_stability' (the MAD variants squash by construction)")
-        need(self.num_agents is None or (isinstance(self.num_agents, int) and self.num_agents >= 1),
-             "num_agents", "must be None or a positive int")
-
-    @property
-    def is_mad(self) -> bool:
-        return self.variant != "no_stability"
-
-    @property
-    def squashed(self) -> bool:
-        """The action passes through tanh: every MAD variant, and no_stability with ``"tanh"``."""
-        return self.is_mad or self.no_stability_action == "tanh"
-
-    @property
-    def centralized_actor(self) -> bool:
-        return self.variant == "centralized_actor"
-
-    @property
-    def centralized_critic(self) -> bool:
-        return self.variant == "mlp_critic"
+            need(
+                self,
+                all(isinstance(v, int) and v >= 1 for v in getattr(self, name)),
+                name,
+                "must be a sequence of positive ints",
+            )
+        need(self, len(self.mag_gnn_features) >= 1, "mag_gnn_features", "must have at least one layer")
+        need(self, self.mean_init_gain > 0, "mean_init_gain", "must be > 0")
+        need(self, math.isfinite(self.log_std_init), "log_std_init", "must be finite")
+        need(
+            self, 0.0 < self.lru_r_min < self.lru_r_max < 1.0, "lru_r_min", "must satisfy 0 < lru_r_min < lru_r_max < 1"
+        )
+        need(self, self.lru_max_phase > 0, "lru_max_phase", "must be > 0")
+        need(self, self.m_max > 0 and math.isfinite(self.m_max), "m_max", "must be finite and > 0")
+        need(
+            self,
+            self.mag_init_scale > 0 and math.isfinite(self.mag_init_scale),
+            "mag_init_scale",
+            "must be finite and > 0",
+        )
+        need(self, self.kp > 0 and math.isfinite(self.kp), "kp", "must be finite and > 0")
+        need(self, 0.0 < self.eps < 1.0, "eps", "must be in (0, 1)")
+        need(self, 0.0 < self.direction_clip < 1.0, "direction_clip", "must be in (0, 1)")
+        need(
+            self,
+            self.no_stability_action in NO_STABILITY_ACTIONS,
+            "no_stability_action",
+            f"must be one of {NO_STABILITY_ACTIONS}",
+        )
+        need(
+            self,
+            self.no_stability_action == "gaussian" or self.variant == "no_stability",
+            "no_stability_action",
+            "only applies to variant 'no_stability' (the MAD variants squash by construction)",
+        )
+        need(
+            self,
+            self.num_agents is None or (isinstance(self.num_agents, int) and self.num_agents >= 1),
+            "num_agents",
+            "must be None or a positive int",
+        )
 
 
 # --------------------------------------------------------------------------------------------
-# records and carries
-
-
-@struct.dataclass
-class ActionRecord:
-    """What a rollout stores per step (all per agent, one environment).
-
-    ``action`` u (A, 2); ``log_prob`` (A,); ``u_base`` (A, 2); ``magnitude`` M (A,); ``direction``
-    D = tanh(y) (A, 2) (for ``no_stability``, the action itself: y or tanh(y)); ``entropy`` (A,) of the
-    Gaussian over y; ``mean`` mu (A, 2); ``noise`` eps (A, 2), the standard normal draw behind
-    ``y = mu + sigma * eps`` (zero for deterministic actions), which reparameterised estimators
-    re-use under new parameters. Rows of padded agents are zero.
-    """
-
-    action: jax.Array
-    log_prob: jax.Array
-    u_base: jax.Array
-    magnitude: jax.Array
-    direction: jax.Array
-    entropy: jax.Array
-    mean: jax.Array
-    noise: jax.Array
+# carries
 
 
 def reset_carry(carry: PolicyCarry, reset) -> PolicyCarry:
     """Zero the carry where ``reset`` (a bool scalar, or one per leading batch entry) is true."""
+
     def f(c):
         r = jnp.asarray(reset, bool)
         r = r.reshape(r.shape + (1,) * (c.ndim - r.ndim))
         return jnp.where(r, jnp.zeros_like(c), c)
 
     return jax.tree_util.tree_map(f, carry)
-
-
-# --------------------------------------------------------------------------------------------
-# log-probabilities
-
-
-def gaussian_log_prob(y, mean, log_std):
-    """``sum_k log N(y_k; mean_k, exp(log_std_k)^2)`` over the last axis."""
-    z = (y - mean) * jnp.exp(-log_std)
-    return jnp.sum(-0.5 * z * z - log_std - _HALF_LOG_2PI, axis=-1)
-
-
-def gaussian_entropy(log_std, batch_shape):
-    """Entropy of ``N(., diag exp(2 log_std))`` broadcast to ``batch_shape``."""
-    return jnp.broadcast_to(jnp.sum(log_std + 0.5 + _HALF_LOG_2PI), batch_shape)
-
-
-def log1m_tanh_sq(y):
-    """``log(1 - tanh(y)^2) = 2 (log 2 - y - softplus(-2 y))``, stable for all y."""
-    return 2.0 * (math.log(2.0) - y - jax.nn.softplus(-2.0 * y))
-
-
-def stable_atanh(d):
-    return 0.5 * (jnp.log1p(d) - jnp.log1p(-d))
-
-
-def tanh_log_prob(mean, log_std, direction, direction_clip: float = 1e-6):
-    """``log pi(D)`` of ``D = tanh(y)``, ``y ~ N(mean, sigma^2)``: ``log N(y) - sum log(1 - tanh^2 y)``
-    with ``y = atanh(clip(D))``; ``D`` is clipped to ``+-(1 - direction_clip)`` so saturated samples
-    stay finite."""
-    lim = 1.0 - direction_clip
-    y = stable_atanh(jnp.clip(direction, -lim, lim))
-    return gaussian_log_prob(y, mean, log_std) - jnp.sum(log1m_tanh_sq(y), axis=-1)
-
-
-def mad_log_prob(mean, log_std, direction, magnitude, eps: float = 1e-6, direction_clip: float = 1e-6):
-    """``log pi(u)`` of a MAD action from its direction ``D`` and magnitude ``M`` (PPO section).
-
-    ``log N(y) - m log(M + eps) - sum log(1 - tanh^2 y)`` with ``y = atanh(clip(D))``
-    (``tanh_log_prob`` less the log-scale of ``u = u_base + M D``).
-    """
-    return tanh_log_prob(mean, log_std, direction, direction_clip) - direction.shape[-1] * jnp.log(magnitude + eps)
-
-
-def mad_log_det_jacobian(direction, magnitude, eps: float = 1e-6, direction_clip: float = 1e-6):
-    """``log |det du/dy| = m log(M + eps) + sum log(1 - tanh^2 y)`` of ``u = u_base + M tanh(y)``.
-
-    Added to the Gaussian's entropy it gives a one-sample estimate of the entropy of ``u``
-    (``H(u) = H(y) + E log|det du/dy|``), the original implementation's entropy bonus. ``D`` is
-    clipped as in ``mad_log_prob``, so the two stay consistent: ``log pi(u) = log N(y) - this``.
-    """
-    lim = 1.0 - direction_clip
-    y = stable_atanh(jnp.clip(direction, -lim, lim))
-    return direction.shape[-1] * jnp.log(magnitude + eps) + jnp.sum(log1m_tanh_sq(y), axis=-1)
-
-
-def mad_action_entropy(mean, log_std, noise, magnitude, eps: float = 1e-6):
-    """Reparameterised one-sample estimate of the entropy of ``u = u_base + M tanh(y)``.
-
-    ``H(u) = H(y) + E_y[log |det du/dy|] = H(y) + m log M + E_eps[sum_k log(1 - tanh^2 y_k)]`` with
-    ``y = mean + exp(log_std) * noise``, ``noise ~ N(0, I)`` drawn once (at sampling) and held fixed.
-    Its value equals ``gaussian_entropy + mad_log_det_jacobian`` at the sample, and its gradient is
-    an unbiased estimate of ``grad H(u)``: exactly ``m / (M + eps)`` in M (``H`` depends on M only
-    through ``m log M``), and the saturation penalty of the tanh in ``mean`` and ``log_std``.
-    """
-    y = mean + jnp.exp(log_std) * noise
-    m = mean.shape[-1]
-    return (gaussian_entropy(log_std, mean.shape[:-1]) + m * jnp.log(magnitude + eps)
-            + jnp.sum(log1m_tanh_sq(y), axis=-1))
-
-
-# "gaussian": H(y); "action": H(y) + log|det du/dy| at the stored action, as the original implementation
-# (its gradient treats u as fixed, which biases it in M: m + 2 sum D^2 / (1 - D^2) per unit log M
-# instead of m, about 7 m at sigma = 1); "action_reparam": mad_action_entropy, unbiased
-ENTROPIES = ("gaussian", "action", "action_reparam")
-
-
-def reconstruct_direction(direction_old, magnitude_old, magnitude_new, u_base_old=None, u_base_new=None):
-    """``D_new = (u - u_base_new) / M_new`` from the stored record without forming ``u - u_base``.
-
-    ``D_new = D_old * (M_old / M_new)`` (+ ``(u_base_old - u_base_new) / M_new`` when the base
-    controller changed, i.e. learnable K_p). Where ``M_new == 0`` the action carries no direction
-    information and ``D_old`` is kept. At identical parameters ``M_old / M_new == 1`` exactly, so
-    ``D_new == D_old`` bit for bit.
-    """
-    pos = magnitude_new > 0
-    safe = jnp.where(pos, magnitude_new, 1.0)
-    d = direction_old * jnp.where(pos, magnitude_old / safe, 1.0)[..., None]
-    if u_base_old is not None and u_base_new is not None:
-        d = d + jnp.where(pos, 1.0 / safe, 0.0)[..., None] * (u_base_old - u_base_new)
-    return d
 
 
 # --------------------------------------------------------------------------------------------
@@ -365,7 +266,7 @@ class Policy(NamedTuple):
     evaluate_sequence(params, obs_seq, actions_seq, resets=None, carry0=None, entropy_kind="gaussian")
         -> (log_prob (T, A), entropy (T, A))
     log_prob(out: StepOutput, record: ActionRecord, agent_mask=None) -> (A,)   log pi of a stored action
-    entropy(out, record, agent_mask, kind="gaussian") -> (A,)   the entropy bonus ("gaussian" of y, "action" of u)
+    entropy(out, record, agent_mask, kind="gaussian") -> (A,)   the entropy bonus (distributions.ENTROPIES)
     value(params, obs) -> (A,)
     num_params(params) -> dict {"actor", "critic", "total", "actor/direction", "actor/magnitude"}
     magnitude_gain_bound(params, max_degree=None) -> scalar upper bound on gamma(M)
@@ -374,6 +275,7 @@ class Policy(NamedTuple):
 
     config: PolicyConfig
     spec: SystemSpec
+    parts: PolicyParts
     init: Callable
     initial_carry: Callable
     act: Callable
@@ -398,21 +300,32 @@ def dummy_observation(spec: SystemSpec, num_agents: Optional[int] = None) -> Gra
     a = spec.max_agents if num_agents is None else num_agents
     e = max(spec.num_nodes, a)
     z = lambda *shape: jnp.zeros(shape, jnp.float32)
-    return GraphObs(agent_obs=z(a, spec.obs_dim), nodes=z(e, spec.node_dim), node_type=jnp.zeros((e,), jnp.int32),
-                    node_mask=jnp.ones((e,), bool), adj=jnp.zeros((e, e), bool), edges=z(e, e, spec.edge_dim),
-                    frame=z(e, spec.node_dim), agent_node=jnp.arange(a, dtype=jnp.int32), agent_mask=jnp.ones((a,), bool),
-                    disturbance=z(a, spec.disturbance_dim), u_base=z(a, spec.action_dim), t=jnp.zeros((), jnp.int32))
+    return GraphObs(
+        agent_obs=z(a, spec.obs_dim),
+        nodes=z(e, spec.node_dim),
+        node_type=jnp.zeros((e,), jnp.int32),
+        node_mask=jnp.ones((e,), bool),
+        adj=jnp.zeros((e, e), bool),
+        edges=z(e, e, spec.edge_dim),
+        frame=z(e, spec.node_dim),
+        agent_node=jnp.arange(a, dtype=jnp.int32),
+        agent_mask=jnp.ones((a,), bool),
+        disturbance=z(a, spec.disturbance_dim),
+        u_base=z(a, spec.action_dim),
+        t=jnp.zeros((), jnp.int32),
+    )
 
 
 def count_params(tree) -> int:
     return int(sum(x.size for x in jax.tree_util.tree_leaves(tree)))
 
 
-def make_policy(config: PolicyConfig, spec: SystemSpec) -> Policy:
+def make_policy(config: PolicyConfig, spec: SystemSpec, parts: Optional[PolicyParts] = None) -> Policy:
     """Build the pure functions of the policy for ``config`` on a system of sizes ``spec``
-    (``system.spec(params)``, ``envs.system``).
+    (``system.spec(params)``, ``envs.system``), from its parts (default: ``config.variant``'s,
+    ``mad_gnn.variants``).
 
-    Parameters do not depend on N for the GNN variants: params from a policy made at N=5 work with
+    Parameters do not depend on N for the GNN parts: params from a policy made at N=5 work with
     the functions of a policy made at N=50 (and the functions infer N from the observation).
     """
     check_cpu_scheduler("mad_gnn.policy.make_policy")
@@ -420,23 +333,33 @@ def make_policy(config: PolicyConfig, spec: SystemSpec) -> Policy:
         raise TypeError(f"config must be a PolicyConfig, got {type(config).__name__}")
     if not isinstance(spec, SystemSpec):
         raise TypeError(f"spec must be an envs.system.SystemSpec (system.spec(params)), got {type(spec).__name__}")
+    parts = policy_parts(config, spec) if parts is None else parts
     n_train = spec.max_agents if config.num_agents is None else config.num_agents
-    if (config.centralized_actor or config.centralized_critic) and n_train != spec.max_agents:
+    if parts.team_size is not None and parts.team_size != spec.max_agents:
         raise ValueError(
-            f"PolicyConfig.num_agents={n_train} differs from the system's max_agents={spec.max_agents}: "
-            f"variant {config.variant!r} has a centralized part that only runs at its training N")
-    actor = Actor(config, spec, n_train)
-    critic = MLPCritic(config, spec, n_train) if config.centralized_critic else GNNCritic(config, spec)
+            f"PolicyConfig.num_agents={parts.team_size} differs from the system's max_agents={spec.max_agents}: "
+            f"variant {config.variant!r} has a centralized part that only runs at its training N"
+        )
+    dist = parts.distribution
+    actor = Actor(
+        direction=parts.direction,
+        magnitude=parts.magnitude,
+        distribution=dist,
+        action_dim=spec.action_dim,
+        m_max=config.m_max,
+        kp=config.kp,
+        learn_kp=config.learn_kp,
+        team_size=parts.team_size,
+    )
+    critic = parts.critic
 
     def initial_carry(batch_shape=(), num_agents=None):
-        a = spec.max_agents if num_agents is None else num_agents
-        batch_shape = tuple(batch_shape)
-        if config.centralized_actor:
-            return PolicyCarry(lru=jnp.zeros(batch_shape + (config.lru_states,), jnp.complex64),
-                               gru=jnp.zeros(batch_shape + (config.gru_hidden,), jnp.float32))
-        n_lru = config.lru_states if config.is_mad else 0
-        return PolicyCarry(lru=jnp.zeros(batch_shape + (a, n_lru), jnp.complex64),
-                           gru=jnp.zeros(batch_shape + (a, config.gru_hidden), jnp.float32))
+        agents = () if parts.team_size is not None else (spec.max_agents if num_agents is None else num_agents,)
+        batch = tuple(batch_shape) + agents
+        n_lru = 0 if parts.magnitude is None else config.lru_states
+        return PolicyCarry(
+            lru=jnp.zeros(batch + (n_lru,), jnp.complex64), gru=jnp.zeros(batch + (config.gru_hidden,), jnp.float32)
+        )
 
     @jax.jit
     def _init(key, obs):
@@ -446,7 +369,7 @@ def make_policy(config: PolicyConfig, spec: SystemSpec) -> Policy:
 
     def init(key, obs=None):
         """Parameters ``{"actor": ..., "critic": ...}``; ``obs`` (one environment) fixes the shapes of
-        the centralized parts (default: a zero observation of ``spec``)."""
+        the team-sized parts (default: a zero observation of ``spec``)."""
         if obs is None:
             obs = dummy_observation(spec, n_train)
         return _init(key, obs)
@@ -454,41 +377,15 @@ def make_policy(config: PolicyConfig, spec: SystemSpec) -> Policy:
     def step(params, carry, obs):
         return actor.apply({"params": params["actor"]}, carry, obs)
 
-    def new_direction(out: StepOutput, record: ActionRecord):
-        """The stored action's direction under the new magnitude (and base controller)."""
-        learnable = config.learn_kp
-        return reconstruct_direction(record.direction, record.magnitude, out.magnitude,
-                                     record.u_base if learnable else None, out.u_base if learnable else None)
-
     def log_prob(out: StepOutput, record: ActionRecord, agent_mask=None):
         """``log pi`` of the stored ``record`` under the actor outputs ``out`` (PPO ratio numerator)."""
-        if config.is_mad:
-            lp = mad_log_prob(out.mean, out.log_std, new_direction(out, record), out.magnitude, config.eps,
-                              config.direction_clip)
-        elif config.squashed:  # no_stability, u = tanh(y)
-            lp = tanh_log_prob(out.mean, out.log_std, record.direction, config.direction_clip)
-        else:
-            lp = gaussian_log_prob(record.action, out.mean, out.log_std)
+        lp = dist.log_prob(out, record)
         return lp if agent_mask is None else jnp.where(agent_mask, lp, 0.0)
 
     def entropy(out: StepOutput, record: ActionRecord, agent_mask, kind: str = "gaussian"):
-        """Entropy bonus per agent: ``"gaussian"``, of the pre-squash ``y`` (constant in the state,
-        its gradient on ``log sigma`` is constant); ``"action"``, of ``u`` at the stored action
-        (the Gaussian's plus ``mad_log_det_jacobian``, the original implementation's, biased in M);
-        ``"action_reparam"``, of ``u`` by ``mad_action_entropy`` with the stored noise (unbiased).
-        All three are the same for ``no_stability`` with ``u = y``; with ``u = tanh(y)`` the last two
-        add the tanh's log-det-Jacobian (``M = 1``)."""
-        if kind not in ENTROPIES:
-            raise ValueError(f"entropy kind must be one of {ENTROPIES}, got {kind!r}")
-        ent = gaussian_entropy(out.log_std, agent_mask.shape)
-        # u = tanh(y) is the MAD action with u_base = 0 and M = 1 exactly (out.magnitude is ones), so
-        # the same formulas apply, with no eps inside log M
-        eps = config.eps if config.is_mad else 0.0
-        if kind == "action" and config.squashed:
-            ent = ent + mad_log_det_jacobian(new_direction(out, record), out.magnitude, eps, config.direction_clip)
-        elif kind == "action_reparam" and config.squashed:
-            ent = mad_action_entropy(out.mean, out.log_std, record.noise, out.magnitude, eps)
-        return jnp.where(agent_mask, ent, 0.0)
+        """Entropy bonus per agent, of ``kind`` (``mad_gnn.distributions.ENTROPIES``), zero for padded agents."""
+        check_entropy_kind(kind)
+        return jnp.where(agent_mask, dist.entropy(out, record, kind), 0.0)
 
     def act(params, carry, obs, key, deterministic: bool = False):
         carry = reset_carry(carry, obs.t == 0)
@@ -498,19 +395,18 @@ def make_policy(config: PolicyConfig, spec: SystemSpec) -> Policy:
             noise = jnp.zeros_like(out.mean)
         else:
             noise = jax.random.normal(key, out.mean.shape, out.mean.dtype)
-        y = out.mean + jnp.exp(out.log_std) * noise
-        if config.is_mad:
-            direction = jnp.tanh(y)
-            action = out.u_base + out.magnitude[:, None] * direction
-        elif config.squashed:
-            direction = action = jnp.tanh(y)
-        else:
-            direction = action = y
+        action, direction = dist.sample(out, noise)
         m = mask[:, None]
-        partial = ActionRecord(action=jnp.where(m, action, 0.0), log_prob=None, u_base=jnp.where(m, out.u_base, 0.0),
-                               magnitude=jnp.where(mask, out.magnitude, 0.0), direction=jnp.where(m, direction, 0.0),
-                               entropy=jnp.where(mask, gaussian_entropy(out.log_std, mask.shape), 0.0),
-                               mean=jnp.where(m, out.mean, 0.0), noise=jnp.where(m, noise, 0.0))
+        partial = ActionRecord(
+            action=jnp.where(m, action, 0.0),
+            log_prob=None,
+            u_base=jnp.where(m, out.u_base, 0.0),
+            magnitude=jnp.where(mask, out.magnitude, 0.0),
+            direction=jnp.where(m, direction, 0.0),
+            entropy=jnp.where(mask, gaussian_entropy(out.log_std, mask.shape), 0.0),
+            mean=jnp.where(m, out.mean, 0.0),
+            noise=jnp.where(m, noise, 0.0),
+        )
         # the sampled log-prob goes through exactly the re-evaluation path (ratio 1 at equal params)
         record = partial.replace(log_prob=log_prob(out, partial, mask))
         return carry, record
@@ -524,16 +420,17 @@ def make_policy(config: PolicyConfig, spec: SystemSpec) -> Policy:
     def heads(params, enc, carry):
         return actor.apply({"params": params["actor"]}, enc, carry, method=Actor.heads)
 
-    def evaluate_sequence(params, obs_seq, actions_seq: ActionRecord, resets=None, carry0=None,
-                          entropy_kind: str = "gaussian"):
+    def evaluate_sequence(
+        params, obs_seq, actions_seq: ActionRecord, resets=None, carry0=None, entropy_kind: str = "gaussian"
+    ):
         """Re-evaluate ``log pi`` of ``T`` stored actions, re-running the recurrences (exact BPTT).
 
         The graph networks have no memory, so they run on all ``T`` steps at once (``encode``);
         only the GRU and LRU state updates are scanned over time (``recur``), then the heads run on
         all steps at once. These are the operations of ``step``, so at unchanged parameters the
         log-probabilities equal the sampled ones up to float32 rounding (XLA rounds a batch over
-        time differently from one step; see the README, "Speed"). ``resets (T,)`` bool (default ``obs_seq.t == 0``)
-        zero the carry before that step; ``carry0`` (default zeros) is the carry before step 0;
+        time differently from one step). ``resets (T,)`` bool (default ``obs_seq.t == 0``) zero the
+        carry before that step; ``carry0`` (default zeros) is the carry before step 0;
         ``entropy_kind`` picks the entropy returned (see ``entropy``)."""
         if resets is None:
             resets = obs_seq.t == 0
@@ -565,29 +462,40 @@ def make_policy(config: PolicyConfig, spec: SystemSpec) -> Policy:
 
     def magnitude_gain_bound(params, max_degree=None):
         """Upper bound on the l2 gain of ``w -> SSM(Phi(w))`` (>= gain of ``w -> M``, since
-        ``|min(|s|, m_max)| <= |s|``): ``gamma(SSM) * gamma(Phi)`` (Corollary 1).
+        ``|min(|s|, m_max)| <= |s|``): the magnitude part's ``gain_bound`` (Corollary 1).
 
         ``max_degree``: the largest node degree of the disturbance graphs the bound must cover
-        (``None``: ``E - 1`` for the system's ``E`` nodes, i.e. every graph). Ignored by the
-        centralized actor, whose magnitude has no GNN."""
-        if not config.is_mad:
-            raise ValueError("variant 'no_stability' has no magnitude operator")
-        mag = params["actor"]["magnitude"]
-        g_ssm = ssm_gain_bound(mag["ssm"])
-        if config.centralized_actor:
-            return g_ssm
+        (``None``: ``E - 1`` for the system's ``E`` nodes, i.e. every graph)."""
+        if parts.magnitude is None:
+            raise ValueError(f"variant {config.variant!r} has no magnitude operator")
         if max_degree is None:
             max_degree = spec.num_nodes - 1
-        return g_ssm * magnitude_gnn_gain_bound(mag["gnn"], max_degree, config.mag_self_loops, config.mag_gnn_heads)
+        return type(parts.magnitude).gain_bound(params["actor"]["magnitude"], config, max_degree)
 
     def magnitude_unsaturated(params, xi, obs):
         return actor.apply({"params": params["actor"]}, xi, obs, method=Actor.magnitude_unsaturated)
 
-    return Policy(config=config, spec=spec, init=init, initial_carry=initial_carry, act=act, step=step,
-                  encode=encode, recur=recur, heads=heads, evaluate_sequence=evaluate_sequence, log_prob=log_prob, entropy=entropy,
-                  value=value, num_params=num_params,
-                  magnitude_gain_bound=magnitude_gain_bound, magnitude_unsaturated=magnitude_unsaturated,
-                  actor_module=actor, critic_module=critic)
+    return Policy(
+        config=config,
+        spec=spec,
+        parts=parts,
+        init=init,
+        initial_carry=initial_carry,
+        act=act,
+        step=step,
+        encode=encode,
+        recur=recur,
+        heads=heads,
+        evaluate_sequence=evaluate_sequence,
+        log_prob=log_prob,
+        entropy=entropy,
+        value=value,
+        num_params=num_params,
+        magnitude_gain_bound=magnitude_gain_bound,
+        magnitude_unsaturated=magnitude_unsaturated,
+        actor_module=actor,
+        critic_module=critic,
+    )
 
 
 def parameter_counts(spec: SystemSpec, variants: Sequence[str] = VARIANTS, **overrides) -> dict:
@@ -604,8 +512,9 @@ def parameter_counts(spec: SystemSpec, variants: Sequence[str] = VARIANTS, **ove
 # empirical gain of the magnitude operator
 
 
-def estimate_magnitude_gain(policy: Policy, params, obs, key, horizon: int = 20, steps: int = 200,
-                            lr: float = 0.05, restarts: int = 2):
+def estimate_magnitude_gain(
+    policy: Policy, params, obs, key, horizon: int = 20, steps: int = 200, lr: float = 0.05, restarts: int = 2
+):
     """Estimate ``sup_w ||SSM(Phi(w))||_2 / ||w||_2`` by gradient ascent over disturbance sequences.
 
     ``obs`` fixes the graph (adjacency, masks); the disturbance ``w (horizon, A, 4)`` is the free
@@ -654,5 +563,7 @@ def magnitude_gain_report(policy: Policy, params, obs, key, **kwargs) -> dict:
     """``{"estimate": empirical sup ||M(w)||/||w||, "bound": analytic gamma(SSM) gamma(Phi)}`` on the
     graph of ``obs`` (the bound uses that graph's maximum degree)."""
     max_degree = jnp.max(jnp.sum(obs.adj, axis=-1))
-    return {"estimate": estimate_magnitude_gain(policy, params, obs, key, **kwargs),
-            "bound": policy.magnitude_gain_bound(params, max_degree)}
+    return {
+        "estimate": estimate_magnitude_gain(policy, params, obs, key, **kwargs),
+        "bound": policy.magnitude_gain_bound(params, max_degree),
+    }

@@ -20,15 +20,16 @@ Entropy bonus (``config.entropy_bonus``): ``"gaussian"`` is the entropy of the G
 pre-squash direction sample ``y``. Its gradient on the state-independent ``log sigma`` is a
 constant, so it widens sigma without limit. ``"action"``, the original implementation's bonus, is
 the entropy of ``u`` at the stored action: the Gaussian's plus the log-det-Jacobian
-``m log M + sum log(1 - tanh^2 y)`` (``policy.mad_log_det_jacobian``), which limits itself
+``m log M + sum log(1 - tanh^2 y)`` (``distributions.mad_log_det_jacobian``), which limits itself
 (saturating tanh costs entropy) and also rewards a larger M. Its gradient holds the stored u fixed
 while M moves, so the reconstructed direction moves too: per unit log M it is ``m + 2 sum D^2 /
 (1 - D^2)``, about 14 at sigma = 1 instead of the true ``m = 2``, and at ``ent_coef`` 0.01 it is
 ~15 times the policy gradient's own signal on M (which is noise at 128 episodes), so M grows in
-every run whatever it does to the return. ``"action_reparam"`` (``policy.mad_action_entropy``) is
+every run whatever it does to the return. ``"action_reparam"`` (``distributions.mad_action_entropy``) is
 the same quantity with ``y = mu + sigma eps`` re-drawn from the stored ``eps``: unbiased in value
 and gradient.
 """
+
 from __future__ import annotations
 
 from functools import partial
@@ -42,51 +43,15 @@ from flax import struct
 from envs.system import NetworkSystem, check_system
 from mad_gnn.config import TrainConfig
 from mad_gnn.conformance import check_spec
+from mad_gnn.loss import LossCoefficients, ValueNorm, explained_variance, gae, masked_mean, ppo_loss
 from mad_gnn.policy import make_policy
-from mad_gnn.rollout import Transition, rollout as run_episode
+from mad_gnn.rollout import Transition
+from mad_gnn.rollout import rollout as run_episode
 from mad_gnn.xla import check_cpu_scheduler
-
-
-# --------------------------------------------------------------------------------------------
-# value normalisation (MAPPO's ValueNorm: debiased running mean and variance of the returns)
-
-@struct.dataclass
-class ValueNorm:
-    mean: jax.Array
-    mean_sq: jax.Array
-    debias: jax.Array
-
-    @classmethod
-    def create(cls):
-        z = jnp.zeros((), jnp.float32)
-        return cls(mean=z, mean_sq=z, debias=z)
-
-    def stats(self):
-        d = jnp.maximum(self.debias, 1e-5)
-        mean = self.mean / d
-        var = jnp.maximum(self.mean_sq / d - mean ** 2, 1e-2)
-        return mean, jnp.sqrt(var)
-
-    def update(self, x, mask, beta):
-        w = mask.astype(x.dtype)
-        n = jnp.maximum(w.sum(), 1.0)
-        batch_mean = (x * w).sum() / n
-        batch_sq = (x * x * w).sum() / n
-        return ValueNorm(mean=beta * self.mean + (1 - beta) * batch_mean,
-                         mean_sq=beta * self.mean_sq + (1 - beta) * batch_sq,
-                         debias=beta * self.debias + (1 - beta))
-
-    def normalize(self, x):
-        mean, std = self.stats()
-        return (x - mean) / std
-
-    def denormalize(self, x):
-        mean, std = self.stats()
-        return x * std + mean
-
 
 # --------------------------------------------------------------------------------------------
 # state
+
 
 @struct.dataclass
 class RunnerState:
@@ -117,38 +82,9 @@ def _zeros_like(shapes):
     return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
 
 
-def masked_mean(x, mask):
-    w = jnp.broadcast_to(mask, x.shape).astype(x.dtype)
-    return (x * w).sum() / jnp.maximum(w.sum(), 1.0)
-
-
-def explained_variance(pred, target, mask):
-    """``1 - Var(target - pred) / Var(target)`` over the real agents (1: perfect, 0: the mean)."""
-    res, tgt = target - pred, target - masked_mean(target, mask)
-    var_res = masked_mean((res - masked_mean(res, mask)) ** 2, mask)
-    return 1.0 - var_res / jnp.maximum(masked_mean(tgt ** 2, mask), 1e-8)
-
-
-def gae(team_reward, values, gamma, lam):
-    """Generalised advantage estimation over one episode per column; the last step is terminal.
-
-    team_reward: (T, B) shared by all agents (or (T, B, A), one reward per agent); values: (T, B, A).
-    Returns (advantages, returns).
-    """
-    r = team_reward[..., None] if team_reward.ndim == values.ndim - 1 else team_reward
-    next_values = jnp.concatenate([values[1:], jnp.zeros_like(values[:1])], axis=0)
-    deltas = r + gamma * next_values - values
-
-    def body(acc, delta):
-        acc = delta + gamma * lam * acc
-        return acc, acc
-
-    _, adv = jax.lax.scan(body, jnp.zeros_like(values[0]), deltas, reverse=True)
-    return adv, adv + values
-
-
 def _optimizer(config: TrainConfig, params) -> optax.GradientTransformation:
     """Separate Adam for actor and critic (each with its own global-norm clip), as MAPPO."""
+
     def schedule(lr):
         if not config.anneal_lr:
             return lr
@@ -156,8 +92,9 @@ def _optimizer(config: TrainConfig, params) -> optax.GradientTransformation:
         return optax.linear_schedule(lr, 0.0, steps)
 
     def chain(lr):
-        return optax.chain(optax.clip_by_global_norm(config.max_grad_norm),
-                           optax.adam(schedule(lr), eps=config.adam_eps))
+        return optax.chain(
+            optax.clip_by_global_norm(config.max_grad_norm), optax.adam(schedule(lr), eps=config.adam_eps)
+        )
 
     labels = {k: ("critic" if k == "critic" else "actor") for k in params}
     tx = optax.multi_transform({"actor": chain(config.lr), "critic": chain(config.critic_lr)}, labels)
@@ -169,8 +106,9 @@ def _optimizer(config: TrainConfig, params) -> optax.GradientTransformation:
     return optax.chain(tx, optax.masked(optax.scale(config.magnitude_lr_scale), is_mag))
 
 
-def make_trainer(config: TrainConfig, callback: Optional[Callable] = None,
-                 system: Optional[NetworkSystem] = None) -> Trainer:
+def make_trainer(
+    config: TrainConfig, callback: Optional[Callable] = None, system: Optional[NetworkSystem] = None
+) -> Trainer:
     """Build the pure pieces of a run. ``callback(run_id, update, metrics)``, if given, is called on
     the host once per update and run (``jax.debug.callback``), e.g. for a progress bar. ``system``
     (default: ``config.system`` from the registry) is the network system trained on."""
@@ -188,13 +126,22 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None,
         k_params, k_run = jax.random.split(key)
         params = policy.init(k_params)
         opt_state = _optimizer(config, params).init(params)
-        return RunnerState(params=params, opt_state=opt_state, value_norm=ValueNorm.create(), key=k_run,
-                           num_agents=jnp.asarray(n, jnp.int32), update=jnp.zeros((), jnp.int32))
+        return RunnerState(
+            params=params,
+            opt_state=opt_state,
+            value_norm=ValueNorm.create(),
+            key=k_run,
+            num_agents=jnp.asarray(n, jnp.int32),
+            update=jnp.zeros((), jnp.int32),
+        )
 
     def rollout(params, key, num_agents):
         return run_episode(system, env_params, policy, params, key, num_agents, num_envs=B)[0]
 
     values_of = jax.vmap(jax.vmap(policy.value, in_axes=(None, 0)), in_axes=(None, 0))  # (T, B, A)
+    coefficients = LossCoefficients(
+        clip_eps=config.clip_eps, vf_coef=config.vf_coef, ent_coef=config.ent_coef, huber_delta=config.huber_delta
+    )
     resets = jnp.zeros((T,), bool).at[0].set(True)
 
     def evaluate_batch(params, obs, record):
@@ -204,24 +151,10 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None,
 
     def loss_fn(params, batch, value_norm):
         traj, adv, targets = batch
-        mask = traj.obs.agent_mask  # (T, mb, A)
         logp, entropy = evaluate_batch(params, traj.obs, traj.record)
-        log_ratio = logp - traj.record.log_prob
-        ratio = jnp.exp(log_ratio)
-        pg = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - config.clip_eps, 1 + config.clip_eps) * adv)
-        pg_loss = masked_mean(pg, mask)
         v_pred = values_of(params, traj.obs)  # normalised predictions when value_norm is on
         v_target = value_norm.normalize(targets) if config.value_norm else targets
-        v_loss = masked_mean(optax.huber_loss(v_pred, v_target, delta=config.huber_delta), mask)
-        ent = masked_mean(entropy, mask)
-        loss = pg_loss + config.vf_coef * v_loss - config.ent_coef * ent
-        stats = {
-            "pg_loss": pg_loss, "v_loss": v_loss, "entropy": ent,
-            "approx_kl": masked_mean((ratio - 1) - log_ratio, mask),
-            "clip_frac": masked_mean((jnp.abs(ratio - 1) > config.clip_eps).astype(jnp.float32), mask),
-            "ratio_dev": jnp.max(jnp.where(mask, jnp.abs(ratio - 1), 0.0)),
-        }
-        return loss, stats
+        return ppo_loss(logp, traj.record.log_prob, adv, v_pred, v_target, entropy, traj.obs.agent_mask, coefficients)
 
     def advantages(params, traj: Transition, value_norm: ValueNorm):
         """``(adv, targets, value_norm, values)`` of a rollout, each (T, B, A) but the norm.
@@ -282,15 +215,21 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None,
                 return (params, opt_state, stopped), stats
             # lax.cond runs one branch: on CPU/GPU the skipped steps cost nothing (under vmap both run)
             params, opt_state, stop, stats = jax.lax.cond(
-                stopped, lambda p, o, i: (p, o, jnp.asarray(True), skipped_stats(p, o, i)), grad_step,
-                params, opt_state, idx)
+                stopped,
+                lambda p, o, i: (p, o, jnp.asarray(True), skipped_stats(p, o, i)),
+                grad_step,
+                params,
+                opt_state,
+                idx,
+            )
             return (params, opt_state, stopped | stop), stats
 
         def epoch(carry, perm):
             return jax.lax.scan(minibatch, carry, perm)
 
-        (params, opt_state, _), stats = jax.lax.scan(epoch, (params, runner.opt_state, jnp.asarray(False)),
-                                                      schedule(k_perm))
+        (params, opt_state, _), stats = jax.lax.scan(
+            epoch, (params, runner.opt_state, jnp.asarray(False)), schedule(k_perm)
+        )
         taken = stats.pop("taken")
         n = runner.num_agents.astype(jnp.float32)
         episode_return = traj.team_reward.sum(0)  # (B,)
@@ -306,15 +245,18 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None,
             "explained_variance": explained_variance(v, targets, mask),
             **{k: masked_mean(v, taken) for k, v in stats.items() if k != "ratio_dev"},
             "grad_steps": taken.sum(),
-            "ratio_dev_first": stats["ratio_dev"][0, 0],  # float32 rounding only: the first minibatch of the first epoch re-evaluates the sampling parameters
+            "ratio_dev_first": stats["ratio_dev"][
+                0, 0
+            ],  # float32 rounding only: the first minibatch of the first epoch re-evaluates the sampling parameters
             "ratio_dev_max": jnp.where(taken, stats["ratio_dev"], 0.0).max(),
         }
         finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(params)]))
         metrics["nonfinite"] = ~finite | ~jnp.isfinite(metrics["loss"])
         if callback is not None:
             jax.debug.callback(callback, run_id, metrics)
-        new = runner.replace(params=params, opt_state=opt_state, value_norm=value_norm, key=key,
-                             update=runner.update + 1)
+        new = runner.replace(
+            params=params, opt_state=opt_state, value_norm=value_norm, key=key, update=runner.update + 1
+        )
         return new, metrics
 
     def run(runner: RunnerState, num_updates: int, run_id=0, active=None):
@@ -331,10 +273,21 @@ def make_trainer(config: TrainConfig, callback: Optional[Callable] = None,
 
         def body(r, i):
             return jax.lax.cond(i < active, lambda r: update(r, run_id), skip, r)
+
         return jax.lax.scan(body, runner, jnp.arange(num_updates))
 
-    return Trainer(config=config, system=system, policy=policy, init=init, rollout=rollout, advantages=advantages,
-                   schedule=schedule, loss=loss_fn, update=update, run=run)
+    return Trainer(
+        config=config,
+        system=system,
+        policy=policy,
+        init=init,
+        rollout=rollout,
+        advantages=advantages,
+        schedule=schedule,
+        loss=loss_fn,
+        update=update,
+        run=run,
+    )
 
 
 def make_train(config: TrainConfig, callback: Optional[Callable] = None, system: Optional[NetworkSystem] = None):

@@ -7,6 +7,7 @@ function; they differ only in what they keep (``extra``) and in how many environ
 Keys: ``k_reset, k_steps = split(key)``; step t uses ``k_act, k_env = split(split(k_steps, T)[t])``.
 With ``num_envs = B`` each of these is split into B, one per environment.
 """
+
 from __future__ import annotations
 
 from typing import Any, Callable, NamedTuple, Optional
@@ -34,10 +35,20 @@ class Transition(NamedTuple):
         return self.reward.sum(-1)
 
 
-def rollout(system: NetworkSystem, env_params, policy: Policy, params, key: jax.Array, num_agents,
-            num_envs: Optional[int] = None, deterministic: bool = False, length: Optional[int] = None,
-            act: Optional[Callable] = None, extra: Optional[Callable] = None,
-            controller: Optional[Callable] = None):
+def rollout(
+    system: NetworkSystem,
+    env_params,
+    policy: Policy,
+    params,
+    key: jax.Array,
+    num_agents,
+    num_envs: Optional[int] = None,
+    deterministic: bool = False,
+    length: Optional[int] = None,
+    act: Optional[Callable] = None,
+    extra: Optional[Callable] = None,
+    controller: Optional[Callable] = None,
+):
     """``(traj, start)``: one episode of ``length`` steps (default the system's episode length).
 
     ``params``: the policy's parameters (``{"actor": ...}`` suffices). ``num_envs``: ``None`` runs
@@ -53,8 +64,10 @@ def rollout(system: NetworkSystem, env_params, policy: Policy, params, key: jax.
     if controller is not None:
         act = None  # replaced below: the controller reads the state, not the observation
     elif act is None:
+
         def act(p, carry, obs, k):
             return policy.act(p, carry, obs, k, deterministic=deterministic)
+
     length = system.spec(env_params).episode_length if length is None else length
     k_reset, k_steps = jax.random.split(key)
     batched = num_envs is not None
@@ -81,8 +94,9 @@ def rollout(system: NetworkSystem, env_params, policy: Policy, params, key: jax.
             record = state_record(over_envs(controller, 0)(state), obs)
         next_obs, state, reward, done, info = step_all(split(k_env), state, record.action)
         kept = None if extra_all is None else extra_all(state, next_obs)
-        return (state, next_obs, carry), Transition(obs=obs, record=record, reward=reward, done=done, info=info,
-                                                    extra=kept)
+        return (state, next_obs, carry), Transition(
+            obs=obs, record=record, reward=reward, done=done, info=info, extra=kept
+        )
 
     _, traj = jax.lax.scan(body, (state, obs, carry), jax.random.split(k_steps, length))
     return traj, (obs, state)
@@ -104,15 +118,33 @@ def state_record(action: jax.Array, obs: GraphObs) -> ActionRecord:
     action and ``u_base``, zeros elsewhere."""
     action = jnp.where(obs.agent_mask[..., None], action, 0.0).astype(obs.u_base.dtype)
     z1, z = jnp.zeros(action.shape[:-1], action.dtype), jnp.zeros_like(action)
-    return ActionRecord(action=action, log_prob=z1, u_base=obs.u_base, magnitude=z1, direction=z, entropy=z1,
-                        mean=z, noise=z)
+    return ActionRecord(
+        action=action, log_prob=z1, u_base=obs.u_base, magnitude=z1, direction=z, entropy=z1, mean=z, noise=z
+    )
 
 
-def states(system: NetworkSystem, env_params, policy: Policy, params, key: jax.Array, num_agents,
-           length: int, deterministic: bool = True):
+def states(
+    system: NetworkSystem,
+    env_params,
+    policy: Policy,
+    params,
+    key: jax.Array,
+    num_agents,
+    length: int,
+    deterministic: bool = True,
+):
     """``(states, traj)``: one episode of ``rollout`` with its state trajectory ``(length + 1, ...)``,
     the reset state first (what figures and episode plots draw). The same key gives the same
     start and disturbance whatever the policy, since the policy draws from its own stream."""
-    traj, (_, start) = rollout(system, env_params, policy, params, key, num_agents, deterministic=deterministic,
-                               length=length, extra=lambda state, obs: state)
+    traj, (_, start) = rollout(
+        system,
+        env_params,
+        policy,
+        params,
+        key,
+        num_agents,
+        deterministic=deterministic,
+        length=length,
+        extra=lambda state, obs: state,
+    )
     return jax.tree.map(lambda s0, s: jnp.concatenate([s0[None], s]), start, traj.extra), traj

@@ -15,6 +15,7 @@ multiple of the global device count), the processes first check that they agree 
 writes config.json, metrics.jsonl, plots and the progress bar; every process writes its own
 shards of each orbax checkpoint, so the run directory must be on a filesystem all hosts share.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -107,8 +108,9 @@ def curve_metrics(config: TrainConfig) -> tuple[str, ...]:
     return ("episode_return", *own, "approx_kl")
 
 
-def plot_learning_curve(rows: list[dict], path: pathlib.Path, title: str = "",
-                        metrics: tuple[str, ...] = ("episode_return", "approx_kl")) -> None:
+def plot_learning_curve(
+    rows: list[dict], path: pathlib.Path, title: str = "", metrics: tuple[str, ...] = ("episode_return", "approx_kl")
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -150,9 +152,11 @@ def seed_sharding(num_seeds: int) -> Optional[NamedSharding]:
     With several processes there is no one-device fallback: an uneven count raises ``ValueError``."""
     devices = jax.devices()
     if jax.process_count() > 1 and num_seeds % len(devices):
-        raise ValueError(f"TrainConfig.num_seeds ({num_seeds}) must be a multiple of the global device count "
-                         f"({len(devices)} = {jax.process_count()} processes x {jax.local_device_count()} devices) "
-                         "in a multi-process run")
+        raise ValueError(
+            f"TrainConfig.num_seeds ({num_seeds}) must be a multiple of the global device count "
+            f"({len(devices)} = {jax.process_count()} processes x {jax.local_device_count()} devices) "
+            "in a multi-process run"
+        )
     if len(devices) <= 1 or num_seeds % len(devices):
         return None
     return NamedSharding(Mesh(np.array(devices), ("seeds",)), PartitionSpec("seeds"))
@@ -194,8 +198,10 @@ def _programs(key: TrainConfig, progress: bool, compiler_options: tuple):
             return jax.tree.map(lambda x: x[None], out)
 
         # ``active`` (<= length) of the ``length`` updates run: a shorter last segment reuses the program
-        return jax.jit(lambda s, rid, active: (one if rid.shape[0] == 1 else many)(s, rid, jnp.asarray(active, jnp.int32)),
-                       compiler_options=dict(compiler_options) or None)
+        return jax.jit(
+            lambda s, rid, active: (one if rid.shape[0] == 1 else many)(s, rid, jnp.asarray(active, jnp.int32)),
+            compiler_options=dict(compiler_options) or None,
+        )
 
     return trainer, init, segment
 
@@ -204,7 +210,8 @@ def programs(config: TrainConfig, progress: bool = False, compiler_options: Opti
     """The compiled pieces ``train_run`` uses, cached per program: ``(trainer, init, segment)`` with
     ``init = jit(vmap(trainer.init))`` over ``(keys, num_agents)`` and ``segment(length) =
     jit(vmap(run length updates))`` over ``(states, run_ids, active)``, which runs the first
-    ``active`` of those updates (unbatched inside for one seed; the metrics of the rest are zeros). Sweeps, tests and resumes that
+    ``active`` of those updates (unbatched inside for one seed; the metrics of the rest are zeros). Sweeps, tests and
+    resumes that
     share a config (up to the budget, seed and seed count) share one compilation.
     ``compiler_options``: XLA options for the segment program (``jax.jit(compiler_options=...)``),
     e.g. full optimisation for a run inside a process whose ``XLA_FLAGS`` favour compile time (the
@@ -219,18 +226,24 @@ def _resume_step(run_dir: pathlib.Path, like, resume_from: Optional[int]) -> int
     checkpoint before it (the one to pass as ``resume_from``)."""
     steps = ckpt.all_steps(run_dir)
     if resume_from is not None and resume_from not in steps:
-        raise ckpt.CheckpointError(f"{run_dir} has no complete checkpoint {resume_from} to resume from "
-                                   f"(complete: {', '.join(map(str, steps)) if steps else 'none'})")
+        raise ckpt.CheckpointError(
+            f"{run_dir} has no complete checkpoint {resume_from} to resume from "
+            f"(complete: {', '.join(map(str, steps)) if steps else 'none'})"
+        )
     step = steps[-1] if resume_from is None else resume_from
     try:
         ckpt.verify(run_dir, step, like)
     except ckpt.DamagedCheckpointError as e:
         older = ckpt.newest_complete(run_dir, like, before=step)
-        hint = ("no earlier checkpoint is complete" if older is None else
-                f"the newest complete checkpoint is {older}: resume from it with --resume-from {older} "
-                f"(resume_from={older})")
-        raise ckpt.DamagedCheckpointError(run_dir, step, f"{e.what}; {hint}; nothing in the run directory "
-                                                         "was changed") from None
+        hint = (
+            "no earlier checkpoint is complete"
+            if older is None
+            else f"the newest complete checkpoint is {older}: resume from it with --resume-from {older} "
+            f"(resume_from={older})"
+        )
+        raise ckpt.DamagedCheckpointError(
+            run_dir, step, f"{e.what}; {hint}; nothing in the run directory was changed"
+        ) from None
     return step
 
 
@@ -242,18 +255,28 @@ def _one_writer(train):
     """``train`` (``train_run``) holding its run directory's lock (``run_lock.hold``) for the whole
     run, taken before anything in the directory is read or written; in a multi-process run, by
     process 0 alone (every process of it is the same run)."""
+
     @functools.wraps(train)
     def holding(config, run_dir, *args, **kwargs):
         with run_lock.hold(run_dir) if dist.is_primary() else contextlib.nullcontext():
             return train(config, run_dir, *args, **kwargs)
+
     return holding
 
 
 @_one_writer
-def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool = True,
-              num_agents: Optional[np.ndarray] = None, log: Callable[[str], None] = print,
-              stop_after_updates: Optional[int] = None, on_nonfinite: str = "stop",
-              compiler_options: Optional[dict] = None, resume_from: Optional[int] = None):
+def train_run(
+    config: TrainConfig,
+    run_dir,
+    resume: bool = False,
+    progress: bool = True,
+    num_agents: Optional[np.ndarray] = None,
+    log: Callable[[str], None] = print,
+    stop_after_updates: Optional[int] = None,
+    on_nonfinite: str = "stop",
+    compiler_options: Optional[dict] = None,
+    resume_from: Optional[int] = None,
+):
     """Train ``config.num_seeds`` seeds (one program), checkpointing into ``run_dir``.
 
     ``resume``: continue from the latest checkpoint, which must be whole: a damaged one (a file cut
@@ -290,16 +313,31 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
     existing = ckpt.latest_step(run_dir)
     if multi:  # before anything is written or compiled: every process must be about to run the same thing
         dist.check_agreement(
-            {**config.to_flat(), "run_dir": str(run_dir), "resume": resume, "resume_from": resume_from, "num_agents": n.tolist(), "stop_after_updates": stop_after_updates, "latest checkpoint": existing, "on_nonfinite": on_nonfinite},
-            hints={"latest checkpoint": "the run directory must be on a filesystem every host shares",
-                   "run_dir": "give every process the same --runs-dir and --name"})
+            {
+                **config.to_flat(),
+                "run_dir": str(run_dir),
+                "resume": resume,
+                "resume_from": resume_from,
+                "num_agents": n.tolist(),
+                "stop_after_updates": stop_after_updates,
+                "latest checkpoint": existing,
+                "on_nonfinite": on_nonfinite,
+            },
+            hints={
+                "latest checkpoint": "the run directory must be on a filesystem every host shares",
+                "run_dir": "give every process the same --runs-dir and --name",
+            },
+        )
         dist.check_shared_dir(run_dir)  # a fresh run too, before anything is written into it
     if existing is not None and not resume:
-        raise ckpt.CheckpointError(f"{run_dir} already holds checkpoints (latest update {existing}); "
-                                   "pass resume=True (--resume) to continue it, or choose another run name")
+        raise ckpt.CheckpointError(
+            f"{run_dir} already holds checkpoints (latest update {existing}); "
+            "pass resume=True (--resume) to continue it, or choose another run name"
+        )
     if resume_from is not None and existing is None:
-        raise ckpt.CheckpointError(f"no complete checkpoint in {run_dir / 'checkpoints'} to resume from "
-                                   f"(resume_from={resume_from})")
+        raise ckpt.CheckpointError(
+            f"no complete checkpoint in {run_dir / 'checkpoints'} to resume from (resume_from={resume_from})"
+        )
     if existing is not None:
         ckpt.check_compatible(ckpt.read_config(run_dir, complete=True), config)
     try:
@@ -331,18 +369,24 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
             dist.gather(np.zeros(1, np.uint8), what)
         if later and primary:
             aside = ckpt.set_aside(run_dir, later, start)
-            say(f"moved checkpoint(s) {', '.join(map(str, later))}, past update {start}, and a copy of "
-                f"metrics.jsonl to {aside}")
+            say(
+                f"moved checkpoint(s) {', '.join(map(str, later))}, past update {start}, and a copy of "
+                f"metrics.jsonl to {aside}"
+            )
         if multi and resume_from is not None:  # and every process saves into checkpoints/ as process 0 left it
             dist.gather(np.zeros(1, np.uint8), what)
     state = init(keys, n)
     if sharding is not None:
         state = jax.device_put(state, sharding)
-        say(f"seed axis sharded over {len(jax.devices())} devices"
-            + (f" in {jax.process_count()} processes" if multi else ""))
+        say(
+            f"seed axis sharded over {len(jax.devices())} devices"
+            + (f" in {jax.process_count()} processes" if multi else "")
+        )
     rows: list[dict] = []
     if existing is not None:
-        start, state = ckpt.restore(run_dir, state, start, check=False)  # into the shardings of ``state``; verified above
+        start, state = ckpt.restore(
+            run_dir, state, start, check=False
+        )  # into the shardings of ``state``; verified above
         if sharding is None:  # orbax returns committed arrays, for which the segment would compile again
             state = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), state)
         rows = [r for r in logged if r["update"] <= start]
@@ -397,7 +441,8 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
                     f"segment's state was not saved, so the last checkpoint is "
                     f"{'none' if last is None else f'update {last}'}. Look at approx_kl and entropy before it. "
                     f"--on-nonfinite continue keeps the other seeds going, but then the non-finite state is "
-                    f"checkpointed and rotates the older checkpoints away (keep_checkpoints)")
+                    f"checkpointed and rotates the older checkpoints away (keep_checkpoints)"
+                )
             try:
                 saver.save(u, state)
             except Exception as e:  # noqa: BLE001 - orbax's barriers fail when a peer has died
@@ -412,8 +457,12 @@ def train_run(config: TrainConfig, run_dir, resume: bool = False, progress: bool
                                 writer.add_scalar(k, v, r["env_steps"])
                 writer.flush()
             if primary and (u >= total or time.perf_counter() - plotted >= PLOT_EVERY_S):
-                plot_learning_curve(rows, run_dir / "learning_curve.png", title=f"{config.variant}, N={config.num_agents}",
-                                    metrics=curves)
+                plot_learning_curve(
+                    rows,
+                    run_dir / "learning_curve.png",
+                    title=f"{config.variant}, N={config.num_agents}",
+                    metrics=curves,
+                )
                 plotted = time.perf_counter()
     bar.render(final=True)
     return state, rows
@@ -456,16 +505,23 @@ def extract_seed(run_dir, seed: int, out_dir, step: Optional[int] = None) -> pat
     if out_dir.exists():
         raise ckpt.CheckpointError(f"{out_dir} exists already; choose a new directory (nothing is overwritten)")
     config, state, step = load_run(run_dir, step)
-    one = jax.tree.map(lambda x: np.asarray(x)[seed:seed + 1], state)
+    one = jax.tree.map(lambda x: np.asarray(x)[seed : seed + 1], state)
     n = int(one.num_agents[0])
     config = config.replace(num_seeds=1, num_agents=n, keep_checkpoints=1)
-    rows = [{**r, "seed": 0} for r in ckpt.read_metrics(run_dir, fields=("update", "seed"))
-            if r["seed"] == seed and r["update"] <= step]
+    rows = [
+        {**r, "seed": 0}
+        for r in ckpt.read_metrics(run_dir, fields=("update", "seed"))
+        if r["seed"] == seed and r["update"] <= step
+    ]
     ckpt.write_config(out_dir, config)
     ckpt.write_metrics(out_dir, rows)
     ckpt.save(out_dir, step, one, keep=1)
-    plot_learning_curve(rows, out_dir / "learning_curve.png", metrics=curve_metrics(config),
-                        title=f"{config.variant}, N={n}, seed {seed} of {run_dir.name}")
+    plot_learning_curve(
+        rows,
+        out_dir / "learning_curve.png",
+        metrics=curve_metrics(config),
+        title=f"{config.variant}, N={n}, seed {seed} of {run_dir.name}",
+    )
     return out_dir
 
 
@@ -510,8 +566,9 @@ def copy_run(src, dest, update: Optional[int] = None) -> Optional[int]:
             if any(dest.iterdir()):
                 raise ckpt.CheckpointError(f"{dest} exists and is not a run directory; choose a new destination")
         elif json.loads((dest / "config.json").read_text()) != json.loads((src / "config.json").read_text()):
-            raise ckpt.CheckpointError(f"{dest} holds another run (its config.json differs from {src}'s); "
-                                       "choose a new destination")
+            raise ckpt.CheckpointError(
+                f"{dest} holds another run (its config.json differs from {src}'s); choose a new destination"
+            )
         elif (ckpt.latest_step(dest) or 0) >= update:
             return None
 
@@ -523,8 +580,9 @@ def copy_run(src, dest, update: Optional[int] = None) -> Optional[int]:
             try:
                 lines = [line for line in lines if json.loads(line)["update"] <= update]
             except (json.JSONDecodeError, KeyError, TypeError) as e:
-                raise ckpt.CheckpointError(f"{src}/metrics.jsonl: a line without an update ({e}); "
-                                           "nothing was copied") from None
+                raise ckpt.CheckpointError(
+                    f"{src}/metrics.jsonl: a line without an update ({e}); nothing was copied"
+                ) from None
             (new / "metrics.jsonl").write_text("".join(line + "\n" for line in lines))
         shutil.copytree(src / "checkpoints" / str(update), new / "checkpoints" / str(update))
 

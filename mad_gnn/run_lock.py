@@ -11,6 +11,7 @@ is kept on release (deleting a flock file races with a process opening it) and e
 Readers (``copy_run``, ``extract_seed``, ``load_run``, evaluation) take no lock: they work while a
 run trains. A multi-process run takes it in process 0 alone (``run.train_run``).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -40,9 +41,12 @@ def lock_path(run_dir) -> pathlib.Path:
 
 
 def _holder_info() -> dict:
-    return {"pid": os.getpid(), "host": socket.gethostname(),
-            "since": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
-            "command": list(getattr(sys, "orig_argv", None) or [sys.executable, *sys.argv])}
+    return {
+        "pid": os.getpid(),
+        "host": socket.gethostname(),
+        "since": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+        "command": list(getattr(sys, "orig_argv", None) or [sys.executable, *sys.argv]),
+    }
 
 
 def read_holder(path, wait_s: float = 1.0) -> dict | None:
@@ -71,8 +75,10 @@ def _describe(info: dict | None, path: pathlib.Path) -> str:
     command = command.replace("\r", "\\r").replace("\n", "\\n")
     if len(command) > 200:
         command = command[:197] + "..."
-    return (f"process {info.get('pid', '?')} on host {info.get('host', '?')}, since {info.get('since', '?')} "
-            f"({command + '; ' if command else ''}lock file {path})")
+    return (
+        f"process {info.get('pid', '?')} on host {info.get('host', '?')}, since {info.get('since', '?')} "
+        f"({command + '; ' if command else ''}lock file {path})"
+    )
 
 
 @contextlib.contextmanager
@@ -94,7 +100,8 @@ def hold(run_dir):
                 f"{run_dir} is in use: {_describe(info, path)} trains into it. One process at a time "
                 f"writes a run directory: wait for that one to finish, or stop it"
                 f"{f' (kill {pid})' if pid is not None else ''}; its lock goes with it, so --resume then "
-                f"continues the run at once") from None
+                f"continues the run at once"
+            ) from None
         data = (json.dumps(_holder_info()) + "\n").encode()
         os.ftruncate(fd, 0)
         os.pwrite(fd, data, 0)

@@ -19,6 +19,7 @@ program hang.
 compilation cache), so that a second run of a command starts at once instead of compiling again;
 the commands call it too.
 """
+
 from __future__ import annotations
 
 import os
@@ -81,7 +82,8 @@ def check_cpu_scheduler(what: str = "this program") -> None:
         f"concurrency-optimized scheduler hangs this library's vmapped programs (silently, for ever). "
         f"Import mad_gnn (or call mad_gnn.xla.use_safe_cpu_scheduler()) before JAX's first computation, "
         f"or start the program with XLA_FLAGS={SAFE_CPU_SCHEDULER}; {KEEP_XLA_FLAGS}=1 takes the risk "
-        f"and turns this check off")
+        f"and turns this check off"
+    )
 
 
 DEFAULT_CACHE = pathlib.Path.home() / ".cache" / "mad_gnn" / "xla"

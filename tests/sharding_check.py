@@ -8,6 +8,7 @@ printing JSON.
   seeds (the tiny problem's policy, every seed its own arbitrary parameters, team size and key), sharded over
   every device and on one device, in this process; the largest difference of their actions.
 """
+
 import json
 import sys
 
@@ -17,9 +18,12 @@ import numpy as np
 
 def summary(state, metrics):
     """The returns and the first parameters of every seed, as lists (JSON)."""
-    return {"returns": np.asarray(metrics["episode_return"]).tolist(),
-            "params": np.concatenate([np.asarray(x).reshape(x.shape[0], -1) for x in jax.tree.leaves(state.params)],
-                                     1)[:, :2000].tolist()}
+    return {
+        "returns": np.asarray(metrics["episode_return"]).tolist(),
+        "params": np.concatenate([np.asarray(x).reshape(x.shape[0], -1) for x in jax.tree.leaves(state.params)], 1)[
+            :, :2000
+        ].tolist(),
+    }
 
 
 def policy_step():
@@ -37,9 +41,16 @@ def policy_step():
     one = np.asarray(step(params, obs, keys))
     sharding = seed_sharding(4)
     sharded = step(*jax.device_put((params, obs, keys), sharding))
-    print(json.dumps({"devices": jax.device_count(), "sharding": str(sharded.sharding),
-                      "max_abs_diff": float(np.abs(np.asarray(sharded) - one).max()),
-                      "max_abs_action": float(np.abs(one).max())}))
+    print(
+        json.dumps(
+            {
+                "devices": jax.device_count(),
+                "sharding": str(sharded.sharding),
+                "max_abs_diff": float(np.abs(np.asarray(sharded) - one).max()),
+                "max_abs_action": float(np.abs(one).max()),
+            }
+        )
+    )
 
 
 def main():
@@ -54,10 +65,18 @@ def main():
     sharding = seed_sharding(4)
     if sharding is not None:
         state = jax.device_put(state, sharding)
-    state, metrics = segment(2)(state, jax.device_put(np.arange(4), sharding) if sharding is not None else np.arange(4),
-                                np.int32(2))
-    print(json.dumps({"devices": jax.device_count(), "sharding": str(jax.tree.leaves(state.params)[0].sharding),
-                      **summary(state, metrics)}))
+    state, metrics = segment(2)(
+        state, jax.device_put(np.arange(4), sharding) if sharding is not None else np.arange(4), np.int32(2)
+    )
+    print(
+        json.dumps(
+            {
+                "devices": jax.device_count(),
+                "sharding": str(jax.tree.leaves(state.params)[0].sharding),
+                **summary(state, metrics),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ navigation's shipped policy; the run directory records the system, so every comm
 
 The runs are tiny (2 updates of one seed, the mechanics tests' smaller policy): what is tested is the
 commands, not learning."""
+
 import json
 import pathlib
 
@@ -21,15 +22,35 @@ from tests.tiny import policy_flags
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 RING = "docs/examples/ring.py:Ring"
 SHIPPED_NAV = ROOT / "experiments" / "checkpoints" / "mad_gnn_n5"
-COMMON = ["--num-envs", "2", "--num-minibatches", "1", "--update-epochs", "1", "--checkpoint-every", "1",
-          "--no-progress", *policy_flags()]
+COMMON = [
+    "--num-envs",
+    "2",
+    "--num-minibatches",
+    "1",
+    "--update-epochs",
+    "1",
+    "--checkpoint-every",
+    "1",
+    "--no-progress",
+    *policy_flags(),
+]
 SYSTEMS = {
     "ring": (["--system", RING, "--n", "3", "--total-env-steps", str(2 * 40 * 2)], "ring_mad_gnn_n3_s1", ()),
-    "power_grid": (["--system", "power_grid", "--n", "4", "--total-env-steps", str(2 * 50 * 2)],
-                   "power_grid_mad_gnn_n4_s1", ("max_freq_dev_hz",)),
+    "power_grid": (
+        ["--system", "power_grid", "--n", "4", "--total-env-steps", str(2 * 50 * 2)],
+        "power_grid_mad_gnn_n4_s1",
+        ("max_freq_dev_hz",),
+    ),
 }
-EVERY_SYSTEM = ("return_mean", "return_std_episodes", "return_std_seeds", "return_per_agent", "converged",
-                "error_ratio_mean", "error_ratio_max")
+EVERY_SYSTEM = (
+    "return_mean",
+    "return_std_episodes",
+    "return_std_seeds",
+    "return_per_agent",
+    "converged",
+    "error_ratio_mean",
+    "error_ratio_max",
+)
 
 
 @pytest.fixture(scope="module", params=sorted(SYSTEMS))
@@ -108,13 +129,29 @@ def test_gif_and_extract_seed(trained, tmp_path, capsys):
     assert f"{stem}.gif" in drawn and all((tmp_path / p).stat().st_size > 0 for p in drawn)
     rc, out, _ = call(extract_seed.main, ["--run", str(run), "--seed", "0", "--out", str(tmp_path / "one")], capsys)
     assert rc == 0, out
-    assert TrainConfig.from_dict(json.loads((tmp_path / "one" / "config.json").read_text())).system == \
-        json.loads((run / "config.json").read_text())["system"]
+    assert (
+        TrainConfig.from_dict(json.loads((tmp_path / "one" / "config.json").read_text())).system
+        == json.loads((run / "config.json").read_text())["system"]
+    )
 
 
 def test_navigation_and_the_grid_reference_controllers_through_evaluate(capsys, tmp_path):
-    rc, out, _ = call(evaluate.main, ["--run", str(SHIPPED_NAV), "--n", "3", "--episodes", "2", "--controller", "base",
-                                      "--out", str(tmp_path / "nav_base.json")], capsys)
+    rc, out, _ = call(
+        evaluate.main,
+        [
+            "--run",
+            str(SHIPPED_NAV),
+            "--n",
+            "3",
+            "--episodes",
+            "2",
+            "--controller",
+            "base",
+            "--out",
+            str(tmp_path / "nav_base.json"),
+        ],
+        capsys,
+    )
     assert rc == 0, out
     row = json.loads((tmp_path / "nav_base.json").read_text())["rows"][0]
     assert {"goal_reach_rate", "collisions_per_agent", *EVERY_SYSTEM} <= set(row)
@@ -128,7 +165,8 @@ def test_an_unknown_controller_or_system_is_one_line(trained, capsys, tmp_path):
     rc, _, err = call(train.main, ["--system", "no_such_module_here:Thing", "--runs-dir", str(tmp_path)], capsys)
     assert rc == 2
     assert_one_error_line(err, "cannot import module 'no_such_module_here'")
-    rc, _, err = call(train.main, ["--system", str(tmp_path / "missing.py") + ":Thing", "--runs-dir", str(tmp_path)],
-                      capsys)
+    rc, _, err = call(
+        train.main, ["--system", str(tmp_path / "missing.py") + ":Thing", "--runs-dir", str(tmp_path)], capsys
+    )
     assert rc == 2
     assert_one_error_line(err, "missing.py", "does not exist")

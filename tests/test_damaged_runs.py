@@ -8,6 +8,7 @@ One tiny run (2 updates, a checkpoint after each) is trained once for the module
 ``mad_gnn.cli.train``: a process SIGKILLed inside its write of checkpoint 2, then resumed in this
 one. The tests damage copies of it. The commands run in-process (``main(argv)``) except where a
 real process is the point: the kill, and orbax's shutdown noise."""
+
 import contextlib
 import hashlib
 import io
@@ -25,9 +26,10 @@ import jax
 import numpy as np
 import pytest
 
-from mad_gnn.cli import copy_run, evaluate, extract_seed, gif as gifs, train
 from experiments.paper import robustness
 from mad_gnn import checkpoint as ckpt
+from mad_gnn.cli import copy_run, evaluate, extract_seed, train
+from mad_gnn.cli import gif as gifs
 from mad_gnn.run import load_run
 from tests.tiny import policy_flags
 
@@ -37,14 +39,32 @@ SHIPPED = ROOT / "experiments" / "checkpoints" / "mad_gnn_n5"
 # tests/tiny.py's SMALL_POLICY, a smaller one of the same class: what is tested is the run directory,
 # and its trainer compiles in 23 s instead of the default policy's 31 s (docs/performance.md, "The
 # test suite"); it is trained twice.
-TINY = ["--n", "2", "--env.num-obstacles", "0", "--num-envs", "2", "--num-minibatches", "1", "--update-epochs", "1",
-        "--total-env-steps", str(2 * 25 * 2), "--checkpoint-every", "1", "--no-progress", *policy_flags()]
+TINY = [
+    "--n",
+    "2",
+    "--env.num-obstacles",
+    "0",
+    "--num-envs",
+    "2",
+    "--num-minibatches",
+    "1",
+    "--update-epochs",
+    "1",
+    "--total-env-steps",
+    str(2 * 25 * 2),
+    "--checkpoint-every",
+    "1",
+    "--no-progress",
+    *policy_flags(),
+]
 
 
 def digest(run: pathlib.Path) -> dict:
     """Every path under ``run``: a file's sha256, or "dir"."""
-    return {p.relative_to(run).as_posix(): "dir" if p.is_dir() else hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(run.rglob("*"))}
+    return {
+        p.relative_to(run).as_posix(): "dir" if p.is_dir() else hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(run.rglob("*"))
+    }
 
 
 def call(main, argv, capsys) -> tuple[int, str, str]:
@@ -94,9 +114,12 @@ def killed(tmp_path_factory) -> tuple[pathlib.Path, pathlib.Path]:
     runs = tmp_path_factory.mktemp("killed")
     marker = runs / "writing"
     with open(runs / "stderr", "w") as stderr:
-        proc = subprocess.Popen([sys.executable, "-c", KILLED_IN_WRITE, str(marker)] + TINY +
-                                ["--runs-dir", str(runs), "--name", "tiny"], cwd=ROOT,
-                                stdout=subprocess.DEVNULL, stderr=stderr)
+        proc = subprocess.Popen(
+            [sys.executable, "-c", KILLED_IN_WRITE, str(marker)] + TINY + ["--runs-dir", str(runs), "--name", "tiny"],
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+            stderr=stderr,
+        )
     try:
         deadline = time.monotonic() + 300
         while not marker.exists() and proc.poll() is None and time.monotonic() < deadline:
@@ -133,8 +156,10 @@ def copy(run: pathlib.Path, tmp_path: pathlib.Path, name: str = "copy") -> pathl
 
 def data_file(run: pathlib.Path, step: int) -> pathlib.Path:
     """The largest of a checkpoint's data files (where the arrays are)."""
-    return max((run / "checkpoints" / str(step) / "default" / "ocdbt.process_0" / "d").iterdir(),
-               key=lambda p: p.stat().st_size)
+    return max(
+        (run / "checkpoints" / str(step) / "default" / "ocdbt.process_0" / "d").iterdir(),
+        key=lambda p: p.stat().st_size,
+    )
 
 
 def cut(path: pathlib.Path, size: int) -> None:
@@ -157,14 +182,22 @@ CONFIG_DAMAGE = {
     "empty": (lambda run: cut(run / "config.json", 0), " is not valid JSON (Expecting value: line 1 column 1)"),
     "field_missing": (lambda run: edit_config(run, lambda c: c.pop("num_envs")), " has no field 'num_envs'"),
     "env_field_missing": (lambda run: edit_config(run, lambda c: c["env"].pop("mass")), " has no field 'env.mass'"),
-    "wrong_type": (lambda run: edit_config(run, lambda c: c.update(num_envs="2")),
-                   ": field 'num_envs' must be an int, got \"2\""),
-    "wrong_element_type": (lambda run: edit_config(run, lambda c: c["policy"].update(actor_mlp=[64, "64"])),
-                           ": field 'policy.actor_mlp' must be a list of ints, got [64, \"64\"]"),
-    "unknown_field": (lambda run: edit_config(run, lambda c: c["policy"].update(hidden_size=8)),
-                      ": field 'policy.hidden_size' is unknown to this version of mad_gnn"),
-    "invalid_value": (lambda run: edit_config(run, lambda c: c.update(num_minibatches=3)),
-                      ": TrainConfig.num_minibatches must divide num_envs (2), got 3"),
+    "wrong_type": (
+        lambda run: edit_config(run, lambda c: c.update(num_envs="2")),
+        ": field 'num_envs' must be an int, got \"2\"",
+    ),
+    "wrong_element_type": (
+        lambda run: edit_config(run, lambda c: c["policy"].update(actor_mlp=[64, "64"])),
+        ": field 'policy.actor_mlp' must be a list of ints, got [64, \"64\"]",
+    ),
+    "unknown_field": (
+        lambda run: edit_config(run, lambda c: c["policy"].update(hidden_size=8)),
+        ": field 'policy.hidden_size' is unknown to this version of mad_gnn",
+    ),
+    "invalid_value": (
+        lambda run: edit_config(run, lambda c: c.update(num_minibatches=3)),
+        ": TrainConfig.num_minibatches must divide num_envs (2), got 3",
+    ),
 }
 
 
@@ -195,18 +228,32 @@ def _other_model(run):
 
 # every way a checkpoint goes wrong: (damage, words of the message; {run} and {file} filled in)
 CHECKPOINT_DAMAGE = {
-    "data_file_truncated": (lambda run: cut(data_file(run, 2), 100),
-                            "checkpoint 2 of {run} is damaged: data file {file} is truncated: 100 bytes, "
-                            "where the checkpoint reads up to byte "),
-    "data_file_missing": (lambda run: data_file(run, 2).unlink(), "checkpoint 2 of {run} is damaged: data file {file} is missing"),
-    "metadata_not_json": (lambda run: cut(run / "checkpoints/2/default/_METADATA", 40),
-                          "checkpoint 2 of {run} is damaged: checkpoints/2/default/_METADATA is not valid JSON ("),
-    "manifest_missing": (lambda run: (run / "checkpoints/2/default/manifest.ocdbt").unlink(),
-                         "checkpoint 2 of {run} is damaged: checkpoints/2/default/manifest.ocdbt is missing"),
-    "older_orbax": (_metadata_without_tree, "checkpoint 2 of {run} was written by an incompatible version of orbax: "
-                                            "checkpoints/2/default/_METADATA has no tree_metadata"),
-    "other_model": (_other_model, "checkpoint 2 of {run} does not match the model its config describes: parameter "
-                                  "params/actor/direction/gru/"),
+    "data_file_truncated": (
+        lambda run: cut(data_file(run, 2), 100),
+        "checkpoint 2 of {run} is damaged: data file {file} is truncated: 100 bytes, "
+        "where the checkpoint reads up to byte ",
+    ),
+    "data_file_missing": (
+        lambda run: data_file(run, 2).unlink(),
+        "checkpoint 2 of {run} is damaged: data file {file} is missing",
+    ),
+    "metadata_not_json": (
+        lambda run: cut(run / "checkpoints/2/default/_METADATA", 40),
+        "checkpoint 2 of {run} is damaged: checkpoints/2/default/_METADATA is not valid JSON (",
+    ),
+    "manifest_missing": (
+        lambda run: (run / "checkpoints/2/default/manifest.ocdbt").unlink(),
+        "checkpoint 2 of {run} is damaged: checkpoints/2/default/manifest.ocdbt is missing",
+    ),
+    "older_orbax": (
+        _metadata_without_tree,
+        "checkpoint 2 of {run} was written by an incompatible version of orbax: "
+        "checkpoints/2/default/_METADATA has no tree_metadata",
+    ),
+    "other_model": (
+        _other_model,
+        "checkpoint 2 of {run} does not match the model its config describes: parameter params/actor/direction/gru/",
+    ),
     "no_checkpoints": (lambda run: shutil.rmtree(run / "checkpoints"), "no complete checkpoint in {run}/checkpoints"),
 }
 
@@ -231,13 +278,17 @@ def test_every_command_that_reads_a_run_names_the_damaged_file(tiny_run, tmp_pat
     file = data_file(run, 2)
     cut(file, 100)
     before = digest(run)
-    main, argv = {"extract_seed": (extract_seed.main, ["--run", str(run), "--out", str(tmp_path / "seed0")]),
-                  "gifs": (gifs.main, ["--run", str(run), "--n", "2", "--out", str(tmp_path / "gifs")]),
-                  "robustness": (robustness.main, ["--run", str(run), "--ns", "2", "--out", str(tmp_path / "out")]),
-                  "copy_run": (copy_run.main, [str(run), str(tmp_path / "seed0"), "--update", "2"])}[command]
+    main, argv = {
+        "extract_seed": (extract_seed.main, ["--run", str(run), "--out", str(tmp_path / "seed0")]),
+        "gifs": (gifs.main, ["--run", str(run), "--n", "2", "--out", str(tmp_path / "gifs")]),
+        "robustness": (robustness.main, ["--run", str(run), "--ns", "2", "--out", str(tmp_path / "out")]),
+        "copy_run": (copy_run.main, [str(run), str(tmp_path / "seed0"), "--update", "2"]),
+    }[command]
     rc, _, err = call(main, argv, capsys)
     assert rc == 2
-    assert_one_error_line(err, f"checkpoint 2 of {run} is damaged: data file {file.relative_to(run).as_posix()} is truncated")
+    assert_one_error_line(
+        err, f"checkpoint 2 of {run} is damaged: data file {file.relative_to(run).as_posix()} is truncated"
+    )
     assert digest(run) == before and not (tmp_path / "seed0").exists()
 
 
@@ -255,7 +306,8 @@ def test_a_damaged_metrics_line_is_named_and_a_line_cut_short_by_a_kill_is_not(t
 
 
 def test_a_resume_refuses_a_damaged_latest_checkpoint_and_resume_from_continues_from_the_complete_one(
-        tiny_run, tmp_path, capsys):
+    tiny_run, tmp_path, capsys
+):
     run = copy(tiny_run, tmp_path)
     damaged = data_file(run, 2)
     cut(damaged, 100)
@@ -263,10 +315,12 @@ def test_a_resume_refuses_a_damaged_latest_checkpoint_and_resume_from_continues_
     resume = TINY + ["--runs-dir", str(tmp_path), "--name", "copy"]
     rc, _, err = call(train.main, resume + ["--resume"], capsys)
     assert rc == 2
-    assert_one_error_line(err, f"error: checkpoint 2 of {run} is damaged: data file "
-                               f"{damaged.relative_to(run).as_posix()} is truncated",
-                          "the newest complete checkpoint is 1: resume from it with --resume-from 1",
-                          "nothing in the run directory was changed")
+    assert_one_error_line(
+        err,
+        f"error: checkpoint 2 of {run} is damaged: data file {damaged.relative_to(run).as_posix()} is truncated",
+        "the newest complete checkpoint is 1: resume from it with --resume-from 1",
+        "nothing in the run directory was changed",
+    )
     rc, _, err = call(train.main, resume + ["--resume-from", "7"], capsys)
     assert rc == 2
     assert_one_error_line(err, f"error: {run} has no complete checkpoint 7 to resume from (complete: 1, 2)")
@@ -283,10 +337,12 @@ def test_a_resume_refuses_a_damaged_latest_checkpoint_and_resume_from_continues_
     assert aside.name.startswith("resume_from_1_")
     kept = digest(aside)
     assert kept["metrics.jsonl"] == before["metrics.jsonl"]
-    assert {k: v for k, v in kept.items() if k.startswith("checkpoints/2")} == \
-        {k: v for k, v in before.items() if k.startswith("checkpoints/2")}
-    assert {k: v for k, v in digest(run).items() if k.startswith("checkpoints/1")} == \
-        {k: v for k, v in before.items() if k.startswith("checkpoints/1")}
+    assert {k: v for k, v in kept.items() if k.startswith("checkpoints/2")} == {
+        k: v for k, v in before.items() if k.startswith("checkpoints/2")
+    }
+    assert {k: v for k, v in digest(run).items() if k.startswith("checkpoints/1")} == {
+        k: v for k, v in before.items() if k.startswith("checkpoints/1")
+    }
     # update 2 trained again from checkpoint 1 is the run's own update 2, bit for bit
     _, state, step = load_run(run)
     _, want, _ = load_run(tiny_run)
@@ -315,7 +371,9 @@ def test_a_run_killed_inside_a_checkpoint_write_resumes_from_the_last_complete_o
 
     again, out = resumed
     assert f"resumed {again} from update 1" in out
-    assert ckpt.all_steps(again) == [1, 2] and not any(p.name.startswith("2.") for p in (again / "checkpoints").iterdir())
+    assert ckpt.all_steps(again) == [1, 2] and not any(
+        p.name.startswith("2.") for p in (again / "checkpoints").iterdir()
+    )
     _, state, _ = load_run(again)
     jax.tree.map(np.testing.assert_array_equal, jax.tree.map(np.asarray, written), state)
     rows = ckpt.read_metrics(again)
@@ -332,11 +390,18 @@ def test_the_command_line_prints_one_line_and_no_shutdown_noise(tmp_path):
     file = data_file(run, 625)
     cut(file, 100)
     before = digest(run)
-    done = subprocess.run([sys.executable, "-m", "mad_gnn.cli.evaluate", "--run", str(run), "--n", "5", "--episodes", "2"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [sys.executable, "-m", "mad_gnn.cli.evaluate", "--run", str(run), "--n", "5", "--episodes", "2"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 2 and done.stdout == ""
-    assert done.stderr == (f"error: checkpoint 625 of {run} is damaged: data file {file.relative_to(run).as_posix()} "
-                           "is truncated: 100 bytes, where the checkpoint reads up to byte 622527\n")
+    assert done.stderr == (
+        f"error: checkpoint 625 of {run} is damaged: data file {file.relative_to(run).as_posix()} "
+        "is truncated: 100 bytes, where the checkpoint reads up to byte 622527\n"
+    )
     assert digest(run) == before
 
 

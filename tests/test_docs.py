@@ -3,6 +3,7 @@ order, in one namespace per page.
 
 A page can mark a block that must not run (a long command, a fragment) with ```python no-run.
 """
+
 import pathlib
 import re
 

@@ -10,6 +10,7 @@ parsed as its program would parse it, without running it.
 
 Shell variables (``$ID``, ``$i``) stand for a number. Lines that are only shell (loops, ``ssh``
 with the command quoted) are searched for commands inside them."""
+
 import argparse
 import importlib
 import os
@@ -67,10 +68,10 @@ def programs(line: str) -> list[tuple[str, list[str]]]:
             found.append(("make", toks[1:]))
             break
         if os.path.basename(t) == "mad-gnn" and (i == 0 or toks[i - 1] != "cd"):
-            found.append(("mad_gnn", toks[i + 1:]))
+            found.append(("mad_gnn", toks[i + 1 :]))
             break
         if t == "-m" and i > 0 and "python" in toks[i - 1]:
-            found.append((toks[i + 1], toks[i + 2:]))
+            found.append((toks[i + 1], toks[i + 2 :]))
             break
         if " " in t and ("mad-gnn" in t or "python -m" in t):  # a quoted command (ssh "...")
             found += programs(t)
@@ -98,8 +99,13 @@ def check_parses(module: str, argv: list[str], monkeypatch) -> None:
 
 
 def check_make(argv: list[str], monkeypatch) -> None:
-    res = subprocess.run(["make", "-n", *argv], cwd=ROOT, capture_output=True, text=True,
-                         env={**os.environ, "HOME": os.environ.get("HOME", "/tmp")})
+    res = subprocess.run(
+        ["make", "-n", *argv],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "HOME": os.environ.get("HOME", "/tmp")},
+    )
     assert res.returncode == 0, f"make {shlex.join(argv)}: {res.stderr.strip()}"
     for line in res.stdout.splitlines():
         if "for " in line or "pip install" in line:  # a loop over variants; the set-up's own install

@@ -1,4 +1,5 @@
 """Properties of the padded navigation environment beyond the recorded episodes."""
+
 import dataclasses
 import functools
 
@@ -7,10 +8,12 @@ import jax.numpy as jnp
 import jraph
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from envs import navigation as nav
 from envs.navigation import EnvParams, reset, reset_to, step
+from tests.helpers_reference import to_graphs_tuple
 
 
 def min_clearance(pos, radius, others=None, other_radius=0.0):
@@ -56,12 +59,15 @@ def test_one_program_serves_every_team_size():
         def one(key, n):
             k0, k1 = jax.random.split(key)
             obs, state = reset(k0, params, n)
+
             def body(carry, k):
                 s, _ = carry
                 a = jax.random.uniform(k, (params.max_agents, 2), minval=-1, maxval=1)
                 o, s, r, done, info = step(k, s, a, params)
                 return (s, o), (r, o.adj, info.agent_collisions)
+
             return jax.lax.scan(body, (state, obs), jax.random.split(k1, params.episode_length))
+
         return jax.vmap(one)(keys, sizes)
 
     (final, obs), (r, adj, coll) = run(jax.random.split(jax.random.PRNGKey(0), 4), sizes)
@@ -69,7 +75,7 @@ def test_one_program_serves_every_team_size():
     for b, n in enumerate(np.asarray(sizes)):
         A = params.max_agents
         assert np.all(np.asarray(r[b, :, n:]) == 0)
-        inactive = np.r_[n:A, A + n:2 * A]
+        inactive = np.r_[n:A, A + n : 2 * A]
         assert not np.asarray(adj[b][:, inactive]).any() and not np.asarray(adj[b][:, :, inactive]).any()
         assert np.all(np.asarray(final.agent_pos[b, n:]) == 0) and np.all(np.asarray(final.agent_vel[b, n:]) == 0)
         assert np.all(np.asarray(coll[b, :, n:]) == 0)
@@ -88,8 +94,13 @@ def test_padded_slots_do_not_change_active_agents():
         a = jax.random.normal(k, (3, 2)) * 3
         w = nav.sample_disturbance(k, small, t + 1, (3, 4))
         _, s_small, r_small, *_ = step(k, s_small, a, small, disturbance=w)
-        _, s_big, r_big, *_ = step(k, s_big, jnp.pad(a, ((0, 4), (0, 0)), constant_values=9.0), big,
-                                   disturbance=jnp.pad(w, ((0, 4), (0, 0)), constant_values=9.0))
+        _, s_big, r_big, *_ = step(
+            k,
+            s_big,
+            jnp.pad(a, ((0, 4), (0, 0)), constant_values=9.0),
+            big,
+            disturbance=jnp.pad(w, ((0, 4), (0, 0)), constant_values=9.0),
+        )
         return s_small, r_small, s_big, r_big
 
     for t, k in enumerate(jax.random.split(key, 25)):
@@ -203,11 +214,19 @@ def test_nan_action_is_zeroed_and_flagged():
     np.testing.assert_array_equal(nxt.agent_pos, ref.agent_pos)
 
 
-@pytest.mark.parametrize("bad, field", [
-    (dict(agent_radius=-0.1), "agent_radius"), (dict(disturbance_std=-1.0), "disturbance_std"),
-    (dict(dt=-0.1), "dt"), (dict(mass=0.0), "mass"), (dict(episode_length=0), "episode_length"),
-    (dict(max_agents=0), "max_agents"), (dict(nominal_mass=-1.0), "nominal_mass"), (dict(dt=float("nan")), "dt"),
-])
+@pytest.mark.parametrize(
+    "bad, field",
+    [
+        (dict(agent_radius=-0.1), "agent_radius"),
+        (dict(disturbance_std=-1.0), "disturbance_std"),
+        (dict(dt=-0.1), "dt"),
+        (dict(mass=0.0), "mass"),
+        (dict(episode_length=0), "episode_length"),
+        (dict(max_agents=0), "max_agents"),
+        (dict(nominal_mass=-1.0), "nominal_mass"),
+        (dict(dt=float("nan")), "dt"),
+    ],
+)
 def test_bad_params_name_the_field(bad, field):
     with pytest.raises(ValueError, match=field):
         EnvParams(**bad)
@@ -239,9 +258,11 @@ def test_bad_arguments_name_the_argument():
 @functools.lru_cache(maxsize=None)
 def _graph_view(params):
     """A reset's observation and its jraph view of one ego, one program for every team and ego."""
+
     def view(key, n, ego):
         obs, _ = reset(key, params, n)
-        return obs, nav.to_graphs_tuple(obs, ego)
+        return obs, to_graphs_tuple(obs, ego)
+
     return jax.jit(view)
 
 

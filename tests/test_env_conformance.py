@@ -1,4 +1,5 @@
 """The environment reproduces the original numpy implementation step for step."""
+
 import functools
 
 import jax
@@ -8,19 +9,21 @@ import pytest
 
 from envs.navigation import EnvParams, reset_to, step
 
-
 MAX_N = 10  # the largest recorded team: every episode is replayed with max_agents = MAX_N + pad
 
 
 @functools.lru_cache(maxsize=None)
 def rollout_fn(params):
     """One compiled replay per scenario shape (the N of an episode is data, padded to max_agents)."""
+
     @jax.jit
     def rollout(state, actions, dists):
         def body(s, aw):
             o, s, r, done, *_ = step(jax.random.PRNGKey(0), s, aw[0], params, disturbance=aw[1])
             return s, (s, o, r, r.sum(), done)
+
         return jax.lax.scan(body, state, (actions, dists))[1]
+
     return rollout
 
 
@@ -31,7 +34,7 @@ def replay(ep, pad, dtype_tol):
     A = MAX_N + pad
     params = EnvParams(max_agents=A, num_obstacles=M)
     # Entity index of the recorded (unpadded) order inside the padded order.
-    idx = np.r_[0:N, A:A + N, 2 * A:2 * A + M]
+    idx = np.r_[0:N, A : A + N, 2 * A : 2 * A + M]
     obs, state = reset_to(params, ep["agent_pos0"], ep["goal_pos"], ep["obstacle_pos"])
     np.testing.assert_allclose(state.agent_vel[:N], ep["agent_vel0"], atol=dtype_tol)
     err = {}
@@ -43,8 +46,13 @@ def replay(ep, pad, dtype_tol):
 
     def check_obs(obs, t):
         check("obs", obs.agent_obs[:N], ep["obs"][t], t)
-        ego = np.concatenate([np.asarray(obs.ego_nodes), np.broadcast_to(np.asarray(obs.node_type, np.float64),
-                                                                         obs.ego_nodes.shape[:2])[..., None]], -1)
+        ego = np.concatenate(
+            [
+                np.asarray(obs.ego_nodes),
+                np.broadcast_to(np.asarray(obs.node_type, np.float64), obs.ego_nodes.shape[:2])[..., None],
+            ],
+            -1,
+        )
         ego = np.where(np.asarray(obs.agent_mask)[:, None, None] & np.asarray(obs.node_mask)[None, :, None], ego, 0.0)
         check("node_obs", ego[:N][:, idx], ep["node_obs"][t], t)
         ref = ep["adj"][t]
@@ -58,8 +66,10 @@ def replay(ep, pad, dtype_tol):
 
     check_obs(jax.device_get(obs), 0)
     T = ep["actions"].shape[0]
-    actions = np.zeros((T, A, 2)); actions[:, :N] = ep["actions"]
-    dists = np.zeros((T, A, 4)); dists[:, :N] = ep["disturbances"]
+    actions = np.zeros((T, A, 2))
+    actions[:, :N] = ep["actions"]
+    dists = np.zeros((T, A, 4))
+    dists[:, :N] = ep["disturbances"]
 
     states, obss, rs, teams, dones = jax.device_get(rollout_fn(params)(state, jnp.asarray(actions), jnp.asarray(dists)))
     for t in range(T):
@@ -109,8 +119,10 @@ from mad_gnn.config import TrainConfig  # noqa: E402
 from mad_gnn.conformance import check_base_controller, check_conformance, check_spec  # noqa: E402
 from mad_gnn.ppo import make_train  # noqa: E402
 
-SMALL = {"navigation": dict(max_agents=4, num_obstacles=2, episode_length=6),
-         "power_grid": dict(max_agents=5, episode_length=6, substeps=4)}
+SMALL = {
+    "navigation": dict(max_agents=4, num_obstacles=2, episode_length=6),
+    "power_grid": dict(max_agents=5, episode_length=6, substeps=4),
+}
 
 
 @functools.lru_cache(maxsize=None)
@@ -160,8 +172,11 @@ def test_a_sign_flipped_base_controller_is_refused(name):
     cls, params = next((c, p) for n, c, p in systems() if n == name)
     good = check_base_controller(cls(), params, jax.random.PRNGKey(0), 4)
     assert good < 0.05, good  # measured (worst of 8 starts): ring 2e-4, navigation 3e-6, power grid 7e-5
-    with pytest.raises(AssertionError, match=r"flipped_.*does not stabilise the nominal plant \(Assumption 1\).*"
-                                             r"(reached \d+(\.\d+)?(e\+\d+)? after T = \d+ steps|non-finite)"):
+    with pytest.raises(
+        AssertionError,
+        match=r"flipped_.*does not stabilise the nominal plant \(Assumption 1\).*"
+        r"(reached \d+(\.\d+)?(e\+\d+)? after T = \d+ steps|non-finite)",
+    ):
         check_conformance(flipped(cls), params, sizes=(1, 4))
 
 
@@ -202,8 +217,11 @@ def test_a_wrong_spec_is_refused_before_anything_compiles():
     params = EnvParams(max_agents=3, num_obstacles=1)
     config = TrainConfig(env=params, num_agents=2, num_envs=4, num_minibatches=2, total_env_steps=4 * 25)
     start = time.perf_counter()
-    with pytest.raises(ValueError, match=r"GraphObs.agent_obs has shape \(3, 6\), but system.spec\(params\) gives "
-                                         r"\(3, 7\) = \(max_agents, obs_dim\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"GraphObs.agent_obs has shape \(3, 6\), but system.spec\(params\) gives "
+        r"\(3, 7\) = \(max_agents, obs_dim\)",
+    ):
         make_train(config, system=Wrong())
     assert time.perf_counter() - start < 5  # traced, not compiled (the trainer compiles for 20 s or more)
     check_spec(nav_cls(), params)  # the right spec passes

@@ -2,6 +2,7 @@
 
 Untrained policies on a scenario padded to 10 agents, stochastic actions, disturbance on.
 """
+
 import os
 
 import jax

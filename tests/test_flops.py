@@ -1,5 +1,6 @@
 """experiments/benchmarks/flops.py: XLA's cost analysis, with loops counted by their trip counts,
 on small programs whose FLOPs are known."""
+
 import jax
 import jax.numpy as jnp
 import pytest
@@ -18,7 +19,7 @@ def test_a_scan_counts_every_step():
     size, length = 32, 10
     x = jnp.ones((size, size), jnp.float32) / size
     loop = lambda x: jax.lax.scan(lambda c, _: (c @ x, None), x, None, length=length)[0]
-    step = 2 * size ** 3
+    step = 2 * size**3
     assert analyse(loop, x)["cost"]["flops"] == pytest.approx(length * step, rel=1e-3)
     if not xla_counts_trip_counts():  # what the correction is for: XLA counts the body once
         assert xla_cost(jax.jit(loop).lower(x).compile())["flops"] < 2 * step
@@ -27,9 +28,10 @@ def test_a_scan_counts_every_step():
 def _toy_update(epochs, minibatches, dim=16, rows=8, steps=5):
     """An update of ``epochs x minibatches`` gradient steps of a small recurrent model (a scan over
     ``steps`` inside each step): nested scans, as in trainer.update."""
+
     def loss(w, xs):
         h = jax.lax.scan(lambda h, x: (jnp.tanh(h @ w + x), None), jnp.zeros((rows, dim)), xs)[0]
-        return jnp.sum(h ** 2)
+        return jnp.sum(h**2)
 
     def grad_step(w, xs):
         return w - 1e-2 * jax.grad(loss)(w, xs)
@@ -37,6 +39,7 @@ def _toy_update(epochs, minibatches, dim=16, rows=8, steps=5):
     def update(w, data):  # data: (epochs, minibatches, steps, rows, dim)
         def epoch(w, batches):
             return jax.lax.scan(lambda w, xs: (grad_step(w, xs), None), w, batches)[0], None
+
         return jax.lax.scan(epoch, w, data)[0]
 
     w = jnp.eye(dim, dtype=jnp.float32) * 0.5
@@ -59,4 +62,6 @@ def test_loop_correction_matches_the_unrolled_program():
     grad_step, update, w, data = _toy_update(2, 3)
     for fn, args in ((grad_step, (w, data[0, 0])), (update, (w, data))):
         check = check_unrolled(fn, *args)
-        assert check["flops_lowered_corrected"] == pytest.approx(check["flops_lowered_unrolled"], rel=1e-3)  # loop counters
+        assert check["flops_lowered_corrected"] == pytest.approx(
+            check["flops_lowered_unrolled"], rel=1e-3
+        )  # loop counters

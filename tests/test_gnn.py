@@ -1,15 +1,25 @@
 """Graph layers: dense masked attention vs the jraph segment reference, padding, zero preservation,
 the magnitude-GNN gain bound, equivariance, jit/vmap."""
+
 import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from mad_gnn.gnn import (DirectionGNN, MagnitudeGNN, dense_to_edges, edge_mask, ego_readout,
-                         magnitude_gnn_gain_bound, masked_mean, masked_softmax)
+from mad_gnn.gnn import (
+    DirectionGNN,
+    MagnitudeGNN,
+    edge_mask,
+    ego_readout,
+    magnitude_gnn_gain_bound,
+    masked_mean,
+    masked_softmax,
+)
+from tests.helpers_reference import dense_to_edges
 
 E_MAX = 12  # every random graph is padded to this many nodes, so each function compiles once
 # Tests run small programs: XLA's backend optimisation level 0 halves compile time.
@@ -32,8 +42,9 @@ def random_graph(seed, n_active, radius=0.8, e_max=E_MAX, feat=6, egos=3, garbag
     else:
         x[:, ~mask] = 0.0
     types = rng.integers(0, 3, e_max).astype(np.int32)
-    return dict(x=jnp.asarray(x), types=jnp.asarray(types), dist=jnp.asarray(dist), adj=jnp.asarray(adj),
-                mask=jnp.asarray(mask))
+    return dict(
+        x=jnp.asarray(x), types=jnp.asarray(types), dist=jnp.asarray(dist), adj=jnp.asarray(adj), mask=jnp.asarray(mask)
+    )
 
 
 def padded_edges(g, self_loops=False, with_dist=True):
@@ -60,7 +71,9 @@ def direction_gnn():
     dense = fast_jit(raw)
     dense.raw = raw
     segment = fast_jit(lambda p, x, t, e, s, r, o=None: model.apply(p, x, t, e, s, r, o, method=DirectionGNN.segment))
-    dense.scene = fast_jit(lambda p, g, o: model.apply(p, g["x"][0], g["types"], g["dist"], g["adj"], g["mask"], offset=o))
+    dense.scene = fast_jit(
+        lambda p, g, o: model.apply(p, g["x"][0], g["types"], g["dist"], g["adj"], g["mask"], offset=o)
+    )
     return model, params, dense, segment
 
 
@@ -149,8 +162,13 @@ def _embed(g, extra, seed):
     dist[:, e:] = 0.3
     mask = np.concatenate([np.asarray(g["mask"]), np.zeros(extra, bool)])
     types = np.concatenate([np.asarray(g["types"]), np.full(extra, 2, np.int32)])
-    return dict(x=jnp.asarray(x, jnp.float32), types=jnp.asarray(types), dist=jnp.asarray(dist), adj=jnp.asarray(adj),
-                mask=jnp.asarray(mask))
+    return dict(
+        x=jnp.asarray(x, jnp.float32),
+        types=jnp.asarray(types),
+        dist=jnp.asarray(dist),
+        adj=jnp.asarray(adj),
+        mask=jnp.asarray(mask),
+    )
 
 
 def test_padding_does_not_change_outputs(direction_gnn, magnitude_gnn):
@@ -186,8 +204,12 @@ def _scale_params(params, factor):
 
 
 @settings(**HYP)
-@given(n_active=st.integers(1, E_MAX), seed=st.integers(0, 2**31 - 1), scale=st.sampled_from([1.0, 5.0, 30.0]),
-       loops=st.booleans())
+@given(
+    n_active=st.integers(1, E_MAX),
+    seed=st.integers(0, 2**31 - 1),
+    scale=st.sampled_from([1.0, 5.0, 30.0]),
+    loops=st.booleans(),
+)
 def test_magnitude_gnn_zero_in_zero_out_and_gain_bound(magnitude_gnn, n_active, seed, scale, loops):
     model, params, dense, _ = magnitude_gnn[loops]
     params = _scale_params(params, scale)  # adversarially large weights included
@@ -220,13 +242,19 @@ def test_permutation_equivariance(direction_gnn, magnitude_gnn):
     model, params, dense, _ = direction_gnn
     g = random_graph(7, 10, garbage=False)
     perm = np.random.default_rng(0).permutation(E_MAX)
-    gp = dict(x=g["x"][:, perm], types=g["types"][perm], dist=g["dist"][perm][:, perm], adj=g["adj"][perm][:, perm],
-              mask=g["mask"][perm])
+    gp = dict(
+        x=g["x"][:, perm],
+        types=g["types"][perm],
+        dist=g["dist"][perm][:, perm],
+        adj=g["adj"][perm][:, perm],
+        mask=g["mask"][perm],
+    )
     np.testing.assert_allclose(dense(params, gp), dense(params, g)[:, perm], atol=1e-5)
     mmodel, mparams, mdense, _ = magnitude_gnn[True]
     w = g["x"][0, :, :4]
-    np.testing.assert_allclose(mdense(mparams, w[perm], gp["adj"], gp["mask"]),
-                               mdense(mparams, w, g["adj"], g["mask"])[perm], atol=1e-5)
+    np.testing.assert_allclose(
+        mdense(mparams, w[perm], gp["adj"], gp["mask"]), mdense(mparams, w, g["adj"], g["mask"])[perm], atol=1e-5
+    )
 
 
 def test_jit_and_vmap_over_graphs(direction_gnn, magnitude_gnn):
@@ -237,7 +265,9 @@ def test_jit_and_vmap_over_graphs(direction_gnn, magnitude_gnn):
     for i, g in enumerate(gs):
         np.testing.assert_allclose(out[i], dense(params, g), atol=1e-5)
     mmodel, mparams, mdense, _ = magnitude_gnn[False]
-    zb = fast_jit(jax.vmap(mdense.raw, in_axes=(None, 0, 0, 0)))(mparams, batch["x"][:, 0, :, :4], batch["adj"], batch["mask"])
+    zb = fast_jit(jax.vmap(mdense.raw, in_axes=(None, 0, 0, 0)))(
+        mparams, batch["x"][:, 0, :, :4], batch["adj"], batch["mask"]
+    )
     np.testing.assert_allclose(zb[1], mdense(mparams, gs[1]["x"][0, :, :4], gs[1]["adj"], gs[1]["mask"]), atol=1e-5)
 
 

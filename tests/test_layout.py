@@ -1,6 +1,7 @@
 """The layers hold: the library (its command line included) and the systems import no script of
 ``experiments/``, the systems import nothing of the library, and no module of ``experiments``,
 ``mad_gnn`` or ``envs`` is in an import cycle (imports inside functions count: they run too)."""
+
 import ast
 import pathlib
 
@@ -36,11 +37,16 @@ def _graph() -> dict[str, set[str]]:
 
 def test_the_library_and_the_systems_import_no_script():
     graph = _graph()
-    bad = {m: sorted(d for d in deps if d.startswith("experiments"))
-           for m, deps in graph.items() if m.startswith(("mad_gnn", "envs"))}
+    bad = {
+        m: sorted(d for d in deps if d.startswith("experiments"))
+        for m, deps in graph.items()
+        if m.startswith(("mad_gnn", "envs"))
+    }
     assert not {m: d for m, d in bad.items() if d}, bad
     # envs knows nothing of the library
-    assert not {m: sorted(d) for m, d in graph.items() if m.startswith("envs") and any(x.startswith("mad_gnn") for x in d)}
+    assert not {
+        m: sorted(d) for m, d in graph.items() if m.startswith("envs") and any(x.startswith("mad_gnn") for x in d)
+    }
 
 
 def test_no_import_cycle():
@@ -49,7 +55,7 @@ def test_no_import_cycle():
 
     def visit(m):
         if m in stack:
-            raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(m):] + [m]))
+            raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(m) :] + [m]))
         if m in done:
             return
         stack.append(m)

@@ -1,17 +1,19 @@
-"""LRU and stable SSM: parameterisation, initialisation, step vs associative scan with resets,
-zero preservation and the gain bound."""
-import math
+"""LRU and stable SSM: parameterisation, initialisation, the policy's step (``state_update`` then the
+readout) vs an associative scan with resets (``tests/helpers_reference.py``), zero preservation and
+the gain bound."""
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from mad_gnn.lru import (LRU, StableSSM, lambda_from, lambda_modulus, lru_gain_bound, lru_max_modulus,
-                         ssm_gain_bound)
+from mad_gnn.lru import LRU, StableSSM, lambda_from, lambda_modulus, lru_gain_bound, lru_max_modulus, ssm_gain_bound
+from tests import helpers_reference as ref
 
 # Tests run small programs: XLA's backend optimisation level 0 halves compile time.
 fast_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
@@ -22,19 +24,19 @@ T, B, D_IN = 24, 3, 5
 @pytest.fixture(scope="module")
 def ssm():
     model = StableSSM(state_dim=16, lru_out=8, hidden=12, out_dim=2)
-    params = model.init(jax.random.PRNGKey(0), jnp.zeros((T, B, D_IN)))
+    params = ref.init(model, jax.random.PRNGKey(0), jnp.zeros((T, B, D_IN)))
 
     @fast_jit
     def stepwise(p, z, resets, xi0):
         def body(xi, inp):
             z_t, r_t = inp
             xi = jnp.where(r_t, jnp.zeros_like(xi), xi)
-            xi, y = model.apply(p, xi, z_t, method=StableSSM.step)
+            xi, y = ref.step(model, p, xi, z_t)
             return xi, (xi, y)
 
         return jax.lax.scan(body, xi0, (z, resets))[1]
 
-    raw = lambda p, z, resets, xi0: model.apply(p, z, resets, xi0)
+    raw = lambda p, z, resets, xi0: ref.sequence(model, p, z, resets, xi0)
     scan = fast_jit(raw)
     scan.raw = raw
     return model, params, stepwise, scan
@@ -51,7 +53,7 @@ def test_eigenvalues_strictly_inside_unit_circle(nu, theta):
 
 def test_initialisation_ranges():
     model = LRU(state_dim=4096, out_dim=2)
-    p = model.init(jax.random.PRNGKey(3), jnp.zeros((1, 3)))["params"]
+    p = ref.init(model, jax.random.PRNGKey(3), jnp.zeros((1, 3)))["params"]
     lam = lambda_from(p["nu"], p["theta"])
     mod_sq = np.abs(np.asarray(lam)) ** 2
     assert mod_sq.min() >= 0.85**2 - 1e-6 and mod_sq.max() <= 0.9**2 + 1e-6
@@ -124,8 +126,10 @@ def test_gain_bound_holds(ssm, seed, scale, near_one):
     assert float(jnp.linalg.norm(y)) <= g_ssm * float(jnp.linalg.norm(z)) * (1 + 1e-5)
     # and the LRU part alone
     lru = LRU(16, 8)
-    _, y_lru = lru.apply({"params": p["params"]["lru"]}, z)
-    assert float(jnp.linalg.norm(y_lru)) <= float(lru_gain_bound(p["params"]["lru"])) * float(jnp.linalg.norm(z)) * (1 + 1e-5)
+    _, y_lru = ref.sequence(lru, {"params": p["params"]["lru"]}, z)
+    assert float(jnp.linalg.norm(y_lru)) <= float(lru_gain_bound(p["params"]["lru"])) * float(jnp.linalg.norm(z)) * (
+        1 + 1e-5
+    )
 
 
 def test_vmap_and_grad(ssm):

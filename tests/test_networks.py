@@ -6,6 +6,7 @@ invariance. ``"ego"`` (InforMARL's per-agent ego graphs): the outputs recorded b
 mode existed are reproduced. The dense scene path against the jraph segment reference is in
 ``tests/test_gnn.py``; the stability tests run in both modes in ``tests/test_stability.py``.
 """
+
 import dataclasses
 import functools
 import pathlib
@@ -63,8 +64,12 @@ def test_scene_mode_is_permutation_equivariant(scene_policy):
     base = outputs(params, state)
     assert np.abs(np.asarray(base["mean"])).max() > 1e-2  # the test compares real outputs
     perm = np.array([2, 0, 3, 1])
-    permuted = state.replace(agent_pos=state.agent_pos[perm], agent_vel=state.agent_vel[perm],
-                             goal_pos=state.goal_pos[perm], disturbance=state.disturbance[perm])
+    permuted = state.replace(
+        agent_pos=state.agent_pos[perm],
+        agent_vel=state.agent_vel[perm],
+        goal_pos=state.goal_pos[perm],
+        disturbance=state.disturbance[perm],
+    )
     out = outputs(params, permuted)
     for k in base:
         np.testing.assert_allclose(out[k], np.asarray(base[k])[perm], rtol=1e-5, atol=1e-5, err_msg=k)
@@ -80,8 +85,9 @@ def test_scene_gnn_and_critic_are_invariant_to_a_shift_of_the_world(scene_policy
     policy, params, outputs = scene_policy
     state = scene(1)
     shift = jnp.array([0.37, -0.21])
-    moved = state.replace(agent_pos=state.agent_pos + shift, goal_pos=state.goal_pos + shift,
-                          obstacle_pos=state.obstacle_pos + shift)
+    moved = state.replace(
+        agent_pos=state.agent_pos + shift, goal_pos=state.goal_pos + shift, obstacle_pos=state.obstacle_pos + shift
+    )
 
     class Embed(nn.Module):
         @nn.compact
@@ -108,8 +114,10 @@ def test_scene_mode_only_hears_the_communication_graph(scene_policy):
     far = np.array([[0.6, 0.6], [0.7, 0.5]])
     goals = np.concatenate([near + 0.05, far - 0.05])
     _, state = reset_to(env, np.concatenate([near, far]), goals, np.array([[-0.85, -0.75], [0.8, 0.8], [0.5, 0.8]]))
-    moved = state.replace(agent_pos=state.agent_pos.at[2:].add(jnp.array([0.1, -0.05])),
-                          obstacle_pos=state.obstacle_pos.at[1].add(jnp.array([-0.1, 0.05])))
+    moved = state.replace(
+        agent_pos=state.agent_pos.at[2:].add(jnp.array([0.1, -0.05])),
+        obstacle_pos=state.obstacle_pos.at[1].add(jnp.array([-0.1, 0.05])),
+    )
     policy = make_policy(PolicyConfig(graph="scene"), nav.spec(env))
     step = jax.jit(lambda s: policy.step(params, policy.initial_carry(), observe(s, env))[1].mean)
     a, b = np.asarray(step(state)), np.asarray(step(moved))
@@ -132,9 +140,15 @@ def test_padded_env_equals_unpadded_env(graph):
     def run(pol, env, s):
         def f(s):
             obs = observe(s, env)
-            _, rec = pol.act(params, pol.initial_carry(), obs.replace(t=jnp.ones((), jnp.int32)),
-                             jax.random.PRNGKey(5), deterministic=True)
+            _, rec = pol.act(
+                params,
+                pol.initial_carry(),
+                obs.replace(t=jnp.ones((), jnp.int32)),
+                jax.random.PRNGKey(5),
+                deterministic=True,
+            )
             return rec, pol.value(params, obs)
+
         return jax.jit(f)(s)
 
     (r_big, v_big), (r_small, v_small) = run(pol_big, big, state), run(pol_small, small, small_state)
@@ -168,10 +182,15 @@ def test_critic_time_input_is_the_only_difference(variant):
     for timed in (True, False):
         pol = make_policy(PolicyConfig(variant=variant, critic_time=timed), nav.spec(ENV))
         if timed:  # the default critic (mad_gnn's from the init compiled once per worker)
-            critic = (fresh_params(pol.config, 6)["critic"] if variant == "mad_gnn"
-                      else jax.jit(pol.critic_module.init)(jax.random.PRNGKey(6), observe(state, ENV))["params"])
+            critic = (
+                fresh_params(pol.config, 6)["critic"]
+                if variant == "mad_gnn"
+                else jax.jit(pol.critic_module.init)(jax.random.PRNGKey(6), observe(state, ENV))["params"]
+            )
         else:  # the same critic without its weights on t / T
-            critic = cut_to(critic, jax.eval_shape(pol.critic_module.init, jax.random.PRNGKey(6), observe(state, ENV))["params"])
+            critic = cut_to(
+                critic, jax.eval_shape(pol.critic_module.init, jax.random.PRNGKey(6), observe(state, ENV))["params"]
+            )
         params = {"critic": critic}
         value = jax.jit(lambda s, t: pol.value(params, observe(s, ENV).replace(t=t)))
         values[timed] = [np.asarray(value(state, jnp.asarray(t, jnp.int32))) for t in (0, 12, 24)]
@@ -184,7 +203,9 @@ def test_critic_layer_norm_normalises_the_mlp_input_and_leaves_the_actor_alone()
     original's MLPs). It adds only the norms' parameters, masks padded agents, and makes the MLP
     blind to a common scale of its input, so GNN embeddings of scale ~5 cannot swamp t / T."""
     obs = observe(scene(3), ENV)
-    plain, normed = (make_policy(PolicyConfig(critic_layer_norm=ln, critic_time=True), nav.spec(ENV)) for ln in (False, True))
+    plain, normed = (
+        make_policy(PolicyConfig(critic_layer_norm=ln, critic_time=True), nav.spec(ENV)) for ln in (False, True)
+    )
     assert normed.config == PolicyConfig()  # its critic is the default one, initialised once per worker
     c0 = jax.eval_shape(plain.critic_module.init, jax.random.PRNGKey(0), obs)["params"]
     c1 = fresh_params(normed.config, 0)["critic"]
@@ -193,6 +214,7 @@ def test_critic_layer_norm_normalises_the_mlp_input_and_leaves_the_actor_alone()
     v = np.asarray(jax.jit(normed.critic_module.apply)({"params": c1}, obs))
     assert np.isfinite(v).all() and np.all(v[~np.asarray(obs.agent_mask)] == 0)
     from mad_gnn.networks import MLP
+
     x = jax.random.normal(jax.random.PRNGKey(1), (4, 33))
     mlp = MLP((64, 64), layer_norm=True)
     p = mlp.init(jax.random.PRNGKey(2), x)

@@ -4,6 +4,7 @@ No tracked file (code, docs, scripts, result files' names) tells how or when the
 made: work periods, tracker numbers, rounds of work, commits named as the present state, or a
 state dated to the day of writing. Data files (JSON, images, arrays) are checked by name only.
 """
+
 import pathlib
 import re
 import subprocess

@@ -1,15 +1,23 @@
 """``experiments.paper.evaluate`` on a fresh clone: it evaluates the shipped checkpoint, and never
 replaces the evaluation of all the seeds of a paper run (Table 1's mean over training seeds) by
 the evaluation of the one seed that was shipped."""
+
 import json
 
-from experiments.paper import evaluate as paper_eval, runs as paper
+from experiments.paper import evaluate as paper_eval
+from experiments.paper import runs as paper
 
 
 def test_a_shipped_checkpoints_evaluation_goes_beside_the_runs_evaluation_of_all_its_seeds(tmp_path):
     shipped = paper.SHIPPED / "mad_gnn_n5"
-    run_eval = {"run": "/root/runs/paper_mad_gnn_n5_s5", "source": "run", "variant": "mad_gnn", "num_seeds": 5,
-                "update": 625, "rows": [{"N": 5, "return_mean": 360.15, "per_seed_return": [361.8] * 5}]}
+    run_eval = {
+        "run": "/root/runs/paper_mad_gnn_n5_s5",
+        "source": "run",
+        "variant": "mad_gnn",
+        "num_seeds": 5,
+        "update": 625,
+        "rows": [{"N": 5, "return_mean": 360.15, "per_seed_return": [361.8] * 5}],
+    }
     (tmp_path / "eval_mad_gnn.json").write_text(json.dumps(run_eval))
     args = ["--runs", str(shipped), "--sizes", "5", "--episodes", "2", "--chunk", "2", "--out", str(tmp_path)]
     assert paper_eval.main(args) == 0

@@ -1,12 +1,13 @@
 """The paper's report: curves over seeds, the ablation table beside the paper's numbers (no training)."""
+
 import pathlib
 import shutil
 
 import numpy as np
 import pytest
 
-from mad_gnn.evaluate import summarize_seeds
 from experiments.paper.report import PAPER_TABLE1, curve, smooth, tables
+from mad_gnn.evaluate import summarize_seeds
 
 SHIPPED_RUN = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "checkpoints" / "mad_gnn_n5"
 
@@ -25,13 +26,18 @@ def test_smooth_is_a_trailing_mean():
 
 
 def test_summary_spreads_over_training_seeds_and_table_marks_na():
-    per_seed = [{5: {"episodes": 100, "return_mean": m, "return_std": 1.0, "goal_reach_rate": 0.5,
-                     "collisions_per_agent": 0.1}} for m in (10.0, 20.0)]
+    per_seed = [
+        {5: {"episodes": 100, "return_mean": m, "return_std": 1.0, "goal_reach_rate": 0.5, "collisions_per_agent": 0.1}}
+        for m in (10.0, 20.0)
+    ]
     row = summarize_seeds(per_seed, 5)
     assert row["return_mean"] == 15.0 and row["return_std_seeds"] == 5.0 and row["return_per_agent"] == 3.0
     text = tables({"centralized_actor": {"rows": [row]}}, {})
-    protocol, ours = [[c.strip() for c in ln.strip("|").split("|")] for ln in text.splitlines()
-                      if ln.startswith("| centralized actor |")][:2]  # Table 1 twice, then goal reach
+    protocol, ours = [
+        [c.strip() for c in ln.strip("|").split("|")]
+        for ln in text.splitlines()
+        if ln.startswith("| centralized actor |")
+    ][:2]  # Table 1 twice, then goal reach
     assert protocol[1] == "10.00" and protocol[2] == protocol[3] == "N/A"  # training seed 0
     cells = ours
     assert cells[1] == "15.00 ± 5.00" and cells[2] == cells[3] == "N/A"
@@ -39,12 +45,23 @@ def test_summary_spreads_over_training_seeds_and_table_marks_na():
 
 
 def _rows(updates, seeds, start=0.0):
-    return [{"update": u, "seed": s, "env_steps": 3200 * u, "wall_time": 10.0 * u + s,
-             "episode_return": start + u + 0.5 * s, "goal_reach_rate": 0.1 * s} for u in updates for s in range(seeds)]
+    return [
+        {
+            "update": u,
+            "seed": s,
+            "env_steps": 3200 * u,
+            "wall_time": 10.0 * u + s,
+            "episode_return": start + u + 0.5 * s,
+            "goal_reach_rate": 0.1 * s,
+        }
+        for u in updates
+        for s in range(seeds)
+    ]
 
 
 def test_compact_curves_keep_what_fig2_draws():
     from experiments.paper.curves import compact_curve, expand_curve
+
     rows = _rows([1, 2, 3], 2) + [{**_rows([4], 1)[0]}]  # update 4 has one seed only: a segment in flight
     c = compact_curve(rows, "somewhere")
     assert c["update"] == [1, 2, 3] and c["seeds"] == 2 and c["wall_time"] == [11.0, 21.0, 31.0]
@@ -60,7 +77,9 @@ def test_paper_targets_fall_back_to_what_the_repository_ships(tmp_path, capsys):
     compact curves that an earlier report kept; a run with metrics replaces them."""
     import json
 
-    from experiments.paper import report as paper_report, runs as paper
+    from experiments.paper import report as paper_report
+    from experiments.paper import runs as paper
+
     empty = tmp_path / "no_runs"
     assert paper.resolve(empty, "mad_gnn", log=lambda _: None) == paper.SHIPPED / "mad_gnn_n5"
     with pytest.MonkeyPatch.context() as mp:  # every variant is shipped: a clone without one
@@ -110,12 +129,28 @@ def test_the_report_rebuilt_from_the_shipped_inputs_leaves_the_tracked_results_u
 def test_table1_is_reported_with_both_protocols_and_the_bar():
     """The paper's protocol reads training seed 0; ours the mean over seeds. The bar: ours at or
     above the paper's number and above every ablation evaluated."""
-    def row(n, per_seed):
-        return summarize_seeds([{n: {"episodes": 100, "return_mean": m, "return_std": 1.0, "goal_reach_rate": 1.0,
-                                     "collisions_per_agent": 0.5}} for m in per_seed], n)
 
-    evals = {"mad_gnn": {"rows": [row(5, [300.0, 250.0]), row(7, [300.0, 320.0])], "num_seeds": 2, "env_steps": 2e6},
-             "no_stability": {"rows": [row(5, [200.0, 260.0]), row(7, [380.0, 300.0])], "source": "shipped"}}
+    def row(n, per_seed):
+        return summarize_seeds(
+            [
+                {
+                    n: {
+                        "episodes": 100,
+                        "return_mean": m,
+                        "return_std": 1.0,
+                        "goal_reach_rate": 1.0,
+                        "collisions_per_agent": 0.5,
+                    }
+                }
+                for m in per_seed
+            ],
+            n,
+        )
+
+    evals = {
+        "mad_gnn": {"rows": [row(5, [300.0, 250.0]), row(7, [300.0, 320.0])], "num_seeds": 2, "env_steps": 2e6},
+        "no_stability": {"rows": [row(5, [200.0, 260.0]), row(7, [380.0, 300.0])], "source": "shipped"},
+    }
     text = tables(evals, {})
     protocol, ours = text.split("Ours: the mean")[0], text.split("Ours: the mean")[1].split("## Goal")[0]
     assert "| ours (MAD-GNN) | 300.00 | 300.00 | N/A |" in protocol
@@ -128,10 +163,15 @@ def test_table1_is_reported_with_both_protocols_and_the_bar():
     assert "| ours (MAD-GNN) | 275.00 ± 25.00 | 310.00 ± 10.00 | N/A |" in ours
     assert "- N=5: ours 275.0 meets the bar" in ours and "- N=7: ours 310.0 falls short" in ours
     assert "shipped checkpoint" in protocol
-    full = {v: {"rows": [row(5, [100.0, 100.0])], "env_steps": 2e6} for v in ("no_stability", "centralized_actor", "mlp_critic")}
+    full = {
+        v: {"rows": [row(5, [100.0, 100.0])], "env_steps": 2e6}
+        for v in ("no_stability", "centralized_actor", "mlp_critic")
+    }
     bar = tables({"mad_gnn": evals["mad_gnn"], **full}, {}).split("Ours: the mean")[0]
     line = next(ln for ln in bar.splitlines() if ln.startswith("- N=5"))
-    assert "meets the bar" in line and "MLP critic 100.0 at 2.00M steps: below ours" in line and "provisional" not in line
+    assert (
+        "meets the bar" in line and "MLP critic 100.0 at 2.00M steps: below ours" in line and "provisional" not in line
+    )
 
 
 def test_paper_status_reports_progress_pace_reference_and_whether_a_run_trains_now(tmp_path):
@@ -150,14 +190,28 @@ def test_paper_status_reports_progress_pace_reference_and_whether_a_run_trains_n
     config = tiny(total_env_steps=8 * 25 * 10, num_seeds=2)  # 10 updates
     ckpt.write_config(run, config)
     walls = {2: 20.0, 4: 40.0, 6: 400.0, 8: 420.0}  # segments of 2 updates, 10 s each; one paused 360 s
-    rows = [{"update": u, "seed": s, "env_steps": 200 * u, "episode_return": 10.0 * u + s,
-             "wall_time": walls[u + u % 2], "nonfinite": u == 7 and s == 1} for u in range(1, 9) for s in range(2)]
+    rows = [
+        {
+            "update": u,
+            "seed": s,
+            "env_steps": 200 * u,
+            "episode_return": 10.0 * u + s,
+            "wall_time": walls[u + u % 2],
+            "nonfinite": u == 7 and s == 1,
+        }
+        for u in range(1, 9)
+        for s in range(2)
+    ]
     (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     parked = tmp_path / "parked" / paper.run_name("no_stability") / "checkpoints" / "40"
     parked.mkdir(parents=True)  # what survives the machine: a parked copy, here of a run not in tmp_path
     (tmp_path / "shipped" / "no_stability_n5" / "checkpoints" / "625").mkdir(parents=True)
-    got = {r["variant"]: r for r in paper.status(tmp_path, ["mad_gnn", "no_stability"], parked=tmp_path / "parked",
-                                                 shipped=tmp_path / "shipped")}
+    got = {
+        r["variant"]: r
+        for r in paper.status(
+            tmp_path, ["mad_gnn", "no_stability"], parked=tmp_path / "parked", shipped=tmp_path / "shipped"
+        )
+    }
     mad = got["mad_gnn"]
     assert (mad["update"], mad["budget"], mad["env_steps"]) == (8, 10, 1600)
     assert (mad["return_mean"], mad["return_min"], mad["return_max"]) == (80.5, 80.0, 81.0)
@@ -172,7 +226,10 @@ def test_paper_status_reports_progress_pace_reference_and_whether_a_run_trains_n
     assert paper.status(tmp_path, ["mad_gnn"])[0]["training"] is False
     text = paper.format_status(list(got.values()))
     assert "| mad_gnn | 8 / 10 (no checkpoint) | 0.00M |" in text
-    assert "+80.5 (+80 to +81), 1 non-finite seed-updates" in text and "| no_stability | no run here; shipped at update 625 |" in text
+    assert (
+        "+80.5 (+80 to +81), 1 non-finite seed-updates" in text
+        and "| no_stability | no run here; shipped at update 625 |" in text
+    )
     assert text.splitlines()[2].endswith("| no |") and text.splitlines()[3].endswith("| update 40 |")
 
 
@@ -217,8 +274,10 @@ def test_park_leaves_a_run_that_is_finished_shipped_and_evaluated(tmp_path):
     (shipped / "mad_gnn_n5" / "checkpoints" / "625").mkdir(parents=True)
     results.mkdir()
     park = lambda: paper.park(runs, ["mad_gnn"], parked, log=lambda _: None, shipped=shipped, results=results)  # noqa: E731
-    for evaluated in ({"source": "run", "update": 5, "num_seeds": 1},  # an earlier update's
-                      {"source": "shipped", "update": 625, "num_seeds": 1}):  # the shipped seed's, not the run's
+    for evaluated in (
+        {"source": "run", "update": 5, "num_seeds": 1},  # an earlier update's
+        {"source": "shipped", "update": 625, "num_seeds": 1},
+    ):  # the shipped seed's, not the run's
         (results / "eval_mad_gnn.json").write_text(json.dumps(evaluated))
         assert park() == [parked / run.name]
         shutil.rmtree(parked)
@@ -256,8 +315,17 @@ def test_compare_reference_reports_each_reference_and_the_minutes_to_a_return(tm
     run = tmp_path / "run"
     run.mkdir()
     # 2 seeds, an update every 4k steps up to 208k; the seed mean rises by 1 per 1k steps from -50
-    rows = [{"update": u, "seed": s, "env_steps": 4000 * u, "episode_return": 4.0 * u - 50 + (2 * s - 1),
-             "wall_time": 60.0 * u} for u in range(1, 53) for s in range(2)]
+    rows = [
+        {
+            "update": u,
+            "seed": s,
+            "env_steps": 4000 * u,
+            "episode_return": 4.0 * u - 50 + (2 * s - 1),
+            "wall_time": 60.0 * u,
+        }
+        for u in range(1, 53)
+        for s in range(2)
+    ]
     (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     out = tmp_path / "cmp.json"
     cr.main(["--run", str(run), "--variant", "mad_gnn", "--variant", "no_stability", "--json", str(out)])
@@ -284,8 +352,18 @@ def test_compare_reference_draws_a_kept_paper_curve_beside_a_run(tmp_path):
 
     run = tmp_path / "run"
     run.mkdir()
-    rows = [{"update": u, "seed": s, "env_steps": 3200 * u, "episode_return": 2.0 * u + s, "goal_reach_rate": 0.5,
-             "wall_time": 30.0 * u + s} for u in range(1, 41) for s in range(3)]
+    rows = [
+        {
+            "update": u,
+            "seed": s,
+            "env_steps": 3200 * u,
+            "episode_return": 2.0 * u + s,
+            "goal_reach_rate": 0.5,
+            "wall_time": 30.0 * u + s,
+        }
+        for u in range(1, 41)
+        for s in range(3)
+    ]
     (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     curves = tmp_path / "paper_curves.json"
     curves_io.write_curves({"no_stability": curves_io.compact_curve(rows, source="run")}, curves)

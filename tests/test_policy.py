@@ -1,5 +1,6 @@
 """MAD-GNN policy: API, action construction, log-probabilities and their re-evaluation, recurrence
 (step vs sequence, BPTT), padding and N-transfer, ablations and critics."""
+
 import dataclasses
 import functools
 
@@ -11,8 +12,16 @@ import pytest
 
 from envs import navigation as nav
 from envs.navigation import EnvParams, reset, reset_to, step
-from mad_gnn.policy import (VARIANTS, PolicyConfig, gaussian_entropy, log1m_tanh_sq, mad_action_entropy,
-                            mad_log_det_jacobian, mad_log_prob, make_policy, parameter_counts, reconstruct_direction)
+from mad_gnn.distributions import (
+    gaussian_entropy,
+    log1m_tanh_sq,
+    mad_action_entropy,
+    mad_log_det_jacobian,
+    mad_log_prob,
+    reconstruct_direction,
+)
+from mad_gnn.policy import VARIANTS, PolicyConfig, make_policy, parameter_counts
+from mad_gnn.variants import policy_parts
 from tests.tiny import cut_to, fresh_params
 
 # Tests run small programs: XLA's backend optimisation level 0 halves compile time.
@@ -38,8 +47,12 @@ def make_rollout(policy, env, num_agents, horizon=T, deterministic=False, distur
             state, obs, carry = c
             k_act, k_env, k_reset = jax.random.split(k, 3)
             carry, rec = policy.act(params, carry, obs, k_act, deterministic)
-            w = env.disturbance_std * disturbance_scale * jnp.exp(-env.disturbance_decay * (state.t + 1.0)) \
+            w = (
+                env.disturbance_std
+                * disturbance_scale
+                * jnp.exp(-env.disturbance_decay * (state.t + 1.0))
                 * jax.random.normal(k_env, (env.max_agents, 4))
+            )
             obs2, state2, _, done, *_ = step(k_env, state, rec.action, env, disturbance=w)
             fresh_obs, fresh_state = reset(k_reset, env, num_agents)
             pick = lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(done, x, y), a, b)
@@ -69,8 +82,13 @@ def setups():
             params = fast_jit(policy.init)(jax.random.PRNGKey(0))
         else:  # policy.init(PRNGKey(0)), compiled once per worker
             params = fresh_params(policy.config, 0)
-        s = dict(policy=policy, params=params, act=fast_jit(policy.act, static_argnames="deterministic"),
-                 evaluate=fast_jit(policy.evaluate_sequence), value=fast_jit(policy.value))
+        s = dict(
+            policy=policy,
+            params=params,
+            act=fast_jit(policy.act, static_argnames="deterministic"),
+            evaluate=fast_jit(policy.evaluate_sequence),
+            value=fast_jit(policy.value),
+        )
         if variant in ROLLOUT_VARIANTS:
             s["rollout"] = make_rollout(policy, ENV, ENV.max_agents - 1)
             s["obs"], s["recs"] = s["rollout"](params, jax.random.PRNGKey(1))
@@ -83,9 +101,20 @@ def setups():
 # configuration and API
 
 
-@pytest.mark.parametrize("field,value", [("variant", "informarl"), ("m_max", 0.0), ("kp", -1.0), ("eps", 0.0),
-                                         ("lru_r_min", 0.95), ("gru_hidden", 0), ("actor_mlp", (64, 0)),
-                                         ("direction_clip", 1.0), ("num_agents", 0)])
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("variant", "informarl"),
+        ("m_max", 0.0),
+        ("kp", -1.0),
+        ("eps", 0.0),
+        ("lru_r_min", 0.95),
+        ("gru_hidden", 0),
+        ("actor_mlp", (64, 0)),
+        ("direction_clip", 1.0),
+        ("num_agents", 0),
+    ],
+)
 def test_config_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         PolicyConfig(**{field: value})
@@ -112,7 +141,9 @@ def test_record_shapes_and_action_construction(setups):
             assert (np.asarray(r.u_base) == 0).all()
             continue
         np.testing.assert_allclose(r.action, r.u_base + r.magnitude[..., None] * r.direction, atol=1e-6)
-        np.testing.assert_allclose(r.u_base, s["policy"].config.kp * obs.agent_obs[..., 4:6] * mask[..., None], atol=1e-7)
+        np.testing.assert_allclose(
+            r.u_base, s["policy"].config.kp * obs.agent_obs[..., 4:6] * mask[..., None], atol=1e-7
+        )
         assert (np.abs(np.asarray(r.direction)) <= 1).all()
         assert (np.asarray(r.magnitude) >= 0).all() and (np.asarray(r.magnitude) <= 2.0).all()
 
@@ -168,17 +199,22 @@ def test_sampled_log_prob_is_the_density_of_u_at_the_deployed_clip():
     clip = PolicyConfig().direction_clip
     mean, log_std, m, u_base = np.array([0.6, -1.1]), np.array([-0.1, 0.2]), 0.8, np.array([0.3, -0.2])
     u, _ = _sample_mad_actions(1_000_000, mean, log_std, m, u_base)
-    counts, ex, ey = np.histogram2d(u[:, 0], u[:, 1], bins=30,
-                                    range=[[u_base[0] - m, u_base[0] + m], [u_base[1] - m, u_base[1] + m]])
+    counts, ex, ey = np.histogram2d(
+        u[:, 0], u[:, 1], bins=30, range=[[u_base[0] - m, u_base[0] + m], [u_base[1] - m, u_base[1] + m]]
+    )
     area = (ex[1] - ex[0]) * (ey[1] - ey[0])
     # the bin average of the density (a 10 x 10 midpoint grid in each bin: near |D| = 1 it is steep)
     sub = 10
     fx = ex[0] + (np.arange(30 * sub) + 0.5) * (ex[1] - ex[0]) / sub
     fy = ey[0] + (np.arange(30 * sub) + 0.5) * (ey[1] - ey[0]) / sub
     d = (np.stack(np.meshgrid(fx, fy, indexing="ij"), -1) - u_base) / m
-    lp = mad_log_prob(jnp.asarray(mean, jnp.float32), jnp.asarray(log_std, jnp.float32),
-                      jnp.asarray(d.reshape(-1, 2), jnp.float32), jnp.full((d.size // 2,), m, jnp.float32),
-                      direction_clip=clip)
+    lp = mad_log_prob(
+        jnp.asarray(mean, jnp.float32),
+        jnp.asarray(log_std, jnp.float32),
+        jnp.asarray(d.reshape(-1, 2), jnp.float32),
+        jnp.full((d.size // 2,), m, jnp.float32),
+        direction_clip=clip,
+    )
     density = np.exp(np.asarray(lp, np.float64)).reshape(30, sub, 30, sub).mean((1, 3))
     hist = counts / (counts.sum() * area)
     well = counts > 1000  # relative counting noise (1 sigma) < 3.2%
@@ -196,9 +232,9 @@ def test_action_entropy_estimate_is_the_entropy_of_u():
     clip = PolicyConfig().direction_clip
     mean, log_std, m = np.array([0.4, -1.5]), np.array([0.3, 0.1]), 0.6
     u, d = _sample_mad_actions(2_000_000, mean, log_std, m, np.zeros(2), seed=1)
-    est = (gaussian_entropy(jnp.asarray(log_std, jnp.float32), ())
-           + jnp.mean(mad_log_det_jacobian(jnp.asarray(d, jnp.float32), jnp.full((len(d),), m, jnp.float32),
-                                           direction_clip=clip)))
+    est = gaussian_entropy(jnp.asarray(log_std, jnp.float32), ()) + jnp.mean(
+        mad_log_det_jacobian(jnp.asarray(d, jnp.float32), jnp.full((len(d),), m, jnp.float32), direction_clip=clip)
+    )
     # u's components are independent (diagonal Gaussian, elementwise tanh): H(u) = sum of 1-D entropies
     hist_h = 0.0
     for k in range(2):
@@ -232,9 +268,13 @@ def test_reparameterised_action_entropy_is_unbiased_in_value_and_gradient():
     noise = jnp.asarray(np.random.default_rng(3).normal(size=(n, 2)), jnp.float32)
 
     def exact_h(mu, ls, mag):
-        return sum(0.5 * np.log(2 * np.pi * np.e) + ls[k] + np.log(mag)
-                   + _gauss_hermite_mean(_log1m_tanh_sq_f64, mu[k], np.exp(ls[k]))
-                   for k in range(2))
+        return sum(
+            0.5 * np.log(2 * np.pi * np.e)
+            + ls[k]
+            + np.log(mag)
+            + _gauss_hermite_mean(_log1m_tanh_sq_f64, mu[k], np.exp(ls[k]))
+            for k in range(2)
+        )
 
     def one(theta, eps):  # theta = (mean (2), log_std (2), log M); one noise draw eps (2,)
         return mad_action_entropy(theta[:2], theta[2:4], eps, jnp.exp(theta[4]), eps=0.0)
@@ -258,8 +298,11 @@ def test_reparameterised_action_entropy_is_unbiased_in_value_and_gradient():
     d_old = jnp.tanh(jnp.asarray(mean, jnp.float32) + jnp.exp(jnp.asarray(log_std, jnp.float32)) * noise[:20_000])
 
     def at_sample(log_m):  # the stored direction re-expressed under a magnitude exp(log_m)
-        return jnp.mean(mad_log_det_jacobian(d_old * m_val / jnp.exp(log_m), jnp.full((20_000,), jnp.exp(log_m)),
-                                             eps=0.0, direction_clip=clip))
+        return jnp.mean(
+            mad_log_det_jacobian(
+                d_old * m_val / jnp.exp(log_m), jnp.full((20_000,), jnp.exp(log_m)), eps=0.0, direction_clip=clip
+            )
+        )
 
     old = float(jax.grad(at_sample)(jnp.float32(np.log(m_val))))
     bias = sum(_gauss_hermite_mean(lambda y: 2 * np.sinh(y) ** 2, mean[k], np.exp(log_std[k])) for k in range(2))
@@ -274,7 +317,8 @@ def test_policy_entropy_kinds(setups):
     r, mask = s["recs"], np.asarray(s["obs"].agent_mask)
     lp, ent_y = s["evaluate"](s["params"], s["obs"], r)
     _, ent_u = fast_jit(functools.partial(s["policy"].evaluate_sequence, entropy_kind="action"))(
-        s["params"], s["obs"], r)
+        s["params"], s["obs"], r
+    )
     clip = s["policy"].config.direction_clip
     log_det = mad_log_det_jacobian(r.direction, r.magnitude, direction_clip=clip)
     np.testing.assert_allclose(np.asarray(ent_u - ent_y)[mask], np.asarray(log_det)[mask], rtol=1e-4, atol=1e-4)
@@ -285,17 +329,20 @@ def test_policy_entropy_kinds(setups):
     assert np.all(np.asarray(ent_u)[~mask] == 0)
     # the reparameterised estimate has the same value at unchanged parameters (it differs in its gradient)
     _, ent_r = fast_jit(functools.partial(s["policy"].evaluate_sequence, entropy_kind="action_reparam"))(
-        s["params"], s["obs"], r)
+        s["params"], s["obs"], r
+    )
     inside = mask & np.all(np.abs(np.asarray(r.direction)) < 1 - clip, -1)
     np.testing.assert_allclose(np.asarray(ent_r)[inside], np.asarray(ent_u)[inside], rtol=1e-4, atol=1e-4)
     assert np.all(np.asarray(ent_r)[~mask] == 0)
     n = setups["no_stability"]
     _, e1 = n["evaluate"](n["params"], n["obs"], n["recs"])
     _, e2 = fast_jit(functools.partial(n["policy"].evaluate_sequence, entropy_kind="action"))(
-        n["params"], n["obs"], n["recs"])
+        n["params"], n["obs"], n["recs"]
+    )
     np.testing.assert_array_equal(e1, e2)
     _, e3 = fast_jit(functools.partial(n["policy"].evaluate_sequence, entropy_kind="action_reparam"))(
-        n["params"], n["obs"], n["recs"])
+        n["params"], n["obs"], n["recs"]
+    )
     np.testing.assert_array_equal(e1, e3)
     with pytest.raises(ValueError, match="entropy kind"):
         s["policy"].entropy(None, None, mask, "bogus")
@@ -303,8 +350,9 @@ def test_policy_entropy_kinds(setups):
 
 def test_stable_tanh_log_det():
     y = jnp.array([-30.0, -5.0, -0.1, 0.0, 0.3, 4.0, 40.0])
-    np.testing.assert_allclose(log1m_tanh_sq(y)[1:-1], np.log(1 - np.tanh(np.asarray(y[1:-1], np.float64)) ** 2),
-                               rtol=1e-4)
+    np.testing.assert_allclose(
+        log1m_tanh_sq(y)[1:-1], np.log(1 - np.tanh(np.asarray(y[1:-1], np.float64)) ** 2), rtol=1e-4
+    )
     assert np.isfinite(np.asarray(log1m_tanh_sq(y))).all()
 
 
@@ -348,7 +396,7 @@ def test_ratio_under_vmap_and_grad(setups):
         ratio = jnp.exp(lp - recs.log_prob)
         return jnp.mean(ratio), ratio
 
-    (l, ratio), g = fast_jit(jax.value_and_grad(loss, has_aux=True))(params, obs, recs)
+    (value, ratio), g = fast_jit(jax.value_and_grad(loss, has_aux=True))(params, obs, recs)
     # ulp-level differences in M are amplified by atanh near saturated directions (|D| -> 1)
     np.testing.assert_allclose(ratio, 1.0, atol=1e-4)
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(g))
@@ -384,8 +432,11 @@ def test_reevaluation_under_new_parameters_matches_direct_formula(setups):
     y = np.arctanh(np.clip(d, -lim, lim))
     sd = np.exp(np.asarray(out.log_std, np.float64))[:, None, :]
     mean = np.asarray(out.mean, np.float64)
-    ref = (np.sum(-0.5 * ((y - mean) / sd) ** 2 - np.log(sd) - 0.5 * np.log(2 * np.pi), -1)
-           - 2 * np.log(m_new + 1e-6) - np.sum(np.log(1 - np.tanh(y) ** 2), -1))
+    ref = (
+        np.sum(-0.5 * ((y - mean) / sd) ** 2 - np.log(sd) - 0.5 * np.log(2 * np.pi), -1)
+        - 2 * np.log(m_new + 1e-6)
+        - np.sum(np.log(1 - np.tanh(y) ** 2), -1)
+    )
     mask = np.asarray(obs.agent_mask)
     # float32 and float64 may fall on either side of the clip right at its edge: leave those out
     sat = (np.abs(np.abs(d) - lim) < 1e-5).any(-1)
@@ -414,7 +465,7 @@ def test_no_stability_log_prob_is_the_gaussian(setups):
     r = s["recs"]
     sd = np.exp(np.asarray(s["params"]["actor"]["direction"]["log_std"], np.float64))
     z = (np.asarray(r.action, np.float64) - np.asarray(r.mean, np.float64)) / sd
-    want = np.sum(-0.5 * z ** 2 - np.log(sd) - 0.5 * np.log(2 * np.pi), -1)
+    want = np.sum(-0.5 * z**2 - np.log(sd) - 0.5 * np.log(2 * np.pi), -1)
     mask = np.asarray(s["obs"].agent_mask)
     np.testing.assert_allclose(np.asarray(r.log_prob)[mask], want[mask], rtol=1e-5, atol=1e-5)
     assert np.abs(np.asarray(r.action)[mask]).max() > 1.0  # unbounded: not squashed
@@ -458,7 +509,10 @@ def test_bounded_mean_keeps_the_ratio_of_saturated_actions_finite(setups):
     # bounded, a 1% change of the head moves no ratio out of PPO's clip range (log 1.2); unbounded by e^10
     assert moved[True] < np.log(1.2) and moved[False] > 1.0, moved
     raw = jnp.linspace(-0.1, 0.1, 11)
-    from mad_gnn.networks import bounded_mean
+
+    def bounded_mean(raw, cfg):  # the mean the variant's action distribution gives the head's raw output
+        return policy_parts(cfg, nav.spec(ENV)).distribution.bound_mean(raw)
+
     np.testing.assert_allclose(bounded_mean(raw, PolicyConfig()), raw, rtol=1e-3, atol=1e-7)
     np.testing.assert_array_equal(bounded_mean(raw * 100, PolicyConfig(variant="no_stability")), raw * 100)
     tanh_cfg = PolicyConfig(variant="no_stability", no_stability_action="tanh")  # squashed too: bounded
@@ -485,8 +539,10 @@ def test_no_stability_tanh_action_is_the_papers_m_equals_one():
     np.testing.assert_array_equal(np.asarray(r.u_base), 0.0)
     sd = np.exp(np.asarray(params["actor"]["direction"]["log_std"], np.float64))
     with jax.enable_x64(True):
-        dist = distrax.Transformed(distrax.MultivariateNormalDiag(jnp.asarray(r.mean, jnp.float64), jnp.asarray(sd)),
-                                   distrax.Block(distrax.Tanh(), 1))
+        dist = distrax.Transformed(
+            distrax.MultivariateNormalDiag(jnp.asarray(r.mean, jnp.float64), jnp.asarray(sd)),
+            distrax.Block(distrax.Tanh(), 1),
+        )
         want = np.asarray(dist.log_prob(jnp.asarray(u)))
     clip = cfg.direction_clip
     inside = mask & np.all(np.abs(u) < 1 - clip, -1)  # the clip moves saturated samples, by design
@@ -516,7 +572,7 @@ def test_sequence_equals_stepwise_with_resets(setups):
     # equal up to float32 rounding of the time-batched graph networks: a relative ~1e-6 in M moves
     # the re-evaluated y = atanh(D M_old / M) by up to 1e-6 / (1 - D^2) (test_ppo's RATIO_ROUNDING)
     d = np.asarray(s["recs"].direction, np.float64)
-    slope = np.max(1.0 / (1.0 - np.minimum(d ** 2, 1 - 1e-3)), axis=-1)
+    slope = np.max(1.0 / (1.0 - np.minimum(d**2, 1 - 1e-3)), axis=-1)
     lp = np.asarray(s["recs"].log_prob, np.float64)
     np.testing.assert_array_less(np.abs(np.asarray(explicit) - lp), 1e-6 * (1 + np.abs(lp)) * slope)
     # without the mid-sequence resets the result differs (the carry matters)
@@ -531,7 +587,7 @@ def test_bptt_gradient_equals_unrolled_loop(setups):
     s = setups["mad_gnn"]
     policy, params = s["policy"], s["params"]
     steps = 2
-    obs, recs = jax.tree_util.tree_map(lambda x: x[9:9 + steps], (s["obs"], s["recs"]))
+    obs, recs = jax.tree_util.tree_map(lambda x: x[9 : 9 + steps], (s["obs"], s["recs"]))
     assert int(obs.t[1]) == 0  # a reset inside the window
     first = jnp.zeros(steps, bool).at[0].set(True) | (obs.t == 0)
     reset_at = np.asarray(obs.t) == 0
@@ -622,7 +678,7 @@ def test_centralized_parts_reject_other_n(setups):
     s = setups["centralized_actor"]
     other = dataclasses.replace(ENV, max_agents=ENV.max_agents + 1)
     obs, _ = reset(jax.random.PRNGKey(0), other, 3)
-    with pytest.raises(ValueError, match="centralized_actor"):
+    with pytest.raises(ValueError, match="centralized actor was built for N=4 agents"):
         s["policy"].act(s["params"], s["policy"].initial_carry(num_agents=5), obs, jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="num_agents"):
         make_policy(PolicyConfig(variant="centralized_actor", num_agents=3), nav.spec(ENV))
@@ -631,7 +687,8 @@ def test_centralized_parts_reject_other_n(setups):
         m["policy"].value(m["params"], obs)
     # its actor is the MAD-GNN actor (same parameter tree), which runs at any N (test_params_from_n5_run_at_n50)
     assert jax.tree_util.tree_structure(m["params"]["actor"]) == jax.tree_util.tree_structure(
-        setups["mad_gnn"]["params"]["actor"])
+        setups["mad_gnn"]["params"]["actor"]
+    )
 
 
 def test_values_per_agent_and_vmap(setups):
@@ -691,7 +748,8 @@ def test_magnitude_gain_bound_is_finite(setups):
 
 
 def test_safe_norm_is_abs_for_one_output_and_has_a_zero_gradient_at_zero():
-    from mad_gnn.policy import safe_norm
+    from mad_gnn.networks import safe_norm
+
     s = jnp.array([[-0.3], [0.0], [2.0]])
     np.testing.assert_array_equal(safe_norm(s), jnp.abs(s[:, 0]))
     v = jnp.zeros((3, 16)).at[0, 3].set(-0.5)
@@ -729,6 +787,12 @@ def test_probe_magnitude_scale_multiplies_the_ssm_output_and_keeps_the_rest():
     _, s = fast_jit(policy.magnitude_unsaturated)(params, xi, obs)
     _, s2 = fast_jit(policy.magnitude_unsaturated)(scaled, xi, obs)
     np.testing.assert_allclose(s2, 1.7 * s, rtol=1e-5, atol=1e-7)
-    moved = [jax.tree_util.keystr(path) for (path, a), b in
-             zip(jax.tree_util.tree_flatten_with_path(params)[0], jax.tree.leaves(scaled)) if not np.array_equal(a, b)]
-    assert moved == ["['actor']['magnitude']['ssm']['nn3']['kernel']", "['actor']['magnitude']['ssm']['skip']['kernel']"]
+    moved = [
+        jax.tree_util.keystr(path)
+        for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(params)[0], jax.tree.leaves(scaled))
+        if not np.array_equal(a, b)
+    ]
+    assert moved == [
+        "['actor']['magnitude']['ssm']['nn3']['kernel']",
+        "['actor']['magnitude']['ssm']['skip']['kernel']",
+    ]

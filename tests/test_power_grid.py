@@ -1,5 +1,6 @@
 """The power-grid system: physics against a fine ODE solution, the LQR against SciPy, equilibrium
 and convergence, padding, the disturbance observer, faults, the boundary checks, the ieee39 data."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -39,7 +40,8 @@ def rollout_fn(key, params, n, use_lqr, gain, noise):
     def body(s, k):
         u = jnp.where(use_lqr, pg.lqr_action(s, params, gain), pg.base_controller(s, params))
         w = jnp.where(noise, 1.0, 0.0) * jnp.stack(
-            [jnp.zeros(params.max_agents), pg.sample_disturbance(k, params, s.t + 1, s.grid.inertia)], -1)
+            [jnp.zeros(params.max_agents), pg.sample_disturbance(k, params, s.t + 1, s.grid.inertia)], -1
+        )
         obs, s1, r, done, info = pg.step(k, s, u, params, disturbance=w)
         return s1, (s1, obs, r, info)
 
@@ -148,8 +150,9 @@ def test_equilibrium_is_kept_and_droop_converges():
     params = SYN8
     still = PowerGridParams(instance="synthetic", max_agents=8, init_angle_std=0.0, init_impulse_std=0.0)
     _, s0, states, _, rs, _ = droop_episode(still, jax.random.PRNGKey(5), 7, noise=False)
-    np.testing.assert_allclose(np.asarray(states.delta), np.broadcast_to(np.asarray(s0.grid.delta_star), (T, 8)),
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(states.delta), np.broadcast_to(np.asarray(s0.grid.delta_star), (T, 8)), atol=1e-6
+    )
     np.testing.assert_allclose(np.asarray(states.omega), 0.0, atol=1e-6)
     np.testing.assert_allclose(np.asarray(rs), 0.0, atol=1e-10)
     # from the initial deviation, with decaying noise and droop only, the error state converges
@@ -288,33 +291,73 @@ def test_communication_faults_act_on_the_graph_only():
 # 6. the boundary and the data
 
 
-@pytest.mark.parametrize("kwargs,field", [
-    ({"inertia_range": (0.0, 0.3)}, "inertia_range"),
-    ({"inertia_range": (-0.1, 0.3)}, "inertia_range"),
-    ({"damping_range": (0.0, 0.01)}, "damping_range"),
-    ({"damping_range": (0.02, 0.01)}, "damping_range"),
-    ({"susceptance_range": (0.0, 1.0)}, "susceptance_range"),
-    ({"instance": "ieee39", "max_agents": 8}, "max_agents"),
-    ({"link_drop_prob": 1.5}, "link_drop_prob"),
-    ({"extra_line_prob": -0.1}, "extra_line_prob"),
-    ({"dt": 0.0}, "dt"),
-    ({"instance": "ieee118"}, "instance"),
-    ({"comm_graph": "wifi"}, "comm_graph"),
-    ({"substeps": 0}, "substeps"),
-    ({"link_drop_symmetric": 1}, "link_drop_symmetric"),
-    ({"droop": -1.0}, "droop"),
-    ({"nominal_inertia_scale": 0.0}, "nominal_inertia_scale"),
-    ({"instance": "explicit", "max_agents": 4, "grid_b": ((0, 1, 0, 0), (1, 0, 0, 0), (0, 0, 0, 1), (0, 0, 1, 0)),
-      "grid_inertia": (0.2,) * 4, "grid_damping": (0.01,) * 4, "grid_delta": (0.0,) * 4}, "grid_b"),
-    ({"instance": "explicit", "max_agents": 3, "grid_b": ((0, 1, 1), (1, 0, 1), (1, 1, 0)),
-      "grid_inertia": (0.2, 0.0, 0.2), "grid_damping": (0.01,) * 3, "grid_delta": (0.0,) * 3}, "grid_inertia"),
-    ({"instance": "explicit", "max_agents": 3, "grid_b": ((0, 1, 1), (1, 0, 1), (1, 1, 0)),
-      "grid_inertia": (0.2,) * 3, "grid_damping": (0.01,) * 3, "grid_delta": (0.0,) * 3, "num_line_trips": 2},
-     "num_line_trips"),
-    ({"instance": "explicit", "max_agents": 3, "grid_b": ((0, 1, 1), (1, 0, 1), (1, 1, 0)), "comm_graph": "radius",
-      "grid_inertia": (0.2,) * 3, "grid_damping": (0.01,) * 3, "grid_delta": (0.0,) * 3}, "grid_positions"),
-    ({"grid_b": ((0, 1), (1, 0))}, "grid_b"),
-])
+@pytest.mark.parametrize(
+    "kwargs,field",
+    [
+        ({"inertia_range": (0.0, 0.3)}, "inertia_range"),
+        ({"inertia_range": (-0.1, 0.3)}, "inertia_range"),
+        ({"damping_range": (0.0, 0.01)}, "damping_range"),
+        ({"damping_range": (0.02, 0.01)}, "damping_range"),
+        ({"susceptance_range": (0.0, 1.0)}, "susceptance_range"),
+        ({"instance": "ieee39", "max_agents": 8}, "max_agents"),
+        ({"link_drop_prob": 1.5}, "link_drop_prob"),
+        ({"extra_line_prob": -0.1}, "extra_line_prob"),
+        ({"dt": 0.0}, "dt"),
+        ({"instance": "ieee118"}, "instance"),
+        ({"comm_graph": "wifi"}, "comm_graph"),
+        ({"substeps": 0}, "substeps"),
+        ({"link_drop_symmetric": 1}, "link_drop_symmetric"),
+        ({"droop": -1.0}, "droop"),
+        ({"nominal_inertia_scale": 0.0}, "nominal_inertia_scale"),
+        (
+            {
+                "instance": "explicit",
+                "max_agents": 4,
+                "grid_b": ((0, 1, 0, 0), (1, 0, 0, 0), (0, 0, 0, 1), (0, 0, 1, 0)),
+                "grid_inertia": (0.2,) * 4,
+                "grid_damping": (0.01,) * 4,
+                "grid_delta": (0.0,) * 4,
+            },
+            "grid_b",
+        ),
+        (
+            {
+                "instance": "explicit",
+                "max_agents": 3,
+                "grid_b": ((0, 1, 1), (1, 0, 1), (1, 1, 0)),
+                "grid_inertia": (0.2, 0.0, 0.2),
+                "grid_damping": (0.01,) * 3,
+                "grid_delta": (0.0,) * 3,
+            },
+            "grid_inertia",
+        ),
+        (
+            {
+                "instance": "explicit",
+                "max_agents": 3,
+                "grid_b": ((0, 1, 1), (1, 0, 1), (1, 1, 0)),
+                "grid_inertia": (0.2,) * 3,
+                "grid_damping": (0.01,) * 3,
+                "grid_delta": (0.0,) * 3,
+                "num_line_trips": 2,
+            },
+            "num_line_trips",
+        ),
+        (
+            {
+                "instance": "explicit",
+                "max_agents": 3,
+                "grid_b": ((0, 1, 1), (1, 0, 1), (1, 1, 0)),
+                "comm_graph": "radius",
+                "grid_inertia": (0.2,) * 3,
+                "grid_damping": (0.01,) * 3,
+                "grid_delta": (0.0,) * 3,
+            },
+            "grid_positions",
+        ),
+        ({"grid_b": ((0, 1), (1, 0))}, "grid_b"),
+    ],
+)
 def test_bad_parameters_are_refused_by_name(kwargs, field):
     with pytest.raises(ValueError, match=rf"PowerGridParams\.{field}\b"):
         PowerGridParams(**kwargs)
@@ -335,12 +378,20 @@ def test_params_are_static_hashable_and_sweepable():
     with pytest.raises(ValueError, match="unknown"):
         SYSTEM.params_from_dict({"mass": 1.0})
     line = np.array([[0, 2.0, 0], [2.0, 0, 1.0], [0, 1.0, 0]])  # numpy and lists become tuples
-    explicit = PowerGridParams(instance="explicit", max_agents=4, grid_b=line, grid_inertia=[0.2, 0.3, 0.2],
-                               grid_damping=[0.01] * 3, grid_delta=[0.1, 0.0, -0.1])
+    explicit = PowerGridParams(
+        instance="explicit",
+        max_agents=4,
+        grid_b=line,
+        grid_inertia=[0.2, 0.3, 0.2],
+        grid_damping=[0.01] * 3,
+        grid_delta=[0.1, 0.0, -0.1],
+    )
     hash(explicit)
     obs, s = reset_fn(jax.random.PRNGKey(0), explicit, 3)
-    np.testing.assert_allclose(np.asarray(s.grid.power[:3]), [2 * np.sin(0.1), -2 * np.sin(0.1) + np.sin(0.1),
-                                                              -np.sin(0.1)], atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(s.grid.power[:3]), [2 * np.sin(0.1), -2 * np.sin(0.1) + np.sin(0.1), -np.sin(0.1)], atol=1e-6
+    )
+
     # a sweep over model mismatch is a vmap over a leaf (one program)
     def residual(scale):
         return pg.step(jax.random.PRNGKey(1), s, jnp.zeros((4, 1)), explicit.replace(nominal_inertia_scale=scale))[0]

@@ -4,6 +4,7 @@ increasing and zero at zero (the hypothesis of their stability argument, so ``u_
 omega_i)`` is a monotone frequency feedback), it starts as droop, and its fit through the swing
 dynamics lowers the cost it is fitted on. Both, run through ``mad_gnn.rollout.rollout``, are zero
 in padded slots; the LQR acts ``u = -K e`` on the observed error, the monotone ``phi(u_base)``."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -20,8 +21,10 @@ SYSTEM = pg.PowerGrid()
 def random_phi(key, scale=1.0):
     k1, k2 = jax.random.split(key)
     init = monotone.init()
-    return {"slope": scale * jax.random.normal(k1, init["slope"].shape),
-            "gap": scale * jax.random.normal(k2, init["gap"].shape)}
+    return {
+        "slope": scale * jax.random.normal(k1, init["slope"].shape),
+        "gap": scale * jax.random.normal(k2, init["gap"].shape),
+    }
 
 
 @settings(max_examples=30, deadline=None)
@@ -74,8 +77,9 @@ def test_reference_controllers_through_rollout_are_zero_in_padded_slots_and_act_
         for name, fitted in (("lqr", None), ("monotone", phi)):
             ref = refs[name]
             ctrl = ref.setup(fitted, start, env)
-            traj, _ = rollout(SYSTEM, env, NO_POLICY, {}, key, n, controller=lambda s: ref.act(ctrl, s, env),
-                              extra=lambda s, o: s)
+            traj, _ = rollout(
+                SYSTEM, env, NO_POLICY, {}, key, n, controller=lambda s: ref.act(ctrl, s, env), extra=lambda s, o: s
+            )
             states = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b[:-1]]), start, traj.extra)  # x_0..x_{T-1}
             out[name] = (traj, jax.vmap(lambda s: ref.act(ctrl, s, env))(states), ctrl)
         return out
@@ -90,8 +94,7 @@ def test_reference_controllers_through_rollout_are_zero_in_padded_slots_and_act_
     # the LQR: u = -K e on the observed error (the paper script's former lqr_act: obs.nodes[:, :2])
     traj, _, gain = out["lqr"]
     e = jnp.where(traj.obs.agent_mask[..., None], traj.obs.nodes[..., :2], 0.0)
-    np.testing.assert_allclose(traj.record.action, -jnp.einsum("ijk,tjk->ti", gain, e)[..., None], rtol=1e-5,
-                               atol=1e-8)
+    np.testing.assert_allclose(traj.record.action, -jnp.einsum("ijk,tjk->ti", gain, e)[..., None], rtol=1e-5, atol=1e-8)
     # the monotone controller: phi(u_base) at every active bus (its former monotone_act)
     traj, _, _ = out["monotone"]
     expect = jnp.where(traj.obs.agent_mask[..., None], monotone.phi(phi, traj.obs.u_base), 0.0)

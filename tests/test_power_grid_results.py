@@ -6,6 +6,7 @@ What matters: the droop row is the base controller alone, the LQR row is the LQR
 the guarantee covers (whatever its direction does), the rows are the same episodes for every
 controller, and the report is written.
 """
+
 import dataclasses
 import json
 
@@ -23,8 +24,9 @@ N = 5
 # 50 steps of 0.1 s (4 RK4 substeps each): the base controller's error falls to ~1% of the initial
 # one, so convergence is measurable. Deviations a tenth of the defaults': the linearised grid is the
 # grid, where the LQR is optimal for the reward's cost (convergence ratios do not depend on the scale)
-ENV = pg.PowerGridParams(max_agents=N, episode_length=50, substeps=4, init_angle_std=0.01, init_impulse_std=0.01,
-                         disturbance_std=0.001)
+ENV = pg.PowerGridParams(
+    max_agents=N, episode_length=50, substeps=4, init_angle_std=0.01, init_impulse_std=0.01, disturbance_std=0.001
+)
 SEEDS = 3
 EPISODES = 4
 
@@ -34,8 +36,17 @@ def fresh_run(variant: str, **policy):
     pcfg = PolicyConfig(variant=variant, **policy)
     pol = make_policy(pcfg, R.SYSTEM.spec(ENV))
     params = jax.jit(jax.vmap(pol.init))(jax.random.split(jax.random.PRNGKey(0), SEEDS))
-    return {"run": f"fresh {variant}", "variant": variant, "pcfg": pcfg, "params": {"actor": params["actor"]},
-            "update": 0, "env_steps": 0, "total_env_steps": 0, "seeds": SEEDS, "train_n": N}
+    return {
+        "run": f"fresh {variant}",
+        "variant": variant,
+        "pcfg": pcfg,
+        "params": {"actor": params["actor"]},
+        "update": 0,
+        "env_steps": 0,
+        "total_env_steps": 0,
+        "seeds": SEEDS,
+        "train_n": N,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -53,8 +64,16 @@ def test_droop_acts_u_base_and_lqr_is_the_envs_lqr():
 
     @jax.jit
     def go(key):
-        traj, (obs0, s0) = rollout(R.SYSTEM, env, NO_POLICY, {}, key, 4,
-                                   controller=lambda s: R.SYSTEM.base_controller(s, env), extra=lambda s, o: s)
+        traj, (obs0, s0) = rollout(
+            R.SYSTEM,
+            env,
+            NO_POLICY,
+            {},
+            key,
+            4,
+            controller=lambda s: R.SYSTEM.base_controller(s, env),
+            extra=lambda s, o: s,
+        )
         gain = lqr.setup(None, s0, env)
         return traj, s0, gain, pg.lqr_gain(s0, env), lqr.act(gain, s0, env), R.reset_state(key, env, 4)
 
@@ -104,7 +123,9 @@ def test_ours_converges_under_every_link_fault(table, ours_run):
     rows = R.faults({"mad_gnn": ours_run}, ENV, EPISODES, n=N, cases=leaf, log=lambda s: None, reuse=table)
     by = {(r["label"], r["controller"]): r for r in rows}
     assert len(rows) == len(leaf) + 1 and ("nominal", "droop") in by  # droop's nominal row reused
-    assert by[("nominal", "droop")]["return_mean"] == next(r for r in table if r["controller"] == "droop")["return_mean"]
+    assert (
+        by[("nominal", "droop")]["return_mean"] == next(r for r in table if r["controller"] == "droop")["return_mean"]
+    )
     for c in leaf:
         r = by[(c["label"], "mad_gnn")]
         assert np.isfinite(r["error_ratio"]) and r["episodes"] == EPISODES and r["seeds"] == SEEDS
@@ -127,8 +148,17 @@ def test_training_curve_and_report(tmp_path, table, ours_run):
     lines = []
     for u in (1, 2, 3):
         for s in range(SEEDS):
-            lines.append(json.dumps({"update": u, "seed": s, "env_steps": 6400 * u, "episode_return": -100.0 + 10 * u + s,
-                                     "wall_time": 1.0}))
+            lines.append(
+                json.dumps(
+                    {
+                        "update": u,
+                        "seed": s,
+                        "env_steps": 6400 * u,
+                        "episode_return": -100.0 + 10 * u + s,
+                        "wall_time": 1.0,
+                    }
+                )
+            )
     lines.append(json.dumps({"update": 2, "seed": 0, "env_steps": 12800, "episode_return": -50.0, "wall_time": 2.0}))
     lines.append(json.dumps({"update": 4, "seed": 0, "env_steps": 25600, "episode_return": 0.0}))  # seeds 1, 2 missing
     (run / "metrics.jsonl").write_text("\n".join(lines) + "\n" + '{"update": 5, "se')  # the last line cut short
@@ -137,11 +167,18 @@ def test_training_curve_and_report(tmp_path, table, ours_run):
     assert c["episode_return"][1] == [-50.0, -79.0, -78.0]  # the re-logged update 2 of seed 0 wins
     R.plot_training({"mad_gnn": c, "no_stability": c}, tmp_path / "curves.png", {"droop": -60.0, "lqr": -40.0})
     assert (tmp_path / "curves.png").stat().st_size > 0
-    result = {"date": "2026-01-01", "machine": {"cpu_count": 2, "processor": "x86_64", "platform": "cpu", "jax": "0",
-                                                  "python": "3"}, "wall_s": 1.0, "fault_episodes": 4,
-              "runs": {v: {k: r[k] for k in ("run", "update", "env_steps", "total_env_steps", "seeds", "train_n")}
-                       for v, r in (("mad_gnn", ours_run), ("no_stability", ours_run))},
-              "comparison": table, "faults": []}
+    result = {
+        "date": "2026-01-01",
+        "machine": {"cpu_count": 2, "processor": "x86_64", "platform": "cpu", "jax": "0", "python": "3"},
+        "wall_s": 1.0,
+        "fault_episodes": 4,
+        "runs": {
+            v: {k: r[k] for k in ("run", "update", "env_steps", "total_env_steps", "seeds", "train_n")}
+            for v, r in (("mad_gnn", ours_run), ("no_stability", ours_run))
+        },
+        "comparison": table,
+        "faults": [],
+    }
     md = R.markdown(result)
     assert f"| synthetic | {N} | {EPISODES} | centralized LQR |" in md and "2026-01-01" in md
 

@@ -1,5 +1,6 @@
 """PPO: the pieces of the learning path, determinism, checkpoints and resume, sweeps over seeds and
 N. The tests share one compiled program (tests/tiny.py), so they live in one module (one xdist worker)."""
+
 import json
 import os
 import pathlib
@@ -15,7 +16,8 @@ import pytest
 from envs.navigation import EnvParams
 from mad_gnn import checkpoint as ckpt
 from mad_gnn.config import TrainConfig
-from mad_gnn.ppo import gae, make_trainer
+from mad_gnn.loss import gae
+from mad_gnn.ppo import make_trainer
 from tests.sharding_check import summary
 from tests.tiny import RATIO_ROUNDING, SIZES, TINY, run_sweep, tiny, tiny_programs, train_tiny
 
@@ -44,7 +46,7 @@ def test_gae_matches_a_plain_loop():
     ra = rng.normal(size=(T, B, A))
     adv_a, _ = gae(jnp.asarray(ra), jnp.asarray(v), 0.99, 0.95)
     for a in range(A):
-        adv_1, _ = gae(jnp.asarray(ra[..., a]), jnp.asarray(v[..., a:a + 1]), 0.99, 0.95)
+        adv_1, _ = gae(jnp.asarray(ra[..., a]), jnp.asarray(v[..., a : a + 1]), 0.99, 0.95)
         np.testing.assert_allclose(adv_a[..., a], adv_1[..., 0], rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(ret, want + v, rtol=1e-5, atol=1e-5)
 
@@ -76,8 +78,9 @@ def test_one_program_serves_every_seed_and_team_size_and_seeds_do_not_interact(s
     compiled = segment(2)._cache_size(), tiny_programs(TINY)[1]._cache_size()
     state2, metrics2 = run_sweep(keys[perm], SIZES[perm])
     assert (segment(2)._cache_size(), tiny_programs(TINY)[1]._cache_size()) == compiled  # nothing recompiled
-    np.testing.assert_allclose(metrics2["episode_return"], np.asarray(metrics["episode_return"])[perm],
-                               rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(
+        metrics2["episode_return"], np.asarray(metrics["episode_return"])[perm], rtol=1e-5, atol=1e-4
+    )
     p, p2 = jax.tree.leaves(state.params)[0], jax.tree.leaves(state2.params)[0]
     np.testing.assert_allclose(p2, np.asarray(p)[perm], rtol=1e-5, atol=1e-5)
     _, metrics3 = run_sweep(keys, SIZES)
@@ -93,8 +96,9 @@ def test_one_seed_runs_unbatched_and_matches_its_seed_in_a_sweep(sweep):
     Adam step of lr)."""
     keys, (state, metrics) = sweep
     state1, metrics1 = run_sweep(keys[:1], SIZES[:1])
-    np.testing.assert_allclose(metrics1["episode_return"], np.asarray(metrics["episode_return"])[:1],
-                               rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(
+        metrics1["episode_return"], np.asarray(metrics["episode_return"])[:1], rtol=1e-4, atol=1e-4
+    )
     for a, b in zip(jax.tree.leaves(state1.params), jax.tree.leaves(state.params)):
         assert a.shape == (1,) + b.shape[1:]
         assert np.abs(np.asarray(a)[0] - np.asarray(b)[0]).max() < 0.05 * TINY.lr
@@ -142,7 +146,7 @@ def test_a_shorter_last_segment_runs_in_the_same_compiled_program(full_run, tmp_
     state, rows = train_tiny(config.replace(total_env_steps=8 * 25 * 3), tmp_path / "ragged", num_agents=SIZES)
     assert (segment.cache_info().currsize, segment(2)._cache_size()) == before
     assert ckpt.latest_step(tmp_path / "ragged") == 3 and int(np.asarray(state.update).max()) == 3
-    assert _strip(rows) == _strip(full_rows)[:3 * 4]  # 3 updates x 4 seeds, bit for bit
+    assert _strip(rows) == _strip(full_rows)[: 3 * 4]  # 3 updates x 4 seeds, bit for bit
     assert [r["update"] for r in ckpt.read_metrics(tmp_path / "ragged")] == [u for u in (1, 2, 3) for _ in range(4)]
 
 
@@ -171,8 +175,11 @@ def test_a_parked_run_put_back_on_a_new_machine_resumes_bit_identically(full_run
 
 
 def test_wall_time_of_logs_that_restarted_the_clock_at_each_resume_is_made_cumulative():
-    rows = [{"update": u, "seed": s, "wall_time": w} for u, w in [(1, 10.0), (2, 20.0), (3, 5.0), (4, 9.0), (5, 2.0)]
-            for s in range(2)]
+    rows = [
+        {"update": u, "seed": s, "wall_time": w}
+        for u, w in [(1, 10.0), (2, 20.0), (3, 5.0), (4, 9.0), (5, 2.0)]
+        for s in range(2)
+    ]
     assert [r["wall_time"] for r in ckpt.cumulative_wall_time(rows)][::2] == [10.0, 20.0, 25.0, 29.0, 31.0]
     assert ckpt.cumulative_wall_time(ckpt.cumulative_wall_time(rows)) == ckpt.cumulative_wall_time(rows)
 
@@ -183,12 +190,14 @@ def test_one_seed_of_a_run_extracted_resumes_onto_that_seeds_own_stream(full_run
     the batched-vs-unbatched rounding of test_one_seed_runs_unbatched_and_matches_its_seed_in_a_sweep:
     its key, optimiser state and value normaliser came along. Bad requests write nothing."""
     from mad_gnn.run import extract_seed, load_run
+
     config, full_dir, full_state, full_rows = full_run
     one = extract_seed(full_dir, 1, tmp_path / "seed1", step=2)
     saved = ckpt.read_config(one)
     assert saved == config.replace(num_seeds=1, num_agents=int(SIZES[1]), keep_checkpoints=1)
-    assert _strip(ckpt.read_metrics(one)) == [{**r, "seed": 0} for r in _strip(full_rows)
-                                             if r["seed"] == 1 and r["update"] <= 2]
+    assert _strip(ckpt.read_metrics(one)) == [
+        {**r, "seed": 0} for r in _strip(full_rows) if r["seed"] == 1 and r["update"] <= 2
+    ]
     with pytest.raises(ckpt.CheckpointError, match="exists already"):
         extract_seed(full_dir, 0, one)
     with pytest.raises(ValueError, match=r"seed must be in \[0, 4\)"):
@@ -196,8 +205,12 @@ def test_one_seed_of_a_run_extracted_resumes_onto_that_seeds_own_stream(full_run
     assert not (tmp_path / "seed4").exists()
     state1, rows1 = train_tiny(saved, one, resume=True)
     assert load_run(one)[2] == 4 and [r["update"] for r in rows1] == [1, 2, 3, 4]
-    np.testing.assert_allclose([r["episode_return"] for r in rows1[2:]],
-                               [r["episode_return"] for r in full_rows if r["seed"] == 1][2:], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(
+        [r["episode_return"] for r in rows1[2:]],
+        [r["episode_return"] for r in full_rows if r["seed"] == 1][2:],
+        rtol=1e-4,
+        atol=1e-4,
+    )
     for a, b in zip(jax.tree.leaves(jax.device_get(state1.params)), jax.tree.leaves(jax.device_get(full_state.params))):
         assert np.abs(np.asarray(a)[0] - np.asarray(b)[1]).max() < 0.05 * TINY.lr
 
@@ -206,6 +219,7 @@ def test_paper_ship_replaces_a_shipped_checkpoint_by_seed_0_of_a_finished_run_on
     """``experiments.paper.ship``: a finished paper run's seed 0 replaces the shipped folder; an
     unfinished one is left alone (the shipped folder untouched) unless ``partial``."""
     from experiments.paper import runs as paper
+
     config, full_dir, _, _ = full_run
     runs, shipped = tmp_path / "runs", tmp_path / "shipped"
     shutil.copytree(full_dir, runs / "paper_mad_gnn_n5_s5")
@@ -217,13 +231,21 @@ def test_paper_ship_replaces_a_shipped_checkpoint_by_seed_0_of_a_finished_run_on
     (shipped / "mlp_critic_n5" / "old").write_text("the policy shipped before")
     said = []
     done = paper.ship(runs, ["mad_gnn", "mlp_critic", "no_stability"], shipped=shipped, log=said.append)
-    assert done == [shipped / "mad_gnn_n5"] and sorted(p.name for p in shipped.iterdir()) == ["mad_gnn_n5", "mlp_critic_n5"]
+    assert done == [shipped / "mad_gnn_n5"] and sorted(p.name for p in shipped.iterdir()) == [
+        "mad_gnn_n5",
+        "mlp_critic_n5",
+    ]
     assert not (shipped / "mad_gnn_n5" / "old").exists() and (shipped / "mlp_critic_n5" / "old").exists()
-    assert ckpt.read_config(shipped / "mad_gnn_n5") == config.replace(num_seeds=1, num_agents=int(SIZES[0]),
-                                                                     keep_checkpoints=1)
+    assert ckpt.read_config(shipped / "mad_gnn_n5") == config.replace(
+        num_seeds=1, num_agents=int(SIZES[0]), keep_checkpoints=1
+    )
     assert ckpt.latest_step(shipped / "mad_gnn_n5") == 4
-    assert any("update 2 of 4; not shipped" in s for s in said) and any("no_stability: no checkpoint" in s for s in said)
-    assert paper.ship(runs, ["mlp_critic"], shipped=shipped, partial=True, log=said.append) == [shipped / "mlp_critic_n5"]
+    assert any("update 2 of 4; not shipped" in s for s in said) and any(
+        "no_stability: no checkpoint" in s for s in said
+    )
+    assert paper.ship(runs, ["mlp_critic"], shipped=shipped, partial=True, log=said.append) == [
+        shipped / "mlp_critic_n5"
+    ]
     assert ckpt.latest_step(shipped / "mlp_critic_n5") == 2 and not (shipped / "mlp_critic_n5" / "old").exists()
 
 
@@ -289,10 +311,19 @@ def test_checkpoint_refuses_an_incompatible_config(tmp_path):
     assert rows[-1]["update"] == 4
 
 
-@pytest.mark.parametrize("field, value", [
-    ("lr", -1.0), ("num_envs", 0), ("num_minibatches", 3), ("gamma", 1.5), ("variant", "bogus"),
-    ("clip_eps", 0.0), ("num_agents", 9), ("total_env_steps", 10),
-])
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("lr", -1.0),
+        ("num_envs", 0),
+        ("num_minibatches", 3),
+        ("gamma", 1.5),
+        ("variant", "bogus"),
+        ("clip_eps", 0.0),
+        ("num_agents", 9),
+        ("total_env_steps", 10),
+    ],
+)
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         TrainConfig(**{field: value})
@@ -311,6 +342,7 @@ def test_config_round_trips_through_json_and_flat_overrides():
         c.replace(**{"env.bogus": 1})
     # a policy field that depends on the variant, set together with it as flags are
     import argparse
+
     from mad_gnn.cli.flags import add_config_flags, config_from_args
 
     ap = argparse.ArgumentParser()
@@ -325,10 +357,19 @@ def test_config_round_trips_through_json_and_flat_overrides():
 
 def sharding_check(*args):
     """``python -m tests.sharding_check *args`` on 4 virtual CPU devices: its JSON."""
-    env = {**os.environ, "JAX_PLATFORMS": "cpu",
-           "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"}
-    res = subprocess.run([sys.executable, "-m", "tests.sharding_check", *args], cwd=ROOT, env=env, capture_output=True,
-                         text=True, timeout=600)
+    env = {
+        **os.environ,
+        "JAX_PLATFORMS": "cpu",
+        "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4",
+    }
+    res = subprocess.run(
+        [sys.executable, "-m", "tests.sharding_check", *args],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     return json.loads(res.stdout.strip().splitlines()[-1])
 
@@ -385,7 +426,8 @@ def test_runs_saved_before_a_field_existed_read_with_the_value_they_had(tmp_path
 
 
 def test_value_norm_round_trip_debiasing_and_mask():
-    from mad_gnn.ppo import ValueNorm
+    from mad_gnn.loss import ValueNorm
+
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.normal(3.0, 2.0, size=(25, 4, 3)), jnp.float32)
     mask = jnp.asarray(rng.random((25, 4, 3)) < 0.7)
@@ -398,8 +440,7 @@ def test_value_norm_round_trip_debiasing_and_mask():
     np.testing.assert_allclose(vn.denormalize(vn.normalize(x)), x, rtol=1e-5, atol=1e-5)
     # masked entries do not count: changing them changes nothing
     junk = jnp.where(mask, x, 1e6)
-    np.testing.assert_array_equal(jax.tree.leaves(ValueNorm.create().update(junk, mask, 0.99999)),
-                                  jax.tree.leaves(vn))
+    np.testing.assert_array_equal(jax.tree.leaves(ValueNorm.create().update(junk, mask, 0.99999)), jax.tree.leaves(vn))
     # a second batch (beta 0.5) gives the debiased weighted average: batch 1 weighs 0.5 (1 - 0.99999)
     vn2 = vn.update(x + 10.0, mask, 0.5)
     w1, w2 = 0.5 * (1 - 0.99999), 0.5
@@ -447,8 +488,11 @@ def test_reward_credit_and_advantage_normalisation_with_padded_agents(batch, sha
     mask = np.asarray(traj.obs.agent_mask)
     assert (~mask).any() and mask.any()
     val = np.asarray(v, np.float64)
-    r = (np.asarray(traj.team_reward, np.float64)[..., None] * np.ones_like(val) if shared
-         else np.asarray(traj.reward, np.float64))
+    r = (
+        np.asarray(traj.team_reward, np.float64)[..., None] * np.ones_like(val)
+        if shared
+        else np.asarray(traj.reward, np.float64)
+    )
     if not shared:  # the own rewards are the team reward's terms
         np.testing.assert_allclose(np.where(mask, r, 0).sum(-1), np.asarray(traj.team_reward), rtol=1e-5, atol=1e-4)
     T = r.shape[0]
@@ -465,9 +509,11 @@ def test_reward_credit_and_advantage_normalisation_with_padded_agents(batch, sha
     np.testing.assert_allclose(a[mask].std(), 1.0, rtol=1e-4)
     want = (raw[mask] - raw[mask].mean()) / raw[mask].std()
     np.testing.assert_allclose(a[mask], want, rtol=1e-3, atol=1e-3)
-    from mad_gnn.ppo import ValueNorm
-    ref = ValueNorm.create().update(jnp.asarray(np.asarray(targets)[mask]), jnp.ones(int(mask.sum()), bool),
-                                    TINY.value_norm_beta)
+    from mad_gnn.loss import ValueNorm
+
+    ref = ValueNorm.create().update(
+        jnp.asarray(np.asarray(targets)[mask]), jnp.ones(int(mask.sum()), bool), TINY.value_norm_beta
+    )
     np.testing.assert_allclose(jax.tree.leaves(vn), jax.tree.leaves(ref), rtol=1e-5)
 
 
@@ -489,11 +535,16 @@ def test_ppo_loss_terms_signs_and_value_targets(batch):
     mask = traj.obs.agent_mask
     loss, st = jax.jit(trainer.loss)(state.params, mb, vn)
     np.testing.assert_allclose(st["pg_loss"], -float(np.asarray(adv)[np.asarray(mask)].mean()), atol=1e-4)
-    np.testing.assert_allclose(loss, st["pg_loss"] + TINY.vf_coef * st["v_loss"] - TINY.ent_coef * st["entropy"],
-                               rtol=1e-6)
+    np.testing.assert_allclose(
+        loss, st["pg_loss"] + TINY.vf_coef * st["v_loss"] - TINY.ent_coef * st["entropy"], rtol=1e-6
+    )
     import optax
-    from mad_gnn.ppo import masked_mean
-    v_pred = jax.jit(jax.vmap(jax.vmap(trainer.policy.value, in_axes=(None, 0)), in_axes=(None, 0)))(state.params, traj.obs)
+
+    from mad_gnn.loss import masked_mean
+
+    v_pred = jax.jit(jax.vmap(jax.vmap(trainer.policy.value, in_axes=(None, 0)), in_axes=(None, 0)))(
+        state.params, traj.obs
+    )
     want = masked_mean(optax.huber_loss(v_pred, vn.normalize(targets), delta=TINY.huber_delta), mask)
     np.testing.assert_allclose(st["v_loss"], want, rtol=1e-5)
     # the entropy bonus's sign: raising log sigma raises the entropy and lowers the loss
@@ -507,7 +558,9 @@ def test_a_ppo_step_raises_the_surrogate_it_optimised(batch):
     """One gradient step on a minibatch (the trainer's optimiser) raises that minibatch's clipped
     surrogate and lowers its value loss: the gradient points the right way."""
     import optax
+
     from mad_gnn.ppo import _optimizer
+
     trainer, state, _, (_, _, vn, _), mb = batch
     tx = _optimizer(TINY.replace(lr=1e-4, critic_lr=1e-4), state.params)
 

@@ -1,4 +1,5 @@
 """Rendering writes real images: a frame per step, with agents drawn where they are."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np

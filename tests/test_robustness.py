@@ -1,6 +1,7 @@
 """Communication faults as scenario options, the pieces of Theorem 2's bound, and a small version of
 every robustness experiment (``experiments/paper/robustness.py``, navigation and the power grid)
 asserting its properties."""
+
 import dataclasses
 import functools
 import json
@@ -23,6 +24,7 @@ from mad_gnn.gnn import MagnitudeGNN, magnitude_gnn_gain_bound, magnitude_gnn_pe
 from mad_gnn.lru import StableSSM, ssm_lipschitz_bound
 from mad_gnn.policy import PolicyConfig, make_policy
 from mad_gnn.rollout import rollout
+from tests import helpers_reference as ref
 
 # Tests run small programs: XLA's backend optimisation level 0 halves compile time.
 fast_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
@@ -43,6 +45,7 @@ def radius_graph(state, params):
 def episode_fn(params, steps):
     """One compiled program per scenario: a start of 4 agents in random places (``reset_to``: no
     placement search to compile) and ``steps`` random-action steps."""
+
     def run(key):
         k0, key = jax.random.split(key)
         pos = jax.random.uniform(k0, (2 * 4 + params.num_obstacles, 2), minval=-0.9, maxval=0.9)
@@ -55,6 +58,7 @@ def episode_fn(params, steps):
             return (state, obs), (state, obs)
 
         return first, jax.lax.scan(body, first, jax.random.split(key, steps))[1]
+
     return fast_jit(run)
 
 
@@ -128,13 +132,20 @@ def test_dropped_links_statistics():
     assert not np.asarray(draw(keys, E, 0.0, False)).any() and np.asarray(draw(keys, E, 1.0, False)).all()
 
 
-@pytest.mark.parametrize("bad, field", [
-    (dict(link_drop_prob=-0.1), "link_drop_prob"), (dict(link_drop_prob=1.5), "link_drop_prob"),
-    (dict(link_drop_prob=float("nan")), "link_drop_prob"), (dict(link_drop_prob=True), "link_drop_prob"),
-    (dict(link_drop_prob="0.5"), "link_drop_prob"), (dict(link_drop_symmetric=1), "link_drop_symmetric"),
-    (dict(comm_radius=0.0), "comm_radius"), (dict(comm_radius=-1.0), "comm_radius"),
-    (dict(comm_radius=float("inf")), "comm_radius"),
-])
+@pytest.mark.parametrize(
+    "bad, field",
+    [
+        (dict(link_drop_prob=-0.1), "link_drop_prob"),
+        (dict(link_drop_prob=1.5), "link_drop_prob"),
+        (dict(link_drop_prob=float("nan")), "link_drop_prob"),
+        (dict(link_drop_prob=True), "link_drop_prob"),
+        (dict(link_drop_prob="0.5"), "link_drop_prob"),
+        (dict(link_drop_symmetric=1), "link_drop_symmetric"),
+        (dict(comm_radius=0.0), "comm_radius"),
+        (dict(comm_radius=-1.0), "comm_radius"),
+        (dict(comm_radius=float("inf")), "comm_radius"),
+    ],
+)
 def test_bad_fault_options_name_the_field(bad, field):
     with pytest.raises(ValueError, match=f"EnvParams.{field}"):
         EnvParams(**bad)
@@ -192,6 +203,7 @@ def _perturbed(params, eps, key):
             leaf_key = jax.random.fold_in(key, zlib.crc32(jax.tree_util.keystr(path).encode()))  # one per leaf
             return x + eps * jnp.linalg.norm(x, 2) * jax.random.normal(leaf_key, x.shape)
         return x
+
     return jax.tree_util.tree_map_with_path(leaf, params)
 
 
@@ -202,7 +214,8 @@ def test_lemma1_bound_holds_when_weights_and_graph_both_change():
     E, rng, heads = 14, np.random.default_rng(0), 2
     gnn = MagnitudeGNN((8, 8, 4), heads=heads)
     params = fast_jit(lambda k: gnn.init(k, jnp.zeros((E, 4)), jnp.ones((E, E), bool), jnp.ones(E, bool)))(
-        jax.random.PRNGKey(0))["params"]
+        jax.random.PRNGKey(0)
+    )["params"]
     params = jax.tree.map(lambda x: 3.0 * x, params)  # large weights: large attention changes
     apply = fast_jit(lambda p, x, a: gnn.apply({"params": p}, x, a, jnp.ones(E, bool)))
     terms_of = fast_jit(functools.partial(magnitude_gnn_perturbation_terms, heads=heads))
@@ -237,10 +250,15 @@ def test_lemma1_terms_are_the_papers_formula():
     E, heads, (deg, deg_hat) = 9, 2, (3, 6)
     gnn = MagnitudeGNN((8, 6, 4), heads=heads)
     params = fast_jit(lambda k: gnn.init(k, jnp.zeros((E, 5)), jnp.ones((E, E), bool), jnp.ones(E, bool)))(
-        jax.random.PRNGKey(4))["params"]
-    hat = jax.tree.map(lambda x, y: x + 0.3 * y, params,
-                       fast_jit(lambda k: gnn.init(k, jnp.zeros((E, 5)), jnp.ones((E, E), bool), jnp.ones(E, bool)))(
-                           jax.random.PRNGKey(5))["params"])  # every value, root (and attention) kernel moves
+        jax.random.PRNGKey(4)
+    )["params"]
+    hat = jax.tree.map(
+        lambda x, y: x + 0.3 * y,
+        params,
+        fast_jit(lambda k: gnn.init(k, jnp.zeros((E, 5)), jnp.ones((E, E), bool), jnp.ones(E, bool)))(
+            jax.random.PRNGKey(5)
+        )["params"],
+    )  # every value, root (and attention) kernel moves
     got = magnitude_gnn_perturbation_terms(params, hat, deg, deg_hat, heads=heads)
 
     def norms(layer):
@@ -258,11 +276,13 @@ def test_lemma1_terms_are_the_papers_formula():
         dv = (v_hat - v).reshape(v.shape[0], heads, -1)
         d_w_heads = [np.linalg.norm(dv[:, h, :], 2) for h in range(heads)]
         w_heads = [np.linalg.norm(v.reshape(v.shape[0], heads, -1)[:, h, :], 2) for h in range(heads)]
-        d_b = np.linalg.norm(np.asarray(layer_hat["root"]["kernel"], np.float64) - np.asarray(layer["root"]["kernel"]), 2)
+        d_b = np.linalg.norm(
+            np.asarray(layer_hat["root"]["kernel"], np.float64) - np.asarray(layer["root"]["kernel"]), 2
+        )
         rho.append(s * w + b)
         zeta.append(s_hat * w_hat + b_hat)
         delta.append(np.mean([d_s * dw + d_s * wh + s * dw for dw, wh in zip(d_w_heads, w_heads)]) + d_b)
-    lemma = sum(delta[i] * np.prod(rho[i + 1:]) * np.prod(zeta[:i]) for i in range(3))
+    lemma = sum(delta[i] * np.prod(rho[i + 1 :]) * np.prod(zeta[:i]) for i in range(3))
     np.testing.assert_allclose(got["rho"], rho, rtol=1e-5)
     np.testing.assert_allclose(got["zeta"], zeta, rtol=1e-5)
     np.testing.assert_allclose(got["delta"], delta, rtol=1e-5)
@@ -273,13 +293,15 @@ def test_lemma1_terms_are_the_papers_formula():
 
 def test_ssm_incremental_gain_bound_holds():
     ssm = StableSSM(state_dim=16, lru_out=16, hidden=16, out_dim=3, r_min=0.9, r_max=0.99)
-    params = fast_jit(lambda k: ssm.init(k, jnp.zeros((10, 4, 6))))(jax.random.PRNGKey(0))["params"]
+    params = fast_jit(lambda k: ref.init(ssm, k, jnp.zeros((10, 4, 6))))(jax.random.PRNGKey(0))["params"]
     bound = float(fast_jit(ssm_lipschitz_bound)(params))
     k1, k2 = jax.random.split(jax.random.PRNGKey(0))
     z = 3.0 * jax.random.normal(k1, (6, 20, 4, 6))
     dz = jnp.asarray([1.0, 0.1, 0.01] * 2)[:, None, None, None] * jax.random.normal(k2, z.shape)
-    run = fast_jit(jax.vmap(lambda z: ssm.apply({"params": params}, z)[1]))
-    ratio = jnp.linalg.norm((run(z + dz) - run(z)).reshape(6, -1), axis=-1) / jnp.linalg.norm(dz.reshape(6, -1), axis=-1)
+    run = fast_jit(jax.vmap(lambda z: ref.sequence(ssm, {"params": params}, z)[1]))
+    ratio = jnp.linalg.norm((run(z + dz) - run(z)).reshape(6, -1), axis=-1) / jnp.linalg.norm(
+        dz.reshape(6, -1), axis=-1
+    )
     assert 0 < float(ratio.max()) <= bound
 
 
@@ -303,13 +325,14 @@ def test_plant_gain_is_the_linear_plants_l2_gain():
     state, (pos, vel) = one_step()
     for axis in range(2):
         e = np.array([state.agent_pos[0, axis] - state.goal_pos[0, axis], state.agent_vel[0, axis]])
-        np.testing.assert_allclose([pos[0, axis] - state.goal_pos[0, axis], vel[0, axis]], a @ e + b * c[axis],
-                                   rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(
+            [pos[0, axis] - state.goal_pos[0, axis], vel[0, axis]], a @ e + b * c[axis], rtol=1e-5, atol=1e-6
+        )
 
     def response(inputs):  # ||e||_2 / ||c||_2 of every row of inputs (K, T), from e = 0
         x, energy = np.zeros((inputs.shape[0], 2)), 0.0
         for t in range(inputs.shape[1]):
-            x = x @ a.T + inputs[:, t:t + 1] * b
+            x = x @ a.T + inputs[:, t : t + 1] * b
             energy = energy + np.sum(x * x, axis=-1)
         return np.sqrt(energy / np.sum(inputs**2, axis=-1))
 
@@ -325,17 +348,31 @@ def test_plant_gain_is_the_linear_plants_l2_gain():
 SMALL = EnvParams(max_agents=4, num_obstacles=2)
 STEPS, EPISODES = 100, 3
 # every property below holds for any parameter value and width; small widths keep the programs fast
-SMALL_POLICY = dict(gnn_hidden=8, msg_hidden=8, actor_mlp=(16,), gru_hidden=16, mag_gnn_features=(8, 8), lru_states=16,
-                    lru_out=16, ssm_hidden=16, mag_out_dim=4)
+SMALL_POLICY = dict(
+    gnn_hidden=8,
+    msg_hidden=8,
+    actor_mlp=(16,),
+    gru_hidden=16,
+    mag_gnn_features=(8, 8),
+    lru_states=16,
+    lru_out=16,
+    ssm_hidden=16,
+    mag_out_dim=4,
+)
 
 
 def small_table(variant):
-    keep = {"nominal": None,
-            "topology": {"comm_radius": (0.25, 0.5, 2.0), "link_drop_prob": (0.1, 0.5, 1.0),
-                         "link_drop_prob_directed": (0.5,)},
-            "weights": {"magnitude_gnn": rb.EPSILONS},  # adversarial directions: the direction GNN is not read
-            "plant": {"mass": (-0.5, -0.1, 0.1, 0.5), "all": (-0.1, 0.1)},
-            "disturbance": {"scale": (3.0, 10.0), "profile": (2.0,)}}
+    keep = {
+        "nominal": None,
+        "topology": {
+            "comm_radius": (0.25, 0.5, 2.0),
+            "link_drop_prob": (0.1, 0.5, 1.0),
+            "link_drop_prob_directed": (0.5,),
+        },
+        "weights": {"magnitude_gnn": rb.EPSILONS},  # adversarial directions: the direction GNN is not read
+        "plant": {"mass": (-0.5, -0.1, 0.1, 0.5), "all": (-0.1, 0.1)},
+        "disturbance": {"scale": (3.0, 10.0), "profile": (2.0,)},
+    }
     rows = []
     for r in rb.perturbation_table(SMALL, variant, "adversarial"):
         sel = keep[r["group"]]
@@ -350,8 +387,18 @@ def ours():
     allows), every perturbation of ``small_table`` in one program."""
     policy = make_policy(PolicyConfig(**SMALL_POLICY), nav.spec(SMALL))
     actor = fast_jit(lambda k: policy.init(k)["actor"])(jax.random.PRNGKey(0))  # inlined: the critic is dropped
-    res = rb.measure(policy, actor, SMALL, [4], STEPS, EPISODES, jax.random.PRNGKey(1), "adversarial",
-                     small_table("mad_gnn"), jit=fast_jit)
+    res = rb.measure(
+        policy,
+        actor,
+        SMALL,
+        [4],
+        STEPS,
+        EPISODES,
+        jax.random.PRNGKey(1),
+        "adversarial",
+        small_table("mad_gnn"),
+        jit=fast_jit,
+    )
     return policy, actor, res
 
 
@@ -364,13 +411,29 @@ def test_the_experiments_data_path_equals_the_scenario_options(ours):
     ``EnvParams.replace`` of its fields (a field whose value is None stacks as the plant's), and the
     vmapped program over the stacked leaves runs the episode that ``rollout`` runs on those options,
     written as a user writes them (one key: the same start, noise and link draws)."""
-    combined = rb._row("topology", "combined", 0.0, "combined", {
-        "comm_radius": 0.5, "link_drop_prob": 0.3, "nominal_mass": 1.3 * ENV.mass,
-        "nominal_damping": 0.8 * ENV.damping, "nominal_sensitivity": 1.1 * ENV.sensitivity},
-        static={"link_drop_symmetric": False})["spec"]
-    options = dataclasses.replace(ENV, comm_radius=0.5, link_drop_prob=0.3, link_drop_symmetric=False,
-                                  nominal_mass=1.3 * ENV.mass, nominal_damping=0.8 * ENV.damping,
-                                  nominal_sensitivity=1.1 * ENV.sensitivity)
+    combined = rb._row(
+        "topology",
+        "combined",
+        0.0,
+        "combined",
+        {
+            "comm_radius": 0.5,
+            "link_drop_prob": 0.3,
+            "nominal_mass": 1.3 * ENV.mass,
+            "nominal_damping": 0.8 * ENV.damping,
+            "nominal_sensitivity": 1.1 * ENV.sensitivity,
+        },
+        static={"link_drop_symmetric": False},
+    )["spec"]
+    options = dataclasses.replace(
+        ENV,
+        comm_radius=0.5,
+        link_drop_prob=0.3,
+        link_drop_symmetric=False,
+        nominal_mass=1.3 * ENV.mass,
+        nominal_damping=0.8 * ENV.damping,
+        nominal_sensitivity=1.1 * ENV.sensitivity,
+    )
     assert rb.spec_params(ENV, combined) == options
     leaves = rb.stacked_leaves(ENV, [combined, dict(combined, params={"link_drop_prob": 0.3})])
     np.testing.assert_allclose(leaves["nominal_mass"], [1.3 * ENV.mass, ENV.mass])
@@ -387,8 +450,16 @@ def test_the_experiments_data_path_equals_the_scenario_options(ours):
 
     @fast_jit
     def on_options(key):
-        traj, (_, start) = rollout(nav.Navigation(), written, policy, {"actor": actor}, key, 4, act=act,
-                                   extra=lambda s, o: jnp.linalg.norm(nav.error_state(s)))
+        traj, (_, start) = rollout(
+            nav.Navigation(),
+            written,
+            policy,
+            {"actor": actor},
+            key,
+            4,
+            act=act,
+            extra=lambda s, o: jnp.linalg.norm(nav.error_state(s)),
+        )
         return jnp.concatenate([jnp.linalg.norm(nav.error_state(start))[None], traj.extra])
 
     np.testing.assert_allclose(res["raw"]["e_t"][i, 0], on_options(key), rtol=1e-4, atol=1e-6)
@@ -417,8 +488,14 @@ def test_corollary1_holds_under_faults_and_model_error(ours):
 def test_deviation_grows_with_the_perturbation(ours):
     _, _, res = ours
     sw = rb.sweeps(res["rows"], "mad_gnn", 4)
-    for name in ("radius shrinks", "link drops", "magnitude_gnn weights", "disturbance scale", "model mass under",
-                 "model mass over"):
+    for name in (
+        "radius shrinks",
+        "link drops",
+        "magnitude_gnn weights",
+        "disturbance scale",
+        "model mass under",
+        "model mass over",
+    ):
         devs = [d for _, d in sw[name]]
         print(name, sw[name])
         assert devs[0] == 0.0 and all(b > a for a, b in zip(devs, devs[1:])), name
@@ -430,8 +507,10 @@ def test_theorem2_bound_holds_and_grows_with_eps(ours):
     _, _, res = ours
     rows = sorted(_rows(res, "weights", "magnitude_gnn"), key=lambda r: r["size"])
     for r in rows:
-        print(f"eps {r['size']:g}: ||x - x_hat|| {r['dev_mean']:.3g} <= bound {r['bound_x_mean']:.3g}; "
-              f"||v - v_hat|| {r['dev_v_mean']:.3g} <= {r['bound_v_mean']:.3g}")
+        print(
+            f"eps {r['size']:g}: ||x - x_hat|| {r['dev_mean']:.3g} <= bound {r['bound_x_mean']:.3g}; "
+            f"||v - v_hat|| {r['dev_v_mean']:.3g} <= {r['bound_v_mean']:.3g}"
+        )
         assert r["bound_v_holds"] and r["bound_x_holds"]
         assert r["bound_x_mean"] > r["bound_x_eps0_mean"]
     bounds = [r["bound_x_mean"] for r in rows]
@@ -469,11 +548,13 @@ GRID_N = 6
 
 
 def small_grid_table():
-    keep = {"nominal": None,
-            "topology": {"link_drop_prob": (0.1, 0.5, 1.0), "link_drop_prob_directed": (0.5,), "comm_radius": (1.0, 3.0)},
-            "weights": {"magnitude_gnn": (1e-2, 1.0)},
-            "plant": {"line_trips": (1.0,), "inertia": (-0.1, 0.1), "damping": (-0.5, -0.1, 0.1, 0.5)},
-            "disturbance": {"scale": (3.0, 10.0), "profile": (2.0,)}}
+    keep = {
+        "nominal": None,
+        "topology": {"link_drop_prob": (0.1, 0.5, 1.0), "link_drop_prob_directed": (0.5,), "comm_radius": (1.0, 3.0)},
+        "weights": {"magnitude_gnn": (1e-2, 1.0)},
+        "plant": {"line_trips": (1.0,), "inertia": (-0.1, 0.1), "damping": (-0.5, -0.1, 0.1, 0.5)},
+        "disturbance": {"scale": (3.0, 10.0), "profile": (2.0,)},
+    }
     rows = []
     for r in rb.perturbation_table(GRID, "mad_gnn", "adversarial"):
         sel = keep[r["group"]]
@@ -490,8 +571,9 @@ def grid_ours():
     policy = make_policy(PolicyConfig(**SMALL_POLICY), pg.PowerGrid().spec(GRID))
     actor = fast_jit(lambda k: policy.init(k)["actor"])(jax.random.PRNGKey(0))
     rows = small_grid_table()
-    res = rb.measure(policy, actor, GRID, [GRID_N], STEPS, EPISODES, jax.random.PRNGKey(1), "adversarial", rows,
-                     jit=fast_jit)
+    res = rb.measure(
+        policy, actor, GRID, [GRID_N], STEPS, EPISODES, jax.random.PRNGKey(1), "adversarial", rows, jit=fast_jit
+    )
     return policy, actor, rows, res
 
 
@@ -521,7 +603,13 @@ def test_grid_deviation_grows_with_link_drops_disturbance_and_damping_error(grid
     _, _, _, res = grid_ours
     sw = rb.sweeps(res["rows"], "mad_gnn", GRID_N)
     assert "radius shrinks" not in sw  # the radius graph is another graph than the nominal lines, no sweep from it
-    for name in ("link drops", "magnitude_gnn weights", "disturbance scale", "model damping under", "model damping over"):
+    for name in (
+        "link drops",
+        "magnitude_gnn weights",
+        "disturbance scale",
+        "model damping under",
+        "model damping over",
+    ):
         devs = [d for _, d in sw[name]]
         print(name, sw[name])
         assert devs[0] == 0.0 and all(b > a for a, b in zip(devs, devs[1:])), name
@@ -537,7 +625,8 @@ def test_grid_v_bound_holds_for_the_magnitude_weights(grid_ours):
         assert r["bound_v_holds"] and r["bound_v_mean"] > r["bound_v_eps0_mean"] and "bound_x_mean" not in r
     assert rows[1]["bound_v_mean"] > rows[0]["bound_v_mean"]
     assert rb.statements(res["rows"], [GRID_N], ["mad_gnn"])[
-        "measured ||v - v_hat|| <= Theorem 2 bound on it (weights)"]["holds"]
+        "measured ||v - v_hat|| <= Theorem 2 bound on it (weights)"
+    ]["holds"]
 
 
 def test_grid_line_trips_are_model_error_in_the_plant_only(grid_ours):
@@ -578,8 +667,9 @@ def test_grid_link_drop_spec_changes_only_the_graph():
 
     key = jax.random.PRNGKey(3)
     as_data = lambda p: p.replace(link_drop_prob=jnp.float32(p.link_drop_prob))
-    ((o0, s0), (o, s, r)), ((fo0, fs0), (fo, fs, fr)) = jax.device_get((run(as_data(GRID), key),
-                                                                        run(as_data(faulty), key)))
+    ((o0, s0), (o, s, r)), ((fo0, fs0), (fo, fs, fr)) = jax.device_get(
+        (run(as_data(GRID), key), run(as_data(faulty), key))
+    )
     jax.tree.map(np.testing.assert_array_equal, (s0, s, r), (fs0, fs, fr))
     kept = []
     for a, b in ((o0, fo0), (o, fo)):
@@ -612,8 +702,10 @@ def test_grid_vmapped_sweep_equals_per_spec_runs(grid_ours):
 
     for i in picked:
         spec = rows[i]["spec"]
-        leaves = {k: jnp.float32(spec["params"].get(k, getattr(env, k)))  # one program: the same leaves for each
-                  for k in ("link_drop_prob", "nominal_inertia_scale")}
+        leaves = {
+            k: jnp.float32(spec["params"].get(k, getattr(env, k)))  # one program: the same leaves for each
+            for k in ("link_drop_prob", "nominal_inertia_scale")
+        }
         for b, key in enumerate(keys):
             e_t = alone(leaves, jnp.float32(spec["eps_magnitude"]), key)
             np.testing.assert_allclose(e_t, res["raw"]["e_t"][i, b], rtol=1e-3, atol=1e-4, err_msg=rows[i]["label"])

@@ -2,6 +2,7 @@
 the holder; a holder killed with SIGKILL leaves the directory free at once; and end to end, of two
 ``train`` commands started together on one fresh run, one trains and the other is refused with
 one line (exit 2), and ``--resume`` continues the run at once after the trainer is killed."""
+
 import json
 import os
 import pathlib
@@ -31,8 +32,13 @@ HOLDER = textwrap.dedent("""
 
 
 def start_holder(run_dir, mode="name") -> subprocess.Popen:
-    proc = subprocess.Popen([sys.executable, "-c", HOLDER, str(run_dir), mode], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", HOLDER, str(run_dir), mode],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     line = proc.stdout.readline()
     assert line == "held\n", (line, proc.stderr.read() if proc.poll() is not None else "")
     return proc
@@ -84,8 +90,24 @@ def test_a_lock_file_without_a_holder_s_name_neither_locks_nor_breaks_the_refusa
 
 # N=2 without obstacles, 2 episodes per update, one gradient step, a checkpoint after each of 6
 # updates, tests/tiny.py's small policy (as test_damaged_runs' tiny run)
-TINY = ["--n", "2", "--env.num-obstacles", "0", "--num-envs", "2", "--num-minibatches", "1", "--update-epochs", "1",
-        "--total-env-steps", str(2 * 25 * 6), "--checkpoint-every", "1", "--no-progress", *policy_flags()]
+TINY = [
+    "--n",
+    "2",
+    "--env.num-obstacles",
+    "0",
+    "--num-envs",
+    "2",
+    "--num-minibatches",
+    "1",
+    "--update-epochs",
+    "1",
+    "--total-env-steps",
+    str(2 * 25 * 6),
+    "--checkpoint-every",
+    "1",
+    "--no-progress",
+    *policy_flags(),
+]
 
 
 def test_two_trains_of_one_run_one_is_refused_naming_the_other_and_a_resume_after_kill_9_runs(tmp_path):

@@ -1,4 +1,5 @@
 """The trained policies under ``experiments/checkpoints/`` load and act on a fresh clone."""
+
 import hashlib
 import json
 import pathlib
@@ -7,14 +8,16 @@ import shutil
 import numpy as np
 import pytest
 
-from mad_gnn.run import load_run
 from mad_gnn import checkpoint as ckpt
 from mad_gnn.config import TrainConfig
 from mad_gnn.evaluate import evaluate
-from mad_gnn.run import train_run
+from mad_gnn.run import load_run, train_run
 
-SHIPPED = sorted(p for p in (pathlib.Path(__file__).parents[1] / "experiments" / "checkpoints").iterdir()
-                 if (p / "config.json").exists())
+SHIPPED = sorted(
+    p
+    for p in (pathlib.Path(__file__).parents[1] / "experiments" / "checkpoints").iterdir()
+    if (p / "config.json").exists()
+)
 
 
 def test_there_is_a_shipped_policy_and_each_folder_is_named_for_its_variant():
@@ -41,8 +44,9 @@ def test_shipped_checkpoint_round_trips_and_acts(run_dir):
 def test_a_mismatched_config_is_refused_and_nothing_is_overwritten(run_dir, tmp_path):
     copy = tmp_path / run_dir.name
     shutil.copytree(run_dir, copy)
-    digest = lambda d: {str(p.relative_to(d)): hashlib.sha256(p.read_bytes()).hexdigest()
-                        for p in sorted(d.rglob("*")) if p.is_file()}
+    digest = lambda d: {
+        str(p.relative_to(d)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(d.rglob("*")) if p.is_file()
+    }
     before = digest(copy)
     config = ckpt.read_config(copy).replace(lr=1e-2)
     with pytest.raises(ckpt.CheckpointError, match="lr: checkpoint"):

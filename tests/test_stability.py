@@ -4,6 +4,7 @@ Property tests (hypothesis) draw random and adversarial parameters (|lambda| up 
 scaled up to 30x), random team sizes N in [1, 20] and random graphs (random worlds). Closed-loop
 tests run the real environment with its decaying disturbance.
 """
+
 import functools
 import math
 
@@ -11,7 +12,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from envs import navigation as nav
 from envs.navigation import EnvParams, error_state, reset, step
@@ -28,6 +30,7 @@ ENV20 = EnvParams(max_agents=20, num_obstacles=2)  # N in [1, 20] is data: one c
 def adversarial(params, scale, rho):
     """Scale every magnitude weight by ``scale`` (and the LRU normalisation gamma too) and put every
     LRU eigenvalue at modulus ``rho``."""
+
     def leaf(path, x):
         name = path[-1].key
         if name == "nu":
@@ -87,8 +90,12 @@ def decay_run(mad20):
 
 
 @settings(**HYP)
-@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 20), scale=st.sampled_from([0.3, 1.0, 5.0, 30.0]),
-       rho=st.sampled_from([0.5, 0.9, 0.99, 0.9999]))
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(1, 20),
+    scale=st.sampled_from([0.3, 1.0, 5.0, 30.0]),
+    rho=st.sampled_from([0.5, 0.9, 0.99, 0.9999]),
+)
 def test_zero_disturbance_gives_zero_magnitude_exactly(decay_run, seed, n, scale, rho):
     run, _, _ = decay_run
     recs, xi, *_ = run(jax.random.PRNGKey(seed), n, scale, rho, True)
@@ -98,8 +105,12 @@ def test_zero_disturbance_gives_zero_magnitude_exactly(decay_run, seed, n, scale
 
 
 @settings(**HYP)
-@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 20), scale=st.sampled_from([0.3, 1.0, 5.0, 30.0]),
-       rho=st.sampled_from([0.5, 0.9, 0.99, 0.9999]))
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(1, 20),
+    scale=st.sampled_from([0.3, 1.0, 5.0, 30.0]),
+    rho=st.sampled_from([0.5, 0.9, 0.99, 0.9999]),
+)
 def test_state_and_correction_decay_geometrically_once_w_stops(decay_run, seed, n, scale, rho):
     """For t > t0 with w_t = 0: ||xi_t|| <= max|lambda|^(t - t0) ||xi_t0|| per agent, and
     ||u_t - u_base,t|| <= sqrt(2) * gamma(NN) ||C|| ||xi_t|| -> 0."""
@@ -112,7 +123,7 @@ def test_state_and_correction_decay_geometrically_once_w_stops(decay_run, seed, 
         assert (norms[t0 + k] <= rate**k * norms[t0] * (1 + 1e-4) + 1e-30).all()
     # u - u_base = M * D (formed from the record: subtracting u_base in float32 would add rounding noise)
     corr = np.asarray(recs.magnitude, np.float64) * np.linalg.norm(np.asarray(recs.direction, np.float64), axis=-1)
-    assert (corr[t0 + 1:] <= math.sqrt(2) * readout_gain * norms[t0 + 1:] * (1 + 1e-4) + 1e-30).all()
+    assert (corr[t0 + 1 :] <= math.sqrt(2) * readout_gain * norms[t0 + 1 :] * (1 + 1e-4) + 1e-30).all()
     envelope = math.sqrt(2) * readout_gain * rate ** (horizon - 1 - t0) * norms[t0]
     assert (corr[-1] <= envelope * (1 + 1e-4) + 1e-30).all()
 
@@ -122,7 +133,7 @@ def test_correction_vanishes_numerically(decay_run):
     run, t0, horizon = decay_run
     recs, *_ = run(jax.random.PRNGKey(3), 7, 1.0, 0.5, False)
     corr = np.asarray(recs.magnitude) * np.linalg.norm(np.asarray(recs.direction), axis=-1)
-    assert corr[:t0 + 1].max() > 1e-3 and corr[-1].max() < 1e-6
+    assert corr[: t0 + 1].max() > 1e-3 and corr[-1].max() < 1e-6
 
 
 # --------------------------------------------------------------------------------------------
@@ -147,8 +158,12 @@ def gain_run(mad20):
 
 
 @settings(max_examples=4, deadline=None, derandomize=True)
-@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 20), scale=st.sampled_from([0.5, 1.0, 5.0]),
-       rho=st.sampled_from([0.5, 0.9, 0.999]))
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(1, 20),
+    scale=st.sampled_from([0.5, 1.0, 5.0]),
+    rho=st.sampled_from([0.5, 0.9, 0.999]),
+)
 def test_empirical_gain_never_exceeds_the_bound(gain_run, seed, n, scale, rho):
     report = gain_run(jax.random.PRNGKey(seed), n, scale, rho)
     est, bound = float(report["estimate"]), float(report["bound"])
@@ -179,8 +194,12 @@ def closed_loop(policy, env, horizon):
             away = -gp / jnp.maximum(jnp.linalg.norm(gp, axis=-1, keepdims=True), 1e-12)
             u_adv = (rec.u_base + rec.magnitude[:, None] * away) * obs.agent_mask[:, None]
             u = jnp.where(adversarial, u_adv, rec.action)
-            w = scale * env.disturbance_std * jnp.exp(-env.disturbance_decay * (state.t + 1.0)) \
+            w = (
+                scale
+                * env.disturbance_std
+                * jnp.exp(-env.disturbance_decay * (state.t + 1.0))
                 * jax.random.normal(k_w, (env.max_agents, 4))
+            )
             obs, state, *_ = step(k_w, state, u, env, disturbance=w)
             return (state, obs, carry), (error_state(state), obs.disturbance)
 
@@ -221,7 +240,9 @@ def _summary(e, w):
 @pytest.fixture(scope="module", params=GRAPHS)
 def free_mad(request):
     """MAD-GNN in obstacle-free worlds (shared by the convergence and contrast tests)."""
-    return closed_loop(make_policy(PolicyConfig(graph=request.param), nav.spec(FREE)), FREE, HORIZON)(*_inits(0), 1.0, False)
+    return closed_loop(make_policy(PolicyConfig(graph=request.param), nav.spec(FREE)), FREE, HORIZON)(
+        *_inits(0), 1.0, False
+    )
 
 
 @pytest.fixture(scope="module", params=GRAPHS)
@@ -231,8 +252,10 @@ def obstacle_loop(request):
 
 def test_closed_loop_converges_without_obstacles(free_mad):
     e0, e_end, ratio = _summary(*free_mad)
-    print(f"MAD-GNN, no obstacles: ||e_0|| {e0.min():.2f}..{e0.max():.2f} -> ||e_T|| max {e_end.max():.2e}; "
-          f"||e||_2/||w||_2 max {ratio.max():.2f}")
+    print(
+        f"MAD-GNN, no obstacles: ||e_0|| {e0.min():.2f}..{e0.max():.2f} -> ||e_T|| max {e_end.max():.2e}; "
+        f"||e||_2/||w||_2 max {ratio.max():.2f}"
+    )
     assert (e_end < 1e-3 * e0).all()
 
 
@@ -242,8 +265,10 @@ def test_closed_loop_l2_gain_bounded_with_obstacles(obstacle_loop):
     for scale in (1.0, 4.0):
         e0, e_end, ratio = _summary(*obstacle_loop(*_inits(1), scale, False))
         ratios[scale] = ratio
-        print(f"MAD-GNN, obstacles, w x{scale}: ||e||_2/||w||_2 in [{ratio.min():.2f}, {ratio.max():.2f}], "
-              f"||e_T|| max {e_end.max():.2e}")
+        print(
+            f"MAD-GNN, obstacles, w x{scale}: ||e||_2/||w||_2 in [{ratio.min():.2f}, {ratio.max():.2f}], "
+            f"||e_T|| max {e_end.max():.2e}"
+        )
         assert np.isfinite(ratio).all() and ratio.max() < 20.0
     assert ratios[4.0].max() < 2 * ratios[1.0].max()
 
@@ -251,15 +276,19 @@ def test_closed_loop_l2_gain_bounded_with_obstacles(obstacle_loop):
 def test_adversarial_direction_stays_bounded_and_converges(obstacle_loop):
     e, w = obstacle_loop(*_inits(2), 1.0, True)
     e0, e_end, ratio = _summary(e, w)
-    print(f"adversarial direction: max_t ||e_t|| / ||e_0|| = {(np.asarray(e).max(1) / e0).max():.2f}, "
-          f"||e_T|| max {e_end.max():.2e}, ||e||_2/||w||_2 max {ratio.max():.2f}")
+    print(
+        f"adversarial direction: max_t ||e_t|| / ||e_0|| = {(np.asarray(e).max(1) / e0).max():.2f}, "
+        f"||e_T|| max {e_end.max():.2e}, ||e||_2/||w||_2 max {ratio.max():.2f}"
+    )
     assert ratio.max() < 20.0
     assert (e_end < 1e-2 * e0).all()
 
 
 @pytest.fixture(scope="module")
 def free_no_stability():
-    return closed_loop(make_policy(PolicyConfig(variant="no_stability"), nav.spec(FREE)), FREE, HORIZON)(*_inits(0), 1.0, False)
+    return closed_loop(make_policy(PolicyConfig(variant="no_stability"), nav.spec(FREE)), FREE, HORIZON)(
+        *_inits(0), 1.0, False
+    )
 
 
 def test_contrast_untrained_no_stability_does_not_converge(free_mad, free_no_stability):
@@ -268,8 +297,10 @@ def test_contrast_untrained_no_stability_does_not_converge(free_mad, free_no_sta
     e_ns, w_ns = free_no_stability
     e0, end_ns, ratio_ns = _summary(e_ns, w_ns)
     _, end_mad, ratio_mad = _summary(*free_mad)
-    print(f"no_stability: ||e_T|| median {np.median(end_ns):.2f} (||e_0|| median {np.median(e0):.2f}), "
-          f"||e||_2/||w||_2 median {np.median(ratio_ns):.1f}; MAD-GNN ||e_T|| max {end_mad.max():.1e}, "
-          f"ratio median {np.median(ratio_mad):.1f}")
+    print(
+        f"no_stability: ||e_T|| median {np.median(end_ns):.2f} (||e_0|| median {np.median(e0):.2f}), "
+        f"||e||_2/||w||_2 median {np.median(ratio_ns):.1f}; MAD-GNN ||e_T|| max {end_mad.max():.1e}, "
+        f"ratio median {np.median(ratio_mad):.1f}"
+    )
     assert np.median(end_ns) > 0.1  # what we observe: no convergence
     assert np.median(end_ns) > 1e3 * end_mad.max()

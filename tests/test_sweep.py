@@ -1,5 +1,6 @@
 """experiments/paper/sweep_cpu.sh (``make paper-runs``): lanes share the variants, one process per run
 directory, resumes. The trainer is replaced by a stub that records its arguments and CPU affinity."""
+
 import fcntl
 import os
 import pathlib
@@ -20,7 +21,9 @@ mkdir -p "{runs}/$name/checkpoints"
 """
 # the sweep sees every core of the machine, as `make paper-runs` does, not this xdist worker's share
 # of them (tests/conftest.py pins each worker)
-MACHINE_CORES = [int(c) for c in os.environ.get("MAD_GNN_TEST_CORES", "").split(",") if c] or sorted(os.sched_getaffinity(0))
+MACHINE_CORES = [int(c) for c in os.environ.get("MAD_GNN_TEST_CORES", "").split(",") if c] or sorted(
+    os.sched_getaffinity(0)
+)
 
 
 def on_every_core():
@@ -35,10 +38,23 @@ def sweep(tmp_path, train_seconds=0, **env):
     stub.write_text(STUB.format(log=log, runs=runs, python=sys.executable, seconds=train_seconds))
     stub.chmod(0o755)
     # nothing shipped and nothing parked unless a test puts it there (the repository's own are real runs)
-    res = subprocess.run([str(SWEEP)], cwd=ROOT, capture_output=True, text=True, timeout=120,
-                         preexec_fn=on_every_core,
-                         env={**os.environ, "PY": str(stub), "RUNS_DIR": str(runs), "LANE_STAGGER": "0.5",
-                              "SHIPPED": str(tmp_path / "shipped"), "PARKED": str(tmp_path / "parked"), **env})
+    res = subprocess.run(
+        [str(SWEEP)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        preexec_fn=on_every_core,
+        env={
+            **os.environ,
+            "PY": str(stub),
+            "RUNS_DIR": str(runs),
+            "LANE_STAGGER": "0.5",
+            "SHIPPED": str(tmp_path / "shipped"),
+            "PARKED": str(tmp_path / "parked"),
+            **env,
+        },
+    )
     calls = [line.split(" ", 2) for line in log.read_text().splitlines()] if log.exists() else []
     return res, calls
 
@@ -51,8 +67,9 @@ def test_two_lanes_share_the_variants_each_on_its_own_cores(tmp_path):
         return
     assert res.returncode == 0, res.stderr
     names = [c[0] for c in calls]
-    assert sorted(names) == sorted(f"paper_{v}_n5_s5" for v in ("mad_gnn", "no_stability", "mlp_critic",
-                                                                "centralized_actor"))  # each once
+    assert sorted(names) == sorted(
+        f"paper_{v}_n5_s5" for v in ("mad_gnn", "no_stability", "mlp_critic", "centralized_actor")
+    )  # each once
     assert len({c[1] for c in calls}) == 2  # two disjoint core sets
     assert not any("--resume" in c[2] for c in calls)
     assert all("--total-env-steps 2000000" in c[2] and "--seeds 5" in c[2] for c in calls)
@@ -70,8 +87,10 @@ def test_a_run_held_by_another_process_is_skipped_and_a_rerun_resumes_what_has_c
     assert "paper_no_stability_n5_s5: another process is training it; skipped" in res.stdout
     res, calls = sweep(tmp_path, VARIANTS="mad_gnn no_stability")  # the lock is free again
     assert res.returncode == 0, res.stderr
-    assert [(c[0], "--resume" in c[2]) for c in calls[1:]] == [("paper_mad_gnn_n5_s5", True),
-                                                               ("paper_no_stability_n5_s5", False)]
+    assert [(c[0], "--resume" in c[2]) for c in calls[1:]] == [
+        ("paper_mad_gnn_n5_s5", True),
+        ("paper_no_stability_n5_s5", False),
+    ]
 
 
 def test_bad_lanes_are_refused(tmp_path):
@@ -89,8 +108,9 @@ def test_finished_runs_are_left_alone_and_no_lane_starts_without_a_run(tmp_path)
     assert res.returncode == 0, res.stderr
     assert "to train: no_stability (1 lane(s))" in res.stdout
     assert [(c[0], "--resume" in c[2]) for c in calls] == [("paper_no_stability_n5_s5", True)]
-    every_core = subprocess.run(["sh", "-c", "taskset -cp $$"], capture_output=True, text=True,
-                                preexec_fn=on_every_core).stdout
+    every_core = subprocess.run(
+        ["sh", "-c", "taskset -cp $$"], capture_output=True, text=True, preexec_fn=on_every_core
+    ).stdout
     assert calls[0][1] == every_core.split(": ")[1].strip()  # not pinned: every core
     (runs / "paper_no_stability_n5_s5" / "checkpoints" / "625").mkdir()
     res, again = sweep(tmp_path, LANES="2", VARIANTS="mad_gnn no_stability")
@@ -140,14 +160,16 @@ def test_parked_runs_are_put_back_and_resumed_and_never_overwrite_a_newer_run(tm
     runs, parked = tmp_path / "runs", tmp_path / "parked"
     _real_run(runs / "paper_mad_gnn_n5_s5", "mad_gnn", 40, rows=42)  # 2 rows past its checkpoint
     _real_run(runs / "paper_no_stability_n5_s5", "no_stability", 30)
-    assert paper.park(runs, parked=parked, log=lambda _: None) == [parked / "paper_mad_gnn_n5_s5",
-                                                                    parked / "paper_no_stability_n5_s5"]
+    assert paper.park(runs, parked=parked, log=lambda _: None) == [
+        parked / "paper_mad_gnn_n5_s5",
+        parked / "paper_no_stability_n5_s5",
+    ]
     assert paper.park(runs, parked=parked, log=lambda _: None) == []  # nothing newer to park
     assert (parked / "paper_mad_gnn_n5_s5" / "metrics.jsonl").read_text().count("\n") == 40
     manifest = "checkpoints/40/default/manifest.ocdbt"
-    assert (parked / "paper_mad_gnn_n5_s5" / manifest).read_bytes() == (ROOT / "experiments" / "checkpoints" /
-                                                                        "mad_gnn_n5" / "checkpoints" / "625" /
-                                                                        "default" / "manifest.ocdbt").read_bytes()
+    assert (parked / "paper_mad_gnn_n5_s5" / manifest).read_bytes() == (
+        ROOT / "experiments" / "checkpoints" / "mad_gnn_n5" / "checkpoints" / "625" / "default" / "manifest.ocdbt"
+    ).read_bytes()
 
     shutil.rmtree(runs / "paper_mad_gnn_n5_s5")  # the machine lost this run
     shutil.rmtree(runs / "paper_no_stability_n5_s5")
@@ -156,9 +178,11 @@ def test_parked_runs_are_put_back_and_resumed_and_never_overwrite_a_newer_run(tm
     _real_run(runs / "paper_mlp_critic_n5_s5", "mlp_critic", 10)  # behind its parked copy
     res, calls = sweep(tmp_path, VARIANTS="mad_gnn no_stability mlp_critic")
     assert res.returncode == 0, res.stderr
-    assert [(c[0], "--resume" in c[2]) for c in calls] == [("paper_mad_gnn_n5_s5", True),
-                                                           ("paper_no_stability_n5_s5", True),
-                                                           ("paper_mlp_critic_n5_s5", True)]
+    assert [(c[0], "--resume" in c[2]) for c in calls] == [
+        ("paper_mad_gnn_n5_s5", True),
+        ("paper_no_stability_n5_s5", True),
+        ("paper_mlp_critic_n5_s5", True),
+    ]
     assert paper.saved_steps(runs / "paper_mad_gnn_n5_s5") == [40]
     assert paper.saved_steps(runs / "paper_no_stability_n5_s5") == [35]
     assert paper.saved_steps(runs / "paper_mlp_critic_n5_s5") == [20]

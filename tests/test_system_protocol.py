@@ -1,6 +1,7 @@
 """Every built-in network system passes the protocol's conformance checks, and the boundary refuses
 what does not (``envs.system``, ``mad_gnn.conformance``). The tutorial's system is checked by its
 own page (tests/test_docs.py)."""
+
 import pathlib
 
 import jax

@@ -1,5 +1,6 @@
 """Training runs: the optimiser's switches, and learning itself (the checkpoint and resume tests live
 in test_ppo, beside the compiled program they share)."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,8 +16,16 @@ from tests.tiny import RATIO_ROUNDING, RUN_LONG, tiny
 def test_ppo_learns_on_a_tiny_problem():
     """PPO improves the return by a clear margin on N=2 without obstacles (no-stability variant,
     whose untrained policy starts far from the goal-seeking base controller, so learning shows)."""
-    config = tiny(variant="no_stability", num_agents=2, env=EnvParams(max_agents=2, num_obstacles=0), num_envs=32,
-                  num_minibatches=4, update_epochs=10, total_env_steps=32 * 25 * 30, policy=PolicyConfig())
+    config = tiny(
+        variant="no_stability",
+        num_agents=2,
+        env=EnvParams(max_agents=2, num_obstacles=0),
+        num_envs=32,
+        num_minibatches=4,
+        update_epochs=10,
+        total_env_steps=32 * 25 * 30,
+        policy=PolicyConfig(),
+    )
     _, metrics = jax.jit(make_train(config), compiler_options=RUN_LONG)(jax.random.PRNGKey(0))
     ret = np.asarray(metrics["episode_return"])
     first, last = ret[:5].mean(), ret[-5:].mean()
@@ -34,8 +43,15 @@ def test_ppo_learns_the_mad_policy_on_a_tiny_problem():
     the slow ``test_mad_updates_stay_proximal``). Compiled at full optimisation (``RUN_LONG``; at
     conftest's level 0 the numbers are -1, +41, 0.94, 0.57, 0.022). The fast proxy of the slow N=5
     test below."""
-    config = tiny(num_agents=1, env=EnvParams(max_agents=1, num_obstacles=0), num_envs=32, update_epochs=4,
-                  num_minibatches=2, total_env_steps=32 * 25 * 40, policy=PolicyConfig())
+    config = tiny(
+        num_agents=1,
+        env=EnvParams(max_agents=1, num_obstacles=0),
+        num_envs=32,
+        update_epochs=4,
+        num_minibatches=2,
+        total_env_steps=32 * 25 * 40,
+        policy=PolicyConfig(),
+    )
     _, metrics = jax.jit(make_train(config), compiler_options=RUN_LONG)(jax.random.PRNGKey(0))
     ret = np.asarray(metrics["episode_return"])
     first, last = ret[:5].mean(), ret[-5:].mean()
@@ -50,16 +66,19 @@ def test_ppo_learns_the_mad_policy_on_a_tiny_problem():
 def test_magnitude_lr_scale_zero_freezes_the_magnitude_and_target_kl_stops_early():
     """A tiny ``target_kl`` stops after the first gradient step (KL 0 before it, > 0 after);
     ``magnitude_lr_scale=0`` leaves the magnitude operator exactly unchanged while the rest learns."""
-    config = tiny(update_epochs=2, num_minibatches=2, total_env_steps=8 * 25, magnitude_lr_scale=0.0,
-                  target_kl=1e-9)
+    config = tiny(update_epochs=2, num_minibatches=2, total_env_steps=8 * 25, magnitude_lr_scale=0.0, target_kl=1e-9)
     trainer = make_trainer(config)
     s0 = jax.jit(trainer.init)(jax.random.PRNGKey(0))  # jitted: op by op is slower
     s1, m = jax.jit(trainer.update)(s0)
     assert int(m["grad_steps"]) == 1
     for a, b in zip(jax.tree.leaves(s0.params["actor"]["magnitude"]), jax.tree.leaves(s1.params["actor"]["magnitude"])):
         np.testing.assert_array_equal(a, b)
-    moved = [float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(s0.params["actor"]["direction"]),
-                                                         jax.tree.leaves(s1.params["actor"]["direction"]))]
+    moved = [
+        float(jnp.abs(a - b).max())
+        for a, b in zip(
+            jax.tree.leaves(s0.params["actor"]["direction"]), jax.tree.leaves(s1.params["actor"]["direction"])
+        )
+    ]
     assert max(moved) > 0
 
 
@@ -68,8 +87,14 @@ def test_mad_updates_stay_proximal():
     """The MAD policy's PPO updates stay near the old policy (a regression test for the ill-conditioned
     log M: with the scalar |s| magnitude, clip 1e-6 and a full magnitude step, this setting measured
     approx KL 0.9-2.6 and clip fraction 0.3-0.56 per update; with the defaults 0.002-0.007 and <= 0.04)."""
-    config = tiny(env=EnvParams(max_agents=2, num_obstacles=1), num_envs=16, update_epochs=4, num_minibatches=2,
-                  total_env_steps=16 * 25 * 4, policy=PolicyConfig())
+    config = tiny(
+        env=EnvParams(max_agents=2, num_obstacles=1),
+        num_envs=16,
+        update_epochs=4,
+        num_minibatches=2,
+        total_env_steps=16 * 25 * 4,
+        policy=PolicyConfig(),
+    )
     _, m = jax.jit(make_train(config))(jax.random.PRNGKey(0))
     assert float(np.max(m["approx_kl"])) < 0.05, m["approx_kl"]
     assert float(np.max(m["clip_frac"])) < 0.15, m["clip_frac"]

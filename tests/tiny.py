@@ -1,5 +1,6 @@
 """Compiled programs shared by the test modules of a worker: the PPO tests' problem (4 seeds of up
 to 3 agents in one compiled program) and the navigation policies' initialisations."""
+
 import dataclasses
 import functools
 
@@ -13,13 +14,13 @@ from mad_gnn.config import TrainConfig
 from mad_gnn.policy import PolicyConfig, make_policy
 from mad_gnn.run import programs, train_run
 
-
 # The mechanics tests' policy: the MAD-GNN policy class at a smaller size (one attention layer, no
 # hidden message layer, one magnitude-GNN layer, one-layer MLPs of 32). Checkpoints, resumes, sweeps
 # and the pieces of the PPO loss do not depend on the sizes, and its programs compile about a
 # quarter faster (docs/performance.md, "The test suite"). The learning tests train the default policy.
-SMALL_POLICY = PolicyConfig(gnn_attention_layers=1, msg_hidden_layers=0, mag_gnn_features=(16,), actor_mlp=(32,),
-                            critic_mlp=(32,))
+SMALL_POLICY = PolicyConfig(
+    gnn_attention_layers=1, msg_hidden_layers=0, mag_gnn_features=(16,), actor_mlp=(32,), critic_mlp=(32,)
+)
 
 
 def policy_flags(policy: PolicyConfig = SMALL_POLICY) -> list[str]:
@@ -37,10 +38,20 @@ def policy_flags(policy: PolicyConfig = SMALL_POLICY) -> list[str]:
 def tiny(**kw):
     """The mechanics tests' problem: 4 seeds of up to 3 agents, 8 episodes per update, 2 x 2 gradient
     steps, the ``SMALL_POLICY``. The mechanics tests of test_ppo all run the one compiled program
-    ``tiny_programs(TINY).segment(2)`` (2 updates, or fewer: its ``active`` is data), with the team sizes as data (sharding_check
+    ``tiny_programs(TINY).segment(2)`` (2 updates, or fewer: its ``active`` is data), with the team sizes as data
+    (sharding_check
     compiles the same config for 4 devices in a process of its own)."""
-    base = dict(num_agents=2, env=EnvParams(max_agents=3, num_obstacles=1), num_envs=8, num_minibatches=2,
-                update_epochs=2, total_env_steps=8 * 25 * 2, checkpoint_every=2, num_seeds=4, policy=SMALL_POLICY)
+    base = dict(
+        num_agents=2,
+        env=EnvParams(max_agents=3, num_obstacles=1),
+        num_envs=8,
+        num_minibatches=2,
+        update_epochs=2,
+        total_env_steps=8 * 25 * 2,
+        checkpoint_every=2,
+        num_seeds=4,
+        policy=SMALL_POLICY,
+    )
     base.update(kw)
     return TrainConfig(**base)
 
@@ -68,8 +79,9 @@ def tiny_programs(config=TINY, seeds=None):
 
 def train_tiny(config, run_dir, **kw):
     """``train_run`` in the PPO tests' shared program (``tiny_programs``), quietly."""
-    return train_run(config, run_dir, progress=False, compiler_options=_options(config.num_seeds),
-                     **{"log": lambda s: None, **kw})
+    return train_run(
+        config, run_dir, progress=False, compiler_options=_options(config.num_seeds), **{"log": lambda s: None, **kw}
+    )
 
 
 def run_sweep(keys, sizes=SIZES, config=TINY):

@@ -1,4 +1,5 @@
 """A ring of coupled damped oscillators: the network system of docs/bring_your_own_system.md."""
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -10,12 +11,12 @@ from envs.system import GraphObs, NetworkSystem, SystemSpec, check_field
 class RingParams:
     max_agents: int = struct.field(pytree_node=False, default=6)
     episode_length: int = struct.field(pytree_node=False, default=40)
-    stiffness: float = 1.0      # k
-    damping: float = 0.05       # c: a lightly damped plant
-    coupling: float = 0.5       # kappa
-    base_damping: float = 1.0   # d of u_base = -d v
+    stiffness: float = 1.0  # k
+    damping: float = 0.05  # c: a lightly damped plant
+    coupling: float = 0.5  # kappa
+    base_damping: float = 1.0  # d of u_base = -d v
     dt: float = 0.1
-    noise: float = 0.3          # w_t = noise * N(0, 1) * 0.9^t on the velocity
+    noise: float = 0.3  # w_t = noise * N(0, 1) * 0.9^t on the velocity
 
     def __post_init__(self):
         for name in ("stiffness", "coupling", "base_damping", "dt", "noise"):
@@ -34,8 +35,17 @@ class Ring(NetworkSystem):
     name, params_class = "ring", RingParams
 
     def spec(self, p):
-        return SystemSpec(action_dim=1, obs_dim=2, node_dim=2, edge_dim=1, disturbance_dim=2, num_node_types=1,
-                          max_agents=p.max_agents, num_nodes=p.max_agents, episode_length=p.episode_length)
+        return SystemSpec(
+            action_dim=1,
+            obs_dim=2,
+            node_dim=2,
+            edge_dim=1,
+            disturbance_dim=2,
+            num_node_types=1,
+            max_agents=p.max_agents,
+            num_nodes=p.max_agents,
+            episode_length=p.episode_length,
+        )
 
     def _mask(self, s):
         return jnp.arange(s.x.shape[0]) < s.n
@@ -60,10 +70,20 @@ class Ring(NetworkSystem):
 
     def _observe(self, s, p):
         m, adj = self._mask(s), self._ring(s)
-        return GraphObs(agent_obs=s.x, nodes=s.x, node_type=jnp.zeros(m.shape, jnp.int32), node_mask=m, adj=adj,
-                        edges=adj[..., None].astype(s.x.dtype), frame=jnp.zeros_like(s.x),
-                        agent_node=jnp.arange(m.shape[0]), agent_mask=m, disturbance=s.w,
-                        u_base=self.base_controller(s, p), t=s.t)
+        return GraphObs(
+            agent_obs=s.x,
+            nodes=s.x,
+            node_type=jnp.zeros(m.shape, jnp.int32),
+            node_mask=m,
+            adj=adj,
+            edges=adj[..., None].astype(s.x.dtype),
+            frame=jnp.zeros_like(s.x),
+            agent_node=jnp.arange(m.shape[0]),
+            agent_mask=m,
+            disturbance=s.w,
+            u_base=self.base_controller(s, p),
+            t=s.t,
+        )
 
     def reset(self, key, p, num_agents):
         n = self.check_num_agents(num_agents, p)
@@ -74,7 +94,7 @@ class Ring(NetworkSystem):
 
     def step(self, key, s, u, p):
         nxt = self.nominal_model(s, jnp.where(jnp.isfinite(u), u, 0.0), p)
-        kick = p.noise * 0.9 ** nxt.t * jax.random.normal(key, (p.max_agents,)) * self._mask(s)
+        kick = p.noise * 0.9**nxt.t * jax.random.normal(key, (p.max_agents,)) * self._mask(s)
         w = jnp.stack([jnp.zeros_like(kick), kick], -1)
         s = nxt.replace(x=nxt.x + w, w=w)  # the plant is the model here, so w is the injected kick
         reward = -(s.x[:, 0] ** 2 + 0.1 * u[:, 0] ** 2) * self._mask(s)

@@ -1,7 +1,8 @@
 """The benchmarks behind ``make bench-*`` and ``make profile-update``: medians over repeats, compile
 time apart (``timing``), a Markdown table on stdout and JSON in ``experiments/results/``. They compile
-cold: each benchmark's ``main`` turns off the persistent compilation cache that ``experiments`` turns
-on (``compile_cold``), so a compile time they report is what a first run pays."""
+cold: each benchmark's ``main`` turns off JAX's persistent compilation cache (``compile_cold``), which
+an inherited ``JAX_COMPILATION_CACHE_DIR`` would turn on, so a compile time they report is what a first
+run pays. Importing them changes no setting."""
 
 
 def compile_cold() -> None:

@@ -6,6 +6,7 @@ computed (XLA cannot drop them as dead code). Reported: median over repeats. ``-
 picks the network system (``envs.registry``; navigation with 3 obstacles by default); its results
 go to ``bench_env.json`` (navigation) or ``bench_env_<system>.json``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -63,17 +64,34 @@ def main(argv=None):
         for b in args.batch:
             fn = make_rollout(system, params, b, args.steps)
             compile_s, med, runs = time_median(fn, jax.random.PRNGKey(0), n, repeats=args.repeats)
-            rows.append({"N": n, "batch": b, "steps_per_s": b * args.steps / med,
-                         "agent_steps_per_s": b * args.steps * n / med, "median_s": med, "compile_s": compile_s,
-                         "runs_s": runs})
+            rows.append(
+                {
+                    "N": n,
+                    "batch": b,
+                    "steps_per_s": b * args.steps / med,
+                    "agent_steps_per_s": b * args.steps * n / med,
+                    "median_s": med,
+                    "compile_s": compile_s,
+                    "runs_s": runs,
+                }
+            )
             print(f"N={n:3d} batch={b:5d}: {rows[-1]['steps_per_s']:>12,.0f} env-steps/s", flush=True)
     info = machine()
     print(f"\nmachine: {info}")
-    print_table(rows, [("N", "N"), ("batch", "batch"), ("steps_per_s", "env-steps/s"),
-                       ("agent_steps_per_s", "agent-steps/s"), ("compile_s", "compile s")])
+    print_table(
+        rows,
+        [
+            ("N", "N"),
+            ("batch", "batch"),
+            ("steps_per_s", "env-steps/s"),
+            ("agent_steps_per_s", "agent-steps/s"),
+            ("compile_s", "compile s"),
+        ],
+    )
     name = "bench_env" if args.system == "navigation" else f"bench_env_{args.system}"
-    path = write_json(name, {"machine": info, "system": args.system, "steps_per_call": args.steps, "rows": rows},
-                      args.out)
+    path = write_json(
+        name, {"machine": info, "system": args.system, "steps_per_call": args.steps, "rows": rows}, args.out
+    )
     print(f"wrote {path}")
 
 

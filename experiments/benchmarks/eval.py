@@ -8,10 +8,10 @@ does not depend on their values. The ego mode's per-agent graphs cost O(N E^2) m
 step, so it is skipped above ``--ego-max-n``. The JSON is rewritten after every row. Prints a table, writes
 experiments/results/bench_eval.json.
 """
+
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 
 import jax
@@ -35,7 +35,9 @@ def chunk_size(n: int, graph: str, config: TrainConfig, episodes: int) -> int:
 
 
 def bench(config: TrainConfig, n: int, episodes: int, repeats: int):
-    params = make_policy(config.policy, config.network_system.spec(config.env.replace(max_agents=n))).init(jax.random.PRNGKey(0))
+    params = make_policy(config.policy, config.network_system.spec(config.env.replace(max_agents=n))).init(
+        jax.random.PRNGKey(0)
+    )
     rollout = make_rollout(config, n)
     chunk = chunk_size(n, config.policy.graph, config, episodes)
     keys = jax.random.split(jax.random.PRNGKey(1), episodes)
@@ -50,9 +52,17 @@ def bench(config: TrainConfig, n: int, episodes: int, repeats: int):
     compile_s = time.perf_counter() - t0
     _, med, runs = time_median(compiled, params, keys, repeats=repeats)
     returns = jax.device_get(compiled(params, keys))
-    return {"graph": config.policy.graph, "N": n, "episodes": episodes, "chunk": chunk, "run_s": med,
-            "ms_per_episode": med / episodes * 1e3, "compile_s": compile_s, "runs_s": runs,
-            "finite": bool(jnp.isfinite(returns).all())}
+    return {
+        "graph": config.policy.graph,
+        "N": n,
+        "episodes": episodes,
+        "chunk": chunk,
+        "run_s": med,
+        "ms_per_episode": med / episodes * 1e3,
+        "compile_s": compile_s,
+        "runs_s": runs,
+        "finite": bool(jnp.isfinite(returns).all()),
+    }
 
 
 def main(argv=None):
@@ -62,8 +72,12 @@ def main(argv=None):
     ap.add_argument("--graph", nargs="+", default=["scene", "ego"], choices=["scene", "ego"])
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--ego-max-n", type=int, default=20,
-                    help="largest N run in the ego mode (at N=50 one call takes about 7 minutes here)")
+    ap.add_argument(
+        "--ego-max-n",
+        type=int,
+        default=20,
+        help="largest N run in the ego mode (at N=50 one call takes about 7 minutes here)",
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     rows = []
@@ -75,13 +89,25 @@ def main(argv=None):
             config = TrainConfig().replace(**{"policy.graph": graph, "num_agents": n, "env.max_agents": n})
             rows.append(bench(config, n, args.episodes, args.repeats))
             r = rows[-1]
-            print(f"graph={graph} N={n}: {r['run_s']:.2f} s for {args.episodes} episodes "
-                  f"(compile {r['compile_s']:.1f} s)", flush=True)
+            print(
+                f"graph={graph} N={n}: {r['run_s']:.2f} s for {args.episodes} episodes "
+                f"(compile {r['compile_s']:.1f} s)",
+                flush=True,
+            )
             write_json("bench_eval", {"machine": machine(), "rows": rows, "complete": False}, args.out)
     info = machine()
     print(f"\nmachine: {info}")
-    print_table(rows, [("graph", "graph"), ("N", "N"), ("episodes", "episodes"), ("run_s", "s (median)"),
-                       ("ms_per_episode", "ms / episode"), ("compile_s", "compile s")])
+    print_table(
+        rows,
+        [
+            ("graph", "graph"),
+            ("N", "N"),
+            ("episodes", "episodes"),
+            ("run_s", "s (median)"),
+            ("ms_per_episode", "ms / episode"),
+            ("compile_s", "compile s"),
+        ],
+    )
     print(f"wrote {write_json('bench_eval', {'machine': info, 'rows': rows, 'complete': True}, args.out)}")
 
 

@@ -34,6 +34,7 @@ program whose cost was analysed is timed. The matmul ceiling is measured before 
 parts; the better of the two is the ceiling. Writes experiments/results/flops.json
 (``flops_<system>.json`` for another ``--system``; ``--out`` elsewhere).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,7 +53,8 @@ from experiments.benchmarks import compile_cold
 from experiments.benchmarks.timing import time_median
 from experiments.common import machine, print_table, write_json
 from mad_gnn.config import TrainConfig
-from mad_gnn.ppo import _optimizer, make_trainer, masked_mean
+from mad_gnn.loss import masked_mean
+from mad_gnn.ppo import _optimizer, make_trainer
 
 KEYS = ("flops", "bytes accessed", "transcendentals")
 # what a cost analysis may hold (some backends also estimate a time); the keys absent are reported
@@ -61,6 +63,7 @@ EXPECTED = KEYS + ("optimal_seconds",)
 
 # --------------------------------------------------------------------------------------------
 # XLA's cost analysis, with loops counted by their trip counts
+
 
 def xla_cost(stage) -> dict:
     """``stage.cost_analysis()`` (a compiled or a lowered program) as one dict: some JAX versions
@@ -157,7 +160,7 @@ def xla_counts_trip_counts(length: int = 8, size: int = 32) -> bool:
     a = jnp.ones((size, size), jnp.float32)
     loop = lambda x: jax.lax.scan(lambda c, _: (c @ x, None), x, None, length=length)[0]
     flops = xla_cost(jax.jit(loop).lower(a).compile()).get("flops", 0.0)
-    return flops > 1.5 * 2 * size ** 3
+    return flops > 1.5 * 2 * size**3
 
 
 def analyse(fn, *args, cache: dict | None = None, correct: bool = True) -> dict:
@@ -170,12 +173,21 @@ def analyse(fn, *args, cache: dict | None = None, correct: bool = True) -> dict:
     raw = xla_cost(compiled)
     t0 = time.perf_counter()
     notes: set = set()
-    corr = (loop_correction(_dced(fn, *args)[1], notes, {} if cache is None else cache) if correct
-            else {k: 0.0 for k in KEYS})
+    corr = (
+        loop_correction(_dced(fn, *args)[1], notes, {} if cache is None else cache)
+        if correct
+        else {k: 0.0 for k in KEYS}
+    )
     cost = {k: (raw[k] + corr[k]) if k in raw else None for k in KEYS}
-    return {"compiled": compiled, "raw": {k: raw.get(k) for k in KEYS}, "cost": cost,
-            "missing": [k for k in EXPECTED if k not in raw], "notes": sorted(notes),
-            "compile_s": compile_s, "loop_analysis_s": time.perf_counter() - t0}
+    return {
+        "compiled": compiled,
+        "raw": {k: raw.get(k) for k in KEYS},
+        "cost": cost,
+        "missing": [k for k in EXPECTED if k not in raw],
+        "notes": sorted(notes),
+        "compile_s": compile_s,
+        "loop_analysis_s": time.perf_counter() - t0,
+    }
 
 
 def check_unrolled(fn, *args) -> dict:
@@ -192,6 +204,7 @@ def check_unrolled(fn, *args) -> dict:
 
 # --------------------------------------------------------------------------------------------
 # the parts
+
 
 def build_parts(config: TrainConfig, seeds: int = 1):
     """``(parts, sizes)``: each part is ``(name, fn, args, count per update)``; with ``seeds`` > 1
@@ -210,7 +223,8 @@ def build_parts(config: TrainConfig, seeds: int = 1):
         params = {**actor, "critic": critic}
         mask = traj.obs.agent_mask
         logp, entropy = jax.vmap(evaluate, in_axes=(None, 1, 1, None), out_axes=1)(
-            params, traj.obs, traj.record, resets)
+            params, traj.obs, traj.record, resets
+        )
         ratio = jnp.exp(logp - traj.record.log_prob)
         pg = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - config.clip_eps, 1 + config.clip_eps) * adv)
         return masked_mean(pg, mask) - config.ent_coef * masked_mean(entropy, mask)
@@ -258,8 +272,7 @@ def build_parts(config: TrainConfig, seeds: int = 1):
         return runner, traj, batch, value_norm, k_time
 
     keys = jax.random.split(jax.random.PRNGKey(config.seed), seeds)
-    runner, traj, batch, value_norm, k_time = (jax.jit(jax.vmap(setup))(keys) if seeds > 1
-                                               else jax.jit(setup)(keys[0]))
+    runner, traj, batch, value_norm, k_time = jax.jit(jax.vmap(setup))(keys) if seeds > 1 else jax.jit(setup)(keys[0])
     wrap = jax.vmap if seeds > 1 else (lambda f: f)
     p, o, vn, n = runner.params, runner.opt_state, runner.value_norm, runner.num_agents
     parts = [
@@ -272,14 +285,21 @@ def build_parts(config: TrainConfig, seeds: int = 1):
         ("advantages", wrap(trainer.advantages), (p, traj, vn), 1),
         ("update", wrap(lambda r: trainer.update(r)), (runner,), 1),
     ]
-    sizes = {"num_envs": B, "episode_length": T, "minibatch_envs": MB, "grad_steps_per_update": steps_per_grad,
-             "steps_per_update": config.steps_per_update, "seeds": seeds,
-             "env_steps_per_update": config.steps_per_update * seeds}
+    sizes = {
+        "num_envs": B,
+        "episode_length": T,
+        "minibatch_envs": MB,
+        "grad_steps_per_update": steps_per_grad,
+        "steps_per_update": config.steps_per_update,
+        "seeds": seeds,
+        "env_steps_per_update": config.steps_per_update * seeds,
+    }
     return parts, sizes
 
 
 # --------------------------------------------------------------------------------------------
 # the ceiling
+
 
 def matmul_ceiling(size: int, repeats: int) -> dict:
     """A jitted float32 ``size x size @ size x size``: its FLOPs (XLA's and 2 n^3), median time, rate."""
@@ -289,11 +309,18 @@ def matmul_ceiling(size: int, repeats: int) -> dict:
     compiled = jax.jit(jnp.matmul).lower(a, b).compile()
     flops = xla_cost(compiled).get("flops")
     _, med, runs = time_median(compiled, a, b, repeats=repeats)
-    return {"size": size, "flops_xla": flops, "flops_2n3": 2.0 * size ** 3, "s": med, "runs_s": runs,
-            "gflops_per_s": 2.0 * size ** 3 / med / 1e9}
+    return {
+        "size": size,
+        "flops_xla": flops,
+        "flops_2n3": 2.0 * size**3,
+        "s": med,
+        "runs_s": runs,
+        "gflops_per_s": 2.0 * size**3 / med / 1e9,
+    }
 
 
 # --------------------------------------------------------------------------------------------
+
 
 def _scaled(v, factor):
     return None if v is None else v * factor
@@ -314,14 +341,25 @@ def measure(config: TrainConfig, seeds: int, repeats: int, matmul_size: int, unr
         a = analyse(fn, *args, cache=cache, correct=correct)
         _, med, runs = time_median(a["compiled"], *args, repeats=repeats)
         flops, nbytes, trans = (a["cost"][k] for k in KEYS)
-        row = {"part": name, "count": count, "ms": med * 1e3, "runs_ms": [r * 1e3 for r in runs],
-               "compile_s": a["compile_s"], "loop_analysis_s": a["loop_analysis_s"],
-               "flops_raw": a["raw"]["flops"], "bytes_raw": a["raw"]["bytes accessed"],
-               "flops": flops, "bytes": nbytes, "transcendentals": trans,
-               "flops_per_update": _scaled(flops, count), "bytes_per_update": _scaled(nbytes, count),
-               "flops_per_env_step": _scaled(flops, count / steps), "bytes_per_env_step": _scaled(nbytes, count / steps),
-               "gflops_per_s": None if flops is None else flops / med / 1e9,
-               "bytes_per_s": None if nbytes is None else nbytes / med}
+        row = {
+            "part": name,
+            "count": count,
+            "ms": med * 1e3,
+            "runs_ms": [r * 1e3 for r in runs],
+            "compile_s": a["compile_s"],
+            "loop_analysis_s": a["loop_analysis_s"],
+            "flops_raw": a["raw"]["flops"],
+            "bytes_raw": a["raw"]["bytes accessed"],
+            "flops": flops,
+            "bytes": nbytes,
+            "transcendentals": trans,
+            "flops_per_update": _scaled(flops, count),
+            "bytes_per_update": _scaled(nbytes, count),
+            "flops_per_env_step": _scaled(flops, count / steps),
+            "bytes_per_env_step": _scaled(nbytes, count / steps),
+            "gflops_per_s": None if flops is None else flops / med / 1e9,
+            "bytes_per_s": None if nbytes is None else nbytes / med,
+        }
         if unrolled or name != "update":
             row.update(check_unrolled(fn, *args))
         if a["missing"]:
@@ -329,8 +367,10 @@ def measure(config: TrainConfig, seeds: int, repeats: int, matmul_size: int, unr
         if a["notes"]:
             notes[name] = a["notes"]
         rows.append(row)
-        log(f"{name}: {med * 1e3:.1f} ms, {flops / 1e9 if flops is not None else float('nan'):.3f} GFLOP "
-            f"(XLA raw {(a['raw']['flops'] or 0) / 1e9:.3f}), compile {a['compile_s']:.1f} s")
+        log(
+            f"{name}: {med * 1e3:.1f} ms, {flops / 1e9 if flops is not None else float('nan'):.3f} GFLOP "
+            f"(XLA raw {(a['raw']['flops'] or 0) / 1e9:.3f}), compile {a['compile_s']:.1f} s"
+        )
     after = matmul_ceiling(matmul_size, repeats)
     log(f"matmul {matmul_size}^2 float32 (after): {after['gflops_per_s']:.1f} GFLOP/s")
     ceiling = max(before["gflops_per_s"], after["gflops_per_s"])
@@ -342,9 +382,15 @@ def measure(config: TrainConfig, seeds: int, repeats: int, matmul_size: int, unr
     parts_sum = None
     if all(r["flops"] is not None for r, _ in pieces):
         parts_sum = {k: sum(r[k] * c for r, c in pieces) for k in ("flops", "ms")}
-    return {"rows": rows, "sizes": sizes, "loops_corrected": correct,
-            "matmul": {"before": before, "after": after, "ceiling_gflops_per_s": ceiling},
-            "not_reported": missing, "loop_notes": notes, "update_vs_parts": parts_sum}
+    return {
+        "rows": rows,
+        "sizes": sizes,
+        "loops_corrected": correct,
+        "matmul": {"before": before, "after": after, "ceiling_gflops_per_s": ceiling},
+        "not_reported": missing,
+        "loop_notes": notes,
+        "update_vs_parts": parts_sum,
+    }
 
 
 def _fmt(v, scale=1.0):
@@ -354,23 +400,53 @@ def _fmt(v, scale=1.0):
 def table(result: dict) -> list[dict]:
     out = []
     for r in result["rows"]:
-        out.append({"part": r["part"], "count": r["count"], "gflop_raw": _fmt(r["flops_raw"], 1e-9),
-                    "gflop": _fmt(r["flops"], 1e-9), "gflop_update": _fmt(r["flops_per_update"], 1e-9),
-                    "kflop_step": _fmt(r["flops_per_env_step"], 1e-3), "mb": _fmt(r["bytes"], 1e-6),
-                    "kb_step": _fmt(r["bytes_per_env_step"], 1e-3), "ms": r["ms"],
-                    "gflops": _fmt(r["gflops_per_s"]), "frac": _fmt(r["fraction_of_matmul"], 100.0)})
+        out.append(
+            {
+                "part": r["part"],
+                "count": r["count"],
+                "gflop_raw": _fmt(r["flops_raw"], 1e-9),
+                "gflop": _fmt(r["flops"], 1e-9),
+                "gflop_update": _fmt(r["flops_per_update"], 1e-9),
+                "kflop_step": _fmt(r["flops_per_env_step"], 1e-3),
+                "mb": _fmt(r["bytes"], 1e-6),
+                "kb_step": _fmt(r["bytes_per_env_step"], 1e-3),
+                "ms": r["ms"],
+                "gflops": _fmt(r["gflops_per_s"]),
+                "frac": _fmt(r["fraction_of_matmul"], 100.0),
+            }
+        )
     m = result["matmul"]
-    out.append({"part": f"matmul {m['after']['size']}^2 (ceiling)", "count": "-",
-                "gflop_raw": _fmt(m["after"]["flops_xla"], 1e-9), "gflop": m["after"]["flops_2n3"] * 1e-9,
-                "gflop_update": "-", "kflop_step": "-", "mb": "-", "kb_step": "-",
-                "ms": min(m["before"]["s"], m["after"]["s"]) * 1e3, "gflops": m["ceiling_gflops_per_s"],
-                "frac": 100.0})
+    out.append(
+        {
+            "part": f"matmul {m['after']['size']}^2 (ceiling)",
+            "count": "-",
+            "gflop_raw": _fmt(m["after"]["flops_xla"], 1e-9),
+            "gflop": m["after"]["flops_2n3"] * 1e-9,
+            "gflop_update": "-",
+            "kflop_step": "-",
+            "mb": "-",
+            "kb_step": "-",
+            "ms": min(m["before"]["s"], m["after"]["s"]) * 1e3,
+            "gflops": m["ceiling_gflops_per_s"],
+            "frac": 100.0,
+        }
+    )
     return out
 
 
-COLUMNS = [("part", "part"), ("count", "per update"), ("gflop_raw", "GFLOP (XLA raw)"), ("gflop", "GFLOP"),
-           ("gflop_update", "GFLOP / update"), ("kflop_step", "kFLOP / env step"), ("mb", "MB accessed"),
-           ("kb_step", "kB / env step"), ("ms", "ms"), ("gflops", "GFLOP/s"), ("frac", "% of matmul")]
+COLUMNS = [
+    ("part", "part"),
+    ("count", "per update"),
+    ("gflop_raw", "GFLOP (XLA raw)"),
+    ("gflop", "GFLOP"),
+    ("gflop_update", "GFLOP / update"),
+    ("kflop_step", "kFLOP / env step"),
+    ("mb", "MB accessed"),
+    ("kb_step", "kB / env step"),
+    ("ms", "ms"),
+    ("gflops", "GFLOP/s"),
+    ("frac", "% of matmul"),
+]
 
 
 def main(argv=None):
@@ -382,8 +458,11 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--quick", action="store_true", help="2 repeats")
     ap.add_argument("--matmul-size", type=int, default=2048)
-    ap.add_argument("--check-unrolled", action="store_true",
-                    help="check the loop correction on the update too (its unrolled HLO is large)")
+    ap.add_argument(
+        "--check-unrolled",
+        action="store_true",
+        help="check the loop correction on the update too (its unrolled HLO is large)",
+    )
     ap.add_argument("--out", default=None, help="JSON path (default experiments/results/flops[_<system>].json)")
     args = ap.parse_args(argv)
     repeats = 2 if args.quick else args.repeats
@@ -391,15 +470,19 @@ def main(argv=None):
     config = TrainConfig().replace(**over)
     result = measure(config, args.seeds, repeats, args.matmul_size, args.check_unrolled)
     s = result["sizes"]
-    print(f"\n{args.system}, N={args.n}, seeds={args.seeds}: {s['env_steps_per_update']:,} env steps and "
-          f"{s['grad_steps_per_update']} grad steps (minibatches of {s['minibatch_envs']} episodes) per update; "
-          f"median of {repeats}")
+    print(
+        f"\n{args.system}, N={args.n}, seeds={args.seeds}: {s['env_steps_per_update']:,} env steps and "
+        f"{s['grad_steps_per_update']} grad steps (minibatches of {s['minibatch_envs']} episodes) per update; "
+        f"median of {repeats}"
+    )
     print_table(table(result), COLUMNS)
     ups = result["update_vs_parts"]
     upd = next(r for r in result["rows"] if r["part"] == "update")
     if ups and upd["flops"] is not None:
-        print(f"\nupdate: {upd['flops'] / 1e9:.2f} GFLOP, {upd['ms']:.0f} ms; rollout + advantages + "
-              f"{s['grad_steps_per_update']} x grad step: {ups['flops'] / 1e9:.2f} GFLOP, {ups['ms']:.0f} ms")
+        print(
+            f"\nupdate: {upd['flops'] / 1e9:.2f} GFLOP, {upd['ms']:.0f} ms; rollout + advantages + "
+            f"{s['grad_steps_per_update']} x grad step: {ups['flops'] / 1e9:.2f} GFLOP, {ups['ms']:.0f} ms"
+        )
     absent = {}
     for name, keys in result["not_reported"].items():
         absent.setdefault(tuple(keys), []).append(name)
@@ -411,14 +494,30 @@ def main(argv=None):
     for r in result["rows"]:
         if r.get("flops_lowered_unrolled"):
             c, u = r["flops_lowered_corrected"], r["flops_lowered_unrolled"]
-            print(f"loop check, {r['part']} (HLO before optimisation): loops corrected {c / 1e9:.6f} GFLOP, "
-                  f"scans unrolled {u / 1e9:.6f} ({c / u - 1:+.1e})")
-    out = {"machine": machine(), "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
-           "config": {**over, "seeds": args.seeds, "repeats": repeats, "matmul_size": args.matmul_size,
-                      **{k: getattr(config, k) for k in ("num_envs", "update_epochs", "num_minibatches")},
-                      "episode_length": config.env.episode_length, "graph": config.policy.graph},
-           "sizes": s, "loops_corrected": result["loops_corrected"], "rows": result["rows"], "matmul": result["matmul"],
-           "update_vs_parts": ups, "not_reported": result["not_reported"], "loop_notes": result["loop_notes"]}
+            print(
+                f"loop check, {r['part']} (HLO before optimisation): loops corrected {c / 1e9:.6f} GFLOP, "
+                f"scans unrolled {u / 1e9:.6f} ({c / u - 1:+.1e})"
+            )
+    out = {
+        "machine": machine(),
+        "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+        "config": {
+            **over,
+            "seeds": args.seeds,
+            "repeats": repeats,
+            "matmul_size": args.matmul_size,
+            **{k: getattr(config, k) for k in ("num_envs", "update_epochs", "num_minibatches")},
+            "episode_length": config.env.episode_length,
+            "graph": config.policy.graph,
+        },
+        "sizes": s,
+        "loops_corrected": result["loops_corrected"],
+        "rows": result["rows"],
+        "matmul": result["matmul"],
+        "update_vs_parts": ups,
+        "not_reported": result["not_reported"],
+        "loop_notes": result["loop_notes"],
+    }
     name = "flops" if args.system == "navigation" else f"flops_{args.system}"
     print(f"wrote {write_json(name, out, args.out)}")
 

@@ -4,6 +4,7 @@ One jitted ``grad`` of ``sum(GNN(obs)^2)`` over ``--envs`` environments at N=5 (
 per environment; ego: one per agent), timed by median; FLOPs from XLA's cost analysis of the
 compiled program. Prints a table, writes experiments/results/bench_gnn.json.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -40,8 +41,17 @@ def bench(graph: str, envs: int, n: int, repeats: int) -> dict:
     flops = float(cost.get("flops", float("nan")))
     _, med, runs = time_median(compiled, params, obs, repeats=repeats)
     graphs = envs * (n if graph == "ego" else 1)
-    return {"graph": graph, "N": n, "envs": envs, "graphs": graphs, "ms": med * 1e3, "gflop": flops / 1e9,
-            "gflop_per_s": flops / med / 1e9, "ms_per_env": med * 1e3 / envs, "runs_s": runs}
+    return {
+        "graph": graph,
+        "N": n,
+        "envs": envs,
+        "graphs": graphs,
+        "ms": med * 1e3,
+        "gflop": flops / 1e9,
+        "gflop_per_s": flops / med / 1e9,
+        "ms_per_env": med * 1e3 / envs,
+        "runs_s": runs,
+    }
 
 
 def main(argv=None):
@@ -53,8 +63,18 @@ def main(argv=None):
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     rows = [bench(g, args.envs, args.n, args.repeats) for g in ("scene", "ego")]
-    print_table(rows, [("graph", "graph"), ("envs", "envs"), ("graphs", "graphs"), ("ms", "fwd+bwd ms"),
-                       ("ms_per_env", "ms / env"), ("gflop", "GFLOP"), ("gflop_per_s", "GFLOP/s")])
+    print_table(
+        rows,
+        [
+            ("graph", "graph"),
+            ("envs", "envs"),
+            ("graphs", "graphs"),
+            ("ms", "fwd+bwd ms"),
+            ("ms_per_env", "ms / env"),
+            ("gflop", "GFLOP"),
+            ("gflop_per_s", "GFLOP/s"),
+        ],
+    )
     print(f"wrote {write_json('bench_gnn', {'machine': machine(), 'rows': rows}, args.out)}")
 
 

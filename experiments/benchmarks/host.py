@@ -11,6 +11,7 @@
 
 Medians over ``--repeats``. Writes ``experiments/results/bench_host.json``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,14 +53,20 @@ def main(argv=None):
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
 
-    imports = seconds(lambda _: subprocess.run([sys.executable, "-c", "import mad_gnn.cli.train"], cwd=ROOT,
-                                               check=True), args.repeats)
+    imports = seconds(
+        lambda _: subprocess.run([sys.executable, "-c", "import mad_gnn.cli.train"], cwd=ROOT, check=True), args.repeats
+    )
     trainer = make_trainer(TrainConfig(num_agents=args.n))
-    state = jax.block_until_ready(jax.jit(jax.vmap(trainer.init))(
-        jax.random.split(jax.random.PRNGKey(0), args.seeds), jnp.full((args.seeds,), args.n, jnp.int32)))
+    state = jax.block_until_ready(
+        jax.jit(jax.vmap(trainer.init))(
+            jax.random.split(jax.random.PRNGKey(0), args.seeds), jnp.full((args.seeds,), args.n, jnp.int32)
+        )
+    )
     curves = curve_metrics(TrainConfig(num_agents=args.n))
-    rows = [{"update": u, "seed": 0, "env_steps": 3200 * u, "wall_time": 2.0 * u,
-             **{k: float(np.sin(u)) for k in curves}} for u in range(1, 81)]
+    rows = [
+        {"update": u, "seed": 0, "env_steps": 3200 * u, "wall_time": 2.0 * u, **{k: float(np.sin(u)) for k in curves}}
+        for u in range(1, 81)
+    ]
     with tempfile.TemporaryDirectory(prefix="mad_gnn_host_") as tmp:
         tmp = pathlib.Path(tmp)
         with ckpt.Saver(tmp / "fg", keep=1, background=False) as fg:
@@ -74,16 +81,28 @@ def main(argv=None):
         plot_learning_curve(rows, tmp / "warm.png", metrics=curves)  # pyplot's import, once per process
         plots = seconds(lambda _: plot_learning_curve(rows, tmp / "lc.png", title="x", metrics=curves), args.repeats)
     state_mb = sum(x.nbytes for x in jax.tree.leaves(state)) / 1e6
-    table = [{"what": "import mad_gnn.cli.train (fresh process)", "s": float(np.median(imports))},
-             {"what": f"checkpoint of {state_mb:.2f} MB, foreground (the whole write)", "s": float(np.median(foreground))},
-             {"what": "checkpoint, background (what the loop waits for)", "s": float(np.median(background))},
-             {"what": "learning_curve.png redraw, 80 updates", "s": float(np.median(plots))}]
+    table = [
+        {"what": "import mad_gnn.cli.train (fresh process)", "s": float(np.median(imports))},
+        {"what": f"checkpoint of {state_mb:.2f} MB, foreground (the whole write)", "s": float(np.median(foreground))},
+        {"what": "checkpoint, background (what the loop waits for)", "s": float(np.median(background))},
+        {"what": "learning_curve.png redraw, 80 updates", "s": float(np.median(plots))},
+    ]
     print(f"machine: {machine()}")
     print_table(table, [("what", "host work"), ("s", "s (median)")])
-    path = write_json("bench_host", {"machine": machine(), "date": time.strftime("%Y-%m-%d"), "n": args.n, "seeds": args.seeds, "state_mb": state_mb,
-                                     "repeats": args.repeats, "rows": table,
-                                     "raw": {"import": imports, "foreground": foreground, "background": background,
-                                             "plot": plots}}, args.out)
+    path = write_json(
+        "bench_host",
+        {
+            "machine": machine(),
+            "date": time.strftime("%Y-%m-%d"),
+            "n": args.n,
+            "seeds": args.seeds,
+            "state_mb": state_mb,
+            "repeats": args.repeats,
+            "rows": table,
+            "raw": {"import": imports, "foreground": foreground, "background": background, "plot": plots},
+        },
+        args.out,
+    )
     print(f"wrote {path}")
 
 

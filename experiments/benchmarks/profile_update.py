@@ -13,6 +13,7 @@ Parts, at the default config (or with any config flag of ``make train``, e.g. ``
 The update is ``rollout + values + update_epochs * num_minibatches * grad step`` (plus GAE and
 bookkeeping); the table shows each part's share. Writes experiments/results/profile_update.json.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -42,6 +43,7 @@ def profile(config: TrainConfig, repeats: int):
     obs, rec = mb.obs, mb.record
     T = obs.t.shape[0]
     resets = jnp.zeros((T,), bool).at[0].set(True)
+
     # the pieces of evaluate_sequence, over (T, MB): vmap over MB of (vmap over T | scan over T)
     def encode(p, o):
         return jax.vmap(jax.vmap(lambda x: policy.encode(p, x)))(o)
@@ -114,13 +116,20 @@ def main(argv=None):
     args = ap.parse_args(argv)
     out = {"machine": machine(), "N": args.n, "modes": {}}
     for graph in args.graph:
-        over = {"num_agents": args.n, "env.max_agents": args.n, "policy.graph": graph,
-                **config_overrides(args)}
+        over = {"num_agents": args.n, "env.max_agents": args.n, "policy.graph": graph, **config_overrides(args)}
         config = TrainConfig().replace(**over)
         rows, update_ms = profile(config, args.repeats)
         print(f"\ngraph={graph}, N={args.n}: sum of the parts {update_ms / 1e3:.2f} s per update")
-        print_table(rows, [("part", "part"), ("ms", "ms each"), ("count", "per update"), ("ms_per_update", "ms / update"),
-                           ("share", "share")])
+        print_table(
+            rows,
+            [
+                ("part", "part"),
+                ("ms", "ms each"),
+                ("count", "per update"),
+                ("ms_per_update", "ms / update"),
+                ("share", "share"),
+            ],
+        )
         out["modes"][graph] = {"rows": rows, "update_ms": update_ms, "overrides": over}
     print(f"wrote {write_json('profile_update', out, args.out)}")
 

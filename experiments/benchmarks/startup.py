@@ -11,6 +11,7 @@ built, traced, compiled or loaded, and one update run) and the whole process's w
 and JAX imports included), medians over repeats, and their cold/warm ratio.
 Writes ``experiments/results/bench_startup.json``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,8 +31,12 @@ from experiments.common import machine, print_table, write_json
 def one_run(runs: pathlib.Path, name: str, cache: pathlib.Path, argv: list[str]) -> dict:
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache), "MAD_GNN_CACHE": "1"}
     t0 = time.perf_counter()
-    res = subprocess.run([sys.executable, "-m", "mad_gnn", "train", *argv, "--runs-dir", str(runs), "--name", name],
-                         env=env, capture_output=True, text=True)
+    res = subprocess.run(
+        [sys.executable, "-m", "mad_gnn", "train", *argv, "--runs-dir", str(runs), "--name", name],
+        env=env,
+        capture_output=True,
+        text=True,
+    )
     wall = time.perf_counter() - t0
     if res.returncode != 0:
         raise RuntimeError(f"mad-gnn train failed ({res.returncode}):\n{res.stderr[-3000:]}")
@@ -50,8 +55,19 @@ def main(argv=None) -> int:
     from mad_gnn.config import TrainConfig
 
     steps = TrainConfig(system=args.system).steps_per_update  # one update of the default configuration
-    train = ["--system", args.system, "--n", str(args.n), "--seeds", str(args.seeds), "--total-env-steps", str(steps),
-             "--checkpoint-every", "1", "--no-progress"]
+    train = [
+        "--system",
+        args.system,
+        "--n",
+        str(args.n),
+        "--seeds",
+        str(args.seeds),
+        "--total-env-steps",
+        str(steps),
+        "--checkpoint-every",
+        "1",
+        "--no-progress",
+    ]
     runs = {"cold": [], "warm": []}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.repeats):
@@ -59,15 +75,28 @@ def main(argv=None) -> int:
             for kind in ("cold", "warm"):
                 runs[kind].append(one_run(pathlib.Path(tmp) / "runs", f"{kind}{r}", cache, train))
                 print(f"repeat {r}, {kind} cache: {runs[kind][-1]}", flush=True)
-    med = {k: {m: float(np.median([x[m] for x in v])) for m in ("first_update_s", "process_s")} for k, v in runs.items()}
+    med = {
+        k: {m: float(np.median([x[m] for x in v])) for m in ("first_update_s", "process_s")} for k, v in runs.items()
+    }
     rows = [{"cache": k, **med[k]} for k in ("cold", "warm")]
-    rows.append({"cache": "cold / warm", **{m: med["cold"][m] / med["warm"][m] for m in ("first_update_s", "process_s")}})
-    print_table(rows, [("cache", "cache"), ("first_update_s", "s to update 1 (run's wall_time)"),
-                       ("process_s", "s, whole process")])
-    path = write_json("bench_startup", {"machine": machine(), "date": time.strftime("%Y-%m-%d"),
-                                        "config": {"system": args.system, "n": args.n, "seeds": args.seeds,
-                                                   "env_steps": steps},
-                                        "median": med, "runs": runs}, args.out)
+    rows.append(
+        {"cache": "cold / warm", **{m: med["cold"][m] / med["warm"][m] for m in ("first_update_s", "process_s")}}
+    )
+    print_table(
+        rows,
+        [("cache", "cache"), ("first_update_s", "s to update 1 (run's wall_time)"), ("process_s", "s, whole process")],
+    )
+    path = write_json(
+        "bench_startup",
+        {
+            "machine": machine(),
+            "date": time.strftime("%Y-%m-%d"),
+            "config": {"system": args.system, "n": args.n, "seeds": args.seeds, "env_steps": steps},
+            "median": med,
+            "runs": runs,
+        },
+        args.out,
+    )
     print(f"wrote {path}")
     return 0
 

@@ -15,6 +15,7 @@ imports). The trainer logs once per segment of ``--segment`` updates, so an upda
 placed by the segment's own time per update (the first segment's compile counted whole).
 Writes experiments/results/time_to_return.json.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -57,9 +58,30 @@ def first_reach(rows: list[dict], target: float):
 
 def run_one(label: str, flags: list[str], args, tmp: pathlib.Path) -> dict:
     runs = tmp / f"{label}_{time.monotonic_ns()}"
-    cmd = [sys.executable, "-m", "mad_gnn", "train", "--n", str(args.n), "--seeds", "1", "--runs-dir", str(runs),
-           "--name", "run", "--no-progress", "--total-env-steps", str(args.max_env_steps),
-           "--checkpoint-every", str(args.segment), "--keep-checkpoints", "1", "--system", args.system, *flags]
+    cmd = [
+        sys.executable,
+        "-m",
+        "mad_gnn",
+        "train",
+        "--n",
+        str(args.n),
+        "--seeds",
+        "1",
+        "--runs-dir",
+        str(runs),
+        "--name",
+        "run",
+        "--no-progress",
+        "--total-env-steps",
+        str(args.max_env_steps),
+        "--checkpoint-every",
+        str(args.segment),
+        "--keep-checkpoints",
+        "1",
+        "--system",
+        args.system,
+        *flags,
+    ]
     # a cold start: MAD_GNN_CACHE=0 turns the persistent compilation cache off (mad_gnn.xla)
     env = {**os.environ, "MAD_GNN_CACHE": "0", "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu")}
     t0 = time.perf_counter()
@@ -84,19 +106,28 @@ def run_one(label: str, flags: list[str], args, tmp: pathlib.Path) -> dict:
     _, err = proc.communicate()
     if not reached and proc.returncode not in (0, -15):
         raise SystemExit(f"{label}: mad-gnn train failed ({proc.returncode}):\n{err[-3000:]}")
-    out = {"label": label, "flags": " ".join(flags), "reached": bool(reached), "startup_s": startup,
-           "updates_run": max((r["update"] for r in rows), default=0)}
+    out = {
+        "label": label,
+        "flags": " ".join(flags),
+        "reached": bool(reached),
+        "startup_s": startup,
+        "updates_run": max((r["update"] for r in rows), default=0),
+    }
     if reached:
         r, t = reached
-        out.update(update=r["update"], env_steps=r["env_steps"], trainer_s=t,
-                   minutes=(t + (startup or 0.0)) / 60)
+        out.update(update=r["update"], env_steps=r["env_steps"], trainer_s=t, minutes=(t + (startup or 0.0)) / 60)
     return out
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--config", action="append", type=lambda t: labelled_flags(t, "--config"), dest="configs",
-                    help="LABEL='--update-epochs 2 ...' (repeatable; default: the defaults alone, as 'default=')")
+    ap.add_argument(
+        "--config",
+        action="append",
+        type=lambda t: labelled_flags(t, "--config"),
+        dest="configs",
+        help="LABEL='--update-epochs 2 ...' (repeatable; default: the defaults alone, as 'default=')",
+    )
     ap.add_argument("--target", type=float, default=220.0, help="mean team return of one update")
     ap.add_argument("--n", type=int, default=5)
     ap.add_argument("--system", default="navigation")
@@ -114,21 +145,54 @@ def main(argv=None):
             for label, flags in configs:
                 rows.append({**run_one(label, flags, args, pathlib.Path(tmp)), "round": r + 1})
                 x = rows[-1]
-                print(f"{label} round {r + 1}: " + (f"{args.target:+.0f} at update {x['update']} "
-                      f"({x['env_steps']:,} env steps) after {x['minutes']:.2f} min" if x["reached"]
-                      else f"not reached in {x['updates_run']} updates"), flush=True)
-                write_json("time_to_return", {"machine": machine(), "target": args.target, "n": args.n,
-                                              "system": args.system, "rows": rows, "complete": False}, args.out)
+                print(
+                    f"{label} round {r + 1}: "
+                    + (
+                        f"{args.target:+.0f} at update {x['update']} "
+                        f"({x['env_steps']:,} env steps) after {x['minutes']:.2f} min"
+                        if x["reached"]
+                        else f"not reached in {x['updates_run']} updates"
+                    ),
+                    flush=True,
+                )
+                write_json(
+                    "time_to_return",
+                    {
+                        "machine": machine(),
+                        "target": args.target,
+                        "n": args.n,
+                        "system": args.system,
+                        "rows": rows,
+                        "complete": False,
+                    },
+                    args.out,
+                )
     summary = []
     for label, flags in configs:
         mine = [x for x in rows if x["label"] == label and x["reached"]]
-        summary.append({"label": label, "flags": " ".join(flags) or "(defaults)", "reached": f"{len(mine)}/{args.rounds}",
-                        "minutes": float(np.median([x["minutes"] for x in mine])) if mine else float("nan"),
-                        "env_steps": float(np.median([x["env_steps"] for x in mine])) if mine else float("nan")})
+        summary.append(
+            {
+                "label": label,
+                "flags": " ".join(flags) or "(defaults)",
+                "reached": f"{len(mine)}/{args.rounds}",
+                "minutes": float(np.median([x["minutes"] for x in mine])) if mine else float("nan"),
+                "env_steps": float(np.median([x["env_steps"] for x in mine])) if mine else float("nan"),
+            }
+        )
     print(f"\nmachine: {machine()}")
-    print_table(summary, [("label", "config"), ("flags", "flags"), ("reached", "reached"),
-                          ("env_steps", f"env steps to {args.target:+.0f}"), ("minutes", "minutes (compile included)")])
-    print(f"wrote {write_json('time_to_return', {'machine': machine(), 'target': args.target, 'n': args.n, 'system': args.system, 'rows': rows, 'summary': summary, 'complete': True}, args.out)}")
+    print_table(
+        summary,
+        [
+            ("label", "config"),
+            ("flags", "flags"),
+            ("reached", "reached"),
+            ("env_steps", f"env steps to {args.target:+.0f}"),
+            ("minutes", "minutes (compile included)"),
+        ],
+    )
+    print(
+        f"wrote {write_json('time_to_return', {'machine': machine(), 'target': args.target, 'n': args.n, 'system': args.system, 'rows': rows, 'summary': summary, 'complete': True}, args.out)}"  # noqa: E501
+    )
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
 """Timing by median, with the compile timed apart."""
+
 from __future__ import annotations
 
 import time

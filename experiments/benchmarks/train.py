@@ -8,6 +8,7 @@ in the same invocation, so their ratio is measured on the same machine at the sa
 ``--system`` picks the network system (default navigation). Prints a table, writes
 experiments/results/bench_train.json (``bench_train_<system>.json`` for another system).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -45,16 +46,24 @@ def main(argv=None):
     rows = []
     for n in args.n:
         for graph in args.graph:
-            over = {"system": args.system, "num_agents": n, "env.max_agents": n, "variant": args.variant,
-                    "policy.graph": graph}
+            over = {
+                "system": args.system,
+                "num_agents": n,
+                "env.max_agents": n,
+                "variant": args.variant,
+                "policy.graph": graph,
+            }
             for k in ("num_envs", "update_epochs", "num_minibatches"):
                 if getattr(args, k) is not None:
                     over[k] = getattr(args, k)
             config = TrainConfig().replace(**over)
             for s in args.seeds:
                 if graph == "ego" and (n > args.ego_max_n or s > args.ego_max_seeds):
-                    print(f"graph=ego N={n} seeds={s}: skipped (--ego-max-n {args.ego_max_n}, "
-                          f"--ego-max-seeds {args.ego_max_seeds})", flush=True)
+                    print(
+                        f"graph=ego N={n} seeds={s}: skipped (--ego-max-n {args.ego_max_n}, "
+                        f"--ego-max-seeds {args.ego_max_seeds})",
+                        flush=True,
+                    )
                     continue
                 # the program `make train` runs (mad_gnn.run.programs: one seed runs unbatched)
                 _, init, segment = programs(config)
@@ -62,20 +71,44 @@ def main(argv=None):
                 rids = jnp.arange(s)
                 t0 = time.perf_counter()
                 active = np.int32(args.updates)  # all of them, as `make train` runs every full segment
-                compiled = segment(args.updates).lower(state, rids, active).compile()  # compile time apart from run time
+                compiled = (
+                    segment(args.updates).lower(state, rids, active).compile()
+                )  # compile time apart from run time
                 compile_s = time.perf_counter() - t0
-                _, med, runs = time_median(lambda st: compiled(st, rids, active)[1]["episode_return"], state,
-                                           repeats=args.repeats)
+                _, med, runs = time_median(
+                    lambda st: compiled(st, rids, active)[1]["episode_return"], state, repeats=args.repeats
+                )
                 steps = s * args.updates * config.steps_per_update
-                rows.append({"graph": graph, "N": n, "seeds": s, "env_steps_per_s": steps / med,
-                             "s_per_update": med / args.updates, "compile_s": compile_s, "runs_s": runs,
-                             "min_2M_steps_per_seed": config.total_env_steps / (steps / med) / 60 * s,
-                             "config": {k: getattr(config, k) for k in ("num_envs", "update_epochs", "num_minibatches")}})
-                print(f"graph={graph} N={n} seeds={s}: {rows[-1]['env_steps_per_s']:,.0f} env-steps/s, "
-                      f"{med:.2f} s/update", flush=True)
+                rows.append(
+                    {
+                        "graph": graph,
+                        "N": n,
+                        "seeds": s,
+                        "env_steps_per_s": steps / med,
+                        "s_per_update": med / args.updates,
+                        "compile_s": compile_s,
+                        "runs_s": runs,
+                        "min_2M_steps_per_seed": config.total_env_steps / (steps / med) / 60 * s,
+                        "config": {k: getattr(config, k) for k in ("num_envs", "update_epochs", "num_minibatches")},
+                    }
+                )
+                print(
+                    f"graph={graph} N={n} seeds={s}: {rows[-1]['env_steps_per_s']:,.0f} env-steps/s, "
+                    f"{med:.2f} s/update",
+                    flush=True,
+                )
                 # written after every row, so a long benchmark that is stopped keeps what it measured
-                write_json(name, {"machine": machine(), "system": args.system, "variant": args.variant, "rows": rows,
-                                  "complete": False}, args.out)
+                write_json(
+                    name,
+                    {
+                        "machine": machine(),
+                        "system": args.system,
+                        "variant": args.variant,
+                        "rows": rows,
+                        "complete": False,
+                    },
+                    args.out,
+                )
         ego = {(r["N"], r["seeds"]): r for r in rows if r["graph"] == "ego" and r["N"] == n}
         for r in rows:
             if r["graph"] == "scene" and r["N"] == n and (n, r["seeds"]) in ego:
@@ -84,10 +117,22 @@ def main(argv=None):
     print(f"\nmachine: {info}")
     for r in rows:
         r.setdefault("speedup_vs_ego", float("nan"))
-    print_table(rows, [("graph", "graph"), ("N", "N"), ("seeds", "seeds"), ("env_steps_per_s", "env-steps/s (all seeds)"),
-                       ("speedup_vs_ego", "scene / ego"), ("s_per_update", "s/update"),
-                       ("min_2M_steps_per_seed", "min for 2M steps/seed"), ("compile_s", "compile s")])
-    print(f"wrote {write_json(name, {'machine': info, 'system': args.system, 'variant': args.variant, 'rows': rows, 'complete': True}, args.out)}")
+    print_table(
+        rows,
+        [
+            ("graph", "graph"),
+            ("N", "N"),
+            ("seeds", "seeds"),
+            ("env_steps_per_s", "env-steps/s (all seeds)"),
+            ("speedup_vs_ego", "scene / ego"),
+            ("s_per_update", "s/update"),
+            ("min_2M_steps_per_seed", "min for 2M steps/seed"),
+            ("compile_s", "compile s"),
+        ],
+    )
+    print(
+        f"wrote {write_json(name, {'machine': info, 'system': args.system, 'variant': args.variant, 'rows': rows, 'complete': True}, args.out)}"  # noqa: E501
+    )
 
 
 if __name__ == "__main__":

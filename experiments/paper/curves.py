@@ -1,5 +1,6 @@
 """Compact training curves: what Fig. 2 needs of a run's ``metrics.jsonl``, a few kB per variant,
 kept in ``experiments/results/paper_curves.json`` so a clone without the runs can draw them."""
+
 from __future__ import annotations
 
 import json
@@ -17,9 +18,13 @@ def compact_curve(rows: list[dict], source: str) -> dict:
     seeds = sorted({r["seed"] for r in rows})
     by = {(r["update"], r["seed"]): r for r in rows}
     updates = sorted({r["update"] for r in rows if all((r["update"], s) in by for s in seeds)})
-    out = {"source": source, "seeds": len(seeds), "update": updates,
-           "env_steps": [by[u, seeds[0]]["env_steps"] for u in updates],
-           "wall_time": [round(max(by[u, s]["wall_time"] for s in seeds), 1) for u in updates]}
+    out = {
+        "source": source,
+        "seeds": len(seeds),
+        "update": updates,
+        "env_steps": [by[u, seeds[0]]["env_steps"] for u in updates],
+        "wall_time": [round(max(by[u, s]["wall_time"] for s in seeds), 1) for u in updates],
+    }
     for key in CURVE_KEYS:
         out[key] = [[float(f"{by[u, s].get(key, float('nan')):.4g}") for s in seeds] for u in updates]
     return out
@@ -30,8 +35,15 @@ def expand_curve(curve: dict) -> list[dict]:
     rows = []
     for i, u in enumerate(curve["update"]):
         for s in range(curve["seeds"]):
-            rows.append({"update": u, "seed": s, "env_steps": curve["env_steps"][i], "wall_time": curve["wall_time"][i],
-                         **{k: curve[k][i][s] for k in CURVE_KEYS}})
+            rows.append(
+                {
+                    "update": u,
+                    "seed": s,
+                    "env_steps": curve["env_steps"][i],
+                    "wall_time": curve["wall_time"][i],
+                    **{k: curve[k][i][s] for k in CURVE_KEYS},
+                }
+            )
     return rows
 
 

@@ -20,6 +20,7 @@ seeds of a paper run and this one is of its shipped seed alone (a fresh clone's 
 paper-eval``): then it goes to ``eval_<variant>_shipped.json``, and Table 1's mean over training
 seeds is kept.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,11 +32,11 @@ import time
 import jax
 
 from experiments.common import RESULTS, machine, run_label
-from mad_gnn.evaluate import summarize_seeds
 from experiments.paper.runs import SHIPPED, VARIANTS, has_checkpoint, resolve, run_name
-from mad_gnn.run import load_run
-from mad_gnn.evaluate import evaluate
+from mad_gnn.cli import prepare
+from mad_gnn.evaluate import evaluate, summarize_seeds
 from mad_gnn.ppo import make_trainer
+from mad_gnn.run import load_run
 
 
 def episodes_for(n: int, args) -> int:
@@ -66,14 +67,28 @@ def evaluate_run(run_dir: str, sizes, args) -> dict:
         key = ",".join(map(str, ns))
         timing[key] = time.perf_counter() - t0
         rows += [summarize_seeds(per_seed, n) for n in ns]
-        print(f"  {config.variant}: N={key} x {episodes} episodes x {config.num_seeds} seeds in {timing[key]:.0f} s",
-              flush=True)
+        print(
+            f"  {config.variant}: N={key} x {episodes} episodes x {config.num_seeds} seeds in {timing[key]:.0f} s",
+            flush=True,
+        )
     rows.sort(key=lambda r: r["N"])
     untrained_rows = evaluate_untrained(config, small, args)
-    return {"run": run_label(run_dir), "source": source(run_dir), "variant": config.variant,
-            "train_n": config.num_agents, "update": step, "env_steps": step * config.steps_per_update, "num_seeds": config.num_seeds, "eval_seed": args.seed,
-            "deterministic": True, "disturbance": True, "wall_s": timing, "machine": machine(), "rows": rows,
-            "untrained_rows": untrained_rows}
+    return {
+        "run": run_label(run_dir),
+        "source": source(run_dir),
+        "variant": config.variant,
+        "train_n": config.num_agents,
+        "update": step,
+        "env_steps": step * config.steps_per_update,
+        "num_seeds": config.num_seeds,
+        "eval_seed": args.seed,
+        "deterministic": True,
+        "disturbance": True,
+        "wall_s": timing,
+        "machine": machine(),
+        "rows": rows,
+        "untrained_rows": untrained_rows,
+    }
 
 
 def source(run_dir) -> str:
@@ -93,13 +108,16 @@ def target(out: pathlib.Path, res: dict) -> pathlib.Path:
     if res["source"] == "shipped" and path.exists():
         kept = json.loads(path.read_text())
         if kept.get("source") == "run" and kept.get("num_seeds", 1) > res["num_seeds"]:
-            print(f"{path} evaluates {kept['num_seeds']} seeds of {kept['run']} (update {kept['update']}); kept. "
-                  f"The shipped checkpoint's evaluation goes beside it")
+            print(
+                f"{path} evaluates {kept['num_seeds']} seeds of {kept['run']} (update {kept['update']}); kept. "
+                f"The shipped checkpoint's evaluation goes beside it"
+            )
             return out / f"eval_{res['variant']}_shipped.json"
     return path
 
 
 def main(argv=None):
+    prepare()  # the safe XLA:CPU scheduler and the compilation cache, as the commands set them
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     which = ap.add_mutually_exclusive_group()
     which.add_argument("--runs-dir", default="runs", help="where make paper-runs trains (default: runs)")
@@ -131,8 +149,15 @@ def _evaluate_runs(runs, out: pathlib.Path, args) -> int:
         if args.only_untrained:  # add the untrained rows to an existing evaluation
             config = load_run(run)[0]
             # the file this run's evaluation went to (a probe's is its own, not the paper run's)
-            path = target(out, {"run": run_label(run), "source": source(run), "variant": config.variant,
-                                "num_seeds": config.num_seeds})
+            path = target(
+                out,
+                {
+                    "run": run_label(run),
+                    "source": source(run),
+                    "variant": config.variant,
+                    "num_seeds": config.num_seeds,
+                },
+            )
             res = json.loads(path.read_text())
             small = [r["N"] for r in res["rows"] if r["N"] <= 10]
             res["untrained_rows"] = evaluate_untrained(config, small, args)

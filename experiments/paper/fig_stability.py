@@ -36,6 +36,7 @@ curves decay geometrically. Writes ``fig_stability.png``, ``stability.json`` and
 ``stability.md`` (initial and final norm, final/initial, ``sqrt(sum_t ||x_t||^2)``, all from the
 episode-mean curve) to ``--out``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,6 +53,7 @@ import numpy as np
 
 from envs import navigation as nav
 from envs import registry
+from mad_gnn.cli import prepare
 from mad_gnn.policy import PolicyConfig, make_policy
 from mad_gnn.rollout import states as episode_states
 
@@ -63,8 +65,10 @@ CMAPS = {"mad_gnn": "Blues", "no_stability": "Reds"}
 NS = tuple(range(1, 11))
 SYSTEM_NS = {"navigation": NS, "power_grid": tuple(range(2, 11))}  # a one-bus grid has no lines
 ERROR_LABELS = {"navigation": r"$\|[p - g, v]\|_2$", "power_grid": r"$\|[\tilde\delta, \omega]\|_2$"}
-ERROR_TEXT = {"navigation": "||[p - g, v]|| over active agents",
-              "power_grid": "||[delta - delta_COI - (delta* - delta*_COI), omega]|| over active buses (synthetic grids)"}
+ERROR_TEXT = {
+    "navigation": "||[p - g, v]|| over active agents",
+    "power_grid": "||[delta - delta_COI - (delta* - delta*_COI), omega]|| over active buses (synthetic grids)",
+}
 
 
 # --------------------------------------------------------------------------------------------
@@ -79,8 +83,17 @@ def rollout(policy, actor, env, key: jax.Array, num_agents, steps: int, determin
     return states, traj.record, traj.team_reward, traj.info
 
 
-def stability_norms(policy, params, env_params, ns: Sequence[int], steps: int, episodes: int,
-                    key: jax.Array, deterministic: bool, system=NAVIGATION) -> jax.Array:
+def stability_norms(
+    policy,
+    params,
+    env_params,
+    ns: Sequence[int],
+    steps: int,
+    episodes: int,
+    key: jax.Array,
+    deterministic: bool,
+    system=NAVIGATION,
+) -> jax.Array:
     """``||e_t||`` for every team size, episode and time: ``(len(ns), episodes, steps + 1)``.
 
     ``env_params`` must have ``max_agents >= max(ns)``; its ``episode_length`` is set to ``steps``
@@ -104,8 +117,9 @@ def stability_norms(policy, params, env_params, ns: Sequence[int], steps: int, e
     return run({"actor": params["actor"]}, keys, jnp.asarray(ns, jnp.int32))
 
 
-def stability_curves(policy, params, env_params, ns, steps, episodes, key, deterministic,
-                     system=NAVIGATION) -> jax.Array:
+def stability_curves(
+    policy, params, env_params, ns, steps, episodes, key, deterministic, system=NAVIGATION
+) -> jax.Array:
     """Episode-mean ``||e_t||``: ``(len(ns), steps + 1)``, row i for team size ``ns[i]`` (Fig. 1)."""
     return stability_norms(policy, params, env_params, ns, steps, episodes, key, deterministic, system).mean(axis=1)
 
@@ -113,8 +127,12 @@ def stability_curves(policy, params, env_params, ns, steps, episodes, key, deter
 def summary(curve: np.ndarray) -> dict:
     """The table's numbers for one curve ``(steps + 1,)``."""
     curve = np.asarray(curve, np.float64)
-    return {"initial": float(curve[0]), "final": float(curve[-1]), "ratio": float(curve[-1] / curve[0]),
-            "l2_sum": float(np.sqrt(np.sum(curve**2)))}
+    return {
+        "initial": float(curve[0]),
+        "final": float(curve[-1]),
+        "ratio": float(curve[-1] / curve[0]),
+        "l2_sum": float(np.sqrt(np.sum(curve**2))),
+    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -136,8 +154,8 @@ def trained(run_dir, max_agents: int, seed_index: int = 0, ns: Sequence[int] = N
     """(variant, policy, actor params, env params, info) of a run's latest checkpoint, re-padded to
     ``max_agents`` (loading and the acting config come from the evaluation code). The run must be
     of ``system_name``."""
-    from mad_gnn.run import load_run
     from mad_gnn.evaluate import actor_config, check_sizes
+    from mad_gnn.run import load_run
 
     config, state, step = load_run(run_dir)
     if config.system != system_name:
@@ -151,8 +169,14 @@ def trained(run_dir, max_agents: int, seed_index: int = 0, ns: Sequence[int] = N
     params = {"actor": jax.tree.map(lambda x: x[seed_index], state.params["actor"])}
     from experiments.common import run_label
 
-    info = {"run": run_label(run_dir), "variant": config.variant, "train_n": config.num_agents, "update": step,
-            "env_steps": int(step) * config.steps_per_update, "seed_index": seed_index}
+    info = {
+        "run": run_label(run_dir),
+        "variant": config.variant,
+        "train_n": config.num_agents,
+        "update": step,
+        "env_steps": int(step) * config.steps_per_update,
+        "seed_index": seed_index,
+    }
     return config.variant, policy, params, env, info
 
 
@@ -192,37 +216,57 @@ def plot(panels: dict, ns: Sequence[int], path: pathlib.Path, ylabel: str = ERRO
 def markdown(panels: dict, ns: Sequence[int], header: str) -> str:
     lines = [header, ""]
     for name, panel in panels.items():
-        lines += [f"## {panel['title']}", "", "| N | variant | initial | final | final/initial | sqrt(sum_t ||x_t||^2) |",
-                  "|---|---|---|---|---|---|"]
+        lines += [
+            f"## {panel['title']}",
+            "",
+            "| N | variant | initial | final | final/initial | sqrt(sum_t ||x_t||^2) |",
+            "|---|---|---|---|---|---|",
+        ]
         for i, n in enumerate(ns):
             for variant, res in panel["variants"].items():
                 r = res["rows"][i]
-                lines.append(f"| {n} | {variant} | {r['initial']:.3g} | {r['final']:.3g} | {r['ratio']:.3g} | "
-                             f"{r['l2_sum']:.3g} |")
+                lines.append(
+                    f"| {n} | {variant} | {r['initial']:.3g} | {r['final']:.3g} | {r['ratio']:.3g} | "
+                    f"{r['l2_sum']:.3g} |"
+                )
         lines.append("")
     return "\n".join(lines)
 
 
 def _panel_variant(policy, params, env, ns, args, key, deterministic, info=None, system=NAVIGATION) -> dict:
     t0 = time.perf_counter()
-    curves = np.asarray(jax.device_get(stability_curves(policy, params, env, ns, args.steps, args.episodes, key,
-                                                        deterministic, system)))
-    res = {"curves": curves.tolist(), "rows": [dict(N=n, **summary(c)) for n, c in zip(ns, curves)],
-           "deterministic": deterministic, "wall_s": time.perf_counter() - t0}
+    curves = np.asarray(
+        jax.device_get(stability_curves(policy, params, env, ns, args.steps, args.episodes, key, deterministic, system))
+    )
+    res = {
+        "curves": curves.tolist(),
+        "rows": [dict(N=n, **summary(c)) for n, c in zip(ns, curves)],
+        "deterministic": deterministic,
+        "wall_s": time.perf_counter() - t0,
+    }
     if info:
         res.update(info)
     return res
 
 
 def main(argv=None) -> int:
+    prepare()  # the safe XLA:CPU scheduler and the compilation cache, as the commands set them
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--system", default="navigation", choices=sorted(SYSTEM_NS),
-                    help="the network system (navigation: the paper's; power_grid: synthetic grids, N = 2..10)")
+    ap.add_argument(
+        "--system",
+        default="navigation",
+        choices=sorted(SYSTEM_NS),
+        help="the network system (navigation: the paper's; power_grid: synthetic grids, N = 2..10)",
+    )
     ap.add_argument("--ours", default=None, help="run directory of a trained mad_gnn policy")
-    ap.add_argument("--no-stability", dest="no_stability", default=None,
-                    help="run directory of a trained no_stability policy")
-    ap.add_argument("--runs-dir", default=None,
-                    help="take the runs not given above from the paper runs here, else the shipped checkpoints")
+    ap.add_argument(
+        "--no-stability", dest="no_stability", default=None, help="run directory of a trained no_stability policy"
+    )
+    ap.add_argument(
+        "--runs-dir",
+        default=None,
+        help="take the runs not given above from the paper runs here, else the shipped checkpoints",
+    )
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--episodes", type=int, default=8, help="episodes per N (the curve is their mean)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the episodes and of the untrained parameters")
@@ -253,8 +297,9 @@ def main(argv=None) -> int:
     variants = {}
     for variant in VARIANTS:
         policy, params = untrained(variant, env10, k_init, system)
-        variants[variant] = _panel_variant(policy, params, env10, ns, args, k_episodes, deterministic=False,
-                                           system=system)
+        variants[variant] = _panel_variant(
+            policy, params, env10, ns, args, k_episodes, deterministic=False, system=system
+        )
         print(f"untrained {variant}: {variants[variant]['wall_s']:.1f} s", flush=True)
     panels["untrained"] = {"title": "untrained policies (stochastic actions)", "variants": variants}
 
@@ -268,8 +313,10 @@ def main(argv=None) -> int:
             if variant != expected:
                 raise ValueError(f"{run_dir} is a {variant!r} run, expected {expected!r}")
             variants[variant] = _panel_variant(policy, params, env, ns, args, k_episodes, True, info, system)
-            print(f"trained {variant} ({run_dir}, update {info['update']}): {variants[variant]['wall_s']:.1f} s",
-                  flush=True)
+            print(
+                f"trained {variant} ({run_dir}, update {info['update']}): {variants[variant]['wall_s']:.1f} s",
+                flush=True,
+            )
     except ValueError as e:  # CheckpointError is a ValueError
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -280,21 +327,42 @@ def main(argv=None) -> int:
     wall = time.perf_counter() - t0
 
     title = "Stability (paper Fig. 1)" if args.system == "navigation" else f"Stability, {args.system}"
-    trained_at = "".join(f" Trained {v}: {r['run']}, update {r['update']} ({r['env_steps']:,} env steps), seed "
-                         f"{r['seed_index']}." for v, r in variants.items())
-    header = (f"# {title}\n\n{ERROR_TEXT[args.system]}, mean of {args.episodes} episodes "
-              f"per N, {args.steps} steps, disturbance on, seed {args.seed}."
-              + (trained_at if variants else " No trained runs given: untrained panel only."))
-    names = (("fig_stability.png", "stability.md", "stability.json") if args.system == "navigation" else
-             tuple(f"fig_stability_{args.system}.{ext}" for ext in ("png", "md", "json")))
+    trained_at = "".join(
+        f" Trained {v}: {r['run']}, update {r['update']} ({r['env_steps']:,} env steps), seed {r['seed_index']}."
+        for v, r in variants.items()
+    )
+    header = (
+        f"# {title}\n\n{ERROR_TEXT[args.system]}, mean of {args.episodes} episodes "
+        f"per N, {args.steps} steps, disturbance on, seed {args.seed}."
+        + (trained_at if variants else " No trained runs given: untrained panel only.")
+    )
+    names = (
+        ("fig_stability.png", "stability.md", "stability.json")
+        if args.system == "navigation"
+        else tuple(f"fig_stability_{args.system}.{ext}" for ext in ("png", "md", "json"))
+    )
     figure, table, data = (out / name for name in names)
     plot(panels, ns, figure, ERROR_LABELS[args.system])
     table.write_text(markdown(panels, ns, header))
     from experiments.common import machine
 
-    data.write_text(json.dumps(
-        {"system": args.system, "ns": ns, "steps": args.steps, "episodes": args.episodes, "seed": args.seed,
-         "statistic": "mean", "wall_s": wall, "machine": machine(), "panels": panels}, indent=2, default=str))
+    data.write_text(
+        json.dumps(
+            {
+                "system": args.system,
+                "ns": ns,
+                "steps": args.steps,
+                "episodes": args.episodes,
+                "seed": args.seed,
+                "statistic": "mean",
+                "wall_s": wall,
+                "machine": machine(),
+                "panels": panels,
+            },
+            indent=2,
+            default=str,
+        )
+    )
     print(markdown(panels, ns, header))
     print(f"wrote {figure}, {data}, {table} ({wall:.0f} s)")
     return 0

@@ -2,16 +2,18 @@
 no-stability, each from its paper run in ``--runs-dir`` or, where there is none, from the checkpoint
 the repository ships (``experiments.paper.runs.resolve``). The same ``--seed`` gives both the same
 episode. Other arguments go to ``mad-gnn gif``."""
+
 from __future__ import annotations
 
 import argparse
 import sys
 
-from mad_gnn.cli import gif
 from experiments.paper.runs import resolve
+from mad_gnn.cli import gif, prepare
 
 
 def main(argv=None) -> int:
+    prepare()  # the safe XLA:CPU scheduler and the compilation cache, as the commands set them
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--runs-dir", default="runs", help="where make paper-runs trains")
     ap.add_argument("--variants", nargs="+", default=["mad_gnn", "no_stability"])

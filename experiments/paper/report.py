@@ -11,6 +11,7 @@ in ``<out>/paper_curves.json`` (each run read refreshes its variant there), and 
 training summary are made from that file: a fresh clone, without the runs, rebuilds the same
 figure and tables (``experiments.paper.runs``).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -21,10 +22,18 @@ import sys
 import numpy as np
 
 from experiments.common import RESULTS, run_label
-from mad_gnn.checkpoint import read_metrics
 from experiments.paper.curves import compact_curve, expand_curve, read_curves, write_curves
-from experiments.paper.runs import (COLORS, LABELS, PAPER_TABLE1, REFERENCE_LABELS, REFERENCE_VARIANT, VARIANTS,
-                                    paper_run_dir)
+from experiments.paper.runs import (
+    COLORS,
+    LABELS,
+    PAPER_TABLE1,
+    REFERENCE_LABELS,
+    REFERENCE_VARIANT,
+    VARIANTS,
+    paper_run_dir,
+)
+from mad_gnn.checkpoint import read_metrics
+from mad_gnn.cli import prepare
 
 # how the training summary names the file its curves come from (beside tables.md, whatever --out is)
 CURVES_LABEL = "paper_curves.json"
@@ -91,19 +100,29 @@ def plot_training(runs: dict, path: pathlib.Path, window: int, sources: dict | N
         if band is not None:
             rs, rm, rsd, ref_seeds = band
             rm, rsd = smooth(rm, window), smooth(rsd, window)
-            ax.plot(rs, rm, color=COLORS[v], ls="--", lw=1.2,
-                    label=f"original implementation, {REFERENCE_LABELS[v]} ({ref_seeds} seeds)")
+            ax.plot(
+                rs,
+                rm,
+                color=COLORS[v],
+                ls="--",
+                lw=1.2,
+                label=f"original implementation, {REFERENCE_LABELS[v]} ({ref_seeds} seeds)",
+            )
             ax.fill_between(rs, rm - rsd, rm + rsd, color=COLORS[v], alpha=0.08)
         last = max(r["update"] for r in rows)
         final = [r for r in rows if r["update"] > last - window]  # the last ``window`` updates
         per_seed = [np.mean([r["episode_return"] for r in final if r["seed"] == sd]) for sd in seeds]
-        summary[v] = {"updates": last, "env_steps": int(steps[-1]), "seeds": len(seeds),
-                      "final_return_mean": float(np.mean(per_seed)),
-                      "final_return_std_seeds": float(np.std(per_seed)),
-                      "first_return_mean": float(mean[0]),
-                      "nonfinite_seeds": int(sum(not np.isfinite(x) for x in per_seed)),
-                      "wall_s": float(max(r["wall_time"] for r in rows)),
-                      "source": (sources or {}).get(v)}
+        summary[v] = {
+            "updates": last,
+            "env_steps": int(steps[-1]),
+            "seeds": len(seeds),
+            "final_return_mean": float(np.mean(per_seed)),
+            "final_return_std_seeds": float(np.std(per_seed)),
+            "first_return_mean": float(mean[0]),
+            "nonfinite_seeds": int(sum(not np.isfinite(x) for x in per_seed)),
+            "wall_s": float(max(r["wall_time"] for r in rows)),
+            "source": (sources or {}).get(v),
+        }
     ax.set_xlabel("env steps")
     ax.set_ylabel("team return per episode (training batch)")
     ax.set_title(f"N=5: mean ± std over seeds ({window}-update moving average)")
@@ -148,8 +167,9 @@ def _millions(steps) -> str:
 
 def _evaluated(ev: dict) -> str:
     steps = ev.get("env_steps")
-    return (f"{ev.get('num_seeds', '?')} seed(s), {_millions(steps)} steps" if steps else "") + \
-        (", shipped checkpoint" if ev.get("source") == "shipped" else "")
+    return (f"{ev.get('num_seeds', '?')} seed(s), {_millions(steps)} steps" if steps else "") + (
+        ", shipped checkpoint" if ev.get("source") == "shipped" else ""
+    )
 
 
 def the_bar(evals: dict, key) -> list[str]:
@@ -178,23 +198,31 @@ def the_bar(evals: dict, key) -> list[str]:
             above = x >= mine
             if above:
                 beaten.append(LABELS[v])
-            parts.append(f"{LABELS[v]} {x:.1f}" + (f" at {_millions(steps)} steps" if steps else "")
-                         + (": at or above ours" if above else ": below ours"))
+            parts.append(
+                f"{LABELS[v]} {x:.1f}"
+                + (f" at {_millions(steps)} steps" if steps else "")
+                + (": at or above ours" if above else ": below ours")
+            )
             if steps < full:
                 short.append(f"{LABELS[v]} at {_millions(steps)}")
         verdict = "meets" if mine >= paper and not beaten else "falls short of"
-        lines.append(f"- N={n}: ours {mine:.1f} {verdict} the bar ({'; '.join(parts)})"
-                     + (f"; provisional: {', '.join(short)} of ours' {_millions(full)} steps" if short else ""))
+        lines.append(
+            f"- N={n}: ours {mine:.1f} {verdict} the bar ({'; '.join(parts)})"
+            + (f"; provisional: {', '.join(short)} of ours' {_millions(full)} steps" if short else "")
+        )
     return lines
 
 
-TABLE1_HEADER = ["| variant | N=5 | N=7 | N=10 | paper N=5 | paper N=7 | paper N=10 | evaluated |",
-                 "|---|---|---|---|---|---|---|---|"]
+TABLE1_HEADER = [
+    "| variant | N=5 | N=7 | N=10 | paper N=5 | paper N=7 | paper N=10 | evaluated |",
+    "|---|---|---|---|---|---|---|---|",
+]
 
 
 def _table1(evals: dict, cell, untrained: bool) -> list[str]:
     """Table 1's rows, one per variant (``cell(row)`` formats a variant's number at one N), the
     paper's numbers and where ours came from; with ``untrained``, each variant's update-0 row below it."""
+
     def cells(rows):
         by = {r["N"]: r for r in rows}
         return [cell(by[n]) if n in by else "N/A" for n in (5, 7, 10)]
@@ -203,8 +231,11 @@ def _table1(evals: dict, cell, untrained: bool) -> list[str]:
     for v in VARIANTS:
         ev = evals.get(v)
         paper = [fmt(PAPER_TABLE1[v].get(n), 3) for n in (5, 7, 10)]
-        lines.append(f"| {LABELS[v]} | " + " | ".join(cells(ev["rows"] if ev else []) + paper)
-                     + f" | {_evaluated(ev) if ev else ''} |")
+        lines.append(
+            f"| {LABELS[v]} | "
+            + " | ".join(cells(ev["rows"] if ev else []) + paper)
+            + f" | {_evaluated(ev) if ev else ''} |"
+        )
         if untrained and ev and ev.get("untrained_rows"):
             lines.append(f"| {LABELS[v]}, untrained | " + " | ".join(cells(ev["untrained_rows"]) + [""] * 4) + " |")
     return lines
@@ -213,35 +244,58 @@ def _table1(evals: dict, cell, untrained: bool) -> list[str]:
 def tables(evals: dict, training: dict) -> str:
     """Table 1 twice (the paper's protocol: seed 0 of each variant; ours: mean ± std over the
     training seeds), the reproduction's bar, goal reach and collisions, and the training summary."""
+
     def seed0(r):
         return r["per_seed_return"][0] if r.get("per_seed_return") else r["return_mean"]
 
-    lines = ["## Table 1: mean team return per episode (trained at N=5; ours vs the paper)", "",
-             "Deterministic actions, disturbance on, 100 evaluation episodes per N (the same for every variant).",
-             "", "The paper's protocol: one trained model per variant (training seed 0).", "", *TABLE1_HEADER]
+    lines = [
+        "## Table 1: mean team return per episode (trained at N=5; ours vs the paper)",
+        "",
+        "Deterministic actions, disturbance on, 100 evaluation episodes per N (the same for every variant).",
+        "",
+        "The paper's protocol: one trained model per variant (training seed 0).",
+        "",
+        *TABLE1_HEADER,
+    ]
     lines += _table1(evals, lambda r: f"{seed0(r):.2f}", untrained=False)
     lines += [""] + the_bar(evals, seed0)
-    lines += ["", "Ours: the mean over training seeds of each seed's mean return, ± the std across training seeds.", "",
-              *TABLE1_HEADER]
+    lines += [
+        "",
+        "Ours: the mean over training seeds of each seed's mean return, ± the std across training seeds.",
+        "",
+        *TABLE1_HEADER,
+    ]
     lines += _table1(evals, lambda r: f"{r['return_mean']:.2f} ± {r['return_std_seeds']:.2f}", untrained=True)
     lines += [""] + the_bar(evals, lambda r: r["return_mean"])
-    lines += ["", "## Goal reach and collisions", "",
-              "| variant | N | episodes | seeds | return | std (seeds) | std (episodes) | return/agent | goal reach | collisions/agent |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "## Goal reach and collisions",
+        "",
+        "| variant | N | episodes | seeds | return | std (seeds) | std (episodes) | return/agent | goal reach | collisions/agent |",  # noqa: E501
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for v in VARIANTS:
         for r in (evals.get(v) or {}).get("rows", []):
-            lines.append(f"| {LABELS[v]} | {r['N']} | {r['episodes']} | {r['seeds']} | {r['return_mean']:.2f} | "
-                         f"{r['return_std_seeds']:.2f} | {r['return_std_episodes']:.2f} | {r['return_per_agent']:.3f} | "
-                         f"{r['goal_reach_rate']:.3f} | {r['collisions_per_agent']:.3f} |")
-    lines += ["", "## Training summary", "",
-              "| variant | seeds | updates | env steps | first-update return | final return (last updates) | std (seeds) | wall time | curves from |",
-              "|---|---|---|---|---|---|---|---|---|"]
+            lines.append(
+                f"| {LABELS[v]} | {r['N']} | {r['episodes']} | {r['seeds']} | {r['return_mean']:.2f} | "
+                f"{r['return_std_seeds']:.2f} | {r['return_std_episodes']:.2f} | {r['return_per_agent']:.3f} | "
+                f"{r['goal_reach_rate']:.3f} | {r['collisions_per_agent']:.3f} |"
+            )
+    lines += [
+        "",
+        "## Training summary",
+        "",
+        "| variant | seeds | updates | env steps | first-update return | final return (last updates) | std (seeds) | wall time | curves from |",  # noqa: E501
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for v in VARIANTS:
         t = training.get(v)
         if t:
-            lines.append(f"| {LABELS[v]} | {t['seeds']} | {t['updates']} | {t['env_steps']:,} | {t['first_return_mean']:.2f} | "
-                         f"{t['final_return_mean']:.2f} | {t['final_return_std_seeds']:.2f} | {t['wall_s'] / 60:.1f} min | "
-                         f"{t.get('source') or ''} |")
+            lines.append(
+                f"| {LABELS[v]} | {t['seeds']} | {t['updates']} | {t['env_steps']:,} | {t['first_return_mean']:.2f} | "
+                f"{t['final_return_mean']:.2f} | {t['final_return_std_seeds']:.2f} | {t['wall_s'] / 60:.1f} min | "
+                f"{t.get('source') or ''} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -271,6 +325,7 @@ def training_rows(runs_dir: pathlib.Path, out: pathlib.Path) -> tuple[dict, dict
 
 
 def main(argv=None):
+    prepare()  # the safe XLA:CPU scheduler and the compilation cache, as the commands set them
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs-dir", default="runs")
     ap.add_argument("--out", default=str(RESULTS))

@@ -54,6 +54,7 @@ deterministic), ``.png`` and ``.md`` to ``--out``; the power grid's files are
 ``robustness_power_grid*``. Without ``--run`` both policies are untrained (``policy.init``); with
 ``--run`` only the given runs' policies are measured (latest checkpoint, ``--run-seed``).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -72,6 +73,7 @@ import numpy as np
 from envs import navigation as nav
 from envs import power_grid as pg
 from envs.system import NetworkSystem
+from mad_gnn.cli import prepare
 from mad_gnn.gnn import magnitude_gnn_perturbation_terms
 from mad_gnn.lru import ssm_gain_bound, ssm_lipschitz_bound
 from mad_gnn.policy import PolicyConfig, make_policy
@@ -109,14 +111,26 @@ class PolynomialDisturbance(nav.Navigation):
 
     def step(self, key, state, action, params):
         t = state.t + 1
-        w = nav.sample_disturbance(key, params.replace(disturbance_decay=0.0), t, (params.max_agents, nav.DIST_DIM))
+        w = nav.sample_disturbance(
+            key, params.replace(disturbance_decay=0.0), t, (params.max_agents, nav.DISTURBANCE_DIM)
+        )
         return nav.step(key, state, action, params, disturbance=w * (1.0 + t) ** -POLY_POWER)
 
 
 def _row(group, param, size, label, params=None, static=None, profile=None, eps_magnitude=0.0, eps_direction=0.0):
-    return dict(group=group, param=param, size=float(size), label=label,
-                spec=dict(params=dict(params or {}), static=dict(static or {}), profile=profile,
-                          eps_magnitude=float(eps_magnitude), eps_direction=float(eps_direction)))
+    return dict(
+        group=group,
+        param=param,
+        size=float(size),
+        label=label,
+        spec=dict(
+            params=dict(params or {}),
+            static=dict(static or {}),
+            profile=profile,
+            eps_magnitude=float(eps_magnitude),
+            eps_direction=float(eps_direction),
+        ),
+    )
 
 
 def _weight_rows(variant: str, directions: str) -> list[dict]:
@@ -135,13 +149,24 @@ def navigation_table(env: nav.EnvParams, variant: str, directions: str = "determ
         rows.append(_row("topology", "comm_radius", r, f"radius x{r:g}", {"comm_radius": r * env.comm_radius}))
     for p in DROPS:
         rows.append(_row("topology", "link_drop_prob", p, f"drop {p:g}", {"link_drop_prob": p}))
-    rows.append(_row("topology", "link_drop_prob_directed", 0.5, "drop 0.5 (one direction)", {"link_drop_prob": 0.5},
-                     static={"link_drop_symmetric": False}))
+    rows.append(
+        _row(
+            "topology",
+            "link_drop_prob_directed",
+            0.5,
+            "drop 0.5 (one direction)",
+            {"link_drop_prob": 0.5},
+            static={"link_drop_symmetric": False},
+        )
+    )
     rows += _weight_rows(variant, directions)
     for i, name in enumerate(MODEL_PARAMS + ("all",)):
         for d in MISMATCH:
-            change = {f"nominal_{p}": (1.0 + d) * getattr(env, p)
-                      for j, p in enumerate(MODEL_PARAMS) if name == "all" or j == i}
+            change = {
+                f"nominal_{p}": (1.0 + d) * getattr(env, p)
+                for j, p in enumerate(MODEL_PARAMS)
+                if name == "all" or j == i
+            }
             rows.append(_row("plant", name, d, f"nominal {name} {d:+.0%}", change))
     for s in W_SCALES:
         rows.append(_row("disturbance", "scale", s, f"w x{s:g}", {"disturbance_std": s * env.disturbance_std}))
@@ -154,15 +179,37 @@ def power_grid_table(env: pg.PowerGridParams, variant: str, directions: str = "d
     rows = [_row("nominal", "", 0.0, "nominal")]
     for p in DROPS:
         rows.append(_row("topology", "link_drop_prob", p, f"drop {p:g}", {"link_drop_prob": p}))
-    rows.append(_row("topology", "link_drop_prob_directed", 0.5, "drop 0.5 (one direction)",
-                     {"link_drop_prob": 0.5, "link_drop_symmetric": False}))
+    rows.append(
+        _row(
+            "topology",
+            "link_drop_prob_directed",
+            0.5,
+            "drop 0.5 (one direction)",
+            {"link_drop_prob": 0.5, "link_drop_symmetric": False},
+        )
+    )
     for r in GRID_RADII:
-        rows.append(_row("topology", "comm_radius", r, f"radius {r:g} (not the lines)", {"comm_radius": r},
-                         static={"comm_graph": "radius"}))
+        rows.append(
+            _row(
+                "topology",
+                "comm_radius",
+                r,
+                f"radius {r:g} (not the lines)",
+                {"comm_radius": r},
+                static={"comm_graph": "radius"},
+            )
+        )
     rows += _weight_rows(variant, directions)
     for k in LINE_TRIPS:
-        rows.append(_row("plant", "line_trips", k, f"{k} line{'s' if k > 1 else ''} tripped (plant only)",
-                         static={"num_line_trips": k}))
+        rows.append(
+            _row(
+                "plant",
+                "line_trips",
+                k,
+                f"{k} line{'s' if k > 1 else ''} tripped (plant only)",
+                static={"num_line_trips": k},
+            )
+        )
     for i, name in enumerate(GRID_MODEL_PARAMS + ("all",)):
         for d in MISMATCH:
             change = {f"nominal_{p}_scale": 1.0 + d for j, p in enumerate(GRID_MODEL_PARAMS) if name == "all" or j == i}
@@ -206,18 +253,22 @@ def _grid_wrapped_norm(e, n: int):
     ang = np.asarray(e[:, :n, 0], np.float64)
     d = np.angle(np.exp(1j * (ang - ang[:, :1])))
     d = d - d.mean(axis=1, keepdims=True)
-    return np.sqrt((d ** 2).sum(axis=1) + (np.asarray(e[:, :n, 1], np.float64) ** 2).sum(axis=1))
+    return np.sqrt((d**2).sum(axis=1) + (np.asarray(e[:, :n, 1], np.float64) ** 2).sum(axis=1))
 
 
 def _nav_odd(env) -> dict:
-    return {k: getattr(env, k) for k in ("link_drop_prob", "nominal_mass", "nominal_damping", "nominal_sensitivity")
-            if getattr(env, k) not in (0.0, None)}
+    return {
+        k: getattr(env, k)
+        for k in ("link_drop_prob", "nominal_mass", "nominal_damping", "nominal_sensitivity")
+        if getattr(env, k) not in (0.0, None)
+    }
 
 
 def _grid_odd(env) -> dict:
     odd = {k: getattr(env, k) for k in ("link_drop_prob", "num_line_trips") if getattr(env, k) not in (0, 0.0)}
-    odd.update({k: getattr(env, k) for k in ("nominal_inertia_scale", "nominal_damping_scale")
-                if getattr(env, k) != 1.0})
+    odd.update(
+        {k: getattr(env, k) for k in ("nominal_inertia_scale", "nominal_damping_scale") if getattr(env, k) != 1.0}
+    )
     return odd
 
 
@@ -266,15 +317,35 @@ def _plant_gain_nav(env, kp):
 
 SETUPS = {
     "navigation": Setup(
-        name="navigation", system=nav.Navigation(), params_class=nav.EnvParams, stem="robustness",
-        default_ns=(5, 20), default_steps=100, model_params=MODEL_PARAMS, table=navigation_table,
-        plant_model=_nav_plant, odd=_nav_odd,
+        name="navigation",
+        system=nav.Navigation(),
+        params_class=nav.EnvParams,
+        stem="robustness",
+        default_ns=(5, 20),
+        default_steps=100,
+        model_params=MODEL_PARAMS,
+        table=navigation_table,
+        plant_model=_nav_plant,
+        odd=_nav_odd,
         neutral={f"nominal_{p}": (lambda env, p=p: getattr(env, p)) for p in MODEL_PARAMS},
-        nonlinear=_nav_nonlinear, plant_gain=_plant_gain_nav, profiles={"l2_polynomial": PolynomialDisturbance()}),
+        nonlinear=_nav_nonlinear,
+        plant_gain=_plant_gain_nav,
+        profiles={"l2_polynomial": PolynomialDisturbance()},
+    ),
     "power_grid": Setup(
-        name="power_grid", system=pg.PowerGrid(), params_class=pg.PowerGridParams, stem="robustness_power_grid",
-        default_ns=(10, 20), default_steps=200, model_params=GRID_MODEL_PARAMS, table=power_grid_table,
-        plant_model=_grid_plant, odd=_grid_odd, keep=_grid_keep, wrapped_norm=_grid_wrapped_norm),
+        name="power_grid",
+        system=pg.PowerGrid(),
+        params_class=pg.PowerGridParams,
+        stem="robustness_power_grid",
+        default_ns=(10, 20),
+        default_steps=200,
+        model_params=GRID_MODEL_PARAMS,
+        table=power_grid_table,
+        plant_model=_grid_plant,
+        odd=_grid_odd,
+        keep=_grid_keep,
+        wrapped_norm=_grid_wrapped_norm,
+    ),
 }
 
 
@@ -355,12 +426,18 @@ def weight_directions(actor, key) -> dict:
 def perturb_weights(actor, directions, eps_magnitude, eps_direction):
     """``W + eps ||W||_2 G`` for every W, B of the magnitude GNN (``eps_magnitude``) and of the
     direction GNN (``eps_direction``): ``||dW||_2 = eps ||W||_2`` exactly (``directions`` is unit)."""
+
     def leaf(path, x, g):
         names = [getattr(k, "key", None) for k in path]
         if not _is_unimp_weight(path) or x.ndim != 2:
             return x
-        eps = eps_magnitude if names[:2] == ["magnitude", "gnn"] else eps_direction if names[:2] == [
-            "direction", "gnn"] else 0.0
+        eps = (
+            eps_magnitude
+            if names[:2] == ["magnitude", "gnn"]
+            else eps_direction
+            if names[:2] == ["direction", "gnn"]
+            else 0.0
+        )
         return x + eps * jnp.linalg.norm(x, 2) * g
 
     return jax.tree_util.tree_map_with_path(leaf, actor, directions)
@@ -373,12 +450,14 @@ def perturb_weights(actor, directions, eps_magnitude, eps_direction):
 def adversarial_act(policy):
     """``act`` for ``rollout``: the policy's magnitude with ``D = -u_base / |u_base|`` (``|D| = 1``,
     opposite the base controller; 0 where ``u_base`` is 0)."""
+
     def act(params, carry, obs, key):
         carry, rec = policy.act(params, carry, obs, key, deterministic=True)
         ub = rec.u_base
         d = -ub / jnp.maximum(jnp.linalg.norm(ub, axis=-1, keepdims=True), 1e-12)
         u = (ub + rec.magnitude[:, None] * d) * obs.agent_mask[:, None]
         return carry, rec.replace(action=u, direction=d)
+
     return act
 
 
@@ -398,7 +477,7 @@ def episode_fn(setup: Setup, system: NetworkSystem, policy, steps: int, directio
     """
     if directions not in DIRECTIONS:
         raise ValueError(f"directions must be one of {DIRECTIONS}, got {directions!r}")
-    if directions == "adversarial" and not policy.config.is_mad:
+    if directions == "adversarial" and policy.parts.magnitude is None:
         raise ValueError("adversarial directions replace D in u = u_base + M D: they need a MAD policy")
     act = adversarial_act(policy) if directions == "adversarial" else None
     keep = setup.keep or (lambda s: s)
@@ -408,11 +487,25 @@ def episode_fn(setup: Setup, system: NetworkSystem, policy, steps: int, directio
 
     def episode(env, params, key, n):
         def kept(state, obs):
-            return {"e": system.error_state(state, env), "w_seen": obs.disturbance, "degree": _degree(obs.adj),
-                    "state": keep(state)}
+            return {
+                "e": system.error_state(state, env),
+                "w_seen": obs.disturbance,
+                "degree": _degree(obs.adj),
+                "state": keep(state),
+            }
 
-        traj, (obs0, state0) = rollout(system, env, policy, params, key, n, deterministic=directions == "deterministic",
-                                       length=steps, act=act, extra=kept)
+        traj, (obs0, state0) = rollout(
+            system,
+            env,
+            policy,
+            params,
+            key,
+            n,
+            deterministic=directions == "deterministic",
+            length=steps,
+            act=act,
+            extra=kept,
+        )
         x = traj.extra
         first = lambda a, rest: jnp.concatenate([a[None], rest])
         e = first(system.error_state(state0, env), x["e"])
@@ -425,15 +518,17 @@ def episode_fn(setup: Setup, system: NetworkSystem, policy, steps: int, directio
         pred = jax.vmap(lambda s, a: setup.plant_model(system, s, a, env))(prev, u)
         dev = jax.vmap(lambda s: system.deviation(s, env))
         w = dev(new) - dev(pred)
-        nonlinear = (setup.nonlinear(prev, pred, traj.info, env) if setup.nonlinear is not None
-                     else jnp.zeros((steps,), bool))
+        nonlinear = (
+            setup.nonlinear(prev, pred, traj.info, env) if setup.nonlinear is not None else jnp.zeros((steps,), bool)
+        )
         return dict(e=e, v=u - traj.record.u_base, w_seen=w_seen, w=w, degree=degree, nonlinear=nonlinear)
 
     return episode
 
 
-def sweep_program(env, policy, steps: int, directions: str, specs: Sequence[dict], setup: Optional[Setup] = None,
-                  jit=jax.jit):
+def sweep_program(
+    env, policy, steps: int, directions: str, specs: Sequence[dict], setup: Optional[Setup] = None, jit=jax.jit
+):
     """``(run, leaves, eps_magnitude, eps_direction)`` for specs that share their static fields and
     profile: ``run(params, leaves, eps_m, eps_d, keys (B,), ns (B,)) -> dict of (C, B, ...)``, every
     spec of every episode in one program, vmapped over the stacked parameter leaves
@@ -461,14 +556,16 @@ def sweep_program(env, policy, steps: int, directions: str, specs: Sequence[dict
     return run, stacked_leaves(env, specs, setup), eps_m, eps_d
 
 
-def run_rows(policy, actor, env, rows: Sequence[dict], steps: int, keys, ns, directions: str = "deterministic",
-             jit=jax.jit) -> dict:
+def run_rows(
+    policy, actor, env, rows: Sequence[dict], steps: int, keys, ns, directions: str = "deterministic", jit=jax.jit
+) -> dict:
     """Every row's episodes: ``{name: (C, B, ...)}``, one program per ``program_groups`` group."""
     setup = setup_of(env)
     parts = {}
     for idx in program_groups(rows):
-        run, leaves, eps_m, eps_d = sweep_program(env, policy, steps, directions, [rows[i]["spec"] for i in idx],
-                                                  setup, jit)
+        run, leaves, eps_m, eps_d = sweep_program(
+            env, policy, steps, directions, [rows[i]["spec"] for i in idx], setup, jit
+        )
         parts[tuple(idx)] = jax.device_get(run({"actor": actor}, leaves, eps_m, eps_d, keys, ns))
     order = np.argsort(np.concatenate([np.asarray(i) for i in parts]))
     return {k: np.concatenate([p[k] for p in parts.values()])[order] for k in next(iter(parts.values()))}
@@ -506,8 +603,9 @@ def base_gain(actor, config: PolicyConfig) -> float:
     return float(np.exp(actor["log_kp"])) if "log_kp" in actor else float(config.kp)
 
 
-def theorem2_bound(actor, actor_hat, max_degree, max_degree_hat, w_norm, gamma_f, config: PolicyConfig,
-                   action_dim: int = 2) -> dict:
+def theorem2_bound(
+    actor, actor_hat, max_degree, max_degree_hat, w_norm, gamma_f, config: PolicyConfig, action_dim: int = 2
+) -> dict:
     """Theorem 2 for this policy, from the parameters: bounds on ``||v - v_hat||_2`` and ``||x - x_hat||_2``.
 
     The paper's proof, with the constants of this implementation:
@@ -527,13 +625,22 @@ def theorem2_bound(actor, actor_hat, max_degree, max_degree_hat, w_norm, gamma_f
     With ``gamma_f = None`` (no plant gain known) ``x`` is None.
     """
     mag, mag_hat = actor["magnitude"], actor_hat["magnitude"]
-    terms = magnitude_gnn_perturbation_terms(mag["gnn"], mag_hat["gnn"], max_degree, max_degree_hat,
-                                             config.mag_self_loops, config.mag_gnn_heads)
+    terms = magnitude_gnn_perturbation_terms(
+        mag["gnn"], mag_hat["gnn"], max_degree, max_degree_hat, config.mag_self_loops, config.mag_gnn_heads
+    )
     l_ssm, g_ssm = ssm_lipschitz_bound(mag["ssm"]), ssm_gain_bound(mag["ssm"])
     v_bound = math.sqrt(action_dim) * w_norm * (l_ssm * terms["lemma"] + 2.0 * g_ssm * terms["gain_hat"])
-    return {"v": v_bound, "x": None if gamma_f is None else gamma_f * v_bound, "lemma": terms["lemma"],
-            "gain_hat": terms["gain_hat"], "rho": terms["rho"], "zeta": terms["zeta"], "delta": terms["delta"],
-            "ssm_lipschitz": l_ssm, "ssm_gain": g_ssm}
+    return {
+        "v": v_bound,
+        "x": None if gamma_f is None else gamma_f * v_bound,
+        "lemma": terms["lemma"],
+        "gain_hat": terms["gain_hat"],
+        "rho": terms["rho"],
+        "zeta": terms["zeta"],
+        "delta": terms["delta"],
+        "ssm_lipschitz": l_ssm,
+        "ssm_gain": g_ssm,
+    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -544,8 +651,18 @@ def l2(x, axes):
     return np.sqrt(np.sum(np.asarray(x, np.float64) ** 2, axis=axes))
 
 
-def measure(policy, actor, env, ns: Sequence[int], steps: int, episodes: int, key,
-            directions: str = "deterministic", rows: Sequence[dict] | None = None, jit=jax.jit) -> dict:
+def measure(
+    policy,
+    actor,
+    env,
+    ns: Sequence[int],
+    steps: int,
+    episodes: int,
+    key,
+    directions: str = "deterministic",
+    rows: Sequence[dict] | None = None,
+    jit=jax.jit,
+) -> dict:
     """Run every perturbation of ``perturbation_table`` (or ``rows``) and summarise per (row, N).
 
     ``env``: the system's parameters (``EnvParams`` or ``PowerGridParams``), padded to ``max(ns)``.
@@ -579,7 +696,7 @@ def measure(policy, actor, env, ns: Sequence[int], steps: int, episodes: int, ke
     linear = ~nonlinear & ~nonlinear[:1]  # both loops stayed in the plant's linear regime
 
     bound = None
-    if policy.config.is_mad:
+    if policy.parts.magnitude is not None:
         kp = base_gain(actor, policy.config)
         gamma_f = setup.plant_gain(env, kp) if setup.plant_gain is not None else None
         weights = [i for i, r in enumerate(rows) if r["group"] == "weights" and r["param"] == "magnitude_gnn"]
@@ -592,14 +709,21 @@ def measure(policy, actor, env, ns: Sequence[int], steps: int, episodes: int, ke
             unit = weight_directions(actor, jax.random.PRNGKey(WEIGHT_DIRECTION_SEED))
             hat = perturb_weights(actor, unit, eps, 0.0)
             one = lambda h: jax.vmap(lambda a, b, c: theorem2_bound(actor, h, a, b, c, gamma_f, policy.config, m))(
-                d0, d1, wn)
+                d0, d1, wn
+            )
             return one(hat), one(actor)["v"]
 
         bound = {"gamma_f": gamma_f, "kp": kp, "rows": {}}
         for i in weights:
-            b, floor = jax.device_get(bounds_of(actor, jnp.float32(rows[i]["spec"]["eps_magnitude"]),
-                                                jnp.asarray(deg[0]), jnp.asarray(deg[i]),
-                                                jnp.asarray(w_norm[i], jnp.float32)))
+            b, floor = jax.device_get(
+                bounds_of(
+                    actor,
+                    jnp.float32(rows[i]["spec"]["eps_magnitude"]),
+                    jnp.asarray(deg[0]),
+                    jnp.asarray(deg[i]),
+                    jnp.asarray(w_norm[i], jnp.float32),
+                )
+            )
             bound["rows"][i] = {**b, "v_eps0": floor}  # the floor the bound keeps at eps = 0
             if gamma_f is not None:
                 bound["rows"][i]["x_eps0"] = gamma_f * floor
@@ -609,44 +733,74 @@ def measure(policy, actor, env, ns: Sequence[int], steps: int, episodes: int, ke
         for j, n in enumerate(ns):
             sl = slice(j * episodes, (j + 1) * episodes)
             ratio = e_t[i, sl, -1] / e_t[i, sl, 0]
-            row = {"system": setup.name, "variant": variant, "N": n, "episodes": episodes, "group": r["group"],
-                   "param": r["param"], "size": r["size"], "label": r["label"],
-                   "dev_mean": float(dev[i, sl].mean()), "dev_median": float(np.median(dev[i, sl])),
-                   "dev_max": float(dev[i, sl].max()),
-                   "rel_dev_mean": float((dev[i, sl] / x_norm[0, sl]).mean()),
-                   "dev_v_mean": float(dev_v[i, sl].mean()),
-                   "linear_episodes": int(linear[i, sl].sum()),
-                   "dev_mean_linear": float(dev[i, sl][linear[i, sl]].mean()) if linear[i, sl].any() else None,
-                   "initial_mean": float(e_t[i, sl, 0].mean()),
-                   "final_mean": float(e_t[i, sl, -1].mean()), "final_max": float(e_t[i, sl, -1].max()),
-                   "final_ratio_max": float(ratio.max()),
-                   "converged_frac": float(np.mean(ratio < CONVERGED)),
-                   "finite": bool(np.isfinite(e_t[i, sl]).all()),
-                   "l2_gain_max": float(gain[i, sl].max()),
-                   "model_error_mean": float(model_error[i, sl].mean())}
+            row = {
+                "system": setup.name,
+                "variant": variant,
+                "N": n,
+                "episodes": episodes,
+                "group": r["group"],
+                "param": r["param"],
+                "size": r["size"],
+                "label": r["label"],
+                "dev_mean": float(dev[i, sl].mean()),
+                "dev_median": float(np.median(dev[i, sl])),
+                "dev_max": float(dev[i, sl].max()),
+                "rel_dev_mean": float((dev[i, sl] / x_norm[0, sl]).mean()),
+                "dev_v_mean": float(dev_v[i, sl].mean()),
+                "linear_episodes": int(linear[i, sl].sum()),
+                "dev_mean_linear": float(dev[i, sl][linear[i, sl]].mean()) if linear[i, sl].any() else None,
+                "initial_mean": float(e_t[i, sl, 0].mean()),
+                "final_mean": float(e_t[i, sl, -1].mean()),
+                "final_max": float(e_t[i, sl, -1].max()),
+                "final_ratio_max": float(ratio.max()),
+                "converged_frac": float(np.mean(ratio < CONVERGED)),
+                "finite": bool(np.isfinite(e_t[i, sl]).all()),
+                "l2_gain_max": float(gain[i, sl].max()),
+                "model_error_mean": float(model_error[i, sl].mean()),
+            }
             if setup.wrapped_norm is not None:
                 wrapped = setup.wrapped_norm(e[i, sl, -1], n) / e_t[i, sl, 0]
                 row["converged_mod_2pi_frac"] = float(np.mean(wrapped < CONVERGED))
             if bound is not None and i in bound["rows"]:
                 b = bound["rows"][i]
-                row.update({"bound_v_mean": float(np.mean(b["v"][sl])),
-                            "bound_v_eps0_mean": float(np.mean(b["v_eps0"][sl])),
-                            "bound_v_holds": bool(np.all(dev_v[i, sl] <= b["v"][sl])),
-                            "lemma_mean": float(np.mean(b["lemma"][sl])),
-                            "gain_hat_mean": float(np.mean(b["gain_hat"][sl])),
-                            "ssm_lipschitz": float(np.mean(b["ssm_lipschitz"])), "ssm_gain": float(np.mean(b["ssm_gain"])),
-                            "rho": np.mean(b["rho"][sl], axis=0).tolist(), "zeta": np.mean(b["zeta"][sl], axis=0).tolist(),
-                            "delta": np.mean(b["delta"][sl], axis=0).tolist()})
+                row.update(
+                    {
+                        "bound_v_mean": float(np.mean(b["v"][sl])),
+                        "bound_v_eps0_mean": float(np.mean(b["v_eps0"][sl])),
+                        "bound_v_holds": bool(np.all(dev_v[i, sl] <= b["v"][sl])),
+                        "lemma_mean": float(np.mean(b["lemma"][sl])),
+                        "gain_hat_mean": float(np.mean(b["gain_hat"][sl])),
+                        "ssm_lipschitz": float(np.mean(b["ssm_lipschitz"])),
+                        "ssm_gain": float(np.mean(b["ssm_gain"])),
+                        "rho": np.mean(b["rho"][sl], axis=0).tolist(),
+                        "zeta": np.mean(b["zeta"][sl], axis=0).tolist(),
+                        "delta": np.mean(b["delta"][sl], axis=0).tolist(),
+                    }
+                )
                 if b.get("x") is not None:
-                    row.update({"bound_x_mean": float(np.mean(b["x"][sl])),
-                                "bound_x_eps0_mean": float(np.mean(b["x_eps0"][sl])),
-                                "bound_x_holds": bool(np.all(dev[i, sl] <= b["x"][sl])),
-                                "bound_x_holds_linear": bool(np.all((dev[i, sl] <= b["x"][sl])[linear[i, sl]])),
-                                "gamma_f": bound["gamma_f"]})
+                    row.update(
+                        {
+                            "bound_x_mean": float(np.mean(b["x"][sl])),
+                            "bound_x_eps0_mean": float(np.mean(b["x_eps0"][sl])),
+                            "bound_x_holds": bool(np.all(dev[i, sl] <= b["x"][sl])),
+                            "bound_x_holds_linear": bool(np.all((dev[i, sl] <= b["x"][sl])[linear[i, sl]])),
+                            "gamma_f": bound["gamma_f"],
+                        }
+                    )
             summary.append(row)
-    raw = {"linear": linear, "dev": dev, "dev_v": dev_v, "e_t": e_t, "gain": gain, "bound": bound, "v_norm": l2(v, (2, 3, 4)),
-           "w_seen_norm": l2(w_seen, (2, 3, 4)), "model_error": model_error, "degree": np.asarray(out["degree"]),
-           "w_norm": l2(w_all, (2, 3, 4))}
+    raw = {
+        "linear": linear,
+        "dev": dev,
+        "dev_v": dev_v,
+        "e_t": e_t,
+        "gain": gain,
+        "bound": bound,
+        "v_norm": l2(v, (2, 3, 4)),
+        "w_seen_norm": l2(w_seen, (2, 3, 4)),
+        "model_error": model_error,
+        "degree": np.asarray(out["degree"]),
+        "w_norm": l2(w_all, (2, 3, 4)),
+    }
     return {"rows": summary, "wall_s": wall, "raw": raw}
 
 
@@ -678,9 +832,15 @@ def sweeps(rows: list[dict], variant: str, n: int, stat: str = "dev_mean") -> di
     out = {}
     if system == "navigation":
         radius = get("topology", "comm_radius", 1.0)
-        out.update({"radius shrinks": [(s, d) for s, d in radius if s <= 1][::-1],
-                    "radius grows": [(s, d) for s, d in radius if s >= 1]})
-    out.update({"link drops": get("topology", "link_drop_prob", 0.0), "disturbance scale": get("disturbance", "scale", 1.0)})
+        out.update(
+            {
+                "radius shrinks": [(s, d) for s, d in radius if s <= 1][::-1],
+                "radius grows": [(s, d) for s, d in radius if s >= 1],
+            }
+        )
+    out.update(
+        {"link drops": get("topology", "link_drop_prob", 0.0), "disturbance scale": get("disturbance", "scale", 1.0)}
+    )
     for target in ("magnitude_gnn", "direction_gnn"):
         if any(r["param"] == target for r in mine):
             out[f"{target} weights"] = get("weights", target, 0.0)
@@ -707,7 +867,9 @@ def statements(rows: list[dict], ns: Sequence[int], variants: Sequence[str]) -> 
                     grows[f"{variant} N={n} {name}"] = {"points": pts, "holds": _increasing([d for _, d in pts])}
         out["deviation grows with the perturbation" + what] = {
             "holds": all(g["holds"] for g in grows.values()),
-            "failing": [k for k, g in grows.items() if not g["holds"]], "sweeps": grows}
+            "failing": [k for k, g in grows.items() if not g["holds"]],
+            "sweeps": grows,
+        }
 
     def stable(variant, group):
         sel = [r for r in rows if r["variant"] == variant and r["group"] in group]
@@ -716,8 +878,10 @@ def statements(rows: list[dict], ns: Sequence[int], variants: Sequence[str]) -> 
     if "mad_gnn" in variants:
         sel, ok = stable("mad_gnn", ("nominal", "topology"))
         out["ours stays stable under every topology fault"] = {
-            "holds": ok, "worst_final_ratio": max(r["final_ratio_max"] for r in sel),
-            "not_converged": [f"N={r['N']} {r['label']}" for r in sel if r["converged_frac"] < 1.0]}
+            "holds": ok,
+            "worst_final_ratio": max(r["final_ratio_max"] for r in sel),
+            "not_converged": [f"N={r['N']} {r['label']}" for r in sel if r["converged_frac"] < 1.0],
+        }
         bound_rows = [r for r in rows if "bound_v_holds" in r]
         if system == "navigation":
             out["measured deviation <= Theorem 2 bound (weights)"] = {
@@ -729,31 +893,40 @@ def statements(rows: list[dict], ns: Sequence[int], variants: Sequence[str]) -> 
                 "episodes": len(bound_rows) * episodes_of(rows),
                 "bound_over_measured_min": min(r["bound_x_mean"] / max(r["dev_mean"], 1e-30) for r in bound_rows),
                 "note": "v = u - u_base: rigorous for any plant; x: rigorous on episodes where both loops stay "
-                        "contact-free and unclipped (gamma(F) is the linear plant's)"}
+                "contact-free and unclipped (gamma(F) is the linear plant's)",
+            }
         elif bound_rows:
             out["measured ||v - v_hat|| <= Theorem 2 bound on it (weights)"] = {
                 "holds": all(r["bound_v_holds"] for r in bound_rows),
                 "episodes": len(bound_rows) * episodes_of(rows),
                 "bound_over_measured_min": min(r["bound_v_mean"] / max(r["dev_v_mean"], 1e-30) for r in bound_rows),
                 "note": "v = u - u_base: rigorous for any plant; the bound on ||x - x_hat|| needs gamma(F) of the "
-                        "grid under droop, which is not computed (nonlinear swing dynamics on a random grid)"}
+                "grid under droop, which is not computed (nonlinear swing dynamics on a random grid)",
+            }
         plant = [r for r in rows if r["variant"] == "mad_gnn" and r["group"] == "plant"]
         out["ours under model mismatch"] = mismatch_verdict(plant, SETUPS[system].model_params)
-        slips = [r for r in rows if r["variant"] == "mad_gnn" and r.get("converged_mod_2pi_frac", 0) > r["converged_frac"]]
+        slips = [
+            r for r in rows if r["variant"] == "mad_gnn" and r.get("converged_mod_2pi_frac", 0) > r["converged_frac"]
+        ]
         if any("converged_mod_2pi_frac" in r for r in rows):
             out["ours: episodes that converged only modulo 2 pi (pole slips)"] = {
-                f"N={r['N']} {r['label']}": r["converged_mod_2pi_frac"] - r["converged_frac"] for r in slips}
+                f"N={r['N']} {r['label']}": r["converged_mod_2pi_frac"] - r["converged_frac"] for r in slips
+            }
         trips = [r for r in plant if r["param"] == "line_trips"]
         if trips:
             out["ours under line trips (w not in l_p)"] = {
                 "converged": {f"N={r['N']} {r['label']}": r["converged_frac"] for r in trips},
-                "finite": all(r["finite"] for r in trips), "l2_gain_max": max(r["l2_gain_max"] for r in trips),
-                "final_ratio_max": max(r["final_ratio_max"] for r in trips)}
+                "finite": all(r["finite"] for r in trips),
+                "l2_gain_max": max(r["l2_gain_max"] for r in trips),
+                "final_ratio_max": max(r["final_ratio_max"] for r in trips),
+            }
     if "no_stability" in variants:
         sel, ok = stable("no_stability", ("nominal", "topology"))
         out["no-stability does not stay stable"] = {
-            "holds": not ok, "converged_frac_max": max(r["converged_frac"] for r in sel),
-            "final_ratio_min": min(r["final_ratio_max"] for r in sel)}
+            "holds": not ok,
+            "converged_frac_max": max(r["converged_frac"] for r in sel),
+            "final_ratio_min": min(r["final_ratio_max"] for r in sel),
+        }
     return out
 
 
@@ -781,9 +954,12 @@ def mismatch_verdict(plant_rows: list[dict], model_params: Sequence[str] = MODEL
                 best = abs(d)
             return best
 
-        out[p] = {"stable_up_to_under": stable_up_to([s for s in ok if s < 0]),
-                  "stable_up_to_over": stable_up_to([s for s in ok if s > 0]), "failing": failing,
-                  "stated_levels_hold": all(ok.get(sg * d, True) for d in STATED_MISMATCH for sg in (-1, 1))}
+        out[p] = {
+            "stable_up_to_under": stable_up_to([s for s in ok if s < 0]),
+            "stable_up_to_over": stable_up_to([s for s in ok if s > 0]),
+            "failing": failing,
+            "stated_levels_hold": all(ok.get(sg * d, True) for d in STATED_MISMATCH for sg in (-1, 1)),
+        }
     out["holds_at_stated_levels"] = all(v["stated_levels_hold"] for v in out.values() if isinstance(v, dict))
     return out
 
@@ -817,8 +993,14 @@ def plot(rows: list[dict], ns: Sequence[int], variants: Sequence[str], path: pat
             ax.plot(x, y, styles[n], color=kw.pop("color", COLOURS[variant]), marker="o", ms=3, label=label, **kw)
 
     def pick(variant, n, key, **where):
-        return sorted((r["size"], r[key]) for r in rows if r["variant"] == variant and r["N"] == n
-                      and all(r[k] == v for k, v in where.items()) and r.get(key) is not None)
+        return sorted(
+            (r["size"], r[key])
+            for r in rows
+            if r["variant"] == variant
+            and r["N"] == n
+            and all(r[k] == v for k, v in where.items())
+            and r.get(key) is not None
+        )
 
     model_params = SETUPS[system].model_params
     for variant in variants:
@@ -832,29 +1014,69 @@ def plot(rows: list[dict], ns: Sequence[int], variants: Sequence[str], path: pat
             line(axes[0, 1], variant, n, sw["link drops"], lab)
             for target in ("magnitude_gnn", "direction_gnn"):
                 if f"{target} weights" in sw:
-                    line(axes[0, 2], variant, n, sw[f"{target} weights"][1:], f"{lab}, {target.split('_')[0]}",
-                         alpha=1.0 if target == "magnitude_gnn" else 0.5)
+                    line(
+                        axes[0, 2],
+                        variant,
+                        n,
+                        sw[f"{target} weights"][1:],
+                        f"{lab}, {target.split('_')[0]}",
+                        alpha=1.0 if target == "magnitude_gnn" else 0.5,
+                    )
             line(axes[1, 1], variant, n, sw["disturbance scale"], lab)
             if variant == "mad_gnn":
                 if system == "navigation":
                     line(axes[0, 2], variant, n, pick(variant, n, "bound_x_mean"), f"Theorem 2 bound, N={n}", color="k")
                 else:
-                    line(axes[0, 2], variant, n, pick(variant, n, "dev_v_mean", group="weights", param="magnitude_gnn"),
-                         f"{lab}: ||v - v̂||", color="tab:cyan")
-                    line(axes[0, 2], variant, n, pick(variant, n, "bound_v_mean"), f"Theorem 2 bound on ||v - v̂||, N={n}",
-                         color="k")
-                line(axes[1, 0], variant, n, pick(variant, n, "final_max", group="plant", param="all"),
-                     f"{lab}: all constants")
+                    line(
+                        axes[0, 2],
+                        variant,
+                        n,
+                        pick(variant, n, "dev_v_mean", group="weights", param="magnitude_gnn"),
+                        f"{lab}: ||v - v̂||",
+                        color="tab:cyan",
+                    )
+                    line(
+                        axes[0, 2],
+                        variant,
+                        n,
+                        pick(variant, n, "bound_v_mean"),
+                        f"Theorem 2 bound on ||v - v̂||, N={n}",
+                        color="k",
+                    )
+                line(
+                    axes[1, 0],
+                    variant,
+                    n,
+                    pick(variant, n, "final_max", group="plant", param="all"),
+                    f"{lab}: all constants",
+                )
                 for p, c in zip(model_params, ("tab:green", "tab:purple", "tab:orange")):
-                    line(axes[1, 0], variant, n, pick(variant, n, "final_max", group="plant", param=p),
-                         f"N={n}: {p}" if n == ns[0] else None, color=c, alpha=0.7)
+                    line(
+                        axes[1, 0],
+                        variant,
+                        n,
+                        pick(variant, n, "final_max", group="plant", param=p),
+                        f"N={n}: {p}" if n == ns[0] else None,
+                        color=c,
+                        alpha=0.7,
+                    )
             line(axes[1, 2], variant, n, pick(variant, n, "final_max", group="topology", param="link_drop_prob"), lab)
-    radius = (("topology: communication radius", "radius (x nominal)") if system == "navigation" else
-              ("topology: radius graph instead of the lines", "comm_radius"))
-    _axes_style(axes, [radius, ("topology: link drops", "link_drop_prob"),
-                       ("weights: (dW, dB) = eps (||W||, ||B||)", "eps"),
-                       ("plant: model error in the observer", "relative error of the model"),
-                       ("disturbance: std scale", "scale"), ("final error under link drops", "link_drop_prob")])
+    radius = (
+        ("topology: communication radius", "radius (x nominal)")
+        if system == "navigation"
+        else ("topology: radius graph instead of the lines", "comm_radius")
+    )
+    _axes_style(
+        axes,
+        [
+            radius,
+            ("topology: link drops", "link_drop_prob"),
+            ("weights: (dW, dB) = eps (||W||, ||B||)", "eps"),
+            ("plant: model error in the observer", "relative error of the model"),
+            ("disturbance: std scale", "scale"),
+            ("final error under link drops", "link_drop_prob"),
+        ],
+    )
     for ax in (axes[0, 0], axes[0, 1], axes[0, 2], axes[1, 1]):
         ax.set_ylabel(r"$\|x - \hat x\|_2$ (mean over episodes)")
     axes[1, 0].set_ylabel(r"$\max \|\hat x_T\|$ over episodes")
@@ -872,24 +1094,35 @@ def plot(rows: list[dict], ns: Sequence[int], variants: Sequence[str], path: pat
 
 
 def markdown(rows: list[dict], verdicts: dict, header: str) -> str:
-    lines = [header, "", "| variant | N | perturbation | ||x - x̂||₂ mean | rel. | final ||x̂_T|| mean / max | converged | "
-             "||x̂||₂/||w||₂ max | bound ||x - x̂|| (Thm 2) |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        header,
+        "",
+        "| variant | N | perturbation | ||x - x̂||₂ mean | rel. | final ||x̂_T|| mean / max | converged | "
+        "||x̂||₂/||w||₂ max | bound ||x - x̂|| (Thm 2) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     if _system_of(rows) != "navigation":
         lines[-2] = lines[-2].replace("bound ||x - x̂|| (Thm 2)", "||v - v̂||₂ mean vs its bound (Thm 2)")
     for r in rows:
         if "bound_x_mean" in r:
-            bound = (f"{r['bound_x_mean']:.3g} (at eps=0: {r['bound_x_eps0_mean']:.3g}; "
-                     f"{'holds' if r['bound_x_holds'] else 'VIOLATED'})")
+            bound = (
+                f"{r['bound_x_mean']:.3g} (at eps=0: {r['bound_x_eps0_mean']:.3g}; "
+                f"{'holds' if r['bound_x_holds'] else 'VIOLATED'})"
+            )
         elif "bound_v_mean" in r:
-            bound = (f"{r['dev_v_mean']:.3g} <= {r['bound_v_mean']:.3g} (at eps=0: {r['bound_v_eps0_mean']:.3g}; "
-                     f"{'holds' if r['bound_v_holds'] else 'VIOLATED'})")
+            bound = (
+                f"{r['dev_v_mean']:.3g} <= {r['bound_v_mean']:.3g} (at eps=0: {r['bound_v_eps0_mean']:.3g}; "
+                f"{'holds' if r['bound_v_holds'] else 'VIOLATED'})"
+            )
         else:
             bound = ""
         conv = f"{r['converged_frac']:.0%}"
         if r.get("converged_mod_2pi_frac", 0) > r["converged_frac"]:
             conv += f" ({r['converged_mod_2pi_frac']:.0%} mod 2π)"
-        lines.append(f"| {r['variant']} | {r['N']} | {r['label']} | {r['dev_mean']:.3g} | {r['rel_dev_mean']:.2g} | "
-                     f"{r['final_mean']:.2g} / {r['final_max']:.2g} | {conv} | {r['l2_gain_max']:.3g} | {bound} |")
+        lines.append(
+            f"| {r['variant']} | {r['N']} | {r['label']} | {r['dev_mean']:.3g} | {r['rel_dev_mean']:.2g} | "
+            f"{r['final_mean']:.2g} / {r['final_max']:.2g} | {conv} | {r['l2_gain_max']:.3g} | {bound} |"
+        )
     lines += ["", "## Statements", ""]
     for name, v in verdicts.items():
         if "holds" in v:
@@ -919,32 +1152,52 @@ def trained(run_dir, setup: Setup, max_agents: int, seed_index: int = 0):
 
     config, state, step = load_run(run_dir)
     if config.system != setup.name:
-        raise ValueError(f"{run_dir} is a {config.system!r} run; this measurement is of {setup.name!r} "
-                         f"(--system {config.system})")
+        raise ValueError(
+            f"{run_dir} is a {config.system!r} run; this measurement is of {setup.name!r} (--system {config.system})"
+        )
     check_sizes(config, [max_agents])
     if not 0 <= seed_index < config.num_seeds:
         raise ValueError(f"{run_dir} has {config.num_seeds} seed(s); --run-seed {seed_index} is out of range")
     env = setup.system.with_max_agents(config.env, max_agents)
     policy = make_policy(actor_config(config), setup.system.spec(env))
     actor = jax.tree.map(lambda x: x[seed_index], state.params["actor"])
-    info = {"run": run_label(run_dir), "variant": config.variant, "train_n": config.num_agents, "update": step,
-            "seed_index": seed_index}
+    info = {
+        "run": run_label(run_dir),
+        "variant": config.variant,
+        "train_n": config.num_agents,
+        "update": step,
+        "seed_index": seed_index,
+    }
     return config.variant, policy, actor, env, info
 
 
 def main(argv=None):
+    prepare()  # the safe XLA:CPU scheduler and the compilation cache, as the commands set them
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--system", choices=sorted(SETUPS), default="navigation")
-    ap.add_argument("--run", nargs="+", default=[], help="run directories (mad_gnn and/or no_stability); "
-                    "default: both policies untrained")
+    ap.add_argument(
+        "--run",
+        nargs="+",
+        default=[],
+        help="run directories (mad_gnn and/or no_stability); default: both policies untrained",
+    )
     ap.add_argument("--run-seed", type=int, default=0, help="which seed of a multi-seed run")
     ap.add_argument("--ns", type=int, nargs="+", default=None, help="team sizes (navigation: 5 20; power grid: 10 20)")
     ap.add_argument("--episodes", type=int, default=8)
-    ap.add_argument("--steps", type=int, default=None, help="steps per episode (navigation: 100; power grid: 200, "
-                    "20 s: a 20-bus grid's slowest droop mode needs them)")
-    ap.add_argument("--directions", choices=DIRECTIONS, default="deterministic",
-                    help="D = tanh(mu); sampled with the same noise in every loop of an episode; or (ours only) "
-                         "|D| = 1 opposite the base controller")
+    ap.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="steps per episode (navigation: 100; power grid: 200, "
+        "20 s: a 20-bus grid's slowest droop mode needs them)",
+    )
+    ap.add_argument(
+        "--directions",
+        choices=DIRECTIONS,
+        default="deterministic",
+        help="D = tanh(mu); sampled with the same noise in every loop of an episode; or (ours only) "
+        "|D| = 1 opposite the base controller",
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="experiments/results")
     ap.add_argument("--tag", default="", help="suffix of the output files")
@@ -966,8 +1219,10 @@ def main(argv=None):
                 # would be measured against a baseline other than its own scenario
                 odd = setup.odd(env)
                 if odd:
-                    raise ValueError(f"{run_dir} was trained with {odd}; this experiment's nominal loop has no "
-                                     "link drops and the exact model, so it would not be that run's scenario")
+                    raise ValueError(
+                        f"{run_dir} was trained with {odd}; this experiment's nominal loop has no "
+                        "link drops and the exact model, so it would not be that run's scenario"
+                    )
                 policies[variant] = (policy, actor, env, info)
         else:
             env = setup.default_params(A)
@@ -983,7 +1238,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     rows, meta = [], {}
     for variant, (policy, actor, env, info) in policies.items():
-        if args.directions == "adversarial" and not policy.config.is_mad:
+        if args.directions == "adversarial" and policy.parts.magnitude is None:
             print(f"{variant}: skipped (adversarial directions need a magnitude)")
             continue
         res = measure(policy, actor, env, ns, steps, args.episodes, k_episodes, args.directions)
@@ -998,36 +1253,63 @@ def main(argv=None):
     wall = time.perf_counter() - t0
 
     trained_runs = bool(args.run)
-    stem = (setup.stem + ("_trained" if trained_runs else "")
-            + ("" if args.directions == "deterministic" else f"_{args.directions}") + args.tag)
+    stem = (
+        setup.stem
+        + ("_trained" if trained_runs else "")
+        + ("" if args.directions == "deterministic" else f"_{args.directions}")
+        + args.tag
+    )
     what = "trained checkpoints" if trained_runs else "untrained policies (fresh policy.init)"
     if trained_runs:
         what += " (" + ", ".join(f"{v} update {m['update']}" for v, m in meta.items()) + ")"
-    header = (f"# Robustness (Theorem 2), {setup.name}: {what}\n\n{args.episodes} episodes per N = {ns}, {steps} "
-              f"steps, {args.directions} directions, seed {args.seed}. Deviation = ||x - x̂||₂ over the episode against "
-              f"the nominal loop of the same episode; converged: ||x̂_T|| < {CONVERGED:g} ||x̂_0||.")
+    header = (
+        f"# Robustness (Theorem 2), {setup.name}: {what}\n\n{args.episodes} episodes per N = {ns}, {steps} "
+        f"steps, {args.directions} directions, seed {args.seed}. Deviation = ||x - x̂||₂ over the episode against "
+        f"the nominal loop of the same episode; converged: ||x̂_T|| < {CONVERGED:g} ||x̂_0||."
+    )
     if setup.name == "navigation":  # the header the navigation results have always had
         header = header.replace(f"Robustness (Theorem 2), {setup.name}:", "Robustness (Theorem 2):")
     else:
-        header += (" Theorem 2's bound on ||x - x̂|| needs gamma(F) of the grid under droop, not available here: "
-                   "for the magnitude weights the bound on ||v - v̂|| (v = u - u_base, any plant) is reported. "
-                   "'mod 2π': episodes that converge once the angle differences are wrapped into (-π, π] (the "
-                   "grid lost synchronism and resynchronised with buses 2π apart, a pole slip; the droop base "
-                   "controller stabilises only while line angles stay under π/2).")
+        header += (
+            " Theorem 2's bound on ||x - x̂|| needs gamma(F) of the grid under droop, not available here: "
+            "for the magnitude weights the bound on ||v - v̂|| (v = u - u_base, any plant) is reported. "
+            "'mod 2π': episodes that converge once the angle differences are wrapped into (-π, π] (the "
+            "grid lost synchronism and resynchronised with buses 2π apart, a pole slip; the droop base "
+            "controller stabilises only while line angles stay under π/2)."
+        )
     from experiments.common import machine, run_label
 
     argv = list(sys.argv[1:] if argv is None else argv)
     command = " ".join(run_label(a) if a in args.run else a for a in argv)  # runs by name, not a machine's path
-    payload = {"system": setup.name, "what": what, "command": "python -m experiments.paper.robustness " + command,
-               "ns": ns, "episodes": args.episodes, "steps": steps, "directions": args.directions,
-               "seed": args.seed, "converged_if_final_over_initial_below": CONVERGED, "policies": meta,
-               "statements": verdicts, "rows": rows, "wall_s": wall, "machine": machine()}
+    payload = {
+        "system": setup.name,
+        "what": what,
+        "command": "python -m experiments.paper.robustness " + command,
+        "ns": ns,
+        "episodes": args.episodes,
+        "steps": steps,
+        "directions": args.directions,
+        "seed": args.seed,
+        "converged_if_final_over_initial_below": CONVERGED,
+        "policies": meta,
+        "statements": verdicts,
+        "rows": rows,
+        "wall_s": wall,
+        "machine": machine(),
+    }
     (out / f"{stem}.json").write_text(json.dumps(_jsonable(payload), indent=1))
     (out / f"{stem}.md").write_text(markdown(rows, _jsonable(verdicts), header))
-    plot(rows, ns, measured, out / f"{stem}.png",
-         f"Robustness (Theorem 2), {setup.name}, {what}, {args.directions} directions")
+    plot(
+        rows,
+        ns,
+        measured,
+        out / f"{stem}.png",
+        f"Robustness (Theorem 2), {setup.name}, {what}, {args.directions} directions",
+    )
     for name, v in verdicts.items():
-        print(f"{name}: " + (("holds" if v["holds"] else "does NOT hold") if "holds" in v else json.dumps(_jsonable(v))))
+        print(
+            f"{name}: " + (("holds" if v["holds"] else "does NOT hold") if "holds" in v else json.dumps(_jsonable(v)))
+        )
     print(f"wrote {out / stem}.json/.md/.png ({wall:.0f} s)")
     return 0
 

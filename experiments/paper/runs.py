@@ -27,6 +27,7 @@ first puts back (``unpark``) every parked run that is ahead of the one in its ru
 then resumes it. A variant whose finished run is shipped (``experiments/checkpoints/<variant>_n5``
 at its budget) counts as done, so a fresh clone does not train it again (``RETRAIN=1`` does).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,19 +38,31 @@ import sys
 from typing import Callable, Sequence
 
 from experiments.paper.curves import VARIANTS  # the paper scripts take it from here
+from mad_gnn.cli import prepare
 
 EXPERIMENTS = pathlib.Path(__file__).resolve().parents[1]
 SHIPPED = EXPERIMENTS / "checkpoints"
 PARKED = EXPERIMENTS.parent / ".runs-in-flight"  # committed with the repository, not packaged
 
-LABELS = {"mad_gnn": "ours (MAD-GNN)", "no_stability": "no stability", "centralized_actor": "centralized actor",
-          "mlp_critic": "MLP critic"}
-COLORS = {"mad_gnn": "tab:blue", "no_stability": "tab:red", "centralized_actor": "tab:green", "mlp_critic": "tab:orange"}
+LABELS = {
+    "mad_gnn": "ours (MAD-GNN)",
+    "no_stability": "no stability",
+    "centralized_actor": "centralized actor",
+    "mlp_critic": "MLP critic",
+}
+COLORS = {
+    "mad_gnn": "tab:blue",
+    "no_stability": "tab:red",
+    "centralized_actor": "tab:green",
+    "mlp_critic": "tab:orange",
+}
 # Table 1 of the paper (mean team return per episode, 100 evaluation seeds, trained at N=5)
-PAPER_TABLE1 = {"mad_gnn": {5: 274.086, 7: 371.189, 10: 502.914},
-                "no_stability": {5: 203.512, 7: 267.172, 10: 351.562},
-                "centralized_actor": {5: 168.535},
-                "mlp_critic": {5: 149.961, 7: 191.009, 10: 246.010}}
+PAPER_TABLE1 = {
+    "mad_gnn": {5: 274.086, 7: 371.189, 10: 502.914},
+    "no_stability": {5: 203.512, 7: 267.172, 10: 351.562},
+    "centralized_actor": {5: 168.535},
+    "mlp_critic": {5: 149.961, 7: 191.009, 10: 246.010},
+}
 # the original implementation's curves (../shared/reference) exist for these variants
 REFERENCE_VARIANT = {"mad_gnn": "mad_gnn", "no_stability": "no_stability"}
 REFERENCE_LABELS = {"mad_gnn": "MAD", "no_stability": "InforMARL"}
@@ -101,8 +114,13 @@ def resolve(runs_dir, variant: str, log: Callable[[str], None] = print) -> pathl
 # shipping: seed 0 of each finished paper run becomes experiments/checkpoints/<variant>_n5
 
 
-def ship(runs_dir, variants: Sequence[str] = VARIANTS, shipped: pathlib.Path = SHIPPED, partial: bool = False,
-         log: Callable[[str], None] = print) -> list[pathlib.Path]:
+def ship(
+    runs_dir,
+    variants: Sequence[str] = VARIANTS,
+    shipped: pathlib.Path = SHIPPED,
+    partial: bool = False,
+    log: Callable[[str], None] = print,
+) -> list[pathlib.Path]:
     """Replace ``shipped/<variant>_n5`` by seed 0 of ``runs_dir/paper_<variant>_n5_s5`` (its latest
     checkpoint, metrics and config, ``mad_gnn.run.extract_seed``), for each variant whose run has
     finished its budget (or has any checkpoint, with ``partial``). The new folder is written beside
@@ -170,8 +188,13 @@ def _reached(run: pathlib.Path, total_env_steps: int) -> bool:
     return saved[-1] >= total_env_steps // steps_per_update
 
 
-def unfinished(runs_dir, variants: Sequence[str], total_env_steps: int, shipped: pathlib.Path | None = SHIPPED,
-               log: Callable[[str], None] = lambda m: print(m, file=sys.stderr)) -> list[str]:
+def unfinished(
+    runs_dir,
+    variants: Sequence[str],
+    total_env_steps: int,
+    shipped: pathlib.Path | None = SHIPPED,
+    log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
+) -> list[str]:
     """The variants, in order, whose paper run has no checkpoint at ``total_env_steps`` yet (the
     sweep's budget, which a resume applies over the saved one). ``experiments/paper/sweep_cpu.sh`` trains
     these alone: a finished run is not started again (its resume would compile for nothing), and
@@ -209,16 +232,25 @@ def _settled(run: pathlib.Path, variant: str, step: int, shipped: pathlib.Path, 
     Such a run is kept by the repository already; parking it again would only add 4 MB to the history."""
     config = json.loads((run / "config.json").read_text())
     ev = results / f"eval_{variant}.json"
-    if not _reached(run, config["total_env_steps"]) or saved_steps(shipped_dir(variant, shipped))[-1:] != [step] \
-            or not ev.exists():
+    if (
+        not _reached(run, config["total_env_steps"])
+        or saved_steps(shipped_dir(variant, shipped))[-1:] != [step]
+        or not ev.exists()
+    ):
         return False
     ev = json.loads(ev.read_text())
     return ev.get("source") == "run" and ev.get("update") == step and ev.get("num_seeds") == config["num_seeds"]
 
 
-def park(runs_dir, variants: Sequence[str] = VARIANTS, parked: pathlib.Path = PARKED,
-         log: Callable[[str], None] = print, runs: Sequence[str] = (), shipped: pathlib.Path = SHIPPED,
-         results: pathlib.Path = EXPERIMENTS / "results") -> list[pathlib.Path]:
+def park(
+    runs_dir,
+    variants: Sequence[str] = VARIANTS,
+    parked: pathlib.Path = PARKED,
+    log: Callable[[str], None] = print,
+    runs: Sequence[str] = (),
+    shipped: pathlib.Path = SHIPPED,
+    results: pathlib.Path = EXPERIMENTS / "results",
+) -> list[pathlib.Path]:
     """Copy each paper run of ``runs_dir`` (and each other run named in ``runs``) that is ahead of
     its parked copy into ``parked/<run>``: its latest complete checkpoint, config and metrics. Safe
     while the run trains: orbax renames a checkpoint into place only once complete, and the next
@@ -244,8 +276,13 @@ def park(runs_dir, variants: Sequence[str] = VARIANTS, parked: pathlib.Path = PA
     return done
 
 
-def unpark(runs_dir, variants: Sequence[str] = VARIANTS, parked: pathlib.Path = PARKED,
-           log: Callable[[str], None] = print, runs: Sequence[str] = ()) -> list[pathlib.Path]:
+def unpark(
+    runs_dir,
+    variants: Sequence[str] = VARIANTS,
+    parked: pathlib.Path = PARKED,
+    log: Callable[[str], None] = print,
+    runs: Sequence[str] = (),
+) -> list[pathlib.Path]:
     """Put back into ``runs_dir`` each parked run that is ahead of the one there (or where there is
     none), so that the sweep resumes it. A run that a process holds (it trains) is left alone, and
     so is one at or past its parked update: nothing newer is ever overwritten. Returns the run
@@ -263,14 +300,21 @@ def unpark(runs_dir, variants: Sequence[str] = VARIANTS, parked: pathlib.Path = 
             continue
         run.parent.mkdir(parents=True, exist_ok=True)
         copy_run(src, run, have[-1])
-        log(f"{v}: put back the parked run at update {have[-1]} as {run}"
-            + (f" (it was at update {there[-1]})" if there else ""))
+        log(
+            f"{v}: put back the parked run at update {have[-1]} as {run}"
+            + (f" (it was at update {there[-1]})" if there else "")
+        )
         done.append(run)
     return done
 
 
-def status(runs_dir, variants: Sequence[str] = VARIANTS, window: int = 10,
-           parked: pathlib.Path = PARKED, shipped: pathlib.Path = SHIPPED) -> list[dict]:
+def status(
+    runs_dir,
+    variants: Sequence[str] = VARIANTS,
+    window: int = 10,
+    parked: pathlib.Path = PARKED,
+    shipped: pathlib.Path = SHIPPED,
+) -> list[dict]:
     """One dict per variant: updates done of the budget, the latest checkpoint, the mean (and range)
     over seeds of the last update's return, the reference's mean at the same env steps (where the
     original implementation logged that variant), non-finite seed-updates, seconds per update (the
@@ -288,8 +332,13 @@ def status(runs_dir, variants: Sequence[str] = VARIANTS, window: int = 10,
         run = paper_run_dir(runs_dir, v)
         kept = saved_steps(paper_run_dir(parked, v))
         ship = saved_steps(shipped_dir(v, shipped))
-        row = {"variant": v, "run": str(run), "training": is_held(lock_path(runs_dir, v)),
-               "parked": kept[-1] if kept else None, "shipped": ship[-1] if ship else None}
+        row = {
+            "variant": v,
+            "run": str(run),
+            "training": is_held(lock_path(runs_dir, v)),
+            "parked": kept[-1] if kept else None,
+            "shipped": ship[-1] if ship else None,
+        }
         rows = ckpt.read_metrics(run) if (run / "metrics.jsonl").exists() else []
         if not rows:
             out.append({**row, "update": 0})
@@ -308,17 +357,31 @@ def status(runs_dir, variants: Sequence[str] = VARIANTS, window: int = 10,
                 ref = float(np.mean([at(s, r, steps) for s, r in reference_curves(REFERENCE_VARIANT[v]).values()]))
             except FileNotFoundError:
                 pass
-        out.append({**row, "update": last, "budget": budget, "checkpoint": ckpt.latest_step(run), "env_steps": steps,
-                    "return_mean": float(np.mean(returns)), "return_min": min(returns), "return_max": max(returns),
-                    "reference": ref, "nonfinite": sum(bool(r.get("nonfinite")) for r in rows),
-                    "s_per_update": pace,
-                    "hours_left": None if pace is None else (budget - last) * pace / 3600})
+        out.append(
+            {
+                **row,
+                "update": last,
+                "budget": budget,
+                "checkpoint": ckpt.latest_step(run),
+                "env_steps": steps,
+                "return_mean": float(np.mean(returns)),
+                "return_min": min(returns),
+                "return_max": max(returns),
+                "reference": ref,
+                "nonfinite": sum(bool(r.get("nonfinite")) for r in rows),
+                "s_per_update": pace,
+                "hours_left": None if pace is None else (budget - last) * pace / 3600,
+            }
+        )
     return out
 
 
 def format_status(rows: list[dict]) -> str:
-    lines = ["| variant | update | env steps | return, mean over seeds (range) | reference | s / update | "
-             "training now | hours left at this pace | parked (in the repository) |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| variant | update | env steps | return, mean over seeds (range) | reference | s / update | "
+        "training now | hours left at this pace | parked (in the repository) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         now = {True: "yes", False: "no", None: "?"}[r["training"]]
         kept = "no" if r.get("parked") is None else f"update {r['parked']}"
@@ -331,13 +394,16 @@ def format_status(rows: list[dict]) -> str:
         left = "done" if r["update"] >= r["budget"] else ("" if r["hours_left"] is None else f"{r['hours_left']:.1f}")
         bad = f", {r['nonfinite']} non-finite seed-updates" if r["nonfinite"] else ""
         saved = "no checkpoint" if r["checkpoint"] is None else f"checkpoint {r['checkpoint']}"
-        lines.append(f"| {r['variant']} | {r['update']} / {r['budget']} ({saved}) | "
-                     f"{r['env_steps'] / 1e6:.2f}M | {r['return_mean']:+.1f} ({r['return_min']:+.0f} to "
-                     f"{r['return_max']:+.0f}){bad} | {ref} | {pace} | {now} | {left} | {kept} |")
+        lines.append(
+            f"| {r['variant']} | {r['update']} / {r['budget']} ({saved}) | "
+            f"{r['env_steps'] / 1e6:.2f}M | {r['return_mean']:+.1f} ({r['return_min']:+.0f} to "
+            f"{r['return_max']:+.0f}){bad} | {ref} | {pace} | {now} | {left} | {kept} |"
+        )
     return "\n".join(lines)
 
 
 def main(argv=None) -> int:
+    prepare()  # the safe XLA:CPU scheduler and the compilation cache, as the commands set them
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True)
     sp = sub.add_parser("ship", help="seed 0 of each finished paper run becomes its shipped checkpoint")
@@ -348,19 +414,28 @@ def main(argv=None) -> int:
     st.add_argument("--runs-dir", default="runs")
     st.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     st.add_argument("--parked", default=str(PARKED))
-    td = sub.add_parser("todo", help="the variants whose paper run has not reached --total-env-steps (for sweep_cpu.sh)")
+    td = sub.add_parser(
+        "todo", help="the variants whose paper run has not reached --total-env-steps (for sweep_cpu.sh)"
+    )
     td.add_argument("--runs-dir", default="runs")
     td.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     td.add_argument("--total-env-steps", type=int, required=True)
     td.add_argument("--shipped", default=str(SHIPPED), help="where finished runs are shipped ('' : train them again)")
-    for name, fn in (("park", "copy each paper run's latest checkpoint into --parked (commit it)"),
-                     ("unpark", "put back each parked run that is ahead of the one in --runs-dir")):
+    for name, fn in (
+        ("park", "copy each paper run's latest checkpoint into --parked (commit it)"),
+        ("unpark", "put back each parked run that is ahead of the one in --runs-dir"),
+    ):
         pk = sub.add_parser(name, help=fn)
         pk.add_argument("--runs-dir", default="runs")
         pk.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
         pk.add_argument("--parked", default=str(PARKED))
-        pk.add_argument("--runs", nargs="+", default=[], metavar="NAME",
-                        help="other runs in --runs-dir (probes), by directory name, as well as the paper's")
+        pk.add_argument(
+            "--runs",
+            nargs="+",
+            default=[],
+            metavar="NAME",
+            help="other runs in --runs-dir (probes), by directory name, as well as the paper's",
+        )
     args = ap.parse_args(argv)
     try:
         if args.command == "ship":
@@ -368,8 +443,9 @@ def main(argv=None) -> int:
         elif args.command == "todo":
             print(" ".join(unfinished(args.runs_dir, args.variants, args.total_env_steps, args.shipped or None)))
         elif args.command in ("park", "unpark"):
-            (park if args.command == "park" else unpark)(args.runs_dir, args.variants, pathlib.Path(args.parked),
-                                                         runs=args.runs)
+            (park if args.command == "park" else unpark)(
+                args.runs_dir, args.variants, pathlib.Path(args.parked), runs=args.runs
+            )
         else:
             print(format_status(status(args.runs_dir, args.variants, parked=pathlib.Path(args.parked))))
     except ValueError as e:  # a bad argument, or a damaged run directory (CheckpointError): one line

@@ -10,6 +10,7 @@ Adam, and prints the held-out explained variance as it fits. The baseline is the
 ``t`` alone (the per-step mean return of the first set). If the critic cannot beat it, the
 advantages carry little state information, whatever the number of critic steps.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -19,13 +20,16 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from mad_gnn.cli import prepare
 from mad_gnn.cli.flags import add_config_flags, config_overrides
-from mad_gnn.run import load_run
 from mad_gnn.config import TrainConfig
-from mad_gnn.ppo import ValueNorm, explained_variance, gae, make_trainer, masked_mean
+from mad_gnn.loss import ValueNorm, explained_variance, gae, masked_mean
+from mad_gnn.ppo import make_trainer
+from mad_gnn.run import load_run
 
 
 def main(argv=None):
+    prepare()  # the safe XLA:CPU scheduler and the compilation cache, as the commands set them
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", default=None, help="a run directory: use its config and latest checkpoint")
     ap.add_argument("--n", type=int, default=5)
@@ -44,8 +48,11 @@ def main(argv=None):
     else:
         config = TrainConfig(num_agents=args.n).replace(**overrides)
     trainer = make_trainer(config)
-    params = (jax.tree.map(lambda x: x[0], vstate.params) if args.run
-              else trainer.init(jax.random.PRNGKey(args.seed), args.n).params)
+    params = (
+        jax.tree.map(lambda x: x[0], vstate.params)
+        if args.run
+        else trainer.init(jax.random.PRNGKey(args.seed), args.n).params
+    )
     num_agents = jnp.asarray(args.n, jnp.int32)
     k_held, *k_fit = jax.random.split(jax.random.PRNGKey(args.seed + 1), 1 + args.fit_rollouts)
     rollout = jax.jit(trainer.rollout)

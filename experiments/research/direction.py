@@ -14,6 +14,7 @@ mean team return beside that of the policy's own direction (deterministic and sa
 learned one, the return is limited by what the direction network learned, not by the magnitude.
 Writes ``experiments/results/probe_direction.json`` (or ``--out``).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,12 +26,14 @@ import numpy as np
 
 import envs.navigation as nav
 from experiments.common import write_json
+from mad_gnn.cli import prepare
 from mad_gnn.cli.flags import add_config_flags, config_overrides
-from mad_gnn.run import load_run
 from mad_gnn.config import TrainConfig
 from mad_gnn.evaluate import actor_config
 from mad_gnn.policy import make_policy
 from mad_gnn.rollout import rollout
+from mad_gnn.run import load_run
+from mad_gnn.variants import policy_parts
 
 NAVIGATION = nav.Navigation()
 
@@ -61,14 +64,19 @@ def make_episode(config: TrainConfig, num_agents: int):
         cos = jnp.sum(mode * rel, -1) / (jnp.linalg.norm(mode, axis=-1) * jnp.linalg.norm(rel, axis=-1) + 1e-9)
         mask = traj.obs.agent_mask[0]
         n = mask.sum()
-        return (traj.team_reward.sum(), (traj.info.goal_reached[-1] & mask).sum() / n,
-                jnp.where(mask, traj.record.magnitude, 0.0).sum(-1) / n, jnp.where(mask, cos, 0.0).sum(-1) / n)
+        return (
+            traj.team_reward.sum(),
+            (traj.info.goal_reached[-1] & mask).sum() / n,
+            jnp.where(mask, traj.record.magnitude, 0.0).sum(-1) / n,
+            jnp.where(mask, cos, 0.0).sum(-1) / n,
+        )
 
     # the magnitude and cos traces (over t) are not needed by pd rules but come along for free
     return policy, jax.jit(jax.vmap(episode, in_axes=(None, 0, None)))
 
 
 def main(argv=None):
+    prepare()  # the safe XLA:CPU scheduler and the compilation cache, as the commands set them
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", default=None, help="run directory; default: the initial policy of the default config")
     ap.add_argument("--n", type=int, default=5)
@@ -88,7 +96,7 @@ def main(argv=None):
         config = TrainConfig(num_agents=args.n).replace(**overrides)
         policy = make_policy(actor_config(config), nav.spec(config.env))
         params, where = policy.init(jax.random.PRNGKey(0)), f"initial parameters (key 0) {overrides or ''}"
-    if not config.policy.is_mad:
+    if policy_parts(config.policy, nav.spec(config.env)).magnitude is None:
         ap.error(f"variant {config.variant!r} has no magnitude and base controller to keep")
     _, run = make_episode(config, args.n)
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
@@ -97,9 +105,16 @@ def main(argv=None):
 
     def add(name, pd):
         ret, reach, mag, cos = jax.device_get(run(params, keys, tuple(jnp.asarray(v) for v in pd)))
-        rows.append({"direction": name, "return_mean": float(np.mean(ret)),
-                     "return_sem": float(np.std(ret) / np.sqrt(len(ret))), "goal_reach": float(np.mean(reach)),
-                     "magnitude_by_t": np.mean(mag, 0).round(3).tolist(), "cos_mean_to_goal_by_t": np.mean(cos, 0).round(3).tolist()})
+        rows.append(
+            {
+                "direction": name,
+                "return_mean": float(np.mean(ret)),
+                "return_sem": float(np.std(ret) / np.sqrt(len(ret))),
+                "goal_reach": float(np.mean(reach)),
+                "magnitude_by_t": np.mean(mag, 0).round(3).tolist(),
+                "cos_mean_to_goal_by_t": np.mean(cos, 0).round(3).tolist(),
+            }
+        )
 
     add("policy, deterministic", (False, 0.0, 0.0, 0.0, False))
     add("policy, sampled", (False, 0.0, 0.0, 0.0, True))
@@ -112,8 +127,9 @@ def main(argv=None):
     print(f"{'direction':<28} {'return':>8} {'+-sem':>6} {'goal reach':>10}")
     for r in rows:
         print(f"{r['direction']:<28} {r['return_mean']:8.1f} {r['return_sem']:6.1f} {r['goal_reach']:10.2f}")
-    path = write_json("probe_direction", {"source": where, "n": args.n, "episodes": args.episodes, "rows": rows},
-                      args.out)
+    path = write_json(
+        "probe_direction", {"source": where, "n": args.n, "episodes": args.episodes, "rows": rows}, args.out
+    )
     print(f"wrote {path}")
 
 

@@ -17,6 +17,7 @@ episodes (advantages exactly as the trainer computes them), it reports:
 
 Writes ``experiments/results/probe_gradient.json`` (or ``--out``).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.common import write_json
+from mad_gnn.cli import prepare
 from mad_gnn.cli.flags import add_config_flags, config_overrides
 from mad_gnn.config import TrainConfig
 from mad_gnn.evaluate import make_rollout
@@ -43,6 +45,7 @@ def scale_magnitude(params, c):
 
 
 def main(argv=None):
+    prepare()  # the safe XLA:CPU scheduler and the compilation cache, as the commands set them
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=5)
     ap.add_argument("--batches", type=int, default=8)
@@ -56,7 +59,7 @@ def main(argv=None):
     trainer = make_trainer(config)
     state = trainer.init(jax.random.PRNGKey(args.seed), args.n)
     params, n = state.params, jnp.asarray(args.n, jnp.int32)
-    is_mad = config.policy.is_mad
+    has_magnitude = trainer.policy.parts.magnitude is not None
 
     @jax.jit
     def batch_estimates(key):
@@ -67,12 +70,16 @@ def main(argv=None):
         y = rec.mean + jnp.sqrt(sigma2) * rec.noise
         score = (y - rec.mean) / sigma2
         rel, vel = obs.agent_obs[..., 4:6], obs.agent_obs[..., 0:2]
-        out = {name: jnp.sum(jnp.where(mask, adv * jnp.sum(score * (a * rel - b * vel), -1), 0.0)) / mask.sum()
-               for name, (a, b) in GOOD_DIRECTIONS.items()}
-        if is_mad:
+        out = {
+            name: jnp.sum(jnp.where(mask, adv * jnp.sum(score * (a * rel - b * vel), -1), 0.0)) / mask.sum()
+            for name, (a, b) in GOOD_DIRECTIONS.items()
+        }
+        if has_magnitude:
+
             def surrogate_and_entropy(c):
                 _, stats = trainer.loss(scale_magnitude(params, c), (traj, adv, targets), vn)
                 return stats["pg_loss"], stats["entropy"]
+
             d_pg, d_ent = jax.jacfwd(surrogate_and_entropy)(0.0)
             out.update({"d_pg_loss_d_log_m": d_pg, "d_entropy_d_log_m": d_ent})
         return out
@@ -84,25 +91,33 @@ def main(argv=None):
         v = np.array([float(b[name]) for b in per_batch])
         stats[name] = {"mean": float(v.mean()), "std": float(v.std(ddof=1)), "snr": float(v.mean() / v.std(ddof=1))}
 
-    if is_mad:  # the true d J / d log M by common random numbers
+    if has_magnitude:  # the true d J / d log M by common random numbers
         episode = make_rollout(config, config.env.max_agents, deterministic=False)
-        ret = jax.jit(jax.vmap(lambda k, c: episode(scale_magnitude(params, c), k, n)["team_return"],
-                               in_axes=(0, None)))
+        ret = jax.jit(
+            jax.vmap(lambda k, c: episode(scale_magnitude(params, c), k, n)["team_return"], in_axes=(0, None))
+        )
         fd_keys = jax.random.split(jax.random.PRNGKey(args.seed + 7), args.fd_episodes)
         h = 0.1
         diff = np.asarray(ret(fd_keys, h)) - np.asarray(ret(fd_keys, -h))
-        stats["true_d_return_d_log_m"] = {"mean": float(diff.mean() / (2 * h)),
-                                          "sem": float(diff.std() / (2 * h) / np.sqrt(len(diff)))}
+        stats["true_d_return_d_log_m"] = {
+            "mean": float(diff.mean() / (2 * h)),
+            "sem": float(diff.std() / (2 * h) / np.sqrt(len(diff))),
+        }
 
-    print(f"{config.variant} at N={args.n}, initial parameters, {args.batches} batches of {config.num_envs} episodes"
-          f"{', ' + str(overrides) if overrides else ''}")
+    print(
+        f"{config.variant} at N={args.n}, initial parameters, {args.batches} batches of {config.num_envs} episodes"
+        f"{', ' + str(overrides) if overrides else ''}"
+    )
     for name, s in stats.items():
         if "snr" in s:
             print(f"  {name:<28} mean {s['mean']:+.4f}  std {s['std']:.4f}  SNR per batch {s['snr']:+.2f}")
         else:
             print(f"  {name:<28} {s['mean']:+.2f} +- {s['sem']:.2f} (team return per unit log M)")
-    path = write_json("probe_gradient", {"config": config.to_flat(), "overrides": overrides, "n": args.n,
-                                         "batches": args.batches, "stats": stats}, args.out)
+    path = write_json(
+        "probe_gradient",
+        {"config": config.to_flat(), "overrides": overrides, "n": args.n, "batches": args.batches, "stats": stats},
+        args.out,
+    )
     print(f"wrote {path}")
 
 

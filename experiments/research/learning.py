@@ -7,6 +7,7 @@ plus ``n`` (team size, default 2), ``obst`` (obstacles, default 0) and ``updates
 Each run has 32 episodes per update, seed 0, and prints every third update's episode return,
 approx. KL, clip fraction, mean magnitude, goal-reach rate and entropy.
 """
+
 from __future__ import annotations
 
 import json
@@ -17,6 +18,7 @@ import jax
 import numpy as np
 
 from envs.navigation import EnvParams
+from mad_gnn.cli import prepare
 from mad_gnn.config import TrainConfig
 from mad_gnn.ppo import make_train
 
@@ -24,11 +26,13 @@ KEYS = ("episode_return", "approx_kl", "clip_frac", "magnitude_mean", "goal_reac
 
 
 def main(argv=None):
+    prepare()  # the safe XLA:CPU scheduler and the compilation cache, as the commands set them
     argv = sys.argv[1:] if argv is None else argv
     over = json.loads(argv[0]) if argv else {}
     n, obst, updates = over.pop("n", 2), over.pop("obst", 0), over.pop("updates", 30)
-    config = TrainConfig(num_agents=n, env=EnvParams(max_agents=n, num_obstacles=obst), num_envs=32,
-                         total_env_steps=32 * 25 * updates).replace(**over)
+    config = TrainConfig(
+        num_agents=n, env=EnvParams(max_agents=n, num_obstacles=obst), num_envs=32, total_env_steps=32 * 25 * updates
+    ).replace(**over)
     t0 = time.perf_counter()
     _, metrics = jax.jit(make_train(config))(jax.random.PRNGKey(0))
     metrics = jax.tree.map(np.asarray, metrics)

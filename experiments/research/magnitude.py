@@ -22,6 +22,7 @@ output layers multiplied by ``c``: ``SSM`` is linear in them, so ``M = min(c ||S
 still a finite-gain operator of ``w``). It asks whether the trained policy would earn more with
 more authority than it learned to use.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,6 +37,7 @@ import numpy as np
 
 from envs import navigation as nav
 from experiments.paper.fig_stability import rollout
+from mad_gnn.cli import prepare
 
 SATURATED = 0.95  # |tanh(y_k)| above this: y_k > 1.83, where the direction has no room left
 
@@ -50,14 +52,19 @@ def scale_magnitude(actor: dict, c: float) -> dict:
 
 
 def main(argv=None) -> int:
+    prepare()  # the safe XLA:CPU scheduler and the compilation cache, as the commands set them
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", required=True)
     ap.add_argument("--n", type=int, default=5)
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=1234)
     ap.add_argument("--run-seed", type=int, default=0)
-    ap.add_argument("--magnitude-scale", type=float, default=1.0,
-                    help="deploy with M scaled by this factor (a variant with a magnitude; default 1)")
+    ap.add_argument(
+        "--magnitude-scale",
+        type=float,
+        default=1.0,
+        help="deploy with M scaled by this factor (a variant with a magnitude; default 1)",
+    )
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     if not (args.magnitude_scale >= 0 and np.isfinite(args.magnitude_scale)):
@@ -82,29 +89,61 @@ def main(argv=None) -> int:
         active = jnp.arange(env.max_agents) < args.n
         mean = lambda x: jnp.sum(jnp.where(active, x, 0.0), axis=-1) / args.n  # noqa: E731  (over agents, per t)
         dist = jnp.linalg.norm(states.agent_pos[1:] - states.goal_pos[1:], axis=-1)  # after each step, as rewarded
-        return (mean(rec.magnitude), mean(jnp.linalg.norm(rec.action - rec.u_base, axis=-1)),
-                mean(jnp.linalg.norm(rec.u_base, axis=-1)), mean(jnp.linalg.norm(rec.action, axis=-1)),
-                mean(jnp.linalg.norm(rec.direction, axis=-1)), mean(jnp.max(jnp.abs(rec.direction), axis=-1) > SATURATED),
-                reward, mean(info.goal_reached), mean(dist))
+        return (
+            mean(rec.magnitude),
+            mean(jnp.linalg.norm(rec.action - rec.u_base, axis=-1)),
+            mean(jnp.linalg.norm(rec.u_base, axis=-1)),
+            mean(jnp.linalg.norm(rec.action, axis=-1)),
+            mean(jnp.linalg.norm(rec.direction, axis=-1)),
+            mean(jnp.max(jnp.abs(rec.direction), axis=-1) > SATURATED),
+            reward,
+            mean(info.goal_reached),
+            mean(dist),
+        )
 
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
-    mag, corr, base, u, d_norm, d_sat, reward, reached, dist = (np.asarray(x).mean(0) for x in jax.jit(jax.vmap(episode))(keys))
-    print(f"{args.run} ({config.variant}, update {step}, seed {args.run_seed}), N={args.n}, "
-          f"{args.episodes} deterministic episodes, disturbance on, M scaled by {args.magnitude_scale:g}; "
-          f"return {reward.sum():.2f}")
-    print("| t | M | ||u - u_base|| | ||u_base|| | ||u|| | ||D|| | D saturated | team reward | at goal | distance to goal |\n"
-          "|---|---|---|---|---|---|---|---|---|---|")
+    mag, corr, base, u, d_norm, d_sat, reward, reached, dist = (
+        np.asarray(x).mean(0) for x in jax.jit(jax.vmap(episode))(keys)
+    )
+    print(
+        f"{args.run} ({config.variant}, update {step}, seed {args.run_seed}), N={args.n}, "
+        f"{args.episodes} deterministic episodes, disturbance on, M scaled by {args.magnitude_scale:g}; "
+        f"return {reward.sum():.2f}"
+    )
+    print(
+        "| t | M | ||u - u_base|| | ||u_base|| | ||u|| | ||D|| | D saturated | team reward | at goal | distance to goal |\n"  # noqa: E501
+        "|---|---|---|---|---|---|---|---|---|---|"
+    )
     for t in range(T):
-        print(f"| {t} | {mag[t]:.3f} | {corr[t]:.3f} | {base[t]:.3f} | {u[t]:.3f} | {d_norm[t]:.3f} | {d_sat[t]:.3f} | "
-              f"{reward[t]:.2f} | {reached[t]:.3f} | {dist[t]:.3f} |")
+        print(
+            f"| {t} | {mag[t]:.3f} | {corr[t]:.3f} | {base[t]:.3f} | {u[t]:.3f} | {d_norm[t]:.3f} | {d_sat[t]:.3f} | "
+            f"{reward[t]:.2f} | {reached[t]:.3f} | {dist[t]:.3f} |"
+        )
     if args.json:
-        pathlib.Path(args.json).write_text(json.dumps(
-            {"run": str(args.run), "update": step, "n": args.n, "episodes": args.episodes, "seed": args.seed,
-             "run_seed": args.run_seed, "magnitude_scale": args.magnitude_scale, "return": float(reward.sum()),
-             "magnitude": mag.tolist(), "correction": corr.tolist(), "u_base": base.tolist(), "u": u.tolist(),
-             "direction_norm": d_norm.tolist(), "direction_saturated": d_sat.tolist(),
-             "team_reward": reward.tolist(), "at_goal": reached.tolist(), "goal_distance": dist.tolist()},
-            indent=2))
+        pathlib.Path(args.json).write_text(
+            json.dumps(
+                {
+                    "run": str(args.run),
+                    "update": step,
+                    "n": args.n,
+                    "episodes": args.episodes,
+                    "seed": args.seed,
+                    "run_seed": args.run_seed,
+                    "magnitude_scale": args.magnitude_scale,
+                    "return": float(reward.sum()),
+                    "magnitude": mag.tolist(),
+                    "correction": corr.tolist(),
+                    "u_base": base.tolist(),
+                    "u": u.tolist(),
+                    "direction_norm": d_norm.tolist(),
+                    "direction_saturated": d_sat.tolist(),
+                    "team_reward": reward.tolist(),
+                    "at_goal": reached.tolist(),
+                    "goal_distance": dist.tolist(),
+                },
+                indent=2,
+            )
+        )
     return 0
 
 

@@ -11,13 +11,19 @@
 
 ``mad-gnn <command> --help`` gives each command's flags.
 """
+
 from __future__ import annotations
 
 import importlib
 import sys
 
-COMMANDS = {"train": "train", "evaluate": "evaluate", "gif": "gif", "extract-seed": "extract_seed",
-            "copy-run": "copy_run"}
+COMMANDS = {
+    "train": "train",
+    "evaluate": "evaluate",
+    "gif": "gif",
+    "extract-seed": "extract_seed",
+    "copy-run": "copy_run",
+}
 
 
 def prepare() -> None:

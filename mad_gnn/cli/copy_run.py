@@ -9,6 +9,7 @@ continues it there, bit-identically on the same kind of machine. The checkpoint 
 it is copied, the destination is swapped in whole once written, and a destination that holds
 another run, or this one at or past that update, is never overwritten. Safe while the run trains.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -20,11 +21,14 @@ from mad_gnn.run import copy_run
 
 def main(argv=None) -> int:
     prepare()
-    ap = argparse.ArgumentParser(prog="mad-gnn copy-run", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="mad-gnn copy-run", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("run", help="the run directory to copy")
     ap.add_argument("dest", help="where the copy goes (a new directory, or an older copy of the same run)")
-    ap.add_argument("--update", type=int, default=None, help="the checkpoint to copy (default: the latest complete one)")
+    ap.add_argument(
+        "--update", type=int, default=None, help="the checkpoint to copy (default: the latest complete one)"
+    )
     args = ap.parse_args(argv)
     try:
         step = copy_run(args.run, args.dest, args.update)

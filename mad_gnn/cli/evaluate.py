@@ -19,6 +19,7 @@ the policy (the same ``--seed`` gives the same starts and disturbances), in the 
 writes ``<run>/eval_base.json``; a system may offer more references by name (the power grid:
 ``lqr``, ``monotone``), listed below.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,10 +33,16 @@ from mad_gnn.cli import prepare
 from mad_gnn.cli.flags import add_config_flags, config_overrides
 from mad_gnn.cli.output import machine, print_table
 
-FIXED_COLUMNS = [("N", "N"), ("return_mean", "return"), ("return_std_episodes", "std (episodes)"),
-                 ("return_std_seeds", "std (seeds)"), ("return_per_agent", "return/agent"),
-                 ("converged", "converged"), ("error_ratio_mean", "error ratio"),
-                 ("error_ratio_max", "worst ratio")]
+FIXED_COLUMNS = [
+    ("N", "N"),
+    ("return_mean", "return"),
+    ("return_std_episodes", "std (episodes)"),
+    ("return_std_seeds", "std (seeds)"),
+    ("return_per_agent", "return/agent"),
+    ("converged", "converged"),
+    ("error_ratio_mean", "error ratio"),
+    ("error_ratio_max", "worst ratio"),
+]
 NOT_SHOWN = {"seeds", "episodes", "per_seed_return", "return_per_agent_std_seeds"}
 
 
@@ -77,16 +84,21 @@ def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
     recorded = run_system(argv)
     shown = registry.names() if recorded is None else [recorded]
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
-                                 epilog=controllers_help(shown))
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter, epilog=controllers_help(shown)
+    )
     ap.add_argument("--run", required=True, help="run directory (runs/<name>)")
     ap.add_argument("--n", type=int, nargs="+", default=[5, 7, 10])
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=1234, help="evaluation seed (independent of training seeds)")
     ap.add_argument("--chunk", type=int, default=64, help="episodes per vectorised chunk (memory bound)")
-    ap.add_argument("--controller", default=None, metavar="NAME",
-                    help="evaluate a reference controller instead of the policy, on the same episodes: base "
-                         "(the base controller alone) or one of the system's (listed below)")
+    ap.add_argument(
+        "--controller",
+        default=None,
+        metavar="NAME",
+        help="evaluate a reference controller instead of the policy, on the same episodes: base "
+        "(the base controller alone) or one of the system's (listed below)",
+    )
     ap.add_argument("--out", default=None)
     try:
         add_config_flags(ap, systems=[recorded] if recorded else [])
@@ -97,8 +109,10 @@ def main(argv=None):
     env_overrides = config_overrides(args)
     bad = sorted(k for k in env_overrides if not k.startswith("env."))
     if bad:
-        ap.error(f"--{bad[0].replace('_', '-')}: evaluation sets only the system's parameters (--env.*); "
-                 "the other fields are the trained model's")
+        ap.error(
+            f"--{bad[0].replace('_', '-')}: evaluation sets only the system's parameters (--env.*); "
+            "the other fields are the trained model's"
+        )
 
     from mad_gnn.evaluate import check_sizes, evaluate, reference_controller, summarize_seeds
     from mad_gnn.run import load_run
@@ -114,23 +128,51 @@ def main(argv=None):
         print(f"error: {e}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    per_seed = evaluate(config, state.params, args.n, args.episodes, seed=args.seed, chunk=args.chunk,
-                        stacked=True, controller=args.controller)
+    per_seed = evaluate(
+        config,
+        state.params,
+        args.n,
+        args.episodes,
+        seed=args.seed,
+        chunk=args.chunk,
+        stacked=True,
+        controller=args.controller,
+    )
     rows = [summarize_seeds(per_seed, n) for n in args.n]
     wall = time.perf_counter() - t0
-    who = (f"{config.variant}, trained at N={config.num_agents}, update {step}, {config.num_seeds} seed(s)"
-           if args.controller is None else f"controller {args.controller!r} on the run's scenario")
-    print(f"{args.run} ({who}); system {config.network_system.name}; {args.episodes} episodes per N, deterministic, "
-          f"disturbance on, seed {args.seed}; {wall:.0f} s"
-          + (f"; scenario overrides {env_overrides}" if env_overrides else ""))
+    who = (
+        f"{config.variant}, trained at N={config.num_agents}, update {step}, {config.num_seeds} seed(s)"
+        if args.controller is None
+        else f"controller {args.controller!r} on the run's scenario"
+    )
+    print(
+        f"{args.run} ({who}); system {config.network_system.name}; {args.episodes} episodes per N, deterministic, "
+        f"disturbance on, seed {args.seed}; {wall:.0f} s"
+        + (f"; scenario overrides {env_overrides}" if env_overrides else "")
+    )
     print_table(rows, columns(rows))
     default = "eval.json" if args.controller is None else f"eval_{args.controller}.json"
     out = pathlib.Path(args.out) if args.out else pathlib.Path(args.run) / default
-    out.write_text(json.dumps({"run": str(args.run), "system": config.system, "variant": config.variant,
-                               "controller": args.controller or "policy", "train_n": config.num_agents,
-                               "update": step, "episodes": args.episodes, "seed": args.seed, "wall_s": wall,
-                               "env_overrides": env_overrides, "machine": machine(), "rows": rows,
-                               "per_seed": [list(ps.values()) for ps in per_seed]}, indent=2))
+    out.write_text(
+        json.dumps(
+            {
+                "run": str(args.run),
+                "system": config.system,
+                "variant": config.variant,
+                "controller": args.controller or "policy",
+                "train_n": config.num_agents,
+                "update": step,
+                "episodes": args.episodes,
+                "seed": args.seed,
+                "wall_s": wall,
+                "env_overrides": env_overrides,
+                "machine": machine(),
+                "rows": rows,
+                "per_seed": [list(ps.values()) for ps in per_seed],
+            },
+            indent=2,
+        )
+    )
     print(f"wrote {out}")
     return 0
 

@@ -6,6 +6,7 @@ The new directory holds that seed's latest checkpoint (or ``--step``), its metri
 ``num_seeds`` 1, so ``make evaluate RUN_DIR=...``, ``--resume`` and the paper scripts take it as they
 take any run. ``--out`` must not exist: nothing is overwritten.
 """
+
 from __future__ import annotations
 
 import argparse

@@ -1,4 +1,5 @@
 """Command-line overrides of ``TrainConfig``: every field is a ``--flag`` (nested ones dotted)."""
+
 from __future__ import annotations
 
 import argparse
@@ -16,12 +17,14 @@ def _parser_for(tp):
         inner = _parser_for(args[0])
         return lambda s: None if s.lower() in ("none", "null") else inner(s)
     if tp is bool:
+
         def parse_bool(s):
             if s.lower() in ("1", "true", "yes", "on"):
                 return True
             if s.lower() in ("0", "false", "no", "off"):
                 return False
             raise argparse.ArgumentTypeError(f"expected true/false, got {s!r}")
+
         return parse_bool
     if origin in (tuple, typing.Sequence) or tp in (tuple,) or str(origin) == "<class 'collections.abc.Sequence'>":
         return lambda s: tuple(int(x) for x in s.split(",") if x)
@@ -36,11 +39,15 @@ def add_config_flags(parser: argparse.ArgumentParser, systems=()) -> None:
     line's ``--system``, or a run's recorded system, whose loading errors are raised); a flag that
     is not a field of the chosen system's parameters is refused by name when the config is built.
     A flag the parser already has (a command's own ``--seed``) is left to the command."""
-    group = parser.add_argument_group("config fields (see mad_gnn/config.py, mad_gnn/policy.py and the "
-                                      "system's parameters in envs/)")
+    group = parser.add_argument_group(
+        "config fields (see mad_gnn/config.py, mad_gnn/policy.py and the system's parameters in envs/)"
+    )
     defaults = TrainConfig().to_flat()
-    seen = {name: (tp, [repr(defaults[name])]) for name, tp in field_types("navigation").items()
-            if not name.startswith("env.")}
+    seen = {
+        name: (tp, [repr(defaults[name])])
+        for name, tp in field_types("navigation").items()
+        if not name.startswith("env.")
+    }
     asked = [s for s in systems if s]
     for system in [*registry.names(), *asked]:
         try:
@@ -63,8 +70,14 @@ def add_config_flags(parser: argparse.ArgumentParser, systems=()) -> None:
         flag = "--" + name.replace("_", "-")
         if flag in taken:
             continue
-        group.add_argument(flag, dest="cfg:" + name, type=_parser_for(tp), default=None, metavar=type_name(tp),
-                           help="default " + ", ".join(values))
+        group.add_argument(
+            flag,
+            dest="cfg:" + name,
+            type=_parser_for(tp),
+            default=None,
+            metavar=type_name(tp),
+            help="default " + ", ".join(values),
+        )
 
 
 def system_arg(argv) -> str | None:

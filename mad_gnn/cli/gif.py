@@ -13,6 +13,7 @@ the disturbance come from keys that depend only on ``--seed``, so the same seed 
 episode (same start, same disturbance) for an "ours" and a "no-stability" run trained on the same
 scenario. ``--steps`` defaults to the run's episode length.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,8 +27,9 @@ from mad_gnn.cli import prepare
 from mad_gnn.rollout import states as rollout_states
 
 
-def episode_states(policy, params, env_params, num_agents: int, steps: int, key: jax.Array,
-                   deterministic: bool = True, system=None):
+def episode_states(
+    policy, params, env_params, num_agents: int, steps: int, key: jax.Array, deterministic: bool = True, system=None
+):
     """The state trajectory ``(steps + 1, ...)`` of one episode of ``system`` (default navigation),
     t = 0 first. The rollout is ``mad_gnn.rollout.states``, as the stability figure's, so the same
     key gives the same episode in both."""
@@ -40,8 +42,9 @@ def episode_states(policy, params, env_params, num_agents: int, steps: int, key:
     return jax.device_get(run({"actor": params["actor"]}))
 
 
-def write_episode(policy, params, env_params, num_agents: int, steps: int, key, stem, title: str = "",
-                  system=None) -> list[str]:
+def write_episode(
+    policy, params, env_params, num_agents: int, steps: int, key, stem, title: str = "", system=None
+) -> list[str]:
     """One deterministic episode of ``policy`` at N = ``num_agents``, drawn by the system into
     ``<stem>.<ext>`` (``NetworkSystem.draw_episode``); the paths written."""
     if system is None:
@@ -53,12 +56,16 @@ def write_episode(policy, params, env_params, num_agents: int, steps: int, key, 
     return system.draw_episode(states, env, num_agents, str(stem), title=title)
 
 
-def write_episode_gif(policy, params, env_params, num_agents: int, steps: int, key, path, title: str = "",
-                      system=None) -> str:
+def write_episode_gif(
+    policy, params, env_params, num_agents: int, steps: int, key, path, title: str = "", system=None
+) -> str:
     """``write_episode`` into ``path`` (a ``.gif``); the GIF's path."""
     stem = str(path)[:-4] if str(path).endswith(".gif") else str(path)
-    return next(p for p in write_episode(policy, params, env_params, num_agents, steps, key, stem, title, system)
-                if p.endswith(".gif"))
+    return next(
+        p
+        for p in write_episode(policy, params, env_params, num_agents, steps, key, stem, title, system)
+        if p.endswith(".gif")
+    )
 
 
 def main(argv=None) -> int:
@@ -95,13 +102,19 @@ def main(argv=None) -> int:
         except ValueError as e:  # e.g. a fixed grid (ieee39) has its own number of buses
             print(f"error: {e}", file=sys.stderr)
             return 2
-        pcfg = actor_config(config)
-        if pcfg.centralized_actor:
-            pcfg = dataclasses.replace(pcfg, num_agents=n)
-        policy = make_policy(pcfg, system.spec(env))
+        policy = make_policy(actor_config(config), system.spec(env))
         stem = out / f"episode_{system.run_prefix()}{config.variant}_n{n}"
-        paths = write_episode(policy, params, env, n, steps, jax.random.PRNGKey(args.seed), stem,
-                              title=f"{config.variant}, N = {n}, update {step}", system=system)
+        paths = write_episode(
+            policy,
+            params,
+            env,
+            n,
+            steps,
+            jax.random.PRNGKey(args.seed),
+            stem,
+            title=f"{config.variant}, N = {n}, update {step}",
+            system=system,
+        )
         print(f"wrote {' and '.join(paths)} ({args.run}, update {step}, seed {args.seed}, {steps} steps)")
     return 0
 

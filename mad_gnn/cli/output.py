@@ -1,5 +1,6 @@
 """What a command's report shares with the scripts': the machine a number was measured on, and
 Markdown tables."""
+
 from __future__ import annotations
 
 import os
@@ -23,10 +24,12 @@ def machine() -> dict:
 
 def print_table(rows: list[dict], columns: list[tuple[str, str]]) -> None:
     """Markdown table: columns are (key, header); floats get thousands separators."""
+
     def fmt(v):
         if isinstance(v, float):
             return f"{v:,.0f}" if abs(v) >= 100 else f"{v:.3g}"
         return str(v)
+
     print("| " + " | ".join(h for _, h in columns) + " |")
     print("|" + "|".join("---" for _ in columns) + "|")
     for r in rows:

@@ -23,6 +23,7 @@ this process's id from the flags, from ``JAX_COORDINATOR_ADDRESS``/``JAX_NUM_PRO
 ``JAX_PROCESS_ID``, or from the cluster (SLURM, Open MPI: JAX detects them). README, "Launching
 on a cluster".
 """
+
 from __future__ import annotations
 
 import argparse
@@ -87,25 +88,51 @@ def main(argv=None):
     ap.add_argument("--name", default=None, help="run name (default <variant>_n<N>_s<seeds>)")
     ap.add_argument("--runs-dir", default="runs")
     ap.add_argument("--resume", action="store_true", help="continue runs/<name> from its last checkpoint")
-    ap.add_argument("--resume-from", type=int, default=None, metavar="STEP",
-                    help="continue runs/<name> from its checkpoint of update STEP instead of the last (implies "
-                         "--resume), e.g. the newest complete one when the last is damaged; the checkpoints "
-                         "past STEP are moved, with a copy of metrics.jsonl, into runs/<name>/superseded/")
+    ap.add_argument(
+        "--resume-from",
+        type=int,
+        default=None,
+        metavar="STEP",
+        help="continue runs/<name> from its checkpoint of update STEP instead of the last (implies "
+        "--resume), e.g. the newest complete one when the last is damaged; the checkpoints "
+        "past STEP are moved, with a copy of metrics.jsonl, into runs/<name>/superseded/",
+    )
     ap.add_argument("--no-progress", action="store_true")
-    ap.add_argument("--on-nonfinite", choices=["stop", "continue"], default="stop",
-                    help="when a seed's loss or parameters become NaN/inf: stop before checkpointing that state "
-                         "(default; the last checkpoint stays the last finite one), or warn and continue")
-    group = ap.add_argument_group("multi-process runs (README, \"Launching on a cluster\")")
-    group.add_argument("--distributed", action="store_true",
-                       help="join a multi-process run via jax.distributed (implied by JAX_COORDINATOR_ADDRESS)")
-    group.add_argument("--coordinator", default=None, metavar="HOST:PORT",
-                       help="process 0's address and a free port (default $JAX_COORDINATOR_ADDRESS, else the cluster's)")
+    ap.add_argument(
+        "--on-nonfinite",
+        choices=["stop", "continue"],
+        default="stop",
+        help="when a seed's loss or parameters become NaN/inf: stop before checkpointing that state "
+        "(default; the last checkpoint stays the last finite one), or warn and continue",
+    )
+    group = ap.add_argument_group('multi-process runs (README, "Launching on a cluster")')
+    group.add_argument(
+        "--distributed",
+        action="store_true",
+        help="join a multi-process run via jax.distributed (implied by JAX_COORDINATOR_ADDRESS)",
+    )
+    group.add_argument(
+        "--coordinator",
+        default=None,
+        metavar="HOST:PORT",
+        help="process 0's address and a free port (default $JAX_COORDINATOR_ADDRESS, else the cluster's)",
+    )
     group.add_argument("--num-processes", type=int, default=None, help="default $JAX_NUM_PROCESSES, else the cluster's")
     group.add_argument("--process-id", type=int, default=None, help="default $JAX_PROCESS_ID, else the cluster's")
-    group.add_argument("--init-timeout", type=int, default=300, metavar="S",
-                       help="seconds to wait for every process to connect (default 300)")
-    group.add_argument("--heartbeat-timeout", type=int, default=100, metavar="S",
-                       help="seconds without a heartbeat after which a process counts as dead (default 100)")
+    group.add_argument(
+        "--init-timeout",
+        type=int,
+        default=300,
+        metavar="S",
+        help="seconds to wait for every process to connect (default 300)",
+    )
+    group.add_argument(
+        "--heartbeat-timeout",
+        type=int,
+        default=100,
+        metavar="S",
+        help="seconds without a heartbeat after which a process counts as dead (default 100)",
+    )
     try:
         add_config_flags(ap, systems=[s for s in (system_arg(argv), recorded_system(argv)) if s])
     except (ValueError, TypeError) as e:  # a system of the user's that cannot be loaded
@@ -119,8 +146,9 @@ def main(argv=None):
         run_dir = f"{args.runs_dir}/{name}"
         if resume and os.path.exists(f"{run_dir}/config.json"):  # else --resume starts the run
             # resume keeps the saved config, with this command line's flags on top
-            config = config_from_args(args, read_config(run_dir, complete=True).replace(
-                **({"num_seeds": args.seeds} if args.seeds else {})))
+            config = config_from_args(
+                args, read_config(run_dir, complete=True).replace(**({"num_seeds": args.seeds} if args.seeds else {}))
+            )
     except CheckpointError as e:  # the run directory's fault, not the command line's: no usage
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -129,25 +157,41 @@ def main(argv=None):
     distributed = args.distributed or args.coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS")
     launched = dist.multi_process_launch(args.num_processes, args.process_id)
     if launched and not distributed:
-        ap.error(f"this looks like one of several processes ({launched}) but --distributed is not set: each would "
-                 f"train alone into {run_dir} and overwrite the others' files; add --distributed (and "
-                 f"--coordinator HOST:PORT if the launcher is not one JAX detects)")
+        ap.error(
+            f"this looks like one of several processes ({launched}) but --distributed is not set: each would "
+            f"train alone into {run_dir} and overwrite the others' files; add --distributed (and "
+            f"--coordinator HOST:PORT if the launcher is not one JAX detects)"
+        )
     if distributed:
         try:  # before anything touches a JAX backend (the config above does not)
-            dist.initialize(args.coordinator, args.num_processes, args.process_id, timeout_s=args.init_timeout,
-                            heartbeat_s=args.heartbeat_timeout)
+            dist.initialize(
+                args.coordinator,
+                args.num_processes,
+                args.process_id,
+                timeout_s=args.init_timeout,
+                heartbeat_s=args.heartbeat_timeout,
+            )
         except dist.DistributedError as e:
             fail(e)
     dev = jax.devices()[0]
     layout = f" in {jax.process_count()} processes" if jax.process_count() > 1 else ""
     if dist.is_primary():
-        print(f"run {run_dir}: {config.variant}, N={config.num_agents}, {config.num_seeds} seed(s), "
-              f"{config.num_updates} updates x {config.steps_per_update} env steps, on {len(jax.devices())} x "
-              f"{getattr(dev, 'device_kind', dev.platform)}{layout}", flush=True)
+        print(
+            f"run {run_dir}: {config.variant}, N={config.num_agents}, {config.num_seeds} seed(s), "
+            f"{config.num_updates} updates x {config.steps_per_update} env steps, on {len(jax.devices())} x "
+            f"{getattr(dev, 'device_kind', dev.platform)}{layout}",
+            flush=True,
+        )
     t0 = time.perf_counter()
     try:
-        _, rows = train_run(config, run_dir, resume=resume, progress=not args.no_progress,
-                            on_nonfinite=args.on_nonfinite, resume_from=args.resume_from)
+        _, rows = train_run(
+            config,
+            run_dir,
+            resume=resume,
+            progress=not args.no_progress,
+            on_nonfinite=args.on_nonfinite,
+            resume_from=args.resume_from,
+        )
     except (dist.StartupError, CheckpointError, NonFiniteError) as e:
         # raised by every process alike at start-up, so the normal exit's shutdown barrier passes
         print(f"error: {e}", file=sys.stderr)
@@ -164,8 +208,10 @@ def main(argv=None):
     last = [r for r in rows if r["update"] == rows[-1]["update"]] if rows else []
     if last:
         mean = sum(r["episode_return"] for r in last) / len(last)
-        print(f"done in {time.perf_counter() - t0:.0f} s: final episode return {mean:.2f} (mean over seeds); "
-              f"see {run_dir}/learning_curve.png")
+        print(
+            f"done in {time.perf_counter() - t0:.0f} s: final episode return {mean:.2f} (mean over seeds); "
+            f"see {run_dir}/learning_curve.png"
+        )
     return 0
 
 

@@ -5,6 +5,7 @@ Recorded once, by the implementation of the ego graph that predates the scene gr
 the ego mode reproduces these outputs at the same parameters (``init(PRNGKey(0))``). Re-running it
 now records the current outputs instead, which would make the test vacuous: don't.
 """
+
 import pathlib
 
 import jax
@@ -24,8 +25,12 @@ def record(variant, jit=False):
     """The episode's outputs; recorded eagerly (``jit=False``), the test replays them jitted."""
     # the defaults at 94bdf0d, where the outputs were recorded (K_p, the critic's input, the initial
     # magnitude and the mean bound changed since)
-    policy = make_policy(PolicyConfig(variant=variant, kp=0.5, critic_time=False, critic_layer_norm=False,
-                                       mag_init_scale=1.0, bound_mean=False), nav.spec(ENV))
+    policy = make_policy(
+        PolicyConfig(
+            variant=variant, kp=0.5, critic_time=False, critic_layer_norm=False, mag_init_scale=1.0, bound_mean=False
+        ),
+        nav.spec(ENV),
+    )
     params = policy.init(jax.random.PRNGKey(0))
     obs, state = reset(jax.random.PRNGKey(1), ENV, NUM_AGENTS)
     carry = policy.initial_carry()
