@@ -16,8 +16,8 @@ Graph form (``envs.system.GraphObs``). The GNNs of ``mad_gnn`` consume the *dens
 (a landmark's "goal" is its own position) and their types. A message ``j -> i`` reads
 ``nodes[j] - frame[i]`` with ``frame = [v_i, p_i, p_i]``: the sender in the receiver's frame,
 ``[v_j - v_i, p_j - p_i, g_j - p_i]``; for an agent receiver exactly its ego graph
-(``GraphObs.ego_nodes``, the reference's ``node_obs``). Dense masked attention over <= ~100
-nodes is far faster on CPU and GPU than edge-list segment ops.
+(``GraphObs.ego_nodes``, the reference's ``node_obs``). The policy's graph networks run dense
+masked attention over these nodes (``mad_gnn.gnn``).
 
 API (gymnax order, observation first): ``obs, state = reset(key, params, num_agents)``,
 ``obs, state, rewards, done, info = step(key, state, action, params)``; ``Navigation()`` is the
@@ -28,6 +28,20 @@ Order of operations in ``step`` (matching the original numpy implementation):
   2. v <- v (1 - damping) + force / mass * dt;  speed clipped to ``max_speed``;  p <- p + v dt;
   3. the disturbance ``w_t = std * N(0, I) * exp(-decay * t)`` is added to [p, v];
   4. rewards, collisions and observations are computed on the new state.
+
+Wind (``EnvParams.wind_force``, ``wind_fraction``, ``wind_start``): a sustained disturbance, a
+constant force ``F_i = wind_force * d`` on a share ``wind_fraction`` of the agents, all along one
+direction ``d`` (a uniform angle), from step ``wind_start`` on. Which agents and the direction are
+drawn at reset from a stream of their own (``wind_key``), kept in ``EnvState.wind`` (0 without
+wind). The plant feels the push (a force beside the contact forces in step 1 above); the nominal
+model does not know it, so the reconstructed disturbance carries a constant residual
+(``F_i dt^2 / m`` in p and ``F_i dt / m`` in v while no speed is clipped). The base controller then
+settles at the plant's equilibrium ``p* = g + F_i / sensitivity, v* = 0`` (``wind_equilibrium``),
+not at the goal: ``Navigation.error_state`` is measured about it (as the power grid's is about the
+plant's equilibrium after line trips), ``deviation`` (the coordinates of w) stays about the goal,
+the nominal equilibrium, and the reward is still about reaching the goal. With a concrete
+``wind_force`` of 0 nothing of it is computed: every episode is bit for bit the one without the
+wind fields.
 
 Communication faults (``EnvParams.comm_radius``, ``link_drop_prob``) act on the graph the policy
 sees (``GraphObs.adj``), never on the physics: the paper's support matrix ``S_c`` changes
@@ -88,6 +102,13 @@ class EnvParams:
     dropped independently with probability p at every step (both directions together when
     ``link_drop_symmetric``, else each direction on its own). Both options can differ between
     training and evaluation: the policy's parameters do not depend on the graph.
+
+    Wind (the module's docstring): ``wind_force`` is the push's magnitude, a force in the units of
+    ``sensitivity * u`` and of the contact forces (an acceleration ``wind_force / mass``);
+    ``wind_fraction`` the share of the active agents it pushes (``floor(wind_fraction * n + 1/2)``
+    of them, drawn at reset); ``wind_start`` the step from which it blows: the transition out of a
+    state at ``t >= wind_start`` feels it (0: from the first step). All three are leaves (a sweep
+    over them is a ``vmap``) and may differ between training and evaluation.
     """
 
     max_agents: int = _static(5)
@@ -117,6 +138,9 @@ class EnvParams:
     nominal_mass: float | None = None
     nominal_damping: float | None = None
     nominal_sensitivity: float | None = None
+    wind_force: float = 0.0  # the push's magnitude (a force, as sensitivity * u); 0: no wind
+    wind_fraction: float = 1.0  # the share of the active agents it pushes
+    wind_start: int = 0  # the step from which it blows
 
     def __post_init__(self):
         for name in ("max_agents", "num_obstacles", "episode_length", "placement_candidates"):
@@ -169,6 +193,23 @@ class EnvParams:
                 lambda v, name=name: _numbers(v) and np.all(v >= 0) and (name != "nominal_mass" or np.all(v > 0)),
                 "must be None or a finite number >= 0 (> 0 for mass)",
             )
+        check_field(self, "wind_force", lambda v: _numbers(v) and np.all(v >= 0), "must be a finite number >= 0")
+        check_field(
+            self, "wind_fraction", lambda v: _numbers(v) and np.all((0 <= v) & (v <= 1)), "must be a number in [0, 1]"
+        )
+        check_field(
+            self,
+            "wind_start",
+            lambda v: np.asarray(v).dtype.kind in "iu" and not isinstance(v, (bool, np.bool_)) and np.all(v >= 0),
+            "must be an int >= 0",
+        )
+        if _is_concrete(self.wind_force) and _is_concrete(self.sensitivity):
+            need(
+                self,
+                not np.any((np.asarray(self.wind_force) > 0) & (np.asarray(self.sensitivity) == 0)),
+                "wind_force",
+                "needs sensitivity > 0 (the base controller has no equilibrium to settle at otherwise)",
+            )
 
     @property
     def num_entities(self) -> int:
@@ -185,6 +226,7 @@ class EnvParams:
             nominal_mass=None,
             nominal_damping=None,
             nominal_sensitivity=None,
+            wind_force=0.0,  # the model does not know the wind
         )
 
     @property
@@ -196,6 +238,12 @@ class EnvParams:
         if not all(_is_concrete(a) and _is_concrete(b) for a, b in pairs):
             return True
         return any(bool(np.any(np.asarray(a) != np.asarray(b))) for a, b in pairs)
+
+    @property
+    def has_wind(self) -> bool:
+        """Static: whether the plant may feel a push. False only for a concrete ``wind_force`` of 0
+        (then nothing of the wind is computed); a traced one (a sweep) always counts."""
+        return not _is_concrete(self.wind_force) or bool(np.any(np.asarray(self.wind_force) != 0))
 
 
 def _numbers(v) -> bool:
@@ -213,6 +261,9 @@ class EnvState:
     num_agents: jax.Array  # () int32, active agents are slots [0, num_agents)
     t: jax.Array  # () int32, steps taken in this episode
     disturbance: jax.Array  # (A, 4) latest observed w_t in error coordinates [dp, dv]
+    # (A, 2) the wind's unit direction on the agents it pushes, 0 on the others; drawn at reset only
+    # where params.has_wind (0 everywhere otherwise: a state reset without wind is never pushed)
+    wind: jax.Array
 
     @property
     def agent_mask(self) -> jax.Array:
@@ -236,8 +287,9 @@ def _float_dtype():
 
 
 def _safe_norm(x: jax.Array) -> jax.Array:
-    """||x|| over a trailing axis of size 2, written by components: XLA:CPU vectorises a
-    reduction over a size-2 minor axis poorly (measured ~3.5x slower in the env step)."""
+    """||x|| over a trailing axis of size 2, written by components, which XLA:CPU vectorises better
+    than a reduction over a size-2 minor axis (docs/design_choices.md, "Implementation choices
+    measured for speed")."""
     return safe_sqrt(x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1])
 
 
@@ -311,6 +363,52 @@ def reset(key: jax.Array, params: EnvParams, num_agents) -> tuple[GraphObs, EnvS
     return _initial_state(params, agent_pos, goal_pos, obstacle_pos, n, key)
 
 
+# ``fold_in`` salt of the wind's stream (a large constant, as ``envs.links.LINK_SALT``)
+WIND_SALT = 0x57494E44  # "WIND"
+
+
+def wind_key(key: jax.Array) -> jax.Array:
+    """The key the wind is drawn from at reset, derived from the reset key: the placements and the
+    dropped links are drawn exactly as without wind."""
+    return jax.random.fold_in(key, WIND_SALT)
+
+
+def draw_wind(key: jax.Array, params: EnvParams, n) -> jax.Array:
+    """``(A, 2)``: one direction ``(cos a, sin a)``, ``a`` uniform in [0, 2 pi), on
+    ``floor(wind_fraction * n + 1/2)`` of the ``n`` active agents drawn uniformly, 0 elsewhere."""
+    A, dtype = params.max_agents, _float_dtype()
+    k_dir, k_who = jax.random.split(key)
+    angle = jax.random.uniform(k_dir, (), dtype, 0.0, 2 * jnp.pi)
+    active = jnp.arange(A) < n
+    order = jnp.argsort(jnp.where(active, jax.random.uniform(k_who, (A,), dtype), 2.0))
+    rank = jnp.zeros((A,), jnp.int32).at[order].set(jnp.arange(A, dtype=jnp.int32))  # a random order of the active
+    count = jnp.floor(jnp.asarray(params.wind_fraction, dtype) * n + 0.5).astype(jnp.int32)
+    pushed = active & (rank < count)
+    return jnp.where(pushed[:, None], jnp.stack([jnp.cos(angle), jnp.sin(angle)]), 0.0).astype(dtype)
+
+
+def wind_push(params: EnvParams, state: EnvState) -> jax.Array:
+    """``(A, 2)``: the force of the wind on each agent in the transition out of ``state``."""
+    on = state.t >= params.wind_start
+    return jnp.where(on, jnp.asarray(params.wind_force, state.agent_pos.dtype), 0.0) * state.wind
+
+
+def wind_equilibrium(params: EnvParams, state: EnvState) -> jax.Array:
+    """``(A, 2)``: ``p* - g``, where the base controller settles each agent under the push of the
+    transition out of ``state`` (``wind_push``), obstacles and other agents aside.
+
+    The plant under ``u = g - p`` (``base_controller``) is ``v' = clip((1 - damping) v + (sensitivity
+    (g - p) + F) / mass dt)``, ``p' = p + v' dt``. A fixed point has ``v' = v = 0`` (``p' = p``), so
+    ``sensitivity (g - p*) + F = 0``: ``p* = g + F / sensitivity``. Damping, mass and dt set how it
+    is approached, not where; the speed clip is inactive at ``v = 0``. Contact forces are left out
+    (an equilibrium inside an obstacle or against another agent is not reached). It is the plant's
+    ``sensitivity`` (not the nominal one) and the base controller at unit gain: a policy's
+    ``kp`` moves it to ``g + F / (kp sensitivity)``.
+    """
+    s = jnp.asarray(params.sensitivity, state.agent_pos.dtype)
+    return wind_push(params, state) / jnp.where(s > 0, s, 1.0)
+
+
 def reset_to(
     params: EnvParams, agent_pos, goal_pos, obstacle_pos, num_agents=None, key: jax.Array | None = None
 ) -> tuple[GraphObs, EnvState]:
@@ -319,7 +417,8 @@ def reset_to(
     ``agent_pos`` and ``goal_pos`` are ``(N, 2)`` with N <= max_agents (padded here), or, when
     ``num_agents`` is given, already padded to ``(max_agents, 2)`` with ``num_agents`` as data.
     ``obstacle_pos`` is ``(num_obstacles, 2)``. ``key`` draws the dropped links of the first
-    observation; it is needed only when ``params.link_drop_prob > 0``.
+    observation and the wind (``draw_wind``) as ``reset`` does; it is needed only when
+    ``params.link_drop_prob > 0`` or ``params.has_wind``.
     """
     agent_pos, goal_pos, obstacle_pos = (jnp.asarray(x, _float_dtype()) for x in (agent_pos, goal_pos, obstacle_pos))
     A, M = params.max_agents, params.num_obstacles
@@ -340,6 +439,8 @@ def reset_to(
     elif agent_pos.shape[0] != A:
         raise ValueError(f"with num_agents given, agent_pos must be padded to ({A}, 2), got {agent_pos.shape}")
     n = check_num_agents(num_agents, params.max_agents)
+    if key is None and params.has_wind:
+        raise ValueError("a key is needed to draw the wind (wind_force > 0): pass key")
     mask = (jnp.arange(A) < n)[:, None]
     return _initial_state(params, agent_pos * mask, goal_pos * mask, obstacle_pos, n, key)
 
@@ -348,7 +449,9 @@ def _initial_state(params, agent_pos, goal_pos, obstacle_pos, n, key=None):
     A = params.max_agents
     vel = jnp.zeros_like(agent_pos)
     mask = (jnp.arange(A) < n)[:, None]
-    w0 = jnp.concatenate([agent_pos - goal_pos, vel], axis=-1) * mask  # w_0 = e_0
+    w0 = jnp.concatenate([agent_pos - goal_pos, vel], axis=-1) * mask  # w_0 = e_0 (about the goal)
+    # drawn only where it may blow: without wind the program is the one without the wind fields
+    wind = draw_wind(wind_key(key), params, n) if key is not None and params.has_wind else jnp.zeros_like(agent_pos)
     state = EnvState(
         agent_pos=agent_pos,
         agent_vel=vel,
@@ -357,6 +460,7 @@ def _initial_state(params, agent_pos, goal_pos, obstacle_pos, n, key=None):
         num_agents=jnp.asarray(n, jnp.int32),
         t=jnp.zeros((), jnp.int32),
         disturbance=w0,
+        wind=wind,
     )
     return observe(state, params, graph_key(key, params.link_drop_prob)), state
 
@@ -383,18 +487,22 @@ def _contact_forces(params: EnvParams, agent_pos, obstacle_pos, agent_mask):
 
 
 def physics(
-    params: EnvParams, state: EnvState, action: jax.Array, mass=None, damping=None, sensitivity=None
+    params: EnvParams, state: EnvState, action: jax.Array, mass=None, damping=None, sensitivity=None, push=None
 ) -> tuple[jax.Array, jax.Array]:
     """The noise-free map ``(p, v), u -> (p', v')``: f in the paper's eq. (1).
 
     ``mass``, ``damping``, ``sensitivity`` (may be traced) replace the values of ``params``: a
     model ``f_nom`` whose constants are data, so a sweep over model mismatch is one program.
+    ``push`` (``(A, 2)``, e.g. ``wind_push``) is an external force added to the others; ``None``
+    adds nothing (not even a zero).
     """
     mass = params.mass if mass is None else mass
     damping = params.damping if damping is None else damping
     sensitivity = params.sensitivity if sensitivity is None else sensitivity
     mask = state.agent_mask
     force = sensitivity * action + _contact_forces(params, state.agent_pos, state.obstacle_pos, mask)
+    if push is not None:
+        force = force + push
     vel = state.agent_vel * (1.0 - damping) + force / mass * params.dt
     speed = _safe_norm(vel)
     over = speed > params.max_speed
@@ -443,9 +551,9 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams, 
             raise ValueError(f"disturbance must have shape ({A}, {DISTURBANCE_DIM}), got {disturbance.shape}")
     disturbance = disturbance * mask[:, None]
 
-    pos, vel = physics(params, state, action)
+    pos, vel = physics(params, state, action, push=wind_push(params, state) if params.has_wind else None)
     pos, vel = pos + disturbance[:, :2], vel + disturbance[:, 2:]
-    if params.has_model_mismatch:
+    if params.has_model_mismatch or params.has_wind:  # the nominal model knows no wind
         pos_nom, vel_nom = physics(params.nominal, state, action)
         observed_w = jnp.concatenate([pos - pos_nom, vel - vel_nom], axis=-1) * mask[:, None]
     else:
@@ -560,9 +668,17 @@ def base_controller(state: EnvState) -> jax.Array:
     return jnp.where(state.agent_mask[:, None], state.goal_pos - state.agent_pos, 0.0)
 
 
-def error_state(state: EnvState) -> jax.Array:
-    """Stacked error coordinates ``e = [p - g, v]`` of every agent, zero in padded slots: (A, 4)."""
-    e = jnp.concatenate([state.agent_pos - state.goal_pos, state.agent_vel], axis=-1)
+def error_state(state: EnvState, params: EnvParams | None = None) -> jax.Array:
+    """Stacked error coordinates ``e = [p - p*, v]`` of every agent, zero in padded slots: (A, 4).
+
+    ``p*`` is the plant's equilibrium under the base controller (``wind_equilibrium``): the goal
+    without wind (and without ``params``, which is then ``deviation``'s ``[p - g, v]``), the goal
+    displaced by ``F / sensitivity`` on the agents the wind pushes from ``wind_start`` on.
+    """
+    d = state.agent_pos - state.goal_pos
+    if params is not None and params.has_wind:
+        d = d - wind_equilibrium(params, state)
+    e = jnp.concatenate([d, state.agent_vel], axis=-1)
     return e * state.agent_mask[:, None]
 
 
@@ -579,6 +695,10 @@ class Navigation(NetworkSystem):
 
     def run_prefix(self) -> str:
         return ""  # the paper's system: its runs are named as the paper's variants
+
+    def nominal_scenario(self, params):
+        """No wind, the model's mass, damping and sensitivity the plant's."""
+        return params.replace(wind_force=0.0, nominal_mass=None, nominal_damping=None, nominal_sensitivity=None)
 
     def draw_episode(self, states, params, num_agents, stem, title=""):
         """Agents, goals, obstacles and links at every step (``envs.render.save_gif``)."""
@@ -619,6 +739,11 @@ class Navigation(NetworkSystem):
         return base_controller(state)
 
     def error_state(self, state, params):
+        """About the plant's equilibrium under the base controller (the goal displaced by the wind)."""
+        return error_state(state, params)
+
+    def deviation(self, state, params):
+        """``[p - g, v]``, about the nominal model's equilibrium, the goal (the model knows no wind)."""
         return error_state(state)
 
     def episode_metrics(self, info: StepInfo, num_agents) -> dict:

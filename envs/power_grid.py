@@ -112,6 +112,8 @@ EDGE_DIM = 2  # [b_ij, b_ij cos(delta*_i - delta*_j)]
 NUM_TYPES = 1
 INSTANCES = ("synthetic", "ieee39", "explicit")
 COMM_GRAPHS = ("lines", "radius")
+NEVER = 2**30  # the step time of a grid without a power step
+STEP_SALT = 0x53544550  # "STEP": the power steps' stream, folded into the episode's grid key
 NEWTON_ITERATIONS = 20  # the tripped grid's equilibrium (quadratic convergence from delta*)
 
 
@@ -201,9 +203,15 @@ class PowerGridParams:
     q_control: float = 1.0
     nominal_inertia_scale: float = 1.0  # the model's M is the plant's times this
     nominal_damping_scale: float = 1.0  # the model's D is the plant's times this
+    # sustained disturbances, unknown to the model: a power step of this many pu at one random bus,
+    # load or generation (its sign drawn), and a generator trip (one random bus with P_i > 0 loses
+    # P_i), from a time drawn uniformly in step_window (steps, inclusive)
+    power_step: float = 0.0
+    generator_trip: bool = struct.field(pytree_node=False, default=False)
+    step_window: tuple = struct.field(pytree_node=False, default=(1, 10))
 
     def __post_init__(self):
-        for f in ("inertia_range", "damping_range", "susceptance_range"):  # JSON gives lists
+        for f in ("inertia_range", "damping_range", "susceptance_range", "step_window"):  # JSON gives lists
             if isinstance(getattr(self, f), list):
                 object.__setattr__(self, f, tuple(getattr(self, f)))
         for f in ("grid_b", "grid_inertia", "grid_damping", "grid_delta", "grid_positions"):
@@ -253,6 +261,15 @@ class PowerGridParams:
             check(f, _range_ok(lambda lo: lo > 0), "must be (low, high) with 0 < low <= high")
         v = self.link_drop_symmetric
         need(self, not isinstance(v, (int, float, str)) or isinstance(v, bool), "link_drop_symmetric", "must be a bool")
+        check("power_step", _all(lambda x: x >= 0), "must be a finite number >= 0")
+        need(self, isinstance(self.generator_trip, bool), "generator_trip", "must be a bool")
+        w = self.step_window
+        need(
+            self,
+            isinstance(w, tuple) and len(w) == 2 and all(isinstance(x, int) and x >= 0 for x in w) and w[0] <= w[1],
+            "step_window",
+            "must be (first, last) steps with 0 <= first <= last",
+        )
 
     def _check_fixed_grid(self):
         if self.instance == "ieee39":
@@ -325,10 +342,21 @@ class PowerGridParams:
         return None
 
     @property
+    def power_step_on(self) -> bool:
+        """Some sustained power step is drawn (``power_step`` not known to be 0, or a generator trip)."""
+        v = self.power_step
+        return self.generator_trip or not (is_concrete(v) and float(np.asarray(v)) == 0.0)
+
+    @property
     def nominal_is_plant(self) -> bool:
-        """True when the model is known to equal the plant (concrete scales of 1, no trips)."""
-        scales = (self.nominal_inertia_scale, self.nominal_damping_scale)
-        return self.num_line_trips == 0 and all(is_concrete(s) and float(np.asarray(s)) == 1.0 for s in scales)
+        """The model is the plant: no trip, no power step, the model's constants the plant's."""
+        scales = (self.nominal_inertia_scale, self.nominal_damping_scale, self.power_step)
+        exact = (1.0, 1.0, 0.0)
+        return (
+            self.num_line_trips == 0
+            and not self.generator_trip
+            and all(is_concrete(s) and float(np.asarray(s)) == e for s, e in zip(scales, exact))
+        )
 
 
 def _as_tuple(x):
@@ -374,6 +402,10 @@ class Grid:
     positions: jax.Array  # (A, 2)
     tripped: jax.Array  # (A, A) bool, lines lost in the plant
     eq_residual: jax.Array  # () max |P - flows| at delta_eq (Newton's residual; 0 without trips)
+    power_step: jax.Array  # (A,) the plant's sustained power change, unknown to the model (zeros without one)
+    step_time: jax.Array  # () int32, the first step from which it acts (NEVER without one)
+    delta_after: jax.Array  # (A,) the plant's equilibrium angles under droop once the step acts
+    omega_after: jax.Array  # () the common frequency the droop-controlled plant settles at then
 
 
 @struct.dataclass
@@ -443,12 +475,23 @@ def nominal_constants(grid: Grid, params: PowerGridParams, mask):
 
 def droop_gains(grid: Grid, params: PowerGridParams, mask) -> jax.Array:
     """``k_i = droop * M_i`` (plant ratings), zero in padded slots."""
-    return jnp.where(mask, params.droop * grid.inertia, 0.0)
+    return droop_gains_of(grid.inertia, params, mask)
+
+
+def droop_gains_of(inertia, params: PowerGridParams, mask) -> jax.Array:
+    return jnp.where(mask, params.droop * inertia, 0.0)
+
+
+def plant_power(grid: Grid, t) -> jax.Array:
+    """The plant's injections ``P`` over the interval that starts at step ``t``: the power step acts
+    from ``grid.step_time`` on."""
+    return grid.power + jnp.where(t >= grid.step_time, grid.power_step, 0.0)
 
 
 def plant_step(state: GridState, u, params: PowerGridParams):
     g = state.grid
-    d, w = physics(state.delta, state.omega, u, g.b, g.inertia, g.damping, g.power, params.dt, params.substeps)
+    power = plant_power(g, state.t)
+    d, w = physics(state.delta, state.omega, u, g.b, g.inertia, g.damping, power, params.dt, params.substeps)
     m = state.agent_mask
     return jnp.where(m, d, 0.0), jnp.where(m, w, 0.0)
 
@@ -469,11 +512,15 @@ def coi_error(delta, delta_ref, inertia, mask):
 
 
 def error_state(state: GridState) -> jax.Array:
-    """``(A, 2)`` ``[angle error about the centre of inertia, omega]`` about the plant's equilibrium
-    (the coordinates in which Corollary 1's convergence holds), zero in padded slots."""
-    m = state.agent_mask
-    e = coi_error(state.delta, state.grid.delta_eq, state.grid.inertia, m)
-    return jnp.stack([e, jnp.where(m, state.omega, 0.0)], axis=-1)
+    """``(A, 2)`` ``[angle error about the centre of inertia, omega - omega_eq]`` about the plant's
+    equilibrium under droop (the coordinates in which Corollary 1's convergence holds): after a
+    sustained power step has acted (``t > step_time``) the plant's new one, at which droop leaves the
+    common frequency ``omega_after``; zero in padded slots."""
+    m, g = state.agent_mask, state.grid
+    after = state.t > g.step_time
+    e = coi_error(state.delta, jnp.where(after, g.delta_after, g.delta_eq), g.inertia, m)
+    omega = state.omega - jnp.where(after, g.omega_after, 0.0)
+    return jnp.stack([e, jnp.where(m, omega, 0.0)], axis=-1)
 
 
 def base_controller(state: GridState, params: PowerGridParams) -> jax.Array:
@@ -588,6 +635,28 @@ def fixed_grid(params: PowerGridParams) -> dict:
     return out
 
 
+def power_steps(key, params: PowerGridParams, power, mask):
+    """``(dP (A,), t ())``: the sustained power change of the episode's plant and the step it acts
+    from: ``power_step`` pu at one active bus, its sign drawn (load or generation), and with
+    ``generator_trip`` the loss of one random generator's ``P_i > 0``, from a step drawn uniformly in
+    ``step_window``; ``(0, NEVER)`` without either."""
+    a = mask.shape[0]
+    if not params.power_step_on:
+        return jnp.zeros((a,), power.dtype), jnp.asarray(NEVER, jnp.int32)
+    k_bus, k_sign, k_time, k_gen = jax.random.split(key, 4)
+    u = jax.random.uniform(k_bus, (a,))
+    bus = jnp.argmax(jnp.where(mask, u, -1.0))  # uniform among the active buses
+    sign = jnp.where(jax.random.uniform(k_sign) < 0.5, -1.0, 1.0)
+    dp = params.power_step * sign * (jnp.arange(a) == bus)
+    if params.generator_trip:
+        gen = mask & (power > 0)
+        j = jnp.argmax(jnp.where(gen, jax.random.uniform(k_gen, (a,)), -1.0))
+        dp = dp - jnp.where(gen.any() & (jnp.arange(a) == j), power, 0.0)
+    first, last = params.step_window
+    t = jax.random.randint(k_time, (), first, last + 1, jnp.int32)
+    return jnp.where(mask, dp, 0.0).astype(power.dtype), t
+
+
 def trip_lines(key, b, mask, num_trips: int):
     """``(b_plant, tripped)``: ``num_trips`` lines lost, drawn uniformly among those off a random
     spanning tree (so the grid stays connected; every line on a cycle can be drawn)."""
@@ -633,6 +702,14 @@ def make_grid(key, params: PowerGridParams, n) -> Grid:
     else:
         b_plant, tripped = b, jnp.zeros(b.shape, bool)
         delta_eq, res = delta, jnp.zeros((), b.dtype)
+    dp, t_step = power_steps(jax.random.fold_in(key, STEP_SALT), params, power, mask)
+    if params.power_step_on:
+        gains = jnp.where(mask, f["damping"] + droop_gains_of(f["inertia"], params, mask), 0.0)
+        omega_after = dp.sum() / gains.sum()
+        delta_after, res_after = solve_equilibrium(b_plant, power + dp - gains * omega_after, delta_eq, mask)
+        res = jnp.maximum(res, res_after)
+    else:
+        delta_after, omega_after = delta_eq, jnp.zeros((), b.dtype)
     return Grid(
         b=b_plant,
         b_nom=b,
@@ -644,6 +721,10 @@ def make_grid(key, params: PowerGridParams, n) -> Grid:
         positions=f["positions"],
         tripped=tripped,
         eq_residual=res,
+        power_step=dp,
+        step_time=t_step,
+        delta_after=delta_after,
+        omega_after=omega_after,
     )
 
 
@@ -938,6 +1019,12 @@ class PowerGrid(NetworkSystem):
 
     lqr_gain = staticmethod(lqr_gain)
     lqr_action = staticmethod(lqr_action)
+
+    def nominal_scenario(self, params):
+        """No line trip, no power step or generator trip, the model's constants the plant's."""
+        return params.replace(
+            num_line_trips=0, power_step=0.0, generator_trip=False, nominal_inertia_scale=1.0, nominal_damping_scale=1.0
+        )
 
     def draw_episode(self, states, params, num_agents, stem, title=""):
         """The frequencies of every bus over the episode: animated (``.gif``) and whole (``.png``)."""

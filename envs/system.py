@@ -226,6 +226,12 @@ class NetworkSystem:
 
         return tuple(jax.eval_shape(one, jax.random.PRNGKey(0)))
 
+    def nominal_scenario(self, params):
+        """The same system with its plant equal to its model: every fault and model error of the
+        scenario off (line trips, power steps, pushes, mismatched constants). The conformance check
+        of Assumption 1 iterates the model of this scenario. The default: ``params`` as they are."""
+        return params
+
     def reference_controllers(self) -> dict[str, ReferenceController]:
         """Controllers to compare a policy with, by name (``mad-gnn evaluate --controller NAME``),
         beside ``base``, the base controller alone, which every system has."""

@@ -81,6 +81,13 @@ LEGACY_VALUES = {
     "env.link_drop_prob": 0.0,
     "env.link_drop_symmetric": True,
     "system": "navigation",
+    "policy.washout": 0.0,
+    "env.power_step": 0.0,
+    "env.generator_trip": False,
+    "env.step_window": (1, 10),
+    "env.wind_force": 0.0,
+    "env.wind_fraction": 1.0,
+    "env.wind_start": 0,
 }
 # fields renamed since, old name -> new name (same group, same meaning)
 RENAMED_FIELDS = {"env.edge_radius": "env.comm_radius"}
@@ -246,10 +253,10 @@ def save(run_dir: pathlib.Path, step: int, state: Any, keep: int = 3) -> None:
 
 class Saver:
     """A run's checkpoints. With ``background=True`` (one orbax manager for the run) a save returns
-    once ``state`` is copied to the host (0.1 s) and the write (0.6-0.9 s for a one-seed N = 5
-    state, mostly orbax's own work) goes on while the next segment trains; a save waits for the
-    write before it, and ``wait()`` or leaving the ``with`` block waits for every write, also on
-    an exception, so a run never stops with a write under way. With ``background=False`` each save
+    once ``state`` is copied to the host, and the write (mostly orbax's own work) goes on while
+    the next segment trains (their times: docs/performance.md, "Host work of a run"); a save waits
+    for the write before it, and ``wait()`` or leaving the ``with`` block waits for every write,
+    also on an exception, so a run never stops with a write under way. With ``background=False`` each save
     is whole when it returns and leaves no manager open (a multi-process run: a peer that dies
     fails the save that waits for it, and nothing is left to wait on afterwards). A process killed
     mid-write keeps the checkpoint before as its latest complete one: orbax renames a checkpoint

@@ -43,18 +43,17 @@ class TrainConfig:
     policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
     total_env_steps: int = 2_000_000
     num_envs: int = 128
-    # 2 epochs of 16 minibatches (8 episodes each): the 32 Adam steps of 4 x 8 at half its
-    # gradient work, 1.7-1.8x faster per update; at N=5 (5 seeds) level with 4 x 8 from 240k env
-    # steps and above it at 500k (docs/design_choices.md, "Epochs and minibatches")
+    # passes over an update's episodes, and minibatches of whole episodes per pass: 2 x 16 (8 episodes
+    # each) takes as many Adam steps as 4 x 8, each sample seen twice (docs/design_choices.md,
+    # "Epochs and minibatches")
     update_epochs: int = 2
     num_minibatches: int = 16
     lr: float = 7e-4
-    # with policy.critic_layer_norm, the critic explains the held-out return faster at 3e-3 (0.11
-    # against 0.04 after 800 steps, experiments/research/critic.py), and at N=5 the return held at
-    # +31 by 157k steps instead of falling to +1 (RESULTS.md, probes; 1 seed). The original: 7e-4.
+    # the critic's own Adam learning rate (the actor's is lr; the original's critic: 7e-4), chosen with
+    # policy.critic_layer_norm (docs/design_choices.md, "Critic")
     critic_lr: float = 3e-3
-    # the magnitude operator's Adam step is lr * this (0 freezes it): per parameter change, log pi
-    # moves 6-20x more through M than through the direction (experiments/research/logprob_sensitivity.py)
+    # the magnitude operator's Adam step is lr * this (0 freezes it), applied after the actor's joint
+    # clip and Adam (docs/design_choices.md, "Conditioning the magnitude for PPO")
     magnitude_lr_scale: float = 0.1
     target_kl: float = 0.0  # > 0: skip an update's remaining gradient steps once approx KL > 1.5 target_kl
     adam_eps: float = 1e-5
@@ -65,7 +64,8 @@ class TrainConfig:
     ent_coef: float = 0.01
     # "gaussian": entropy of the pre-squash y (its gradient on log sigma is a constant +ent_coef);
     # "action": entropy of u = u_base + M tanh(y) at the stored action, the original's, whose
-    # gradient is biased in M; "action_reparam": the same entropy, unbiased (ppo.py)
+    # gradient is biased in M; "action_reparam": the same entropy, unbiased (ppo.py; the default:
+    # docs/design_choices.md, "Entropy bonus")
     entropy_bonus: str = "action"
     vf_coef: float = 1.0
     huber_delta: float = 10.0
@@ -74,10 +74,8 @@ class TrainConfig:
     normalize_advantages: bool = True
     # the paper's objective is the team reward R = sum_i r_i (what every metric reports). True credits
     # every agent with R; False (default) credits agent i with its own term r_i in the policy gradient
-    # and the critic: the team credit adds the other agents' noise, and at 128 episodes per update
-    # its gradient along a known-good direction has a third of the signal-to-noise ratio
-    # (experiments/research/gradient.py). At N=5 no team-credit run rose above +60 within 290k env
-    # steps; own credit with policy.mag_init_scale 3 reached +242 at 256k (RESULTS.md)
+    # and the critic, leaving out the other agents' exploration noise (docs/design_choices.md,
+    # "Own-reward credit")
     shared_reward: bool = False
     anneal_lr: bool = False
     seed: int = 0

@@ -249,7 +249,10 @@ def check_base_controller(
     reset states of ``num_agents`` agents (vmapped), ``x_{t+1} = f_nom(x_t, u_base(x_t))`` (the
     disturbance off) for ``horizon`` steps (default ``base_horizon``) must bring every start's
     error-state norm ``||e(x_T)|| / ||e(x_0)||`` below ``max_ratio``, finite at every step. One
-    compiled program (a ``lax.scan``). Returns the worst start's ratio."""
+    compiled program (a ``lax.scan``). Returns the worst start's ratio. The nominal plant is that of
+    ``system.nominal_scenario(params)``: the error state of a scenario with faults is measured about
+    the faulted plant's equilibrium, which the model knows nothing of."""
+    params = system.nominal_scenario(params)
     spec = system.spec(params)
     horizon = base_horizon(spec) if horizon is None else int(horizon)
 
@@ -301,8 +304,9 @@ def check_base_controller(
 def any_parameters(policy, key, scale: float = 0.5):
     """Parameters of ``policy`` drawn uniformly in ``[-scale, scale]``, in the shapes of
     ``policy.init`` (which is traced, never compiled): arbitrary parameters, for properties that
-    hold for every parameter (Corollary 1's ``u = u_base`` at ``w = 0``, padding). Cheap to compile,
-    where the init's truncated normals compile for 10-20 s on a CPU."""
+    hold for every parameter (Corollary 1's ``u = u_base`` at ``w = 0``, padding). One uniform draw,
+    cheaper to compile than the init's truncated normals (docs/design_choices.md, "Implementation
+    choices measured for speed")."""
     leaves, tree = jax.tree.flatten(jax.eval_shape(policy.init, key))
     ends = np.cumsum([x.size for x in leaves])
 

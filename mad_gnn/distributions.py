@@ -181,7 +181,7 @@ class TanhGaussianAction:
     ``direction_clip``: a stored direction is clipped to ``+-(1 - direction_clip)`` before atanh.
     ``bound``: the Gaussian mean is ``c tanh(raw / c)`` with ``c = atanh(1 - direction_clip)``, the
     largest ``y`` the clip resolves, so it cannot drift deep into a saturated tail
-    (docs/design_choices.md, "Bounded mean"). Near zero it is the identity (to ``raw^3 / 3c^2``).
+    (docs/design_choices.md, "Bounded Gaussian mean"). Near zero it is the identity (to ``raw^3 / 3c^2``).
     """
 
     direction_clip: float = 1e-3

@@ -72,12 +72,14 @@ def reference_controller(system, name: str) -> ReferenceController:
 
 
 def fit_controller(config: TrainConfig, name: str, seed: int = 0, system=None):
-    """What ``name``'s ``fit`` returns on the run's training scenario (its team size), or ``None``."""
+    """What ``name``'s ``fit`` returns on the run's scenario without its faults (``nominal_scenario``)
+    at the run's team size, or ``None``."""
     system = config.network_system if system is None else system
     ref = reference_controller(system, name)
     if ref.fit is None:
         return None
-    env = system.with_max_agents(config.env, config.num_agents)
+    # tuned on the model, as an engineer tunes it: the scenario's faults are unknown to the fit too
+    env = system.nominal_scenario(system.with_max_agents(config.env, config.num_agents))
     return ref.fit(jax.random.PRNGKey(seed), env, config.num_agents)
 
 
@@ -91,7 +93,9 @@ def make_rollout(
 ):
     """``rollout(params, key, num_agents) -> dict`` of one episode of the system padded to ``max_agents``:
     the team return, the system's episode metrics, the error-state norm after every step, its ratio
-    ``error_ratio`` (final over initial) and ``converged`` (that ratio below ``CONVERGED``).
+    ``error_ratio`` (final over initial), ``converged`` (that ratio below ``CONVERGED``) and
+    ``settling_steps``, the steps after which the ratio stays below ``CONVERGED`` (the episode's
+    length where it is not below at the end).
 
     ``controller``: ``None``, the policy acts (``params`` its ``{"actor": ...}``); else the name of a
     reference controller (``reference_controllers``) that acts instead, ``params`` then what its
@@ -121,13 +125,18 @@ def make_rollout(
             system, env_params, policy, params, key, num_agents, deterministic=deterministic, extra=kept, controller=act
         )
         e0 = jnp.linalg.norm(system.error_state(start, env_params))
-        ratio = traj.extra["error_norm"][-1] / jnp.maximum(e0, jnp.finfo(e0.dtype).tiny)
+        ratios = traj.extra["error_norm"] / jnp.maximum(e0, jnp.finfo(e0.dtype).tiny)
+        ratio = ratios[-1]
+        # the steps after which the error stays below CONVERGED of the initial (the episode's length: never)
+        steps = jnp.arange(1, ratios.shape[0] + 1)
+        settling = jnp.max(jnp.where(ratios >= CONVERGED, steps, 0))
         result = {
             "team_return": traj.team_reward.sum(),
             **system.episode_metrics(traj.info, num_agents),
             "error_norm": traj.extra["error_norm"],
             "error_ratio": ratio,
             "converged": (ratio < CONVERGED).astype(jnp.float32),
+            "settling_steps": settling.astype(jnp.float32),
         }
         if record_states:
             result["states"] = traj.extra["state"]

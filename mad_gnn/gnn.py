@@ -24,10 +24,10 @@ Graph form. Both networks run on the *dense* graph of one environment: node feat
 ``adj (E, E)`` with ``adj[i, j]`` meaning "i receives from j", optional edge features
 ``(E, E, F_e)`` and a node mask ``(E,)``. Padded nodes neither send nor receive: messages are
 masked by ``adj & mask_i & mask_j`` and the outputs of padded nodes are set to zero, so results on
-active nodes equal those on the unpadded graph. Dense masked attention is much faster than
-segment ops for graphs of <= ~100 nodes; every layer also has a ``*_segment`` method implementing
-the same maths with ``jraph.segment_softmax`` / ``jraph.segment_sum`` on an edge list. The segment
-path is the reference the tests compare the dense path against; it shares the parameters.
+active nodes equal those on the unpadded graph. The policy runs this dense path; every layer also
+has a ``*_segment`` method implementing the same maths with ``jraph.segment_softmax`` /
+``jraph.segment_sum`` on an edge list. The segment path is the reference the tests compare the
+dense path against; it shares the parameters.
 """
 
 from __future__ import annotations
@@ -83,9 +83,9 @@ def masked_mean(h: jax.Array, node_mask: jax.Array) -> jax.Array:
 class LayerNorm(nn.Module):
     """Layer normalisation over the last axis with learned ``scale`` and ``bias`` (as ``flax.linen.LayerNorm``).
 
-    The same function and parameters as Flax's, written as a two-pass mean and variance: on
-    XLA:CPU, over ``(E, E, 16)`` messages, its forward and backward pass take 3.6 ms against
-    Flax's 12.9 ms (400 graphs), the largest single cost of the message layer.
+    The same function and parameters as Flax's, written as a two-pass mean and variance, the form
+    XLA:CPU runs faster over the message layer's ``(E, E, 16)`` messages (docs/performance.md,
+    "Measured choices").
     """
 
     epsilon: float = 1e-6

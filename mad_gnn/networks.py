@@ -54,16 +54,19 @@ GRAPH_MODES = ("scene", "ego")
 
 @struct.dataclass
 class PolicyCarry:
-    """Recurrent controller state ``s_t = (xi_t, h_t)`` (paper, after eq. ``direction_output``).
+    """Recurrent controller state ``s_t = (xi_t, h_t)`` (paper, after eq. ``direction_output``), and
+    the magnitude's internal model of constant disturbances.
 
     ``lru``: LRU state xi, complex64, ``(*batch, A, lru_states)`` (``(*batch, A, 0)``-sized without a
     magnitude; ``(*batch, lru_states)`` for a team's magnitude, one SSM for the team).
     ``gru``: GRU state h, ``(*batch, A, gru_hidden)`` (``(*batch, gru_hidden)`` for a team's
-    direction).
+    direction). ``washout``: ``d_t``, the estimate of the constant part of the LRU's input
+    (``Actor.washout``; zero-sized when it is off).
     """
 
     lru: jax.Array
     gru: jax.Array
+    washout: jax.Array
 
 
 @struct.dataclass
@@ -98,7 +101,8 @@ class StepOutput:
 class MLP(nn.Module):
     """ReLU MLP. ``layer_norm``: the MAPPO/InforMARL form, LayerNorm on the input and after each
     activated layer (the original implementation's MLPs), which keeps a randomly initialised
-    network's inputs, e.g. GNN embeddings of scale ~5, from swamping a small input like t / T."""
+    network's larger inputs, e.g. GNN embeddings, from swamping a small input like t / T
+    (docs/design_choices.md, "Critic")."""
 
     features: Sequence[int]
     activate_last: bool = True
@@ -304,6 +308,14 @@ class Actor(nn.Module):
     ``encode(obs) -> z``, ``recur(xi, z) -> xi``, ``head(xi, z) -> s``, with ``M = min(||s||,
     m_max)``; ``distribution``: ``bound_mean(raw)`` (``mad_gnn.distributions``). ``team_size``: the
     one team size the parts run at (a direction or magnitude on the concatenated team), else ``None``.
+
+    ``washout``: the rate ``alpha`` of the magnitude's internal model of constant disturbances.
+    The LRU reads ``y_t = z_t - d_t`` instead of ``z_t = Phi(W_t)``, where ``d_t = (1 - alpha)
+    d_{t-1} + alpha z_t`` tracks the constant part of ``z``: ``y = (1 - alpha)(1 - q^-1) / (1 -
+    (1 - alpha) q^-1) z``, a stable high-pass filter of gain ``2 (1 - alpha) / (2 - alpha) < 1``, so
+    the magnitude's gain bound (Corollary 1) holds as it is, and a residual that settles to a
+    constant (a model error at the plant's new equilibrium, a sustained step) leaves ``y``, and so
+    ``M``, geometrically. 0: off (``y = z``).
     """
 
     direction: nn.Module
@@ -314,6 +326,7 @@ class Actor(nn.Module):
     kp: float = 1.0
     learn_kp: bool = False
     team_size: Optional[int] = None
+    washout: float = 0.0
 
     def setup(self):
         if self.magnitude is not None and self.learn_kp:
@@ -344,10 +357,19 @@ class Actor(nn.Module):
             )
         return Encoding(direction_features=x, lru_input=self.magnitude.encode(obs), u_base=self.gain() * obs.u_base)
 
+    def washed(self, z, d):
+        """The LRU's input: ``z - d`` with the internal model on, else ``z``."""
+        return z - d if self.washout > 0 else z
+
     def recur(self, carry: PolicyCarry, enc: Encoding) -> PolicyCarry:
         gru = self.direction.recur(carry.gru, enc.direction_features)
-        lru = carry.lru if self.magnitude is None else self.magnitude.recur(carry.lru, enc.lru_input)
-        return PolicyCarry(lru=lru, gru=gru)
+        if self.magnitude is None:
+            return PolicyCarry(lru=carry.lru, gru=gru, washout=carry.washout)
+        d = carry.washout
+        if self.washout > 0:
+            d = (1.0 - self.washout) * d + self.washout * enc.lru_input
+        lru = self.magnitude.recur(carry.lru, self.washed(enc.lru_input, d))
+        return PolicyCarry(lru=lru, gru=gru, washout=d)
 
     def heads(self, enc: Encoding, carry: PolicyCarry) -> StepOutput:
         raw, log_std = self.direction.head(carry.gru)
@@ -355,7 +377,8 @@ class Actor(nn.Module):
         if self.magnitude is None:
             magnitude = jnp.ones(mean.shape[:-1], mean.dtype)
         else:
-            magnitude = jnp.minimum(safe_norm(self.magnitude.head(carry.lru, enc.lru_input)), self.m_max)
+            s = self.magnitude.head(carry.lru, self.washed(enc.lru_input, carry.washout))
+            magnitude = jnp.minimum(safe_norm(s), self.m_max)
         return StepOutput(mean=mean, log_std=log_std, magnitude=magnitude, u_base=enc.u_base)
 
     def __call__(self, carry: PolicyCarry, obs):
@@ -364,7 +387,8 @@ class Actor(nn.Module):
         return carry, self.heads(enc, carry)
 
     def magnitude_unsaturated(self, xi, obs):
-        """``SSM(z_{t:0})`` before the norm and the ``m_max`` saturation: ``(xi, s (A, mag_out_dim))``."""
+        """``SSM(z_{t:0})`` before the norm and the ``m_max`` saturation (without the washout, whose gain
+        is below 1): ``(xi, s (A, mag_out_dim))``."""
         self._check(obs)
         z = self.magnitude.encode(obs)
         xi = self.magnitude.recur(xi, z)

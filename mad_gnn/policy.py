@@ -87,9 +87,10 @@ NO_STABILITY_ACTIONS = ("gaussian", "tanh")
 class PolicyConfig:
     """Every size and constant of the policy. Frozen and hashable (safe as a jit static arg).
 
-    Defaults follow the paper / InforMARL. ``learn_kp`` makes the base-controller gain learnable as
-    ``K_p = exp(log_kp)`` (initialised at ``kp``), which keeps it positive, so the base controller
-    stays a proportional attraction to the goal; ``K_p`` is shared by all agents.
+    Defaults follow the paper / InforMARL, except those docs/design_choices.md lists. ``learn_kp``
+    makes the base-controller gain learnable as ``K_p = exp(log_kp)`` (initialised at ``kp``), which
+    keeps it positive, so the base controller stays a proportional attraction to the goal; ``K_p``
+    is shared by all agents.
     ``num_agents`` is the training N of the centralized parts (``centralized_actor``'s actor,
     ``mlp_critic``'s critic); ``None`` takes the system's ``max_agents`` in ``make_policy``.
     """
@@ -110,8 +111,8 @@ class PolicyConfig:
     gru_hidden: int = 64
     mean_init_gain: float = 0.01
     log_std_init: float = 0.0
-    # LayerNorm on the direction MLP's input and after each hidden layer (the original's MLPs); no
-    # gain measured at N=5 (docs/design_choices.md), so off
+    # LayerNorm on the direction MLP's input and after each hidden layer (the original's MLPs); off
+    # (docs/design_choices.md, "Other settings kept at their values")
     actor_layer_norm: bool = False
     # magnitude
     mag_gnn_features: Sequence[int] = (16, 16)
@@ -124,29 +125,32 @@ class PolicyConfig:
     lru_r_max: float = 0.9
     lru_max_phase: float = 2 * math.pi
     m_max: float = 2.0
+    # the rate of the magnitude's internal model of constant disturbances (networks.Actor.washout): the
+    # LRU reads its input less the input's tracked constant part; 0: off
+    washout: float = 0.0
     # the initial magnitude's scale (the SSM's output layers' init std, relative to LeCun's); M at
-    # initialisation is exactly proportional to it (mad_gnn.lru.StableSSM.out_scale). At 1, M is
-    # 0.22 on average and decays within a few steps, so the direction has little authority and
-    # little learning signal; at 3 (0.57, nearer the original's initial M: its first return is -58,
-    # ours -24 at 3 and +31 at 1), N=5 with own-reward credit reached +179 by 192k env steps against
-    # the reference's +27 at 200k (experiments/RESULTS.md, "What made it learn")
+    # initialisation is exactly proportional to it (mad_gnn.lru.StableSSM.out_scale); 1 is LeCun's
+    # (docs/design_choices.md, "Initial magnitude")
     mag_init_scale: float = 3.0
-    # SSM outputs per agent, M = min(||s||_2, m_max); 1 is |s|. A 16-vector's norm is rarely near
-    # zero, where log M (the PPO ratio's -m log M) is ill-conditioned: see the README, "Training".
+    # SSM outputs per agent, M = min(||s||_2, m_max); 1 is |s|. A vector's norm is rarely near zero,
+    # where log M (the PPO ratio's -m log M) is ill-conditioned (docs/design_choices.md,
+    # "Conditioning the magnitude for PPO")
     mag_out_dim: int = 16
     # base controller
-    # the original's K_p (its curves used 1.0): at N=5 the first update's return is +30 against -44 at 0.5
+    # K_p, the gain on the system's base controller; 1.0 is the original's (docs/design_choices.md,
+    # "Base-controller gain")
     kp: float = 1.0
     learn_kp: bool = False
     # numerics
     eps: float = 1e-6  # only inside log(M + eps)
     # re-evaluated directions are clipped to +-(1 - direction_clip) before atanh; 1e-3 bounds |y| by
-    # 3.8 and keeps an action that leaves the new support from dominating the ratio (the reference
-    # clamps at 0.999 too)
+    # 3.8 and keeps an action that leaves the new support from dominating the ratio (the original
+    # clamps at 0.999 too; docs/design_choices.md, "Conditioning the magnitude for PPO")
     direction_clip: float = 1e-3
     # bound the Gaussian mean of a squashed direction at atanh(1 - direction_clip) (3.8), the largest
-    # y the clip resolves: an unbounded mean drifted to 9 in one seed of three at N=5 and its PPO
-    # ratios overflowed (mad_gnn.distributions.TanhGaussianAction.bound_mean)
+    # y the clip resolves, so that it cannot drift deep into a saturated tail, where the PPO ratios
+    # overflow (mad_gnn.distributions.TanhGaussianAction.bound_mean; docs/design_choices.md,
+    # "Bounded Gaussian mean")
     bound_mean: bool = True
     # the no_stability action: "gaussian" samples u = y unbounded, as the original implementation's
     # code (and its InforMARL curves); "tanh" is u = tanh(y), the paper's reading of "M_t = 1" (the
@@ -156,11 +160,10 @@ class PolicyConfig:
     critic_mlp: Sequence[int] = (64, 64)
     # the critic also reads t / episode_length: an episode ends at a fixed t (a terminal step), so
     # the value depends on the time left, which a memoryless critic cannot otherwise see (the
-    # original's critic is recurrent). At N=5, 200k steps: +22 / +25 with it, -19 / -5 without.
+    # original's critic is recurrent; docs/design_choices.md, "Critic")
     critic_time: bool = True
-    # LayerNorm on the critic MLP's input and after each hidden layer (the original's MLPs): the
-    # GNN embeddings (scale ~5 at initialisation) otherwise swamp t / T and the critic explains
-    # little of the return (TrainConfig.critic_lr)
+    # LayerNorm on the critic MLP's input and after each hidden layer (the original's MLPs), so that
+    # the GNN embeddings do not swamp t / T (TrainConfig.critic_lr; docs/design_choices.md, "Critic")
     critic_layer_norm: bool = True
     # centralized parts
     num_agents: Optional[int] = None
@@ -204,6 +207,7 @@ class PolicyConfig:
         )
         need(self, self.lru_max_phase > 0, "lru_max_phase", "must be > 0")
         need(self, self.m_max > 0 and math.isfinite(self.m_max), "m_max", "must be finite and > 0")
+        need(self, isinstance(self.washout, (int, float)) and 0.0 <= self.washout < 1.0, "washout", "must be in [0, 1)")
         need(
             self,
             self.mag_init_scale > 0 and math.isfinite(self.mag_init_scale),
@@ -350,6 +354,7 @@ def make_policy(config: PolicyConfig, spec: SystemSpec, parts: Optional[PolicyPa
         kp=config.kp,
         learn_kp=config.learn_kp,
         team_size=parts.team_size,
+        washout=config.washout,
     )
     critic = parts.critic
 
@@ -357,8 +362,11 @@ def make_policy(config: PolicyConfig, spec: SystemSpec, parts: Optional[PolicyPa
         agents = () if parts.team_size is not None else (spec.max_agents if num_agents is None else num_agents,)
         batch = tuple(batch_shape) + agents
         n_lru = 0 if parts.magnitude is None else config.lru_states
+        n_washout = parts.lru_input_width if parts.magnitude is not None and config.washout > 0 else 0
         return PolicyCarry(
-            lru=jnp.zeros(batch + (n_lru,), jnp.complex64), gru=jnp.zeros(batch + (config.gru_hidden,), jnp.float32)
+            lru=jnp.zeros(batch + (n_lru,), jnp.complex64),
+            gru=jnp.zeros(batch + (config.gru_hidden,), jnp.float32),
+            washout=jnp.zeros(batch + (n_washout,), jnp.float32),
         )
 
     @jax.jit

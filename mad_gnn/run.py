@@ -26,7 +26,7 @@ import shutil
 import sys
 import threading
 import time
-from typing import Callable, Optional
+from typing import Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -264,6 +264,246 @@ def _one_writer(train):
     return holding
 
 
+class _RunContext(NamedTuple):
+    """What the steps of ``train_run`` share. ``primary``: this is process 0, which alone writes
+    config.json, metrics.jsonl, plots and logs (``say`` is ``log`` there, silent elsewhere)."""
+
+    config: TrainConfig
+    run_dir: pathlib.Path
+    multi: bool  # several processes
+    primary: bool
+    say: Callable[[str], None]
+
+
+def _team_sizes(config: TrainConfig, num_agents: Optional[np.ndarray]) -> np.ndarray:
+    """The per-seed team sizes, (num_seeds,) int32: ``num_agents`` checked, or ``config.num_agents`` for all."""
+    S = config.num_seeds
+    n = np.full((S,), config.num_agents, np.int32) if num_agents is None else np.asarray(num_agents, np.int32)
+    if n.shape != (S,) or int(n.max()) > config.env.max_agents or int(n.min()) < 1:
+        raise ValueError(f"num_agents must hold {S} team sizes in [1, env.max_agents={config.env.max_agents}], got {n}")
+    return n
+
+
+def _check_processes_agree(
+    ctx: _RunContext, existing: Optional[int], *, n, resume, resume_from, stop_after_updates, on_nonfinite
+) -> None:
+    """Before anything is written or compiled: every process must be about to run the same thing,
+    into the same run directory, which every host sees (``distributed.check_agreement``)."""
+    dist.check_agreement(
+        {
+            **ctx.config.to_flat(),
+            "run_dir": str(ctx.run_dir),
+            "resume": resume,
+            "resume_from": resume_from,
+            "num_agents": n.tolist(),
+            "stop_after_updates": stop_after_updates,
+            "latest checkpoint": existing,
+            "on_nonfinite": on_nonfinite,
+        },
+        hints={
+            "latest checkpoint": "the run directory must be on a filesystem every host shares",
+            "run_dir": "give every process the same --runs-dir and --name",
+        },
+    )
+    dist.check_shared_dir(ctx.run_dir)  # a fresh run too, before anything is written into it
+
+
+def _check_resumable(ctx: _RunContext, existing: Optional[int], resume: bool, resume_from: Optional[int]) -> None:
+    """Refuse a run directory that holds checkpoints unless resuming, ``resume_from`` where there is
+    no checkpoint, and a resume whose config is incompatible with the run's."""
+    run_dir = ctx.run_dir
+    if existing is not None and not resume:
+        raise ckpt.CheckpointError(
+            f"{run_dir} already holds checkpoints (latest update {existing}); "
+            "pass resume=True (--resume) to continue it, or choose another run name"
+        )
+    if resume_from is not None and existing is None:
+        raise ckpt.CheckpointError(
+            f"no complete checkpoint in {run_dir / 'checkpoints'} to resume from (resume_from={resume_from})"
+        )
+    if existing is not None:
+        ckpt.check_compatible(ckpt.read_config(run_dir, complete=True), ctx.config)
+
+
+def _run_sharding(ctx: _RunContext) -> Optional[NamedSharding]:
+    """``seed_sharding`` of the run's seeds; in a multi-process run an uneven count is a ``StartupError``."""
+    try:
+        return seed_sharding(ctx.config.num_seeds)
+    except ValueError as e:
+        if ctx.multi:
+            raise dist.StartupError(str(e)) from None
+        raise
+
+
+def _seed_inputs(config: TrainConfig, n: np.ndarray, sharding: Optional[NamedSharding]):
+    """``(keys, num_agents, run_ids)`` of the seeds, placed where ``init`` and the segments run."""
+    keys = np.asarray(jax.random.split(jax.random.PRNGKey(config.seed), config.num_seeds))
+    run_ids = np.arange(config.num_seeds)
+    if sharding is not None:  # each process places its own devices' seeds; init runs where they live
+        return tuple(dist.global_array(x, sharding) for x in (keys, n, run_ids))
+    # device arrays, as a sweep calling ``programs`` passes them: numpy inputs compile the segment again
+    return jnp.asarray(keys), jnp.asarray(n), jnp.asarray(run_ids, jnp.int32)
+
+
+def _set_aside_later(ctx: _RunContext, start: int, resume_from: Optional[int]) -> None:
+    """Move the checkpoints past the resumed one ``start`` (and a copy of metrics.jsonl) into
+    ``superseded/`` (``checkpoint.set_aside``); with several processes, every one has looked before
+    process 0 moves them, and saves into checkpoints/ as process 0 left it."""
+    later = [s for s in ckpt.all_steps(ctx.run_dir) if s > start]
+    what = "the moving aside of the checkpoints past the resumed one"
+    if ctx.multi and resume_from is not None:  # every process has looked before process 0 moves them
+        dist.gather(np.zeros(1, np.uint8), what)
+    if later and ctx.primary:
+        aside = ckpt.set_aside(ctx.run_dir, later, start)
+        ctx.say(
+            f"moved checkpoint(s) {', '.join(map(str, later))}, past update {start}, and a copy of "
+            f"metrics.jsonl to {aside}"
+        )
+    if ctx.multi and resume_from is not None:  # and every process saves into checkpoints/ as process 0 left it
+        dist.gather(np.zeros(1, np.uint8), what)
+
+
+def _start_state(ctx: _RunContext, init, keys, n, sharding, existing: Optional[int], resume_from: Optional[int]):
+    """``(state, start, rows)``: the state the first segment starts from, its update and the metrics
+    rows logged up to it. A fresh run writes config.json and an empty metrics.jsonl; a resumed one
+    (``existing`` checkpoints) restores the verified checkpoint (``_resume_step``), sets the later
+    ones aside and drops what a killed segment logged past it. Refusals come before anything
+    compiles or is written."""
+    run_dir = ctx.run_dir
+    start, logged = 0, []
+    if existing is not None:  # refused before anything compiles or is written
+        start = _resume_step(run_dir, jax.eval_shape(init, keys, n), resume_from)
+        logged = ckpt.read_metrics(run_dir, fields=("update", "seed"))
+        _set_aside_later(ctx, start, resume_from)
+    state = init(keys, n)
+    if sharding is not None:
+        state = jax.device_put(state, sharding)
+        ctx.say(
+            f"seed axis sharded over {len(jax.devices())} devices"
+            + (f" in {jax.process_count()} processes" if ctx.multi else "")
+        )
+    rows: list[dict] = []
+    if existing is not None:
+        start, state = ckpt.restore(
+            run_dir, state, start, check=False
+        )  # into the shardings of ``state``; verified above
+        if sharding is None:  # orbax returns committed arrays, for which the segment would compile again
+            state = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), state)
+        rows = [r for r in logged if r["update"] <= start]
+        if ctx.primary:
+            ckpt.write_metrics(run_dir, rows)  # drop what a killed segment logged past its checkpoint
+        ctx.say(f"resumed {run_dir} from update {start}")
+    elif ctx.primary:
+        ckpt.write_config(run_dir, ctx.config)
+        ckpt.write_metrics(run_dir, [])
+    return state, start, rows
+
+
+def _run_segment(ctx: _RunContext, segment_fn, state, run_ids, length: int, what: str):
+    """``(state, metrics)`` after the segment's ``length`` updates, finished; a lost peer of a
+    multi-process run is named (``distributed.lost_contact``)."""
+    try:  # one program for every segment: the last, shorter one runs `length` of its updates
+        state, metrics = segment_fn(ctx.config.checkpoint_every)(state, run_ids, np.int32(length))
+        jax.block_until_ready(state)
+    except Exception as e:  # noqa: BLE001 - a dead peer fails the program's transfers
+        if ctx.multi:
+            raise dist.lost_contact(what, e) from e
+        raise
+    return state, metrics
+
+
+def _log_segment(ctx: _RunContext, new_rows: list[dict], what: str) -> list[int]:
+    """Warn of the seeds that became non-finite in the segment (returned) and append its rows to metrics.jsonl."""
+    bad = sorted({r["seed"] for r in new_rows if r["nonfinite"]})
+    if bad:
+        ctx.say(f"warning: non-finite loss or parameters in {what}, seed(s) {bad}")
+    if ctx.primary:
+        ckpt.append_metrics(ctx.run_dir, new_rows)
+    return bad
+
+
+def _stop_nonfinite(ctx: _RunContext, bar: Progress, saver, bad: list[int], what: str):
+    """Raise ``NonFiniteError`` once the previous segment's checkpoint, the last one, is written."""
+    bar.render(final=True)
+    saver.wait()  # the previous segment's checkpoint, if still being written, is the last one
+    last = ckpt.latest_step(ctx.run_dir)
+    raise NonFiniteError(
+        f"seed(s) {bad} of {ctx.run_dir} became non-finite in {what}; their metrics are logged and this "
+        f"segment's state was not saved, so the last checkpoint is "
+        f"{'none' if last is None else f'update {last}'}. Look at approx_kl and entropy before it. "
+        f"--on-nonfinite continue keeps the other seeds going, but then the non-finite state is "
+        f"checkpointed and rotates the older checkpoints away (keep_checkpoints)"
+    )
+
+
+def _save(ctx: _RunContext, saver, u: int, state) -> None:
+    """Checkpoint update ``u``; a lost peer of a multi-process run is named (``distributed.lost_contact``)."""
+    try:
+        saver.save(u, state)
+    except Exception as e:  # noqa: BLE001 - orbax's barriers fail when a peer has died
+        if ctx.multi:
+            raise dist.lost_contact(f"the checkpoint of update {u}", e) from e
+        raise
+
+
+def _write_scalars(writer, new_rows: list[dict]) -> None:
+    """Seed 0's numeric metrics of the segment to tensorboard, against env steps."""
+    for r in new_rows:
+        if r["seed"] == 0:
+            for k, v in r.items():
+                if isinstance(v, (int, float)):
+                    writer.add_scalar(k, v, r["env_steps"])
+    writer.flush()
+
+
+def _train_segments(
+    ctx: _RunContext, segment_fn, state, run_ids, start: int, rows: list[dict], total, bar, on_nonfinite
+):
+    """Segments of ``checkpoint_every`` updates from update ``start`` to ``total``. After each: its
+    metrics gathered, logged and checked for non-finite seeds, its state checkpointed, tensorboard
+    scalars and (at most every ``PLOT_EVERY_S``, and at the end) the learning curve. ``(state, rows)``."""
+    config, run_dir, multi, primary = ctx.config, ctx.run_dir, ctx.multi, ctx.primary
+    S = config.num_seeds
+    writer = _tensorboard_writer(run_dir) if primary else None
+    bar.done = start
+    # wall_time counts on from the last logged update, so a resumed run's minutes to a return stay right
+    t_start = time.perf_counter() - (rows[-1].get("wall_time", 0.0) if rows else 0.0)
+    u = start
+    plotted = -np.inf
+    curves = curve_metrics(config) if primary else ()
+    # One process writes each checkpoint while the next segment trains (a write is 0.6-0.9 s of
+    # orbax's work, a 2-update segment at N = 5 4-5 s); several processes write in the foreground, so
+    # that a lost peer fails the save that waits for it and no write is left open behind an error.
+    with ckpt.Saver(run_dir, config.keep_checkpoints, background=not multi) as saver:
+        while u < total:
+            length = min(config.checkpoint_every, total - u)
+            what = f"updates {u + 1}..{u + length}"
+            state, metrics = _run_segment(ctx, segment_fn, state, run_ids, length, what)
+            u += length
+            if multi:
+                metrics = dist.gather(metrics, f"the gather of the metrics of {what}")
+            new_rows = metrics_rows(metrics, S, time.perf_counter() - t_start, updates=length)
+            if multi:
+                bar.done, bar.last_return = u, float(np.mean([r["episode_return"] for r in new_rows[-S:]]))
+                bar.render()
+            bad = _log_segment(ctx, new_rows, what)
+            rows += new_rows
+            if bad and on_nonfinite == "stop":
+                _stop_nonfinite(ctx, bar, saver, bad, what)
+            _save(ctx, saver, u, state)
+            if writer is not None:
+                _write_scalars(writer, new_rows)
+            if primary and (u >= total or time.perf_counter() - plotted >= PLOT_EVERY_S):
+                plot_learning_curve(
+                    rows,
+                    run_dir / "learning_curve.png",
+                    title=f"{config.variant}, N={config.num_agents}",
+                    metrics=curves,
+                )
+                plotted = time.perf_counter()
+    return state, rows
+
+
 @_one_writer
 def train_run(
     config: TrainConfig,
@@ -303,167 +543,35 @@ def train_run(
     run_dir = pathlib.Path(run_dir)
     if on_nonfinite not in ("stop", "continue"):
         raise ValueError(f"on_nonfinite must be 'stop' or 'continue', got {on_nonfinite!r}")
-    S = config.num_seeds
     multi, primary = jax.process_count() > 1, dist.is_primary()
-    say = log if primary else (lambda _: None)
-    n = np.full((S,), config.num_agents, np.int32) if num_agents is None else np.asarray(num_agents, np.int32)
-    if n.shape != (S,) or int(n.max()) > config.env.max_agents or int(n.min()) < 1:
-        raise ValueError(f"num_agents must hold {S} team sizes in [1, env.max_agents={config.env.max_agents}], got {n}")
+    ctx = _RunContext(config, run_dir, multi, primary, say=log if primary else (lambda _: None))
+    n = _team_sizes(config, num_agents)
     resume = resume or resume_from is not None
     existing = ckpt.latest_step(run_dir)
-    if multi:  # before anything is written or compiled: every process must be about to run the same thing
-        dist.check_agreement(
-            {
-                **config.to_flat(),
-                "run_dir": str(run_dir),
-                "resume": resume,
-                "resume_from": resume_from,
-                "num_agents": n.tolist(),
-                "stop_after_updates": stop_after_updates,
-                "latest checkpoint": existing,
-                "on_nonfinite": on_nonfinite,
-            },
-            hints={
-                "latest checkpoint": "the run directory must be on a filesystem every host shares",
-                "run_dir": "give every process the same --runs-dir and --name",
-            },
+    if multi:
+        _check_processes_agree(
+            ctx,
+            existing,
+            resume=resume,
+            resume_from=resume_from,
+            n=n,
+            stop_after_updates=stop_after_updates,
+            on_nonfinite=on_nonfinite,
         )
-        dist.check_shared_dir(run_dir)  # a fresh run too, before anything is written into it
-    if existing is not None and not resume:
-        raise ckpt.CheckpointError(
-            f"{run_dir} already holds checkpoints (latest update {existing}); "
-            "pass resume=True (--resume) to continue it, or choose another run name"
-        )
-    if resume_from is not None and existing is None:
-        raise ckpt.CheckpointError(
-            f"no complete checkpoint in {run_dir / 'checkpoints'} to resume from (resume_from={resume_from})"
-        )
-    if existing is not None:
-        ckpt.check_compatible(ckpt.read_config(run_dir, complete=True), config)
-    try:
-        sharding = seed_sharding(S)
-    except ValueError as e:
-        if multi:
-            raise dist.StartupError(str(e)) from None
-        raise
+    _check_resumable(ctx, existing, resume, resume_from)
+    sharding = _run_sharding(ctx)
 
     # Only process 0 draws the bar. With several processes the program has no host callback (it
     # would move every update's metrics to device 0 inside the program, across processes) and the
     # bar moves once per segment, from the gathered metrics.
-    bar = Progress(config.num_updates, S, enabled=progress and primary)
+    bar = Progress(config.num_updates, config.num_seeds, enabled=progress and primary)
     _ACTIVE_PROGRESS[0] = bar if progress and not multi else None
     _, init, segment_fn = programs(config, progress and not multi, compiler_options)
-    keys = np.asarray(jax.random.split(jax.random.PRNGKey(config.seed), S))
-    run_ids = np.arange(S)
-    if sharding is not None:  # each process places its own devices' seeds; init runs where they live
-        keys, n, run_ids = (dist.global_array(x, sharding) for x in (keys, n, run_ids))
-    else:  # device arrays, as a sweep calling ``programs`` passes them: numpy inputs compile the segment again
-        keys, n, run_ids = jnp.asarray(keys), jnp.asarray(n), jnp.asarray(run_ids, jnp.int32)
-    start, logged = 0, []
-    if existing is not None:  # refused before anything compiles or is written
-        start = _resume_step(run_dir, jax.eval_shape(init, keys, n), resume_from)
-        logged = ckpt.read_metrics(run_dir, fields=("update", "seed"))
-        later = [s for s in ckpt.all_steps(run_dir) if s > start]
-        what = "the moving aside of the checkpoints past the resumed one"
-        if multi and resume_from is not None:  # every process has looked before process 0 moves them
-            dist.gather(np.zeros(1, np.uint8), what)
-        if later and primary:
-            aside = ckpt.set_aside(run_dir, later, start)
-            say(
-                f"moved checkpoint(s) {', '.join(map(str, later))}, past update {start}, and a copy of "
-                f"metrics.jsonl to {aside}"
-            )
-        if multi and resume_from is not None:  # and every process saves into checkpoints/ as process 0 left it
-            dist.gather(np.zeros(1, np.uint8), what)
-    state = init(keys, n)
-    if sharding is not None:
-        state = jax.device_put(state, sharding)
-        say(
-            f"seed axis sharded over {len(jax.devices())} devices"
-            + (f" in {jax.process_count()} processes" if multi else "")
-        )
-    rows: list[dict] = []
-    if existing is not None:
-        start, state = ckpt.restore(
-            run_dir, state, start, check=False
-        )  # into the shardings of ``state``; verified above
-        if sharding is None:  # orbax returns committed arrays, for which the segment would compile again
-            state = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), state)
-        rows = [r for r in logged if r["update"] <= start]
-        if primary:
-            ckpt.write_metrics(run_dir, rows)  # drop what a killed segment logged past its checkpoint
-        say(f"resumed {run_dir} from update {start}")
-    elif primary:
-        ckpt.write_config(run_dir, config)
-        ckpt.write_metrics(run_dir, [])
+    keys, n, run_ids = _seed_inputs(config, n, sharding)
+    state, start, rows = _start_state(ctx, init, keys, n, sharding, existing, resume_from)
 
     total = config.num_updates if stop_after_updates is None else min(config.num_updates, stop_after_updates)
-    writer = _tensorboard_writer(run_dir) if primary else None
-    bar.done = start
-    # wall_time counts on from the last logged update, so a resumed run's minutes to a return stay right
-    t_start = time.perf_counter() - (rows[-1].get("wall_time", 0.0) if rows else 0.0)
-    u = start
-    plotted = -np.inf
-    curves = curve_metrics(config) if primary else ()
-    # One process writes each checkpoint while the next segment trains (a write is 0.6-0.9 s of
-    # orbax's work, a 2-update segment at N = 5 4-5 s); several processes write in the foreground, so
-    # that a lost peer fails the save that waits for it and no write is left open behind an error.
-    with ckpt.Saver(run_dir, config.keep_checkpoints, background=not multi) as saver:
-        while u < total:
-            length = min(config.checkpoint_every, total - u)
-            what = f"updates {u + 1}..{u + length}"
-            try:  # one program for every segment: the last, shorter one runs `length` of its updates
-                state, metrics = segment_fn(config.checkpoint_every)(state, run_ids, np.int32(length))
-                jax.block_until_ready(state)
-            except Exception as e:  # noqa: BLE001 - a dead peer fails the program's transfers
-                if multi:
-                    raise dist.lost_contact(what, e) from e
-                raise
-            u += length
-            if multi:
-                metrics = dist.gather(metrics, f"the gather of the metrics of {what}")
-            new_rows = metrics_rows(metrics, S, time.perf_counter() - t_start, updates=length)
-            if multi:
-                bar.done, bar.last_return = u, float(np.mean([r["episode_return"] for r in new_rows[-S:]]))
-                bar.render()
-            bad = sorted({r["seed"] for r in new_rows if r["nonfinite"]})
-            if bad:
-                say(f"warning: non-finite loss or parameters in {what}, seed(s) {bad}")
-            if primary:
-                ckpt.append_metrics(run_dir, new_rows)
-            rows += new_rows
-            if bad and on_nonfinite == "stop":
-                bar.render(final=True)
-                saver.wait()  # the previous segment's checkpoint, if still being written, is the last one
-                last = ckpt.latest_step(run_dir)
-                raise NonFiniteError(
-                    f"seed(s) {bad} of {run_dir} became non-finite in {what}; their metrics are logged and this "
-                    f"segment's state was not saved, so the last checkpoint is "
-                    f"{'none' if last is None else f'update {last}'}. Look at approx_kl and entropy before it. "
-                    f"--on-nonfinite continue keeps the other seeds going, but then the non-finite state is "
-                    f"checkpointed and rotates the older checkpoints away (keep_checkpoints)"
-                )
-            try:
-                saver.save(u, state)
-            except Exception as e:  # noqa: BLE001 - orbax's barriers fail when a peer has died
-                if multi:
-                    raise dist.lost_contact(f"the checkpoint of update {u}", e) from e
-                raise
-            if writer is not None:
-                for r in new_rows:
-                    if r["seed"] == 0:
-                        for k, v in r.items():
-                            if isinstance(v, (int, float)):
-                                writer.add_scalar(k, v, r["env_steps"])
-                writer.flush()
-            if primary and (u >= total or time.perf_counter() - plotted >= PLOT_EVERY_S):
-                plot_learning_curve(
-                    rows,
-                    run_dir / "learning_curve.png",
-                    title=f"{config.variant}, N={config.num_agents}",
-                    metrics=curves,
-                )
-                plotted = time.perf_counter()
+    state, rows = _train_segments(ctx, segment_fn, state, run_ids, start, rows, total, bar, on_nonfinite)
     bar.render(final=True)
     return state, rows
 

@@ -42,13 +42,15 @@ class PolicyParts:
     """What a policy is made of. ``magnitude`` ``None``: no magnitude and no base controller.
     ``team_size``: the one team size the actor runs at (its direction and magnitude read the
     concatenated team, and their recurrent state has no agent axis), else ``None``; the critic
-    checks its own."""
+    checks its own. ``lru_input_width``: the width of the magnitude's LRU input ``z_t``, the size of
+    its internal model of constant disturbances (``PolicyConfig.washout``)."""
 
     direction: nn.Module
     magnitude: Optional[nn.Module]
     critic: nn.Module
     distribution: Any
     team_size: Optional[int] = None
+    lru_input_width: int = 0  # the width of the magnitude's z_t per agent (per team with a team_size)
 
 
 def mad_distribution(cfg) -> MADAction:
@@ -64,6 +66,7 @@ def mad_gnn(cfg, spec: SystemSpec, num_agents: int) -> PolicyParts:
         magnitude=GNNMagnitude(cfg),
         critic=GNNCritic(cfg, spec),
         distribution=mad_distribution(cfg),
+        lru_input_width=cfg.mag_gnn_features[-1],
     )
 
 
@@ -82,6 +85,7 @@ def centralized_actor(cfg, spec: SystemSpec, num_agents: int) -> PolicyParts:
         critic=GNNCritic(cfg, spec),
         distribution=mad_distribution(cfg),
         team_size=num_agents,
+        lru_input_width=num_agents * spec.disturbance_dim,
     )
 
 
@@ -91,6 +95,7 @@ def mlp_critic(cfg, spec: SystemSpec, num_agents: int) -> PolicyParts:
         magnitude=GNNMagnitude(cfg),
         critic=MLPCritic(cfg, spec, num_agents),
         distribution=mad_distribution(cfg),
+        lru_input_width=cfg.mag_gnn_features[-1],
     )
 
 

@@ -114,6 +114,9 @@ COLD_SECONDS = {
     "test_docs_commands.py": 1,
     "test_commands.py": 45,
     "test_run_lock.py": 26,
+    "test_navigation_wind.py": 12,
+    "test_power_grid_steps.py": 10,
+    "test_washout.py": 15,
 }
 GROUPS = {"test_policy.py": "policies", "test_networks.py": "policies", "test_stability.py": "policies"}
 

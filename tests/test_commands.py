@@ -50,6 +50,7 @@ EVERY_SYSTEM = (
     "converged",
     "error_ratio_mean",
     "error_ratio_max",
+    "settling_steps",
 )
 
 

@@ -10,7 +10,8 @@ model and are refused.
 Deterministic actions, disturbance on. Per N, for every system: the team return per episode (its
 mean, its std over episodes and over the run's seeds), the return per agent, the share of episodes
 that converged (final error state below 5% of the initial one) and the mean and worst final/initial
-error ratio; then the system's own episode metrics (navigation: goal reach and collisions per
+error ratio, and the settling time (the steps after which the error stays below 5%); then the
+system's own episode metrics (navigation: goal reach and collisions per
 agent; the power grid: the largest frequency deviation). Prints a table and writes
 ``<run>/eval.json`` (or ``--out``).
 
@@ -42,6 +43,7 @@ FIXED_COLUMNS = [
     ("converged", "converged"),
     ("error_ratio_mean", "error ratio"),
     ("error_ratio_max", "worst ratio"),
+    ("settling_steps", "settling steps"),
 ]
 NOT_SHOWN = {"seeds", "episodes", "per_seed_return", "return_per_agent_std_seeds"}
 
