@@ -38,6 +38,7 @@ help:
 	@echo "make paper-ship    seed 0 of each finished paper run becomes its checkpoint in experiments/checkpoints/"
 	@echo "make fig-stability [RUN_OURS=runs/<mad_gnn run>] [RUN_NOSTAB=runs/<no_stability run>]   paper Fig. 1"
 	@echo "make gifs RUN_DIR=runs/<name>   one deterministic episode per N as GIFs (ARGS='--n 5 20 --seed 0')"
+	@echo "make sustained [SYSTEM=power_grid] [ARGS='--instance ieee39']   faults and model change, every controller on the same episodes"
 	@echo "make robustness [SYSTEM=power_grid] [ROBUST_RUNS='runs/<mad_gnn run> runs/<no_stability run>']   Theorem 2 measured"
 
 # The environment is (re)built whenever pyproject.toml changes.
@@ -178,6 +179,12 @@ ROBUST_RUNS ?=
 robustness: $(STAMP)
 	$(RUN) -m experiments.paper.robustness --system $(SYSTEM) $(if $(ROBUST_RUNS),--run $(ROBUST_RUNS)) $(ARGS)
 	$(RUN) -m experiments.paper.robustness --system $(SYSTEM) --directions adversarial $(if $(ROBUST_RUNS),--run $(ROBUST_RUNS)) $(ARGS)
+
+# Sustained disturbances and model change (experiments/RESULTS.md, its section): every controller on
+# the same episodes of each scenario of SYSTEM; ARGS="--instance ieee39", "--ours RUN", "--washout 0.5".
+.PHONY: sustained
+sustained: $(STAMP)
+	$(RUN) -m experiments.paper.sustained --system $(SYSTEM) $(ARGS)
 
 # Power-grid frequency control (experiments/RESULTS.md, its section): training curves, the comparison with
 # droop and the centralized LQR at N = 10 ... 200 and on ieee39, stability under faults, from the latest

@@ -112,7 +112,7 @@ COLD_SECONDS = {
     "test_render.py": 2,
     "test_layout.py": 1,
     "test_docs_commands.py": 1,
-    "test_commands.py": 45,
+    "test_commands.py": 60,
     "test_run_lock.py": 26,
     "test_navigation_wind.py": 12,
     "test_power_grid_steps.py": 10,

@@ -1,7 +1,8 @@
 """Every command serves every system: ``train``, ``evaluate`` (the policy and ``--controller``),
-``gif`` and ``extract-seed`` through the command line on the power grid and on the tutorial's ring,
-a system defined in a file outside ``envs/`` (``--system docs/examples/ring.py:Ring``), and on
-navigation's shipped policy; the run directory records the system, so every command loads it again.
+``gif`` and ``extract-seed`` through the command line on navigation, on the power grid and on the
+tutorial's ring, a system defined in a file outside ``envs/`` (``--system
+docs/examples/ring.py:Ring``), and ``evaluate --controller base`` on navigation's shipped policy;
+the run directory records the system, so every command loads it again.
 
 The runs are tiny (2 updates of one seed, the mechanics tests' smaller policy): what is tested is the
 commands, not learning."""
@@ -41,7 +42,13 @@ SYSTEMS = {
         "power_grid_mad_gnn_n4_s1",
         ("max_freq_dev_hz",),
     ),
+    "navigation": (
+        ["--system", "navigation", "--n", "2", "--env.num-obstacles", "0", "--total-env-steps", str(2 * 25 * 2)],
+        "mad_gnn_n2_s1",
+        ("goal_reach_rate", "collisions_per_agent"),
+    ),
 }
+PREFIX = {"ring": "ring_", "power_grid": "power_grid_", "navigation": ""}
 EVERY_SYSTEM = (
     "return_mean",
     "return_std_episodes",
@@ -118,7 +125,9 @@ def test_the_base_controller_alone_runs_the_policys_episodes(trained, tmp_path, 
     k_steps = jax.random.split(key)[1]
     k_env = jax.random.split(jax.random.split(k_steps, env.episode_length)[0])[1]
     s1 = step(k_env, s0, u_base, env)[1]
-    jax.tree.map(np.testing.assert_allclose, jax.tree.map(lambda x: x[0], alone["states"]), s1)
+    # to float32 rounding: the rollout is one compiled scan, this step runs op by op
+    close = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+    jax.tree.map(close, jax.tree.map(lambda x: x[0], alone["states"]), s1)
 
 
 def test_gif_and_extract_seed(trained, tmp_path, capsys):
@@ -126,7 +135,7 @@ def test_gif_and_extract_seed(trained, tmp_path, capsys):
     rc, out, _ = call(gif.main, ["--run", str(run), "--n", "3", "--steps", "4", "--out", str(tmp_path)], capsys)
     assert rc == 0, out
     drawn = sorted(p.name for p in tmp_path.iterdir())
-    stem = f"episode_{'ring_' if system == 'ring' else 'power_grid_'}mad_gnn_n3"
+    stem = f"episode_{PREFIX[system]}mad_gnn_n3"
     assert f"{stem}.gif" in drawn and all((tmp_path / p).stat().st_size > 0 for p in drawn)
     rc, out, _ = call(extract_seed.main, ["--run", str(run), "--seed", "0", "--out", str(tmp_path / "one")], capsys)
     assert rc == 0, out

@@ -85,7 +85,7 @@ def test_a_constant_residual_switches_the_magnitude_off_only_with_the_internal_m
         ends[washout] = (m[:5].max(), m[-5:].max())
     peak_on, end_on = ends[0.0]
     peak_wash, end_wash = ends[0.5]
-    assert end_on > 0.5 * peak_on > 0  # a persistent residual keeps today's magnitude on
+    assert end_on > 0.5 * peak_on > 0  # a persistent residual keeps the magnitude on
     assert peak_wash > 0 and end_wash < 1e-4 * peak_wash, ends  # the internal model lets it fade
 
 
