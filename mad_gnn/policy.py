@@ -45,9 +45,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Callable, NamedTuple, Optional, Sequence
+from typing import Optional, Sequence
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
@@ -256,48 +255,6 @@ def reset_carry(carry: PolicyCarry, reset) -> PolicyCarry:
 # the policy object
 
 
-class Policy(NamedTuple):
-    """Pure functions of the policy (all per environment; vmap over environments / time).
-
-    init(key, obs=None) -> params {"actor": ..., "critic": ...}
-    initial_carry(batch_shape=(), num_agents=None) -> PolicyCarry of zeros
-    act(params, carry, obs, key, deterministic=False) -> (carry, ActionRecord)
-        (zeroes the carry first where obs.t == 0, i.e. at episode start)
-    step(params, carry, obs) -> (carry, StepOutput)            (no sampling, no reset)
-    encode(params, obs) -> Encoding                              the non-recurrent part of step (graph networks)
-    recur(params, carry, enc) -> carry                          the GRU and LRU state updates
-    heads(params, enc, carry) -> StepOutput                     step = heads(enc, recur(carry, enc))
-    evaluate_sequence(params, obs_seq, actions_seq, resets=None, carry0=None, entropy_kind="gaussian")
-        -> (log_prob (T, A), entropy (T, A))
-    log_prob(out: StepOutput, record: ActionRecord, agent_mask=None) -> (A,)   log pi of a stored action
-    entropy(out, record, agent_mask, kind="gaussian") -> (A,)   the entropy bonus (distributions.ENTROPIES)
-    value(params, obs) -> (A,)
-    num_params(params) -> dict {"actor", "critic", "total", "actor/direction", "actor/magnitude"}
-    magnitude_gain_bound(params, max_degree=None) -> scalar upper bound on gamma(M)
-    magnitude_unsaturated(params, xi, obs) -> (xi, SSM output (A, mag_out_dim)) before the norm and m_max
-    """
-
-    config: PolicyConfig
-    spec: SystemSpec
-    parts: PolicyParts
-    init: Callable
-    initial_carry: Callable
-    act: Callable
-    step: Callable
-    encode: Callable
-    recur: Callable
-    heads: Callable
-    evaluate_sequence: Callable
-    log_prob: Callable
-    entropy: Callable
-    value: Callable
-    num_params: Callable
-    magnitude_gain_bound: Callable
-    magnitude_unsaturated: Callable
-    actor_module: nn.Module
-    critic_module: nn.Module
-
-
 def dummy_observation(spec: SystemSpec, num_agents: Optional[int] = None) -> GraphObs:
     """A zero observation of the system ``spec`` (``num_agents`` agent slots if given), for ``init``:
     parameter shapes depend on the sizes only."""
@@ -324,42 +281,43 @@ def count_params(tree) -> int:
     return int(sum(x.size for x in jax.tree_util.tree_leaves(tree)))
 
 
-def make_policy(config: PolicyConfig, spec: SystemSpec, parts: Optional[PolicyParts] = None) -> Policy:
-    """Build the pure functions of the policy for ``config`` on a system of sizes ``spec``
-    (``system.spec(params)``, ``envs.system``), from its parts (default: ``config.variant``'s,
-    ``mad_gnn.variants``).
+class Policy:
+    """The policy's pure functions (all per environment; vmap over environments and time), built
+    from its parts (``mad_gnn.variants.PolicyParts``): the actor (``networks.Actor``: the direction,
+    the magnitude or none, the base controller's gain), the critic and the action distribution.
 
-    Parameters do not depend on N for the GNN parts: params from a policy made at N=5 work with
-    the functions of a policy made at N=50 (and the functions infer N from the observation).
+    ``init(key, obs=None) -> params {"actor": ..., "critic": ...}``; ``initial_carry(batch_shape=(),
+    num_agents=None)``; ``act(params, carry, obs, key, deterministic=False) -> (carry, ActionRecord)``
+    (the carry zeroed first where ``obs.t == 0``); ``step(params, carry, obs) -> (carry, StepOutput)``
+    (no sampling, no reset) as ``heads(enc, recur(carry, enc))`` with ``enc = encode(obs)``;
+    ``evaluate_sequence`` re-evaluates stored actions; ``log_prob``, ``entropy``, ``value``,
+    ``num_params``, ``magnitude_gain_bound``, ``magnitude_unsaturated``.
     """
-    check_cpu_scheduler("mad_gnn.policy.make_policy")
-    if not isinstance(config, PolicyConfig):
-        raise TypeError(f"config must be a PolicyConfig, got {type(config).__name__}")
-    if not isinstance(spec, SystemSpec):
-        raise TypeError(f"spec must be an envs.system.SystemSpec (system.spec(params)), got {type(spec).__name__}")
-    parts = policy_parts(config, spec) if parts is None else parts
-    n_train = spec.max_agents if config.num_agents is None else config.num_agents
-    if parts.team_size is not None and parts.team_size != spec.max_agents:
-        raise ValueError(
-            f"PolicyConfig.num_agents={parts.team_size} differs from the system's max_agents={spec.max_agents}: "
-            f"variant {config.variant!r} has a centralized part that only runs at its training N"
-        )
-    dist = parts.distribution
-    actor = Actor(
-        direction=parts.direction,
-        magnitude=parts.magnitude,
-        distribution=dist,
-        action_dim=spec.action_dim,
-        m_max=config.m_max,
-        kp=config.kp,
-        learn_kp=config.learn_kp,
-        team_size=parts.team_size,
-        washout=config.washout,
-    )
-    critic = parts.critic
 
-    def initial_carry(batch_shape=(), num_agents=None):
-        agents = () if parts.team_size is not None else (spec.max_agents if num_agents is None else num_agents,)
+    def __init__(self, config: PolicyConfig, spec: SystemSpec, parts: PolicyParts):
+        self.config, self.spec, self.parts = config, spec, parts
+        self.distribution = parts.distribution
+        self.actor_module = Actor(
+            direction=parts.direction,
+            magnitude=parts.magnitude,
+            distribution=parts.distribution,
+            action_dim=spec.action_dim,
+            m_max=config.m_max,
+            kp=config.kp,
+            learn_kp=config.learn_kp,
+            team_size=parts.team_size,
+            washout=config.washout,
+        )
+        self.critic_module = parts.critic
+        self.num_agents = spec.max_agents if config.num_agents is None else config.num_agents
+        self._init = jax.jit(self._init_params)
+
+    # -- parameters and state ------------------------------------------------------------------
+    def initial_carry(self, batch_shape=(), num_agents=None) -> PolicyCarry:
+        """Zeros: per agent (``num_agents``, default the spec's ``max_agents``), or per team for a
+        team-sized actor."""
+        parts, config = self.parts, self.config
+        agents = () if parts.team_size is not None else (self.spec.max_agents if num_agents is None else num_agents,)
         batch = tuple(batch_shape) + agents
         n_lru = 0 if parts.magnitude is None else config.lru_states
         n_washout = parts.lru_input_width if parts.magnitude is not None and config.washout > 0 else 0
@@ -369,41 +327,57 @@ def make_policy(config: PolicyConfig, spec: SystemSpec, parts: Optional[PolicyPa
             washout=jnp.zeros(batch + (n_washout,), jnp.float32),
         )
 
-    @jax.jit
-    def _init(key, obs):
+    def _init_params(self, key, obs):
         k_actor, k_critic = jax.random.split(key)
-        carry = initial_carry(num_agents=obs.agent_obs.shape[-2])
-        return {"actor": actor.init(k_actor, carry, obs)["params"], "critic": critic.init(k_critic, obs)["params"]}
+        carry = self.initial_carry(num_agents=obs.agent_obs.shape[-2])
+        return {
+            "actor": self.actor_module.init(k_actor, carry, obs)["params"],
+            "critic": self.critic_module.init(k_critic, obs)["params"],
+        }
 
-    def init(key, obs=None):
+    def init(self, key, obs=None):
         """Parameters ``{"actor": ..., "critic": ...}``; ``obs`` (one environment) fixes the shapes of
         the team-sized parts (default: a zero observation of ``spec``)."""
         if obs is None:
-            obs = dummy_observation(spec, n_train)
-        return _init(key, obs)
+            obs = dummy_observation(self.spec, self.num_agents)
+        return self._init(key, obs)
 
-    def step(params, carry, obs):
-        return actor.apply({"params": params["actor"]}, carry, obs)
+    def num_params(self, params) -> dict:
+        """``{"actor", "critic", "total", "actor/direction", "actor/magnitude"}`` parameter counts."""
+        counts = {"actor": count_params(params["actor"]), "critic": count_params(params["critic"])}
+        counts["total"] = counts["actor"] + counts["critic"]
+        for part in ("direction", "magnitude"):
+            if part in params["actor"]:
+                counts[f"actor/{part}"] = count_params(params["actor"][part])
+        return counts
 
-    def log_prob(out: StepOutput, record: ActionRecord, agent_mask=None):
-        """``log pi`` of the stored ``record`` under the actor outputs ``out`` (PPO ratio numerator)."""
-        lp = dist.log_prob(out, record)
-        return lp if agent_mask is None else jnp.where(agent_mask, lp, 0.0)
+    # -- one step ------------------------------------------------------------------------------
+    def step(self, params, carry, obs):
+        return self.actor_module.apply({"params": params["actor"]}, carry, obs)
 
-    def entropy(out: StepOutput, record: ActionRecord, agent_mask, kind: str = "gaussian"):
-        """Entropy bonus per agent, of ``kind`` (``mad_gnn.distributions.ENTROPIES``), zero for padded agents."""
-        check_entropy_kind(kind)
-        return jnp.where(agent_mask, dist.entropy(out, record, kind), 0.0)
+    def encode(self, params, obs) -> Encoding:
+        """The non-recurrent part of ``step`` (graph networks, MLPs, base controller)."""
+        return self.actor_module.apply({"params": params["actor"]}, obs, method=Actor.encode)
 
-    def act(params, carry, obs, key, deterministic: bool = False):
+    def recur(self, params, carry, enc):
+        """The GRU and LRU state updates."""
+        return self.actor_module.apply({"params": params["actor"]}, carry, enc, method=Actor.recur)
+
+    def heads(self, params, enc, carry) -> StepOutput:
+        return self.actor_module.apply({"params": params["actor"]}, enc, carry, method=Actor.heads)
+
+    def act(self, params, carry, obs, key, deterministic: bool = False):
+        """``(carry, ActionRecord)``: the action sampled (``y = mu`` when ``deterministic``) and what
+        its re-evaluation needs; the sampled log-probability goes through the re-evaluation path, so
+        at equal parameters the PPO ratio is 1."""
         carry = reset_carry(carry, obs.t == 0)
-        carry, out = step(params, carry, obs)
+        carry, out = self.step(params, carry, obs)
         mask = obs.agent_mask
         if deterministic:
             noise = jnp.zeros_like(out.mean)
         else:
             noise = jax.random.normal(key, out.mean.shape, out.mean.dtype)
-        action, direction = dist.sample(out, noise)
+        action, direction = self.distribution.sample(out, noise)
         m = mask[:, None]
         partial = ActionRecord(
             action=jnp.where(m, action, 0.0),
@@ -415,21 +389,21 @@ def make_policy(config: PolicyConfig, spec: SystemSpec, parts: Optional[PolicyPa
             mean=jnp.where(m, out.mean, 0.0),
             noise=jnp.where(m, noise, 0.0),
         )
-        # the sampled log-prob goes through exactly the re-evaluation path (ratio 1 at equal params)
-        record = partial.replace(log_prob=log_prob(out, partial, mask))
-        return carry, record
+        return carry, partial.replace(log_prob=self.log_prob(out, partial, mask))
 
-    def encode(params, obs):
-        return actor.apply({"params": params["actor"]}, obs, method=Actor.encode)
+    # -- log-probabilities of stored actions ---------------------------------------------------
+    def log_prob(self, out: StepOutput, record: ActionRecord, agent_mask=None):
+        """``log pi`` of the stored ``record`` under the actor outputs ``out`` (PPO ratio numerator)."""
+        lp = self.distribution.log_prob(out, record)
+        return lp if agent_mask is None else jnp.where(agent_mask, lp, 0.0)
 
-    def recur(params, carry, enc):
-        return actor.apply({"params": params["actor"]}, carry, enc, method=Actor.recur)
-
-    def heads(params, enc, carry):
-        return actor.apply({"params": params["actor"]}, enc, carry, method=Actor.heads)
+    def entropy(self, out: StepOutput, record: ActionRecord, agent_mask, kind: str = "gaussian"):
+        """Entropy bonus per agent, of ``kind`` (``mad_gnn.distributions.ENTROPIES``), zero for padded agents."""
+        check_entropy_kind(kind)
+        return jnp.where(agent_mask, self.distribution.entropy(out, record, kind), 0.0)
 
     def evaluate_sequence(
-        params, obs_seq, actions_seq: ActionRecord, resets=None, carry0=None, entropy_kind: str = "gaussian"
+        self, params, obs_seq, actions_seq: ActionRecord, resets=None, carry0=None, entropy_kind: str = "gaussian"
     ):
         """Re-evaluate ``log pi`` of ``T`` stored actions, re-running the recurrences (exact BPTT).
 
@@ -443,67 +417,61 @@ def make_policy(config: PolicyConfig, spec: SystemSpec, parts: Optional[PolicyPa
         if resets is None:
             resets = obs_seq.t == 0
         if carry0 is None:
-            carry0 = initial_carry(num_agents=obs_seq.agent_obs.shape[-2])
-        enc = jax.vmap(encode, in_axes=(None, 0))(params, obs_seq)
+            carry0 = self.initial_carry(num_agents=obs_seq.agent_obs.shape[-2])
+        enc = jax.vmap(self.encode, in_axes=(None, 0))(params, obs_seq)
 
         def body(carry, inp):
             e, reset = inp
-            carry = recur(params, reset_carry(carry, reset), e)
+            carry = self.recur(params, reset_carry(carry, reset), e)
             return carry, carry
 
         _, carries = jax.lax.scan(body, carry0, (enc, jnp.asarray(resets, bool)))
-        out = jax.vmap(heads, in_axes=(None, 0, 0))(params, enc, carries)
-        lp = jax.vmap(log_prob)(out, actions_seq, obs_seq.agent_mask)
-        ent = jax.vmap(lambda o, r, m: entropy(o, r, m, entropy_kind))(out, actions_seq, obs_seq.agent_mask)
+        out = jax.vmap(self.heads, in_axes=(None, 0, 0))(params, enc, carries)
+        lp = jax.vmap(self.log_prob)(out, actions_seq, obs_seq.agent_mask)
+        ent = jax.vmap(lambda o, r, m: self.entropy(o, r, m, entropy_kind))(out, actions_seq, obs_seq.agent_mask)
         return lp, ent
 
-    def value(params, obs):
-        return critic.apply({"params": params["critic"]}, obs)
+    # -- the critic and the magnitude operator -------------------------------------------------
+    def value(self, params, obs):
+        return self.critic_module.apply({"params": params["critic"]}, obs)
 
-    def num_params(params):
-        counts = {"actor": count_params(params["actor"]), "critic": count_params(params["critic"])}
-        counts["total"] = counts["actor"] + counts["critic"]
-        for part in ("direction", "magnitude"):
-            if part in params["actor"]:
-                counts[f"actor/{part}"] = count_params(params["actor"][part])
-        return counts
-
-    def magnitude_gain_bound(params, max_degree=None):
+    def magnitude_gain_bound(self, params, max_degree=None):
         """Upper bound on the l2 gain of ``w -> SSM(Phi(w))`` (>= gain of ``w -> M``, since
-        ``|min(|s|, m_max)| <= |s|``): the magnitude part's ``gain_bound`` (Corollary 1).
+        ``|min(|s|, m_max)| <= |s|``, and of the washout's input, whose gain is below 1): the
+        magnitude part's ``gain_bound`` (Corollary 1).
 
         ``max_degree``: the largest node degree of the disturbance graphs the bound must cover
         (``None``: ``E - 1`` for the system's ``E`` nodes, i.e. every graph)."""
-        if parts.magnitude is None:
-            raise ValueError(f"variant {config.variant!r} has no magnitude operator")
+        if self.parts.magnitude is None:
+            raise ValueError(f"variant {self.config.variant!r} has no magnitude operator")
         if max_degree is None:
-            max_degree = spec.num_nodes - 1
-        return type(parts.magnitude).gain_bound(params["actor"]["magnitude"], config, max_degree)
+            max_degree = self.spec.num_nodes - 1
+        return type(self.parts.magnitude).gain_bound(params["actor"]["magnitude"], self.config, max_degree)
 
-    def magnitude_unsaturated(params, xi, obs):
-        return actor.apply({"params": params["actor"]}, xi, obs, method=Actor.magnitude_unsaturated)
+    def magnitude_unsaturated(self, params, xi, obs):
+        """``(xi, SSM output (A, mag_out_dim))`` before the norm and ``m_max``."""
+        return self.actor_module.apply({"params": params["actor"]}, xi, obs, method=Actor.magnitude_unsaturated)
 
-    return Policy(
-        config=config,
-        spec=spec,
-        parts=parts,
-        init=init,
-        initial_carry=initial_carry,
-        act=act,
-        step=step,
-        encode=encode,
-        recur=recur,
-        heads=heads,
-        evaluate_sequence=evaluate_sequence,
-        log_prob=log_prob,
-        entropy=entropy,
-        value=value,
-        num_params=num_params,
-        magnitude_gain_bound=magnitude_gain_bound,
-        magnitude_unsaturated=magnitude_unsaturated,
-        actor_module=actor,
-        critic_module=critic,
-    )
+
+def make_policy(config: PolicyConfig, spec: SystemSpec, parts: Optional[PolicyParts] = None) -> Policy:
+    """The policy for ``config`` on a system of sizes ``spec`` (``system.spec(params)``,
+    ``envs.system``), from its parts (default: ``config.variant``'s, ``mad_gnn.variants``).
+
+    Parameters do not depend on N for the GNN parts: params from a policy made at N=5 work with
+    the functions of a policy made at N=50 (and the functions infer N from the observation).
+    """
+    check_cpu_scheduler("mad_gnn.policy.make_policy")
+    if not isinstance(config, PolicyConfig):
+        raise TypeError(f"config must be a PolicyConfig, got {type(config).__name__}")
+    if not isinstance(spec, SystemSpec):
+        raise TypeError(f"spec must be an envs.system.SystemSpec (system.spec(params)), got {type(spec).__name__}")
+    parts = policy_parts(config, spec) if parts is None else parts
+    if parts.team_size is not None and parts.team_size != spec.max_agents:
+        raise ValueError(
+            f"PolicyConfig.num_agents={parts.team_size} differs from the system's max_agents={spec.max_agents}: "
+            f"variant {config.variant!r} has a centralized part that only runs at its training N"
+        )
+    return Policy(config, spec, parts)
 
 
 def parameter_counts(spec: SystemSpec, variants: Sequence[str] = VARIANTS, **overrides) -> dict:
