@@ -207,6 +207,9 @@ class PowerGridParams:
     # load or generation (its sign drawn), and a generator trip (one random bus with P_i > 0 loses
     # P_i), from a time drawn uniformly in step_window (steps, inclusive)
     power_step: float = 0.0
+    # the model reads the plant's breaker positions: a tripped line is out of the model's lines too,
+    # and the model's equilibrium is the plant's (a control room knows its breakers within seconds)
+    breaker_telemetry: bool = struct.field(pytree_node=False, default=False)
     generator_trip: bool = struct.field(pytree_node=False, default=False)
     step_window: tuple = struct.field(pytree_node=False, default=(1, 10))
 
@@ -263,6 +266,7 @@ class PowerGridParams:
         need(self, not isinstance(v, (int, float, str)) or isinstance(v, bool), "link_drop_symmetric", "must be a bool")
         check("power_step", _all(lambda x: x >= 0), "must be a finite number >= 0")
         need(self, isinstance(self.generator_trip, bool), "generator_trip", "must be a bool")
+        need(self, isinstance(self.breaker_telemetry, bool), "breaker_telemetry", "must be a bool")
         w = self.step_window
         need(
             self,
@@ -353,7 +357,7 @@ class PowerGridParams:
         scales = (self.nominal_inertia_scale, self.nominal_damping_scale, self.power_step)
         exact = (1.0, 1.0, 0.0)
         return (
-            self.num_line_trips == 0
+            (self.num_line_trips == 0 or self.breaker_telemetry)
             and not self.generator_trip
             and all(is_concrete(s) and float(np.asarray(s)) == e for s, e in zip(scales, exact))
         )
@@ -468,9 +472,16 @@ def physics(delta, omega, u, b, inertia, damping, power, dt, substeps: int):
 
 
 def nominal_constants(grid: Grid, params: PowerGridParams, mask):
-    """The model's (b, M, D): every line, and the plant's M and D times the nominal scales."""
+    """The model's (b, M, D): every line (the plant's, with ``breaker_telemetry``), and the plant's M
+    and D times the nominal scales."""
     inertia = jnp.where(mask, grid.inertia * params.nominal_inertia_scale, 1.0)
-    return grid.b_nom, inertia, grid.damping * params.nominal_damping_scale
+    b = grid.b if params.breaker_telemetry else grid.b_nom
+    return b, inertia, grid.damping * params.nominal_damping_scale
+
+
+def model_equilibrium(grid: Grid, params: PowerGridParams) -> jax.Array:
+    """The model's equilibrium angles: ``delta*``, or the plant's after its trips with ``breaker_telemetry``."""
+    return grid.delta_eq if params.breaker_telemetry else grid.delta_star
 
 
 def droop_gains(grid: Grid, params: PowerGridParams, mask) -> jax.Array:
@@ -758,13 +769,14 @@ def observe(state: GridState, params: PowerGridParams, key=None) -> GraphObs:
     g = state.grid
     b_nom, inertia, damping = nominal_constants(g, params, m)
     k = droop_gains(g, params, m)
-    ang = coi_error(state.delta, g.delta_star, inertia, m)
+    star = model_equilibrium(g, params)
+    ang = coi_error(state.delta, star, inertia, m)
     imbalance = g.power - line_flows(state.delta, g.b)
     own = jnp.stack([state.omega, imbalance, g.power, inertia, damping, k], axis=-1)
     own = jnp.where(m[:, None], own, 0.0)
     nodes = jnp.concatenate([ang[:, None], own], axis=-1)
     adj = communication_graph(g, params, m, key)
-    stiffness = b_nom * jnp.cos(g.delta_star[:, None] - g.delta_star[None, :])
+    stiffness = b_nom * jnp.cos(star[:, None] - star[None, :])
     edges = jnp.where(adj[..., None], jnp.stack([b_nom, stiffness], axis=-1), 0.0)
     a = params.max_agents
     return GraphObs(
@@ -798,6 +810,14 @@ def _num_agents(num_agents, params: PowerGridParams):
     return jnp.asarray(size, jnp.int32)  # a traced value cannot be checked; the grid sets it
 
 
+def initial_angle_deviation(grid: Grid, params: PowerGridParams, mask, d0) -> jax.Array:
+    """``w_0``'s angle part, ``delta_0 - delta*`` of the model: ``d0`` itself, or, with
+    ``breaker_telemetry``, the start's deviation from the plant's equilibrium after its trips."""
+    if not params.breaker_telemetry:
+        return d0
+    return jnp.where(mask, grid.delta_star + d0 - grid.delta_eq, 0.0)
+
+
 def reset(key: jax.Array, params: PowerGridParams, num_agents) -> tuple[GraphObs, GridState]:
     """``obs, state``: the equilibrium of a (sampled or fixed) grid plus the initial deviation
     ``w_0 = x_0 - x*``: angles ``init_angle_std`` with zero centre of inertia, frequencies
@@ -816,7 +836,7 @@ def reset(key: jax.Array, params: PowerGridParams, num_agents) -> tuple[GraphObs
         grid=grid,
         num_agents=n,
         t=jnp.zeros((), jnp.int32),
-        disturbance=jnp.stack([d0, w0], axis=-1),
+        disturbance=jnp.stack([initial_angle_deviation(grid, params, m, d0), w0], axis=-1),
     )
     return observe(state, params, links.graph_key(key, params.link_drop_prob)), state
 
@@ -878,11 +898,12 @@ def step(key: jax.Array, state: GridState, action: jax.Array, params: PowerGridP
 def _error_map(grid: Grid, params: PowerGridParams, mask):
     """The model's one-step map in error coordinates, ``(e (A, 2), u (A,)) -> e'``."""
     b, inertia, damping = nominal_constants(grid, params, mask)
+    star = model_equilibrium(grid, params)
 
     def g(e, u):
-        d = grid.delta_star + e[:, 0]
+        d = star + e[:, 0]
         d1, w1 = physics(d, e[:, 1], u, b, inertia, damping, grid.power, params.dt, params.substeps)
-        e1 = coi_error(d1, grid.delta_star, inertia, mask)
+        e1 = coi_error(d1, star, inertia, mask)
         return jnp.stack([e1, jnp.where(mask, w1, 0.0)], axis=-1)
 
     return g
@@ -939,7 +960,8 @@ def lqr_action(state: GridState, params: PowerGridParams, gain: jax.Array) -> ja
     """``u = -K e`` (A, 1), e the error about the *model's* equilibrium (what a controller knows)."""
     m = state.agent_mask
     _, inertia, _ = nominal_constants(state.grid, params, m)
-    e = jnp.stack([coi_error(state.delta, state.grid.delta_star, inertia, m), jnp.where(m, state.omega, 0.0)], -1)
+    star = model_equilibrium(state.grid, params)
+    e = jnp.stack([coi_error(state.delta, star, inertia, m), jnp.where(m, state.omega, 0.0)], -1)
     return -jnp.einsum("ijk,jk->i", gain, e)[:, None]
 
 
@@ -989,7 +1011,8 @@ class PowerGrid(NetworkSystem):
         """``[delta - delta*, omega]`` about the model's equilibrium, in the absolute coordinates of
         the reconstructed disturbance (each bus's residual is local; the common mode is kept)."""
         m = state.agent_mask
-        return jnp.stack([jnp.where(m, state.delta - state.grid.delta_star, 0.0), jnp.where(m, state.omega, 0.0)], -1)
+        star = model_equilibrium(state.grid, params)
+        return jnp.stack([jnp.where(m, state.delta - star, 0.0), jnp.where(m, state.omega, 0.0)], -1)
 
     def episode_metrics(self, info: StepInfo, num_agents) -> dict:
         n = jnp.asarray(num_agents, jnp.float32)
@@ -1023,7 +1046,12 @@ class PowerGrid(NetworkSystem):
     def nominal_scenario(self, params):
         """No line trip, no power step or generator trip, the model's constants the plant's."""
         return params.replace(
-            num_line_trips=0, power_step=0.0, generator_trip=False, nominal_inertia_scale=1.0, nominal_damping_scale=1.0
+            num_line_trips=0,
+            power_step=0.0,
+            generator_trip=False,
+            breaker_telemetry=False,
+            nominal_inertia_scale=1.0,
+            nominal_damping_scale=1.0,
         )
 
     def draw_episode(self, states, params, num_agents, stem, title=""):

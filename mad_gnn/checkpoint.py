@@ -85,6 +85,7 @@ LEGACY_VALUES = {
     "env.power_step": 0.0,
     "env.generator_trip": False,
     "env.step_window": (1, 10),
+    "env.breaker_telemetry": False,
     "env.wind_force": 0.0,
     "env.wind_fraction": 1.0,
     "env.wind_start": 0,

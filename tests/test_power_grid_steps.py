@@ -128,3 +128,26 @@ def test_without_a_step_every_episode_is_as_before():
 def test_bad_scenarios_are_refused_by_name(kw, field):
     with pytest.raises(ValueError, match=f"PowerGridParams.{field}"):
         PowerGridParams(**kw)
+
+
+def test_breaker_telemetry_puts_the_trip_in_the_model():
+    """With the breakers' positions read, the model's lines are the plant's and its equilibrium the
+    plant's after the trip: the reconstructed disturbance is the injected noise alone (in l_p), the
+    protocol's reconstruction check passes, and the episode starts where it starts without."""
+    from mad_gnn.conformance import check_disturbance
+
+    blind = PowerGridParams(max_agents=6, num_line_trips=1, episode_length=6, substeps=4)
+    known = blind.replace(breaker_telemetry=True)
+    assert known.nominal_is_plant and not blind.nominal_is_plant
+    k = jax.random.PRNGKey(4)
+    (_, s_blind), (obs, s_known) = reset_fn(k, blind, 6), reset_fn(k, known, 6)
+    np.testing.assert_array_equal(np.asarray(s_blind.delta), np.asarray(s_known.delta))
+    assert np.asarray(s_known.grid.tripped).any()
+    np.testing.assert_allclose(
+        np.asarray(obs.disturbance)[:, 0], np.asarray(s_known.delta - s_known.grid.delta_eq), atol=1e-6
+    )  # w_0: the start's deviation from the plant's (known) equilibrium
+    check_disturbance(pg.PowerGrid(), known, jax.random.PRNGKey(1), 6)
+    quiet = known.replace(disturbance_std=0.0)
+    at_eq = s_known.replace(delta=s_known.grid.delta_eq, omega=jnp.zeros(6))
+    _, s1, _, _, _ = jax.jit(pg.step, static_argnums=3)(jax.random.PRNGKey(0), at_eq, jnp.zeros((6, 1)), quiet)
+    np.testing.assert_allclose(np.asarray(s1.disturbance), 0.0, atol=1e-6)  # the model expected the rest

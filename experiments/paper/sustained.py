@@ -6,7 +6,8 @@ does at the first fault, on the same episodes.
 
 Scenarios (parameters of the system, ``--env.*`` flags of every command), per system:
 
-* power grid: nominal; one and two lines tripped in the plant but not in the model; the model's
+* power grid: nominal; one and two lines tripped in the plant but not in the model, and the same
+  with the model reading the breakers' positions (``breaker_telemetry``); the model's
   inertia 0.7 and 1.3 times the plant's; a 0.3 pu load or generation step at a random bus and
   time; a generator trip (its power lost) at a random time;
 * navigation (100-step episodes, so that the base controller alone settles): nominal; the model's
@@ -41,6 +42,8 @@ SCENARIOS = {
         "nominal": {},
         "1 line trip": {"env.num_line_trips": 1},
         "2 line trips": {"env.num_line_trips": 2},
+        "1 line trip, breakers read": {"env.num_line_trips": 1, "env.breaker_telemetry": True},
+        "2 line trips, breakers read": {"env.num_line_trips": 2, "env.breaker_telemetry": True},
         "model inertia x0.7": {"env.nominal_inertia_scale": 0.7},
         "model inertia x1.3": {"env.nominal_inertia_scale": 1.3},
         "0.3 pu power step": {"env.power_step": 0.3},
