@@ -166,8 +166,8 @@ def evaluate(
     its leaves have a leading seed axis: all seeds run in the same program (vmapped) and the
     result is a list with one dict per seed; otherwise one dict ``{N: {...}}``. ``controller``
     names a reference controller that acts instead of the policy (``params`` is then unused, and
-    the result is that of one "seed"), on the same episodes: the same ``seed`` gives the same
-    starts and disturbances.
+    the result is that of one "seed": a list of one dict with ``stacked``), on the same episodes:
+    the same ``seed`` gives the same starts and disturbances.
     """
     check_cpu_scheduler("mad_gnn.evaluate.evaluate")
     sizes = [int(n) for n in sizes]
@@ -187,7 +187,6 @@ def evaluate(
     else:  # one "seed": what the controller's fit returned (a placeholder leaf where it has none)
         fitted = fit_controller(config, controller, seed=seed, system=system)
         actor = jax.tree.map(lambda x: jnp.asarray(x)[None], jnp.zeros(()) if fitted is None else fitted)
-        stacked = True
 
     @jax.jit
     def run(actor, keys, n_arr):

@@ -96,3 +96,32 @@ def test_the_washout_is_validated_and_loads_as_off_in_older_runs():
 
     config, _, _ = load_run("experiments/checkpoints/mad_gnn_n5")
     assert config.policy.washout == 0.0
+
+
+def test_a_tiny_trained_grid_policy_with_the_internal_model_settles_after_a_trip():
+    """Trained for two updates with the internal model on, the policy settles after a line trip
+    and a generator trip its model does not know, in at least the share of episodes where droop
+    alone settles, and no episode grows."""
+    from envs.power_grid import PowerGridParams
+    from mad_gnn.config import TrainConfig
+    from mad_gnn.evaluate import evaluate
+    from mad_gnn.ppo import make_train
+    from tests.tiny import SMALL_POLICY
+
+    env = PowerGridParams(max_agents=6, episode_length=50, substeps=4)
+    config = TrainConfig(
+        system="power_grid",
+        env=env,
+        num_agents=6,
+        num_envs=4,
+        num_minibatches=1,
+        update_epochs=1,
+        total_env_steps=4 * 50 * 2,
+        policy=SMALL_POLICY.__class__(**{**SMALL_POLICY.__dict__, "washout": 0.5}),
+    )
+    state, _ = jax.jit(make_train(config))(jax.random.PRNGKey(0))
+    for fault in ({"env.num_line_trips": 1}, {"env.generator_trip": True}):
+        faulty = config.replace(**fault)
+        ours = evaluate(faulty, state.params, [6], episodes=16, seed=3)[6]
+        droop = evaluate(faulty, None, [6], episodes=16, seed=3, controller="base")[6]
+        assert ours["converged"] >= droop["converged"] - 1e-9 and ours["error_ratio_max"] < 1.0, (fault, ours, droop)

@@ -14,8 +14,8 @@ Scenarios (parameters of the system, ``--env.*`` flags of every command), per sy
   mass 1.2 and 0.5 times the plant's; its damping 3 times; a constant push (wind) on every agent.
 
 Controllers: ours (the run as trained), ours with the magnitude's internal model of constant
-disturbances switched on at ``--washout`` on the same parameters (``policy.washout``; when the run
-was trained with it, that row is the run itself), no-stability, the base controller alone and the
+disturbances switched on at ``--washout`` on the same parameters (``policy.washout``), ours trained
+with it (``--trained-washout``; the grid's shipped one by default), no-stability, the base controller alone and the
 system's references (the grid's monotone controller, fitted on the nominal model). Deterministic
 actions, evaluation seed 90417, every controller on the same episodes (``mad_gnn.evaluate``).
 
@@ -65,6 +65,11 @@ DEFAULT_RUNS = {
     "navigation": ("experiments/checkpoints/mad_gnn_n5", "experiments/checkpoints/no_stability_n5"),
 }
 REFERENCES = {"power_grid": ("monotone",), "navigation": ()}
+# a run trained with the internal model, shipped beside the others where there is one
+TRAINED_WASHOUT = {
+    "power_grid": "experiments/checkpoints/power_grid/power_grid_mad_gnn_washout_n10_s3",
+    "navigation": "experiments/checkpoints/navigation/mad_gnn_washout_n5_s1",
+}
 COLUMNS = [
     ("converged", "settled"),
     ("error_ratio_mean", "mean ratio"),
@@ -142,12 +147,35 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def compact(result: dict) -> str:
+    """One row per scenario, one column per controller: ``settled / return``."""
+    controllers = list(dict.fromkeys(r["controller"] for r in result["rows"]))
+    lines = ["| scenario | " + " | ".join(controllers) + " |", "|---|" + "|".join("---" for _ in controllers) + "|"]
+    for scenario in dict.fromkeys(r["scenario"] for r in result["rows"]):
+        cells = {r["controller"]: r for r in result["rows"] if r["scenario"] == scenario}
+        lines.append(
+            f"| {scenario} | "
+            + " | ".join(
+                f"{cells[c]['converged']:.0%} / {cells[c]['return_mean']:,.1f}" if c in cells else ""
+                for c in controllers
+            )
+            + " |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     prepare()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--system", choices=sorted(SCENARIOS), default="power_grid")
     ap.add_argument("--ours", default=None, help="the mad_gnn run (default: the shipped one)")
     ap.add_argument("--no-stability", dest="no_stability", default=None, help="the no_stability run")
+    ap.add_argument(
+        "--trained-washout",
+        dest="trained_washout",
+        default=None,
+        help="a mad_gnn run trained with the internal model (default: the shipped one, where there is one)",
+    )
     ap.add_argument(
         "--washout",
         type=float,
@@ -160,7 +188,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(RESULTS))
     args = ap.parse_args(argv)
     ours, nostab = DEFAULT_RUNS[args.system]
-    runs = {"ours": args.ours or ours, "no stability": args.no_stability or nostab}
+    runs = {"ours": args.ours or ours}
+    trained = args.trained_washout or TRAINED_WASHOUT.get(args.system)
+    if trained and pathlib.Path(trained).exists():
+        runs["ours, trained with the internal model"] = trained
+    runs["no stability"] = args.no_stability or nostab
     scenarios = SCENARIOS[args.system]
     if args.scenarios:
         unknown = sorted(set(args.scenarios) - set(scenarios))
@@ -188,8 +220,9 @@ def main(argv=None) -> int:
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{stem}.json").write_text(json.dumps(result, indent=1))
-    (out / f"{stem}.md").write_text(markdown(result))
+    (out / f"{stem}.md").write_text(markdown(result) + "\nSettled / return:\n\n" + compact(result))
     print(markdown(result))
+    print(compact(result))
     print(f"wrote {out / stem}.json and .md ({result['wall_s']:.0f} s)")
     return 0
 
