@@ -22,8 +22,10 @@ What the guarantee needs (Corollary 1), carried by every observation (``GraphObs
     coordinates of ``NetworkSystem.deviation`` (each agent's residual is local);
   * the error state (``NetworkSystem.error_state``), whose convergence to 0 is what stability means.
 
-A third system costs one file: subclass ``NetworkSystem``, then ``envs.registry.register`` it.
-The tutorial in ``docs/bring_your_own_system.md`` writes one in under 80 lines.
+A third system costs one file: subclass ``NetworkSystem``, then name it ``module:CLASS`` or
+``path/to/file.py:CLASS`` on any command line (or ``envs.registry.register`` it, or declare an entry
+point of the group ``mad_gnn.systems``). The tutorial in ``docs/bring_your_own_system.md`` writes
+one in under 80 lines.
 """
 
 from __future__ import annotations
