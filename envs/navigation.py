@@ -35,13 +35,26 @@ direction ``d`` (a uniform angle), from step ``wind_start`` on. Which agents and
 drawn at reset from a stream of their own (``wind_key``), kept in ``EnvState.wind`` (0 without
 wind). The plant feels the push (a force beside the contact forces in step 1 above); the nominal
 model does not know it, so the reconstructed disturbance carries a constant residual
-(``F_i dt^2 / m`` in p and ``F_i dt / m`` in v while no speed is clipped). The base controller then
-settles at the plant's equilibrium ``p* = g + F_i / sensitivity, v* = 0`` (``wind_equilibrium``),
+(``F_i dt^2 / m`` in p and ``F_i dt / m`` in v while no speed is clipped). The proportional base
+controller then settles at the plant's equilibrium ``p* = g + F_i / sensitivity, v* = 0`` (``wind_equilibrium``),
 not at the goal: ``Navigation.error_state`` is measured about it (as the power grid's is about the
 plant's equilibrium after line trips), ``deviation`` (the coordinates of w) stays about the goal,
 the nominal equilibrium, and the reward is still about reaching the goal. With a concrete
 ``wind_force`` of 0 nothing of it is computed: every episode is bit for bit the one without the
 wind fields.
+
+Integral action (``EnvParams.base_integral_gain = k_i > 0``): the base controller becomes
+``u_base = (g - p) + k_i z``, with ``z`` (``EnvState.integral``, (A, 2)) the integral of the goal
+error, updated in every step from the state *before* it (forward Euler, as the physics):
+``z_t = z_{t-1} + (g - p_{t-1}) dt``, ``z_0 = 0``, zero in padded slots. It is the controller's own
+state, known exactly: the plant and the nominal model (``Navigation.nominal_model``) update it
+identically, so it carries no disturbance and ``deviation`` (``[p - g, v]``) is unchanged. Under a
+constant push the plant's equilibrium under the base controller is then the goal itself
+(``v* = 0``, ``p* = g``, ``z* = -F_i / (k_i sensitivity)``): the error state is ``[p - g, v]`` again,
+with or without wind. With a concrete ``base_integral_gain`` of 0 nothing of it is computed (``z``
+stays 0): every episode is bit for bit the one without the field. ``k_i = 0.5`` is the recommended
+value (measured: the nominal plant's error halves well within ``check_conformance``'s horizon, and
+the base controller alone settles at the goals under ``wind_force = 0.5`` within 100 steps).
 
 Communication faults (``EnvParams.comm_radius``, ``link_drop_prob``) act on the graph the policy
 sees (``GraphObs.adj``), never on the physics: the paper's support matrix ``S_c`` changes
@@ -109,6 +122,10 @@ class EnvParams:
     of them, drawn at reset); ``wind_start`` the step from which it blows: the transition out of a
     state at ``t >= wind_start`` feels it (0: from the first step). All three are leaves (a sweep
     over them is a ``vmap``) and may differ between training and evaluation.
+
+    ``base_integral_gain`` (``k_i >= 0``, a leaf): integral action in the base controller,
+    ``u_base = (g - p) + k_i z`` (the module's docstring); 0 (the default) is the proportional
+    controller of the paper, bit for bit.
     """
 
     max_agents: int = _static(5)
@@ -141,6 +158,7 @@ class EnvParams:
     wind_force: float = 0.0  # the push's magnitude (a force, as sensitivity * u); 0: no wind
     wind_fraction: float = 1.0  # the share of the active agents it pushes
     wind_start: int = 0  # the step from which it blows
+    base_integral_gain: float = 0.0  # k_i of the base controller's integral action; 0: proportional only
 
     def __post_init__(self):
         for name in ("max_agents", "num_obstacles", "episode_length", "placement_candidates"):
@@ -178,6 +196,7 @@ class EnvParams:
             "disturbance_decay",
             "goal_reward",
             "collision_penalty",
+            "base_integral_gain",
         )
         for name in nonneg:
             check_field(self, name, lambda v: _numbers(v) and np.all(v >= 0), "must be a finite number >= 0")
@@ -245,6 +264,13 @@ class EnvParams:
         (then nothing of the wind is computed); a traced one (a sweep) always counts."""
         return not _is_concrete(self.wind_force) or bool(np.any(np.asarray(self.wind_force) != 0))
 
+    @property
+    def has_integral(self) -> bool:
+        """Static: whether the base controller has integral action. False only for a concrete
+        ``base_integral_gain`` of 0 (then the integrator is never computed); a traced one counts."""
+        k = self.base_integral_gain
+        return not _is_concrete(k) or bool(np.any(np.asarray(k) != 0))
+
 
 def _numbers(v) -> bool:
     """A real number (or array of them), finite: not a bool, a string or None."""
@@ -264,6 +290,9 @@ class EnvState:
     # (A, 2) the wind's unit direction on the agents it pushes, 0 on the others; drawn at reset only
     # where params.has_wind (0 everywhere otherwise: a state reset without wind is never pushed)
     wind: jax.Array
+    # (A, 2) the base controller's integrator z (params.base_integral_gain): 0 at reset and in padded
+    # slots, and always 0 where the gain is a concrete 0 (never updated then)
+    integral: jax.Array
 
     @property
     def agent_mask(self) -> jax.Array:
@@ -403,7 +432,8 @@ def wind_equilibrium(params: EnvParams, state: EnvState) -> jax.Array:
     is approached, not where; the speed clip is inactive at ``v = 0``. Contact forces are left out
     (an equilibrium inside an obstacle or against another agent is not reached). It is the plant's
     ``sensitivity`` (not the nominal one) and the base controller at unit gain: a policy's
-    ``kp`` moves it to ``g + F / (kp sensitivity)``.
+    ``kp`` moves it to ``g + F / (kp sensitivity)``. With integral action (``base_integral_gain > 0``)
+    the equilibrium is the goal (``error_state`` does not use this then).
     """
     s = jnp.asarray(params.sensitivity, state.agent_pos.dtype)
     return wind_push(params, state) / jnp.where(s > 0, s, 1.0)
@@ -461,6 +491,7 @@ def _initial_state(params, agent_pos, goal_pos, obstacle_pos, n, key=None):
         t=jnp.zeros((), jnp.int32),
         disturbance=w0,
         wind=wind,
+        integral=jnp.zeros_like(agent_pos),
     )
     return observe(state, params, graph_key(key, params.link_drop_prob)), state
 
@@ -512,6 +543,15 @@ def physics(
     return jnp.where(m, pos, state.agent_pos), jnp.where(m, vel, state.agent_vel)
 
 
+def integrate(params: EnvParams, state: EnvState) -> jax.Array:
+    """``(A, 2)``: the base controller's integrator after the transition out of ``state``,
+    ``z + (g - p) dt`` from the state before the step (forward Euler), zero in padded slots. The
+    plant (``step``) and the nominal model (``Navigation.nominal_model``) both use it: it is the
+    controller's state, not the plant's, so no disturbance or model mismatch reaches it."""
+    m = state.agent_mask[:, None]
+    return jnp.where(m, state.integral + (state.goal_pos - state.agent_pos) * params.dt, 0.0)
+
+
 def sample_disturbance(key: jax.Array, params: EnvParams, t, shape) -> jax.Array:
     """``w_t = std * N(0, I) * exp(-decay * t)``, t = 1, 2, ... (position part first)."""
     scale = params.disturbance_std * jnp.exp(-params.disturbance_decay * jnp.asarray(t, _float_dtype()))
@@ -560,6 +600,8 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams, 
         observed_w = disturbance  # e_t - f_nom(e_{t-1}, u_{t-1}) is exactly the injected noise
 
     new_state = state.replace(agent_pos=pos, agent_vel=vel, t=t, disturbance=observed_w)
+    if params.has_integral:  # without it nothing is computed: z stays 0
+        new_state = new_state.replace(integral=integrate(params, state))
     rewards, info = _rewards(params, new_state)
     info = info.replace(nonfinite_action=nonfinite & mask)
     done = t >= params.episode_length
@@ -647,7 +689,7 @@ def observe(state: EnvState, params: EnvParams, key: jax.Array | None = None) ->
         agent_node=jnp.arange(params.max_agents, dtype=jnp.int32),
         agent_mask=mask,
         disturbance=state.disturbance,
-        u_base=base_controller(state),
+        u_base=base_controller(state, params),
         t=state.t,
     )
 
@@ -662,10 +704,14 @@ def receiver_frame(nodes: jax.Array) -> jax.Array:
     return jnp.concatenate([v, p, p], axis=-1)
 
 
-def base_controller(state: EnvState) -> jax.Array:
+def base_controller(state: EnvState, params: EnvParams | None = None) -> jax.Array:
     """``u_base = g - p`` per agent (the paper's proportional base controller at unit gain; the
-    policy's ``kp`` scales it), zero in padded slots."""
-    return jnp.where(state.agent_mask[:, None], state.goal_pos - state.agent_pos, 0.0)
+    policy's ``kp`` scales it), zero in padded slots; with ``params.base_integral_gain = k_i > 0``
+    ``u_base = (g - p) + k_i z`` (``EnvState.integral``). Without ``params``: proportional only."""
+    u = state.goal_pos - state.agent_pos
+    if params is not None and params.has_integral:
+        u = u + jnp.asarray(params.base_integral_gain, u.dtype) * state.integral
+    return jnp.where(state.agent_mask[:, None], u, 0.0)
 
 
 def error_state(state: EnvState, params: EnvParams | None = None) -> jax.Array:
@@ -673,11 +719,17 @@ def error_state(state: EnvState, params: EnvParams | None = None) -> jax.Array:
 
     ``p*`` is the plant's equilibrium under the base controller (``wind_equilibrium``): the goal
     without wind (and without ``params``, which is then ``deviation``'s ``[p - g, v]``), the goal
-    displaced by ``F / sensitivity`` on the agents the wind pushes from ``wind_start`` on.
+    displaced by ``F / sensitivity`` on the agents the wind pushes from ``wind_start`` on. With
+    integral action (``base_integral_gain > 0``) the base controller settles at the goal under the
+    push too (``p* = g``, the integrator takes up the force): ``[p - g, v]``.
     """
     d = state.agent_pos - state.goal_pos
     if params is not None and params.has_wind:
-        d = d - wind_equilibrium(params, state)
+        k = params.base_integral_gain
+        if not params.has_integral:
+            d = d - wind_equilibrium(params, state)
+        elif not _is_concrete(k):  # a traced gain (a sweep): the displaced equilibrium where it is 0
+            d = d - jnp.where(jnp.asarray(k) > 0, 0.0, wind_equilibrium(params, state))
     e = jnp.concatenate([d, state.agent_vel], axis=-1)
     return e * state.agent_mask[:, None]
 
@@ -733,13 +785,17 @@ class Navigation(NetworkSystem):
 
     def nominal_model(self, state, action, params):
         pos, vel = physics(params.nominal, state, jnp.where(jnp.isfinite(action), action, 0.0))
-        return state.replace(agent_pos=pos, agent_vel=vel, t=state.t + 1)
+        new = state.replace(agent_pos=pos, agent_vel=vel, t=state.t + 1)
+        if params.has_integral:  # the controller's state, updated as the plant's (``integrate``)
+            new = new.replace(integral=integrate(params, state))
+        return new
 
     def base_controller(self, state, params):
-        return base_controller(state)
+        return base_controller(state, params)
 
     def error_state(self, state, params):
-        """About the plant's equilibrium under the base controller (the goal displaced by the wind)."""
+        """About the plant's equilibrium under the base controller (the goal displaced by the wind,
+        the goal itself with integral action)."""
         return error_state(state, params)
 
     def deviation(self, state, params):

@@ -116,6 +116,7 @@ COLD_SECONDS = {
     "test_run_lock.py": 26,
     "test_navigation_wind.py": 12,
     "test_power_grid_steps.py": 10,
+    "test_navigation_integral.py": 12,
     "test_washout.py": 15,
 }
 GROUPS = {"test_policy.py": "policies", "test_networks.py": "policies", "test_stability.py": "policies"}

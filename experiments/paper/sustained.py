@@ -11,7 +11,8 @@ Scenarios (parameters of the system, ``--env.*`` flags of every command), per sy
   inertia 0.7 and 1.3 times the plant's; a 0.3 pu load or generation step at a random bus and
   time; a generator trip (its power lost) at a random time;
 * navigation (100-step episodes, so that the base controller alone settles): nominal; the model's
-  mass 1.2 and 0.5 times the plant's; its damping 3 times; a constant push (wind) on every agent.
+  mass 1.2 and 0.5 times the plant's; its damping 3 times; a constant push (wind) on every agent,
+  and the same with integral action in the base controller (``base_integral_gain``).
 
 Controllers: ours (the run as trained), ours with the magnitude's internal model of constant
 disturbances switched on at ``--washout`` on the same parameters (``policy.washout``), ours trained
@@ -55,6 +56,11 @@ SCENARIOS = {
         "model mass x0.5": {"env.episode_length": 100, "env.nominal_mass": 0.5},
         "model damping x3": {"env.episode_length": 100, "env.nominal_damping": 0.75},
         "wind on every agent": {"env.episode_length": 100, "env.wind_force": 0.5},
+        "wind, integral base controller": {
+            "env.episode_length": 100,
+            "env.wind_force": 0.5,
+            "env.base_integral_gain": 0.5,
+        },
     },
 }
 DEFAULT_RUNS = {
