@@ -232,7 +232,7 @@ class MADAction(TanhGaussianAction):
     rebase: bool = False
 
     def sample(self, out, noise):
-        d = jnp.tanh(out.mean + jnp.exp(out.log_std) * noise)
+        _, d = super().sample(out, noise)
         return out.u_base + out.magnitude[:, None] * d, d
 
     def direction(self, out, record):

@@ -114,9 +114,11 @@ def make_rollout(
 
     def rollout(params, key, num_agents):
         act = None
-        if controller is not None:  # set up at the state the episode's reset gives (rollout's reset key)
-            start = system.reset(jax.random.split(key)[0], env_params, num_agents)[1]
-            ctrl = params if ref.setup is None else ref.setup(params, start, env_params)
+        if controller is not None:
+            ctrl = params
+            if ref.setup is not None:  # set up at the state the episode's reset gives (rollout's reset key)
+                start = system.reset(jax.random.split(key)[0], env_params, num_agents)[1]
+                ctrl = ref.setup(params, start, env_params)
 
             def act(state):
                 return ref.act(ctrl, state, env_params)

@@ -31,7 +31,7 @@ from mad_gnn import checkpoint as ckpt
 from mad_gnn.cli import copy_run, evaluate, extract_seed, train
 from mad_gnn.cli import gif as gifs
 from mad_gnn.run import load_run
-from tests.tiny import policy_flags
+from tests.tiny import tiny_command_line
 
 ROOT = pathlib.Path(__file__).parents[1]
 SHIPPED = ROOT / "experiments" / "checkpoints" / "mad_gnn_n5"
@@ -39,24 +39,7 @@ SHIPPED = ROOT / "experiments" / "checkpoints" / "mad_gnn_n5"
 # tests/tiny.py's SMALL_POLICY, a smaller one of the same class: what is tested is the run directory,
 # and its trainer compiles in 23 s instead of the default policy's 31 s (docs/performance.md, "The
 # test suite"); it is trained twice.
-TINY = [
-    "--n",
-    "2",
-    "--env.num-obstacles",
-    "0",
-    "--num-envs",
-    "2",
-    "--num-minibatches",
-    "1",
-    "--update-epochs",
-    "1",
-    "--total-env-steps",
-    str(2 * 25 * 2),
-    "--checkpoint-every",
-    "1",
-    "--no-progress",
-    *policy_flags(),
-]
+TINY = tiny_command_line(2)
 
 
 def digest(run: pathlib.Path) -> dict:

@@ -16,7 +16,7 @@ import pytest
 
 from mad_gnn import checkpoint as ckpt
 from mad_gnn.run_lock import RunLockedError, hold, lock_path
-from tests.tiny import policy_flags
+from tests.tiny import tiny_command_line
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -90,24 +90,7 @@ def test_a_lock_file_without_a_holder_s_name_neither_locks_nor_breaks_the_refusa
 
 # N=2 without obstacles, 2 episodes per update, one gradient step, a checkpoint after each of 6
 # updates, tests/tiny.py's small policy (as test_damaged_runs' tiny run)
-TINY = [
-    "--n",
-    "2",
-    "--env.num-obstacles",
-    "0",
-    "--num-envs",
-    "2",
-    "--num-minibatches",
-    "1",
-    "--update-epochs",
-    "1",
-    "--total-env-steps",
-    str(2 * 25 * 6),
-    "--checkpoint-every",
-    "1",
-    "--no-progress",
-    *policy_flags(),
-]
+TINY = tiny_command_line(6)
 
 
 def test_two_trains_of_one_run_one_is_refused_naming_the_other_and_a_resume_after_kill_9_runs(tmp_path):

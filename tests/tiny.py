@@ -35,6 +35,22 @@ def policy_flags(policy: PolicyConfig = SMALL_POLICY) -> list[str]:
     return flags
 
 
+def tiny_command_line(updates: int) -> list[str]:
+    """``mad-gnn train`` flags of the command-line tests' tiny run: N = 2 without obstacles, 2 episodes
+    per update, one gradient step, ``updates`` updates with a checkpoint after each, the
+    ``SMALL_POLICY``, no progress bar."""
+    flags = {
+        "--n": 2,
+        "--env.num-obstacles": 0,
+        "--num-envs": 2,
+        "--num-minibatches": 1,
+        "--update-epochs": 1,
+        "--total-env-steps": 2 * 25 * updates,
+        "--checkpoint-every": 1,
+    }
+    return [x for k, v in flags.items() for x in (k, str(v))] + ["--no-progress", *policy_flags()]
+
+
 def tiny(**kw):
     """The mechanics tests' problem: 4 seeds of up to 3 agents, 8 episodes per update, 2 x 2 gradient
     steps, the ``SMALL_POLICY``. The mechanics tests of test_ppo all run the one compiled program
