@@ -39,6 +39,7 @@ help:
 	@echo "make fig-stability [RUN_OURS=runs/<mad_gnn run>] [RUN_NOSTAB=runs/<no_stability run>]   paper Fig. 1"
 	@echo "make gifs RUN_DIR=runs/<name>   one deterministic episode per N as GIFs (ARGS='--n 5 20 --seed 0')"
 	@echo "make sustained [SYSTEM=power_grid] [ARGS='--instance ieee39']   faults and model change, every controller on the same episodes"
+	@echo "make small-gain     how loose the magnitude's gain bound is; the model errors the small-gain condition certifies"
 	@echo "make robustness [SYSTEM=power_grid] [ROBUST_RUNS='runs/<mad_gnn run> runs/<no_stability run>']   Theorem 2 measured"
 
 # The environment is (re)built whenever pyproject.toml changes.
@@ -185,6 +186,10 @@ robustness: $(STAMP)
 .PHONY: sustained
 sustained: $(STAMP)
 	$(RUN) -m experiments.paper.sustained --system $(SYSTEM) $(ARGS)
+
+.PHONY: small-gain
+small-gain: $(STAMP)
+	$(RUN) -m experiments.paper.small_gain $(ARGS)
 
 # Power-grid frequency control (experiments/RESULTS.md, its section): training curves, the comparison with
 # droop and the centralized LQR at N = 10 ... 200 and on ieee39, stability under faults, from the latest

@@ -82,6 +82,7 @@ LEGACY_VALUES = {
     "env.link_drop_symmetric": True,
     "system": "navigation",
     "policy.washout": 0.0,
+    "policy.magnitude_gain": 0.0,
     "env.power_step": 0.0,
     "env.generator_trip": False,
     "env.step_window": (1, 10),

@@ -313,11 +313,17 @@ class ZeroPreservingAttention(nn.Module):
     ``q = H W_q``, ``k = H W_k``; ``heads`` heads are averaged: ``mean_h A~_h H W_h``. No biases
     anywhere, so the layer maps 0 to 0 exactly (at ``H = 0`` the attention is uniform and multiplies
     zero). ``B`` is the root (skip) weight.
+
+    ``degree_normalized``: node j's value is divided by ``sqrt(c_j)``, ``c_j`` the number of nodes
+    that receive from it, ``mean_h A~_h D^{-1/2} H W_h + H B``: each node needs only its own degree,
+    and the layer's gain is then ``mean_h ||W_h|| + ||B||`` on every graph
+    (``magnitude_gnn_gain_bound``).
     """
 
     features: int = 16
     heads: int = 1
     root_weight: bool = True
+    degree_normalized: bool = False
 
     def setup(self):
         hc = self.heads * self.features
@@ -337,6 +343,9 @@ class ZeroPreservingAttention(nn.Module):
 
     def __call__(self, x, recv_mask):
         q, k, v = self._qkv(x)
+        if self.degree_normalized:
+            receivers = jnp.sum(recv_mask, axis=-2).astype(x.dtype)  # (E,): c_j
+            v = v * jax.lax.rsqrt(jnp.maximum(receivers, 1.0))[..., :, None, None]
         logits = jnp.einsum("...ihc,...jhc->...ijh", q, k) / math.sqrt(self.features)
         alpha = masked_softmax(logits, recv_mask[..., None], axis=-2)
         return self._finish(x, jnp.einsum("...ijh,...jhc->...ihc", alpha, v))
@@ -344,6 +353,9 @@ class ZeroPreservingAttention(nn.Module):
     def segment(self, x, senders, receivers):
         n = x.shape[0]
         q, k, v = self._qkv(x)
+        if self.degree_normalized:
+            count = jraph.segment_sum(jnp.ones(senders.shape, x.dtype), senders, num_segments=n)
+            v = v * jax.lax.rsqrt(jnp.maximum(count, 1.0))[:, None, None]
         logits = jnp.sum(q[receivers] * k[senders], axis=-1) / math.sqrt(self.features)
         alpha = jraph.segment_softmax(logits, receivers, num_segments=n)
         return self._finish(x, jraph.segment_sum(alpha[..., None] * v[senders], receivers, num_segments=n))
@@ -355,15 +367,19 @@ class MagnitudeGNN(nn.Module):
     ``features`` lists the width of every layer (the last is the output size of ``z``); ReLU
     between layers, none after the last. ``self_loops`` adds ``i -> i`` to the attention so an
     isolated node still attends to itself (the root weight ``B`` also passes its own input).
+    ``degree_normalized``: see ``ZeroPreservingAttention``.
     """
 
     features: Sequence[int] = (16, 16)
     heads: int = 1
     self_loops: bool = True
     root_weight: bool = True
+    degree_normalized: bool = False
 
     def setup(self):
-        self.layers = [ZeroPreservingAttention(f, self.heads, self.root_weight) for f in self.features]
+        self.layers = [
+            ZeroPreservingAttention(f, self.heads, self.root_weight, self.degree_normalized) for f in self.features
+        ]
 
     def __call__(self, w, adj, node_mask):
         """Dense path. w (..., E, F_in), adj (E, E), node_mask (E,) -> z (..., E, features[-1])."""
@@ -391,7 +407,9 @@ def spectral_norm(w: jax.Array) -> jax.Array:
     return jnp.linalg.norm(w, ord=2)
 
 
-def magnitude_gnn_gain_bound(params, max_degree, self_loops: bool = True, heads: int = 1) -> jax.Array:
+def magnitude_gnn_gain_bound(
+    params, max_degree, self_loops: bool = True, heads: int = 1, degree_normalized: bool = False
+) -> jax.Array:
     """Upper bound on the gain ``gamma(Phi)`` of ``MagnitudeGNN``: ``||Phi(W)||_F <= gamma ||W||_F``.
 
     Derivation (per time step; ``Phi`` is memoryless, so the same bound holds for the l2 norm over
@@ -404,11 +422,18 @@ def magnitude_gnn_gain_bound(params, max_degree, self_loops: bool = True, heads:
     graph whose maximum degree is at most ``max_degree`` (``max_degree = E - 1`` covers all graphs
     on E nodes), whatever the attention scores.
 
+    ``degree_normalized`` (values divided by ``sqrt(c_j)``, ``c_j`` the receivers of node j):
+    ``||A~ D^{-1/2} X||_F^2 <= sum_j (sum_i a_ij / c_j) ||x_j||^2 <= ||X||_F^2``, since ``a_ij <= 1``
+    is nonzero for at most ``c_j`` receivers ``i``; the factor ``sqrt(c)`` becomes 1 and the bound
+    holds for every graph (``max_degree`` is unused).
+
     Args:
       params: the ``MagnitudeGNN`` parameters (the dict holding ``layers_0``, ``layers_1``, ...).
     """
-    c = jnp.asarray(max_degree, jnp.float32) + (1.0 if self_loops else 0.0)
-    root_c = jnp.sqrt(jnp.maximum(c, 0.0))
+    if degree_normalized:
+        root_c = jnp.ones((), jnp.float32)
+    else:
+        root_c = jnp.sqrt(jnp.maximum(jnp.asarray(max_degree, jnp.float32) + (1.0 if self_loops else 0.0), 0.0))
     gamma = jnp.asarray(1.0, jnp.float32)
     i = 0
     while f"layers_{i}" in params:

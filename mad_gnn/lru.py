@@ -198,6 +198,83 @@ def ssm_gain_bound(ssm_params) -> jax.Array:
     )
 
 
+def top_eigenvalue_bound(gram: jax.Array, squarings: int = 4) -> jax.Array:
+    """An upper bound on the largest eigenvalue of Hermitian PSD matrices ``gram (..., n, n)``:
+    ``lambda_max <= trace(A^k)^(1/k)``, ``k = 2^squarings`` (``sum_i lambda_i^k >= lambda_max^k``), at
+    most ``n^(1/k)`` times ``lambda_max`` (1.19 for n = 16, k = 16) and exact for rank one; ``A`` is
+    first divided by its Frobenius norm so that its powers neither overflow nor vanish. Batched
+    matrix products, far cheaper on a CPU than an eigendecomposition per matrix."""
+    tiny = jnp.finfo(jnp.float32).tiny
+    # |a|^2 as re^2 + im^2: smooth at 0, where |.| of a complex number has no gradient
+    scale = jnp.sqrt(jnp.maximum(jnp.sum(jnp.real(gram) ** 2 + jnp.imag(gram) ** 2, axis=(-2, -1)), tiny))
+    a = gram / scale[..., None, None]
+    for _ in range(squarings):
+        a = a @ a
+        a = 0.5 * (a + jnp.conj(jnp.swapaxes(a, -1, -2)))  # keep it Hermitian through rounding
+    trace = jnp.maximum(jnp.real(jnp.trace(a, axis1=-2, axis2=-1)), tiny)
+    return scale * trace ** (1.0 / 2**squarings)
+
+
+def _nearest_on_arc(lam, lo, hi):
+    """``min_{w in [lo, hi]} |e^{iw} - lam|`` per interval (rows) and eigenvalue (columns)."""
+    a = jnp.angle(lam)[None, :]
+    lo, hi = lo[:, None], hi[:, None]
+    candidates = [lo, hi] + [jnp.clip(a + shift, lo, hi) for shift in (-2 * math.pi, 0.0, 2 * math.pi)]
+    return jnp.min(jnp.stack([jnp.abs(jnp.exp(1j * w) - lam[None, :]) for w in candidates]), axis=0)
+
+
+def lru_hinf_bound(lru_params, pre=None, grid: int = 512) -> jax.Array:
+    """Upper bound on the l2 gain (H-infinity norm) of ``z -> P y``, ``y = Re(C xi) + D z`` (``P = pre``,
+    default the identity): far tighter than ``lru_gain_bound`` (docs/robustness.md, "A magnitude of
+    prescribed gain").
+
+    ``z`` is real, so ``Re(C xi) = (C xi + conj(C) conj(xi)) / 2`` and the transfer matrix on the
+    unit circle is ``G(w) = (P C H(w) B + P conj(C) conj(H)(w) conj(B)) / 2 + P D`` with
+    ``H(w) = diag(gamma_k / (1 - lambda_k e^{-iw}))``, ``conj(H)`` the same with ``conj(lambda_k)``; the l2
+    gain of a stable real LTI map is ``max_{w in [0, pi]} ||G(w)||_2``. It is evaluated on ``grid``
+    equispaced frequencies (``||G||_2^2`` bounded by ``top_eigenvalue_bound``). Between two of them,
+    ``||G(w)||_2`` is Lipschitz with ``L_i = sum_k ||P c_k|| ||b_k|| gamma_k |lambda_k| (1 / r_ik^2 +
+    1 / rbar_ik^2) / 2``, ``r_ik`` the distance from
+    ``lambda_k`` (``rbar_ik``: from its conjugate) to the interval's arc of the unit circle
+    (``|d/dw (1 - lambda e^{-iw})^{-1}| = |lambda| / |e^{iw} - lambda|^2``), so on interval i
+    ``||G|| <= (||G(w_i)|| + ||G(w_{i+1})|| + L_i h) / 2``, ``h = pi / (grid - 1)``; the bound is the
+    largest over the intervals.
+    """
+    lam = lambda_from(lru_params["nu"], lru_params["theta"])  # (N,)
+    mod = jnp.abs(lam)
+    gamma = jnp.exp(lru_params["gamma_log"])
+    b = (lru_params["B_re"]["kernel"] + 1j * lru_params["B_im"]["kernel"]).T  # (N, in)
+    c = lru_params["C_re"] + 1j * lru_params["C_im"]  # (out, N)
+    d = lru_params["D"]["kernel"].T  # (out, in)
+    if pre is not None:
+        c, d = pre @ c, pre @ d
+    omega = jnp.linspace(0.0, math.pi, grid)
+    shift = jnp.exp(-1j * omega)[:, None]  # (K, 1)
+    h = gamma / (1.0 - lam * shift)  # (K, N)
+    h_conj = gamma / (1.0 - jnp.conj(lam) * shift)
+    g = 0.5 * (jnp.einsum("on,kn,ni->koi", c, h, b) + jnp.einsum("on,kn,ni->koi", jnp.conj(c), h_conj, jnp.conj(b)))
+    g = g + d
+    gram = jnp.einsum("koi,koj->kij", jnp.conj(g), g)  # G^H G, (K, in, in)
+    sigma = jnp.sqrt(top_eigenvalue_bound(gram))  # (K,)
+    lo, hi = omega[:-1], omega[1:]
+    weight = jnp.linalg.norm(c, axis=0) * jnp.linalg.norm(b, axis=1) * gamma * mod  # (N,)
+    # the distances enter only the interpolation slack: no gradient through them (their clipped
+    # angles make it ill-defined)
+    arc = jax.lax.stop_gradient(lam)
+    inv_sq = 1.0 / _nearest_on_arc(arc, lo, hi) ** 2 + 1.0 / _nearest_on_arc(jnp.conj(arc), lo, hi) ** 2
+    slope = 0.5 * inv_sq @ weight  # (K - 1,)
+    step = math.pi / (grid - 1)
+    return jnp.max(0.5 * (sigma[:-1] + sigma[1:] + slope * step))
+
+
+def ssm_hinf_gain_bound(ssm_params, grid: int = 512) -> jax.Array:
+    """Upper bound on the l2 gain of ``StableSSM``: ``||W_3|| ||W_2|| gamma(W_1 LRU) + ||F||``, the LRU and
+    the NN's first layer bounded together (``lru_hinf_bound`` with ``pre = W_1``)."""
+    n = lambda name: jnp.linalg.norm(ssm_params[name]["kernel"], 2)
+    first = lru_hinf_bound(ssm_params["lru"], pre=ssm_params["nn1"]["kernel"].T, grid=grid)
+    return n("nn3") * n("nn2") * first + n("skip")
+
+
 # max_x d/dx [x sigmoid(x)] = 1.09984 (at x = 2.3994): SiLU's Lipschitz constant, > 1, unlike its
 # gain (|SiLU(x)| <= |x|); a bound on the *difference* of two outputs needs it
 SILU_LIPSCHITZ = 1.0998394

@@ -43,7 +43,7 @@ from flax import struct
 
 from envs.system import SystemSpec, safe_sqrt
 from mad_gnn.gnn import DirectionGNN, LayerNorm, MagnitudeGNN, ego_readout, magnitude_gnn_gain_bound, masked_mean
-from mad_gnn.lru import StableSSM, ssm_gain_bound
+from mad_gnn.lru import StableSSM, ssm_hinf_gain_bound
 
 GRAPH_MODES = ("scene", "ego")
 
@@ -240,18 +240,40 @@ class CentralizedDirection(nn.Module):
 # magnitude M(w) = min(||SSM(Phi(w))||, m_max)   (Corollary 1's operator)
 
 
+# frequencies of the LRU's H-infinity bound inside the policy (a prescribed gain recomputes it at every
+# call: 6 ms forward, 19 ms with its gradient at 128 on the 2-core EPYC, against 31 and 83 ms at 512,
+# for a bound 40% above the LRU's norm instead of 8%); reported bounds use ``REPORT_GRID``
+PRESCRIBED_GRID = 128
+REPORT_GRID = 512
+
+
+def prescribed_scale(cfg, raw_bound):
+    """``gamma / gamma_raw(theta)``: the factor that gives the magnitude the prescribed gain
+    ``PolicyConfig.magnitude_gain`` (1 when none is prescribed)."""
+    if cfg.magnitude_gain > 0:
+        return cfg.magnitude_gain / raw_bound
+    return jnp.ones((), jnp.float32)
+
+
 class GNNMagnitude(nn.Module):
     """Unsaturated magnitude ``SSM(z_{t:0})``, ``z_t = Phi(W_t)``.
 
     The disturbance graph does not depend on the ego, so ``Phi`` runs once per environment and
     each agent reads its own node; the SSM then runs node-wise (shared parameters).
+
+    With a prescribed gain ``gamma`` (``PolicyConfig.magnitude_gain > 0``), ``Phi``'s values are
+    degree-normalized (its gain bound then holds on every graph) and the output is
+    ``gamma / (gamma(SSM) gamma(Phi)) SSM(z)``, both bounds computed from the parameters at every
+    call: its l2 gain is at most ``gamma`` for every parameter value and every graph.
     """
 
     cfg: Any
 
     def setup(self):
         cfg = self.cfg
-        self.gnn = MagnitudeGNN(cfg.mag_gnn_features, cfg.mag_gnn_heads, cfg.mag_self_loops)
+        self.gnn = MagnitudeGNN(
+            cfg.mag_gnn_features, cfg.mag_gnn_heads, cfg.mag_self_loops, degree_normalized=cfg.magnitude_gain > 0
+        )
         self.ssm = stable_ssm(cfg, cfg.mag_out_dim)
 
     def encode(self, obs):
@@ -261,18 +283,33 @@ class GNNMagnitude(nn.Module):
         return self.ssm.state_update(xi, z)
 
     def head(self, xi, z):
-        return self.ssm.readout(xi, z)  # (A, mag_out_dim)
+        s = self.ssm.readout(xi, z)  # (A, mag_out_dim)
+        if self.cfg.magnitude_gain > 0:
+            raw = self.raw_gain_bound(self.variables["params"], self.cfg, None, PRESCRIBED_GRID)
+            s = s * prescribed_scale(self.cfg, raw)
+        return s
+
+    @staticmethod
+    def raw_gain_bound(params, cfg, max_degree, grid: int = REPORT_GRID):
+        """``gamma(SSM) gamma(Phi)`` (Corollary 1) before any prescribed scale; ``Phi``'s over graphs whose
+        nodes have degree <= ``max_degree`` (any graph when ``Phi`` is degree-normalized)."""
+        return ssm_hinf_gain_bound(params["ssm"], grid) * magnitude_gnn_gain_bound(
+            params["gnn"], max_degree, cfg.mag_self_loops, cfg.mag_gnn_heads, degree_normalized=cfg.magnitude_gain > 0
+        )
 
     @staticmethod
     def gain_bound(params, cfg, max_degree):
-        """``gamma(SSM) gamma(Phi)`` (Corollary 1), ``Phi``'s over graphs of nodes of degree <= ``max_degree``."""
-        return ssm_gain_bound(params["ssm"]) * magnitude_gnn_gain_bound(
-            params["gnn"], max_degree, cfg.mag_self_loops, cfg.mag_gnn_heads
-        )
+        """Upper bound on the l2 gain of ``head(encode(.))`` over graphs of degree <= ``max_degree``:
+        the prescribed gain, or the operator's bound."""
+        if cfg.magnitude_gain > 0:
+            raw = GNNMagnitude.raw_gain_bound(params, cfg, max_degree, PRESCRIBED_GRID)
+            return raw * prescribed_scale(cfg, raw)
+        return GNNMagnitude.raw_gain_bound(params, cfg, max_degree)
 
 
 class CentralizedMagnitude(nn.Module):
-    """Ablation 2 magnitude: the SSM on the concatenated disturbances of all N agents (no GNN)."""
+    """Ablation 2 magnitude: the SSM on the concatenated disturbances of all N agents (no GNN); with a
+    prescribed gain, scaled as ``GNNMagnitude``'s."""
 
     cfg: Any
     num_agents: int
@@ -287,12 +324,23 @@ class CentralizedMagnitude(nn.Module):
         return self.ssm.state_update(xi, z)
 
     def head(self, xi, z):
-        return self.ssm.readout(xi, z).reshape(self.num_agents, self.cfg.mag_out_dim)
+        s = self.ssm.readout(xi, z)
+        if self.cfg.magnitude_gain > 0:
+            raw = self.raw_gain_bound(self.variables["params"], self.cfg, None, PRESCRIBED_GRID)
+            s = s * prescribed_scale(self.cfg, raw)
+        return s.reshape(self.num_agents, self.cfg.mag_out_dim)
+
+    @staticmethod
+    def raw_gain_bound(params, cfg, max_degree, grid: int = REPORT_GRID):
+        """``gamma(SSM)``: there is no graph network (``max_degree`` is unused)."""
+        return ssm_hinf_gain_bound(params["ssm"], grid)
 
     @staticmethod
     def gain_bound(params, cfg, max_degree):
-        """``gamma(SSM)``: there is no graph network (``max_degree`` is unused)."""
-        return ssm_gain_bound(params["ssm"])
+        if cfg.magnitude_gain > 0:
+            raw = CentralizedMagnitude.raw_gain_bound(params, cfg, max_degree, PRESCRIBED_GRID)
+            return raw * prescribed_scale(cfg, raw)
+        return CentralizedMagnitude.raw_gain_bound(params, cfg, max_degree)
 
 
 # --------------------------------------------------------------------------------------------

@@ -21,6 +21,8 @@ size: ``||D_t||_2 <= sqrt(m)``)
 (``Policy.magnitude_gain_bound``) for *every* parameter value, so the closed loop stays in l_p
 whatever the direction network does. No floor is added to the magnitude: ``u - u_base`` is exactly
 zero when the disturbance history is zero (epsilon appears only inside ``log(M + eps)``).
+``PolicyConfig.magnitude_gain = gamma`` prescribes the gain instead (``gamma(SSM) gamma(Phi) = gamma``
+by construction), the number ``mad_gnn.small_gain`` certifies a plant's model error against.
 
 Log-probability (PPO section): by change of variables through ``u = u_base + M tanh(y)``
 (``mad_gnn.distributions``); re-evaluation reconstructs the stored direction under the new
@@ -127,6 +129,10 @@ class PolicyConfig:
     # the rate of the magnitude's internal model of constant disturbances (networks.Actor.washout): the
     # LRU reads its input less the input's tracked constant part; 0: off
     washout: float = 0.0
+    # a prescribed l2 gain gamma of w -> M (networks.GNNMagnitude): the output scaled by gamma over the
+    # operator's gain bound, recomputed from the parameters at every call; 0: none
+    # (docs/robustness.md, "A magnitude of prescribed gain")
+    magnitude_gain: float = 0.0
     # the initial magnitude's scale (the SSM's output layers' init std, relative to LeCun's); M at
     # initialisation is exactly proportional to it (mad_gnn.lru.StableSSM.out_scale); 1 is LeCun's
     # (docs/design_choices.md, "Initial magnitude")
@@ -207,6 +213,15 @@ class PolicyConfig:
         need(self, self.lru_max_phase > 0, "lru_max_phase", "must be > 0")
         need(self, self.m_max > 0 and math.isfinite(self.m_max), "m_max", "must be finite and > 0")
         need(self, isinstance(self.washout, (int, float)) and 0.0 <= self.washout < 1.0, "washout", "must be in [0, 1)")
+        need(
+            self,
+            isinstance(self.magnitude_gain, (int, float))
+            and math.isfinite(self.magnitude_gain)
+            and self.magnitude_gain >= 0,
+            "magnitude_gain",
+            "must be a finite number >= 0 (0: no prescribed gain)",
+        )
+
         need(
             self,
             self.mag_init_scale > 0 and math.isfinite(self.mag_init_scale),
@@ -438,7 +453,9 @@ class Policy:
     def magnitude_gain_bound(self, params, max_degree=None):
         """Upper bound on the l2 gain of ``w -> SSM(Phi(w))`` (>= gain of ``w -> M``, since
         ``|min(|s|, m_max)| <= |s|``, and of the washout's input, whose gain is below 1): the
-        magnitude part's ``gain_bound`` (Corollary 1).
+        magnitude part's ``gain_bound`` (Corollary 1), with the LRU's H-infinity norm bounded on a
+        frequency grid (``mad_gnn.lru.ssm_hinf_gain_bound``); ``magnitude_gain`` itself when one is
+        prescribed.
 
         ``max_degree``: the largest node degree of the disturbance graphs the bound must cover
         (``None``: ``E - 1`` for the system's ``E`` nodes, i.e. every graph)."""
@@ -466,6 +483,10 @@ def make_policy(config: PolicyConfig, spec: SystemSpec, parts: Optional[PolicyPa
     if not isinstance(spec, SystemSpec):
         raise TypeError(f"spec must be an envs.system.SystemSpec (system.spec(params)), got {type(spec).__name__}")
     parts = policy_parts(config, spec) if parts is None else parts
+    if config.magnitude_gain > 0 and parts.magnitude is None:
+        raise ValueError(
+            f"PolicyConfig.magnitude_gain: variant {config.variant!r} has no magnitude operator to prescribe a gain to"
+        )
     if parts.team_size is not None and parts.team_size != spec.max_agents:
         raise ValueError(
             f"PolicyConfig.num_agents={parts.team_size} differs from the system's max_agents={spec.max_agents}: "

@@ -81,8 +81,10 @@ def direction_gnn():
 def magnitude_gnn():
     g = random_graph(0, 8)
     out = {}
-    for loops in (True, False):
-        model = MagnitudeGNN(features=(16, 16), heads=2, self_loops=loops)
+    for loops in (True, False, "normalized"):
+        model = MagnitudeGNN(
+            features=(16, 16), heads=2, self_loops=bool(loops), degree_normalized=loops == "normalized"
+        )
         params = fast_jit(model.init)(jax.random.PRNGKey(1), g["x"][0, :, :4], g["adj"], g["mask"])
         raw = lambda p, w, adj, mask, model=model: model.apply(p, w, adj, mask)
         dense = fast_jit(raw)
@@ -236,6 +238,40 @@ def test_gain_bound_needs_the_degree_factor(magnitude_gnn):
     z = dense(params, jnp.asarray(w), jnp.asarray(adj), mask)
     bound = magnitude_gnn_gain_bound(params["params"], e - 1, True, heads=2)
     assert float(jnp.linalg.norm(z)) <= float(bound) * float(np.linalg.norm(w))
+
+
+@settings(**HYP)
+@given(n_active=st.integers(1, E_MAX), seed=st.integers(0, 2**31 - 1))
+def test_degree_normalized_magnitude_gnn_dense_matches_segment_reference(magnitude_gnn, n_active, seed):
+    model, params, dense, segment = magnitude_gnn["normalized"]
+    g = random_graph(seed, n_active, radius=1.5)
+    w = g["x"][0, :, :4]
+    out = np.asarray(dense(params, w, g["adj"], g["mask"]))
+    take, n, snd, rcv, _ = padded_edges(g, self_loops=True, with_dist=False)
+    ref = segment(params, w[take], snd, rcv)[:n]
+    np.testing.assert_allclose(out[take[:n]], ref, atol=2e-5, rtol=2e-5)
+    assert (out[~np.asarray(g["mask"])] == 0).all()
+
+
+@settings(**HYP)
+@given(n_active=st.integers(1, E_MAX), seed=st.integers(0, 2**31 - 1), scale=st.sampled_from([1.0, 5.0, 30.0]))
+def test_degree_normalized_gain_bound_holds_on_every_graph(magnitude_gnn, n_active, seed, scale):
+    """With degree-normalized values the bound has no degree factor, on dense random graphs and on the
+    star graph that needs the factor without the normalization."""
+    model, params, dense, _ = magnitude_gnn["normalized"]
+    params = _scale_params(params, scale)
+    bound = float(magnitude_gnn_gain_bound(params["params"], None, True, heads=2, degree_normalized=True))
+    g = random_graph(seed, n_active, radius=1.5)
+    w = g["x"][0, :, :4] * g["mask"][:, None]
+    z = dense(params, w, g["adj"], g["mask"])
+    assert float(jnp.linalg.norm(z)) <= bound * float(jnp.linalg.norm(w)) * (1 + 1e-5) + 1e-6
+    e = E_MAX
+    adj = np.zeros((e, e), bool)
+    adj[0, 1:] = adj[1:, 0] = True
+    hub = np.zeros((e, 4), np.float32)
+    hub[0] = [1.0, -2.0, 0.5, 3.0]
+    z = dense(params, jnp.asarray(hub), jnp.asarray(adj), jnp.ones(e, bool))
+    assert float(jnp.linalg.norm(z)) <= bound * float(np.linalg.norm(hub)) * (1 + 1e-5)
 
 
 def test_permutation_equivariance(direction_gnn, magnitude_gnn):

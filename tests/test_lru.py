@@ -12,7 +12,17 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mad_gnn.lru import LRU, StableSSM, lambda_from, lambda_modulus, lru_gain_bound, lru_max_modulus, ssm_gain_bound
+from mad_gnn.lru import (
+    LRU,
+    StableSSM,
+    lambda_from,
+    lambda_modulus,
+    lru_gain_bound,
+    lru_hinf_bound,
+    lru_max_modulus,
+    ssm_gain_bound,
+    ssm_hinf_gain_bound,
+)
 from tests import helpers_reference as ref
 
 # Tests run small programs: XLA's backend optimisation level 0 halves compile time.
@@ -130,6 +140,46 @@ def test_gain_bound_holds(ssm, seed, scale, near_one):
     assert float(jnp.linalg.norm(y_lru)) <= float(lru_gain_bound(p["params"]["lru"])) * float(jnp.linalg.norm(z)) * (
         1 + 1e-5
     )
+
+
+def real_realisation_peak(lru_params, points=20001):
+    """``max_w ||G(w)||_2`` of the LRU as a real state-space system ``x' = A x + B z``, ``y = C x + D z``
+    (``x = [Re xi, Im xi]``), on a fine frequency grid: an independent check of ``lru_hinf_bound``."""
+    p = jax.tree.map(np.asarray, lru_params)
+    lam = np.asarray(lambda_from(p["nu"], p["theta"]), np.complex128)
+    gamma = np.exp(p["gamma_log"].astype(np.float64))
+    n = lam.shape[0]
+    a = np.block([[np.diag(lam.real), -np.diag(lam.imag)], [np.diag(lam.imag), np.diag(lam.real)]])
+    b = np.concatenate([gamma[:, None] * p["B_re"]["kernel"].T, gamma[:, None] * p["B_im"]["kernel"].T])
+    c = np.concatenate([p["C_re"], -p["C_im"]], axis=1)
+    d = p["D"]["kernel"].T
+    # xi_t = Lambda xi_{t-1} + Gamma B z_t: y_t = C A (qI - A)^-1 ... written as y = C (I - A q^-1)^-1 B z + D z
+    peak = 0.0
+    for w in np.linspace(0, np.pi, points):
+        g = c @ np.linalg.solve(np.eye(2 * n) - a * np.exp(-1j * w), b) + d
+        peak = max(peak, np.linalg.norm(g, 2))
+    return peak
+
+
+@settings(max_examples=4, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2**31 - 1), scale=st.sampled_from([1.0, 3.0]), near_one=st.booleans())
+def test_hinf_bound_holds_and_is_tight(ssm, seed, scale, near_one):
+    """``lru_hinf_bound`` is at least the H-infinity norm of an independent real realisation (and the
+    gain of random inputs), within 15% of it at |lambda| <= 0.9; ``ssm_hinf_gain_bound`` holds too."""
+    model, params, stepwise, scan = ssm
+    p = jax.tree_util.tree_map(lambda x: x * scale, params)
+    if near_one:  # |lambda| = 0.99
+        p["params"]["lru"]["nu"] = jnp.full_like(p["params"]["lru"]["nu"], math.log(-math.log(0.99)))
+    lru_p = p["params"]["lru"]
+    bound = float(lru_hinf_bound(lru_p))
+    peak = real_realisation_peak(lru_p, points=2001 if near_one else 501)
+    assert peak <= bound * (1 + 1e-5)
+    if not near_one:
+        assert bound <= 1.15 * peak
+    rng = np.random.default_rng(seed)
+    z = jnp.asarray(rng.normal(size=(T, B, D_IN)) * rng.random((T, 1, 1)), jnp.float32)
+    _, y = scan(p, z, None, None)
+    assert float(jnp.linalg.norm(y)) <= float(ssm_hinf_gain_bound(p["params"])) * float(jnp.linalg.norm(z)) * (1 + 1e-5)
 
 
 def test_vmap_and_grad(ssm):
