@@ -35,6 +35,17 @@ common per-unit droop on each machine's base; ratings, and so gains, scale with 
 > 0 (and the equilibrium's line angles under pi/2) the linearised grid is exponentially stable in
 the error coordinates: every mode but the common angle, which they remove, is damped.
 
+Secondary control (``base_integral_gain = k_I > 0``): distributed averaging integral (DAI) control
+(Simpson-Porco et al. 2013; Zhao, Mallada and Dorfler 2015), ``u_base,i = -k_i (omega_i + k_I z_i)``
+with the controller's state ``z_i`` (``GridState.integral``) integrating the frequency and averaged
+with the neighbours over the model's lines, ``z_i <- z_i + dt (omega_i - c (z_i - mean_{j ~ i} z_j))``
+(``c = base_consensus_gain``; ``D^-1 L``, L the lines' Laplacian, has its eigenvalues in [0, 2], so
+the averaging is stable for ``c dt < 1`` on any grid). At a steady state the frequencies are equal,
+``omega 1 = c D^-1 L z``, so ``L z = (omega / c) d`` and, summing over the buses (``1' L = 0``),
+``omega = 0``; then ``L z = 0``: the z_i are equal, so a sustained power change is
+shared in proportion to k_i and the frequency returns to 0, where droop alone leaves the offset
+``sum dP / sum (k + D)``. The error state is then about that equilibrium, at omega = 0.
+
 Disturbance reconstruction (Corollary 1's w): ``obs.disturbance = x_t - f_nom(x_{t-1}, u_{t-1})``
 in absolute coordinates (each bus's residual is local: f_nom at bus i reads its neighbours only),
 with ``w_0 = x_0 - x*`` (the initial angle deviation has zero centre of inertia, so w_0 is e_0).
@@ -212,6 +223,11 @@ class PowerGridParams:
     breaker_telemetry: bool = struct.field(pytree_node=False, default=False)
     generator_trip: bool = struct.field(pytree_node=False, default=False)
     step_window: tuple = struct.field(pytree_node=False, default=(1, 10))
+    # distributed averaging integral (secondary) control in the base controller: k_I (1/s), 0: droop
+    # only (0.5 settles the synthetic grids' steps within 100-200 steps); and the gain c (1/s) of
+    # its averaging with the neighbours' mean over the model's lines (stable for c dt < 1)
+    base_integral_gain: float = 0.0
+    base_consensus_gain: float = 8.0
 
     def __post_init__(self):
         for f in ("inertia_range", "damping_range", "susceptance_range", "step_window"):  # JSON gives lists
@@ -265,6 +281,12 @@ class PowerGridParams:
         v = self.link_drop_symmetric
         need(self, not isinstance(v, (int, float, str)) or isinstance(v, bool), "link_drop_symmetric", "must be a bool")
         check("power_step", _all(lambda x: x >= 0), "must be a finite number >= 0")
+        check("base_integral_gain", _all(lambda x: x >= 0), "must be a finite number >= 0 (0: droop only)")
+        check(
+            "base_consensus_gain",
+            _all(lambda x: x >= 0),
+            "must be a finite number >= 0 (the averaging is stable for base_consensus_gain * dt < 1)",
+        )
         need(self, isinstance(self.generator_trip, bool), "generator_trip", "must be a bool")
         need(self, isinstance(self.breaker_telemetry, bool), "breaker_telemetry", "must be a bool")
         w = self.step_window
@@ -352,6 +374,13 @@ class PowerGridParams:
         return self.generator_trip or not (is_concrete(v) and float(np.asarray(v)) == 0.0)
 
     @property
+    def has_integral(self) -> bool:
+        """Static: whether the base controller carries DAI's state. False only for a concrete
+        ``base_integral_gain`` of 0 (then nothing of it is computed); a traced one counts."""
+        k = self.base_integral_gain
+        return not is_concrete(k) or bool(np.any(np.asarray(k) != 0))
+
+    @property
     def nominal_is_plant(self) -> bool:
         """The model is the plant: no trip, no power step, the model's constants the plant's."""
         scales = (self.nominal_inertia_scale, self.nominal_damping_scale, self.power_step)
@@ -420,6 +449,8 @@ class GridState:
     num_agents: jax.Array  # () int32
     t: jax.Array  # () int32
     disturbance: jax.Array  # (A, 2) the latest reconstructed w_t = x_t - f_nom(x_{t-1}, u_{t-1})
+    # (A,) the DAI controller's state z (params.base_integral_gain): 0 at reset and in padded slots
+    integral: jax.Array
 
     @property
     def agent_mask(self) -> jax.Array:
@@ -535,8 +566,25 @@ def error_state(state: GridState) -> jax.Array:
 
 
 def base_controller(state: GridState, params: PowerGridParams) -> jax.Array:
-    """Droop, ``u_base,i = -k_i omega_i`` (A, 1), zero in padded slots (Assumption 1)."""
-    return (-droop_gains(state.grid, params, state.agent_mask) * state.omega)[:, None]
+    """Droop, ``u_base,i = -k_i omega_i`` (A, 1), zero in padded slots (Assumption 1); with DAI
+    (``base_integral_gain = k_I > 0``) ``-k_i (omega_i + k_I z_i)``."""
+    signal = state.omega
+    if params.has_integral:
+        signal = signal + jnp.asarray(params.base_integral_gain, signal.dtype) * state.integral
+    return (-droop_gains(state.grid, params, state.agent_mask) * signal)[:, None]
+
+
+def integrate(state: GridState, params: PowerGridParams) -> jax.Array:
+    """DAI's next state ``z + dt (omega - c (z_i - mean_{j ~ i} z_j))`` from the state before the step,
+    the neighbours over the model's lines (forward Euler), zero in padded slots."""
+    m = state.agent_mask
+    a = ((state.grid.b_nom > 0) & m[:, None] & m[None, :]).astype(state.integral.dtype)
+    z = state.integral
+    degree = a.sum(axis=1)
+    # z_i - mean of its neighbours' z: the random-walk Laplacian, eigenvalues in [0, 2] on any graph
+    disagreement = jnp.where(degree > 0, z - (a @ z) / jnp.maximum(degree, 1.0), 0.0)
+    z = z + params.dt * (state.omega - params.base_consensus_gain * disagreement)
+    return jnp.where(m, z, 0.0)
 
 
 def sample_disturbance(key, params: PowerGridParams, t, inertia) -> jax.Array:
@@ -715,9 +763,12 @@ def make_grid(key, params: PowerGridParams, n) -> Grid:
         delta_eq, res = delta, jnp.zeros((), b.dtype)
     dp, t_step = power_steps(jax.random.fold_in(key, STEP_SALT), params, power, mask)
     if params.power_step_on:
-        gains = jnp.where(mask, f["damping"] + droop_gains_of(f["inertia"], params, mask), 0.0)
-        omega_after = dp.sum() / gains.sum()
-        delta_after, res_after = solve_equilibrium(b_plant, power + dp - gains * omega_after, delta_eq, mask)
+        # droop shares the step through k + D at the offset sum dP / sum (k + D); DAI through k, at 0
+        droop = droop_gains_of(f["inertia"], params, mask)
+        share = droop if params.has_integral else jnp.where(mask, f["damping"] + droop, 0.0)
+        offset = dp.sum() / share.sum()
+        omega_after = jnp.zeros((), b.dtype) if params.has_integral else offset
+        delta_after, res_after = solve_equilibrium(b_plant, power + dp - share * offset, delta_eq, mask)
         res = jnp.maximum(res, res_after)
     else:
         delta_after, omega_after = delta_eq, jnp.zeros((), b.dtype)
@@ -837,6 +888,7 @@ def reset(key: jax.Array, params: PowerGridParams, num_agents) -> tuple[GraphObs
         num_agents=n,
         t=jnp.zeros((), jnp.int32),
         disturbance=jnp.stack([initial_angle_deviation(grid, params, m, d0), w0], axis=-1),
+        integral=jnp.zeros((a,), w0.dtype),
     )
     return observe(state, params, links.graph_key(key, params.link_drop_prob)), state
 
@@ -880,6 +932,8 @@ def step(key: jax.Array, state: GridState, action: jax.Array, params: PowerGridP
         dn, omn = nominal_step(state, u, params)
         observed = jnp.where(m[:, None], jnp.stack([d - dn, om - omn], axis=-1), 0.0)
     new = state.replace(delta=d, omega=om, t=t, disturbance=observed)
+    if params.has_integral:  # the controller's state, known exactly: no residual
+        new = new.replace(integral=integrate(state, params))
     r = reward(new, u, params)
     info = StepInfo(
         freq_dev=jnp.abs(om),
@@ -999,7 +1053,10 @@ class PowerGrid(NetworkSystem):
         u = jnp.asarray(action)[:, 0].astype(state.omega.dtype)
         u = jnp.where(jnp.isfinite(u) & state.agent_mask, u, 0.0)
         d, w = nominal_step(state, u, params)
-        return state.replace(delta=d, omega=w, t=state.t + 1)
+        new = state.replace(delta=d, omega=w, t=state.t + 1)
+        if params.has_integral:  # the controller's state, updated as the plant's (``integrate``)
+            new = new.replace(integral=integrate(state, params))
+        return new
 
     def base_controller(self, state, params):
         return base_controller(state, params)

@@ -91,6 +91,7 @@ LEGACY_VALUES = {
     "env.wind_fraction": 1.0,
     "env.wind_start": 0,
     "env.base_integral_gain": 0.0,
+    "env.base_consensus_gain": 8.0,
 }
 # fields renamed since, old name -> new name (same group, same meaning)
 RENAMED_FIELDS = {"env.edge_radius": "env.comm_radius"}

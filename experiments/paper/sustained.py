@@ -9,7 +9,9 @@ Scenarios (parameters of the system, ``--env.*`` flags of every command), per sy
 * power grid: nominal; one and two lines tripped in the plant but not in the model, and the same
   with the model reading the breakers' positions (``breaker_telemetry``); the model's
   inertia 0.7 and 1.3 times the plant's; a 0.3 pu load or generation step at a random bus and
-  time; a generator trip (its power lost) at a random time;
+  time; a generator trip (its power lost) at a random time; the step and the trip again with
+  distributed averaging integral control in the base controller (``base_integral_gain``, 200-step
+  episodes, so that it settles at zero frequency);
 * navigation (100-step episodes, so that the base controller alone settles): nominal; the model's
   mass 1.2 and 0.5 times the plant's; its damping 3 times; a constant push (wind) on every agent,
   and the same with integral action in the base controller (``base_integral_gain``).
@@ -49,6 +51,16 @@ SCENARIOS = {
         "model inertia x1.3": {"env.nominal_inertia_scale": 1.3},
         "0.3 pu power step": {"env.power_step": 0.3},
         "generator trip": {"env.generator_trip": True},
+        "0.3 pu power step, DAI base controller": {
+            "env.power_step": 0.3,
+            "env.base_integral_gain": 0.5,
+            "env.episode_length": 200,
+        },
+        "generator trip, DAI base controller": {
+            "env.generator_trip": True,
+            "env.base_integral_gain": 0.5,
+            "env.episode_length": 200,
+        },
     },
     "navigation": {
         "nominal": {"env.episode_length": 100},
