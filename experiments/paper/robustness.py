@@ -37,7 +37,8 @@ Each system declares its perturbations (``SETUPS``):
 * power grid (``PowerGridParams``): topology, ``link_drop_prob`` as navigation's, and
   ``comm_radius`` in {0.5, 1, 1.5, 2, 3} with ``comm_graph = "radius"`` against the nominal
   lines graph; weights as navigation's; the plant, ``num_line_trips`` 1 and 2 (lost in the plant,
-  not in the model: the residual stays nonzero, w is not in l_p), and the model's
+  not in the model: the residual stays nonzero, w is not in l_p), a ``power_step`` of 0.1 and
+  0.3 pu and a ``generator_trip`` (sustained, unknown to the model: w is not in l_p either), the model's
   ``nominal_inertia_scale``, ``nominal_damping_scale`` (alone and both) off by -90 % ... +200 %;
   the disturbance, ``disturbance_std`` x3, x10 and a persistent sequence.
 
@@ -92,6 +93,7 @@ STATED_MISMATCH = (0.1, 0.3, 0.5)  # the levels (both signs) the statements are 
 MODEL_PARAMS = ("mass", "damping", "sensitivity")  # navigation's model constants
 GRID_MODEL_PARAMS = ("inertia", "damping")
 LINE_TRIPS = (1, 2)
+POWER_STEPS = (0.1, 0.3)  # pu, at a random bus and time, unknown to the model
 W_SCALES = (1.0, 3.0, 10.0)
 POLY_POWER = 0.6  # sum_t (1 + t)^-1.2 < inf: l2, and not geometrically decaying
 WEIGHT_DIRECTION_SEED = 11  # the fixed random direction of every weight perturbation
@@ -210,6 +212,11 @@ def power_grid_table(env: pg.PowerGridParams, variant: str, directions: str = "d
                 static={"num_line_trips": k},
             )
         )
+    for size in POWER_STEPS:
+        rows.append(
+            _row("plant", "power_step", size, f"{size:g} pu power step (plant only)", static={"power_step": size})
+        )
+    rows.append(_row("plant", "generator_trip", 1, "generator trip (plant only)", static={"generator_trip": True}))
     for i, name in enumerate(GRID_MODEL_PARAMS + ("all",)):
         for d in MISMATCH:
             change = {f"nominal_{p}_scale": 1.0 + d for j, p in enumerate(GRID_MODEL_PARAMS) if name == "all" or j == i}
@@ -912,14 +919,18 @@ def statements(rows: list[dict], ns: Sequence[int], variants: Sequence[str]) -> 
             out["ours: episodes that converged only modulo 2 pi (pole slips)"] = {
                 f"N={r['N']} {r['label']}": r["converged_mod_2pi_frac"] - r["converged_frac"] for r in slips
             }
-        trips = [r for r in plant if r["param"] == "line_trips"]
-        if trips:
-            out["ours under line trips (w not in l_p)"] = {
-                "converged": {f"N={r['N']} {r['label']}": r["converged_frac"] for r in trips},
-                "finite": all(r["finite"] for r in trips),
-                "l2_gain_max": max(r["l2_gain_max"] for r in trips),
-                "final_ratio_max": max(r["final_ratio_max"] for r in trips),
-            }
+        for what, params in (
+            ("line trips", ("line_trips",)),
+            ("sustained power steps and generator trips", ("power_step", "generator_trip")),
+        ):
+            faults = [r for r in plant if r["param"] in params]
+            if faults:
+                out[f"ours under {what} (w not in l_p)"] = {
+                    "converged": {f"N={r['N']} {r['label']}": r["converged_frac"] for r in faults},
+                    "finite": all(r["finite"] for r in faults),
+                    "l2_gain_max": max(r["l2_gain_max"] for r in faults),
+                    "final_ratio_max": max(r["final_ratio_max"] for r in faults),
+                }
     if "no_stability" in variants:
         sel, ok = stable("no_stability", ("nominal", "topology"))
         out["no-stability does not stay stable"] = {
