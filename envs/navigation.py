@@ -65,6 +65,7 @@ the key ``reset``/``step`` receive (``link_key``, ``envs.links``), so the functi
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -73,8 +74,10 @@ from flax import struct
 
 # dropped_links and link_key: also this module's API (nav.dropped_links)
 from envs.links import drop_links, dropped_links, graph_key, link_key  # noqa: F401
+from envs.neighbours import from_adjacency, radius_neighbours
 from envs.system import (
     GraphObs,
+    Neighbours,
     NetworkSystem,
     SystemSpec,
     check_field,
@@ -159,9 +162,21 @@ class EnvParams:
     wind_fraction: float = 1.0  # the share of the active agents it pushes
     wind_start: int = 0  # the step from which it blows
     base_integral_gain: float = 0.0  # k_i of the base controller's integral action; 0: proportional only
+    # > 0: the observation also carries G_c as neighbour lists of this many entries per entity
+    # (GraphObs.neighbours, found by a cell list, envs.neighbours), on which the policy's graph
+    # networks do E K work instead of E^2; an entity with more neighbours keeps the nearest,
+    # and the rest is counted in the ``graph_overflow`` metric
+    neighbour_capacity: int = _static(0)
+    neighbour_cell_capacity: int = _static(32)  # entities read per cell of the cell list
 
     def __post_init__(self):
-        for name in ("max_agents", "num_obstacles", "episode_length", "placement_candidates"):
+        for name in (
+            "max_agents",
+            "num_obstacles",
+            "episode_length",
+            "placement_candidates",
+            "neighbour_cell_capacity",
+        ):
             need(
                 self,
                 isinstance(getattr(self, name), (int, np.integer)) and not isinstance(getattr(self, name), bool),
@@ -171,6 +186,13 @@ class EnvParams:
         need(self, self.max_agents >= 1, "max_agents", "must be >= 1")
         need(self, self.num_obstacles >= 0, "num_obstacles", "must be >= 0")
         need(self, self.episode_length >= 1, "episode_length", "must be >= 1")
+        need(
+            self,
+            isinstance(self.neighbour_capacity, (int, np.integer)) and self.neighbour_capacity >= 0,
+            "neighbour_capacity",
+            "must be an int >= 0 (0: no neighbour lists)",
+        )
+        need(self, self.neighbour_cell_capacity >= 1, "neighbour_cell_capacity", "must be >= 1")
         need(self, self.placement_candidates >= 1, "placement_candidates", "must be >= 1")
         need(self, isinstance(self.link_drop_symmetric, (bool, np.bool_)), "link_drop_symmetric", "must be a bool")
         # the leaves are checked where they are concrete (a vmapped sweep checks its values when made)
@@ -305,6 +327,8 @@ class StepInfo:
     agent_collisions: jax.Array  # (A,) int32, number of other agents in contact
     obstacle_collisions: jax.Array  # (A,) bool, touching any obstacle
     nonfinite_action: jax.Array  # (A,) bool, the action had a NaN/inf and was replaced by 0
+    # () neighbours the neighbour lists could not hold (None without neighbour lists)
+    graph_overflow: Any = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -603,9 +627,11 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams, 
     if params.has_integral:  # without it nothing is computed: z stays 0
         new_state = new_state.replace(integral=integrate(params, state))
     rewards, info = _rewards(params, new_state)
-    info = info.replace(nonfinite_action=nonfinite & mask)
+    obs = observe(new_state, params, graph_key(key, params.link_drop_prob))
+    overflow = None if obs.neighbours is None else jnp.sum(obs.neighbours.overflow)
+    info = info.replace(nonfinite_action=nonfinite & mask, graph_overflow=overflow)
     done = t >= params.episode_length
-    return observe(new_state, params, graph_key(key, params.link_drop_prob)), new_state, rewards, done, info
+    return obs, new_state, rewards, done, info
 
 
 def _rewards(params: EnvParams, state: EnvState) -> tuple[jax.Array, StepInfo]:
@@ -679,6 +705,7 @@ def observe(state: EnvState, params: EnvParams, key: jax.Array | None = None) ->
     agent_obs = jnp.concatenate([state.agent_vel, state.agent_pos, state.goal_pos - state.agent_pos], -1)
     agent_obs = jnp.where(mask[:, None], agent_obs, 0.0)
     return GraphObs(
+        neighbours=neighbour_lists(pos, emask, adj, edge_dist, params),
         agent_obs=agent_obs,
         nodes=feats,
         node_type=etype,
@@ -691,6 +718,36 @@ def observe(state: EnvState, params: EnvParams, key: jax.Array | None = None) ->
         disturbance=state.disturbance,
         u_base=base_controller(state, params),
         t=state.t,
+    )
+
+
+def neighbour_lists(pos, emask, adj, edge_dist, params: EnvParams):
+    """``GraphObs.neighbours`` with ``params.neighbour_capacity > 0`` (else None): the cell list's
+    nearest neighbours within ``comm_radius`` (``envs.neighbours.radius_neighbours``, cells of the
+    radius); with dropped links, or a radius that is not a number (a sweep), the dense graph's."""
+    k = params.neighbour_capacity
+    if not k:
+        return None
+    concrete = _is_concrete(params.comm_radius) and _is_concrete(params.link_drop_prob)
+    if not concrete or float(params.link_drop_prob) > 0:
+        return from_adjacency(adj, edge_dist[..., None], k)
+    radius = float(params.comm_radius)
+    found = radius_neighbours(
+        pos,
+        emask,
+        radius,
+        world_size=2.0 * params.world_size,
+        cell_size=radius,
+        capacity=k,
+        cell_capacity=params.neighbour_cell_capacity,
+    )
+    dist = _safe_norm(pos[:, None, :] - pos[jnp.maximum(found.index, 0)])
+    valid = found.valid & (dist > 0)  # the dense graph's 0 < d < radius (coincident entities excluded)
+    return Neighbours(
+        index=jnp.where(valid, found.index, -1),
+        valid=valid,
+        edges=jnp.where(valid, dist, 0.0)[..., None],
+        overflow=found.overflow + found.cell_overflow,
     )
 
 
@@ -805,7 +862,10 @@ class Navigation(NetworkSystem):
     def episode_metrics(self, info: StepInfo, num_agents) -> dict:
         n = jnp.asarray(num_agents, jnp.float32)
         collided = (info.agent_collisions > 0) | info.obstacle_collisions
-        return {"goal_reach_rate": info.goal_reached[-1].sum() / n, "collisions_per_agent": collided.sum() / n}
+        metrics = {"goal_reach_rate": info.goal_reached[-1].sum() / n, "collisions_per_agent": collided.sum() / n}
+        if info.graph_overflow is not None:
+            metrics["graph_overflow"] = info.graph_overflow.max().astype(jnp.float32)
+        return metrics
 
 
 def spec(params: EnvParams) -> SystemSpec:

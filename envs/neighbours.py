@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from envs.system import Neighbours
+
 NO_NEIGHBOUR = -1
 
 
@@ -46,7 +48,7 @@ def radius_neighbours(
     capacity: int,
     cell_capacity: int,
 ) -> NeighbourList:
-    """Up to ``capacity`` active points within ``radius`` of each point (itself excluded), nearest first.
+    """Up to ``capacity`` active points closer than ``radius`` to each point (itself excluded), nearest first.
 
     Args:
       pos: ``(N, 2)`` positions in ``[-world_size/2, world_size/2]^2``; points outside are clipped
@@ -84,7 +86,7 @@ def radius_neighbours(
     cand = cand.reshape(n, -1)
     read = read.reshape(n, -1) & (cand != jnp.arange(n)[:, None])
     d2 = jnp.sum((pos[cand] - pos[:, None, :]) ** 2, axis=-1)
-    near = read & (d2 <= jnp.asarray(radius, pos.dtype) ** 2) & mask[:, None]
+    near = read & (d2 < jnp.asarray(radius, pos.dtype) ** 2) & mask[:, None]
     found = jnp.sum(near, axis=-1)
     k = min(capacity, cand.shape[1])
     score, pick = jax.lax.top_k(jnp.where(near, -d2, -jnp.inf), k)
@@ -98,4 +100,28 @@ def radius_neighbours(
         valid=valid,
         overflow=jnp.where(mask, jnp.maximum(found - capacity, 0), 0).astype(jnp.int32),
         cell_overflow=jnp.where(mask, cell_overflow, 0).astype(jnp.int32),
+    )
+
+
+def from_adjacency(adj: jax.Array, edges: jax.Array, capacity: int) -> Neighbours:
+    """``GraphObs.neighbours`` of a dense graph ``adj (E, E)``, ``edges (E, E, F_e)``: each row's first
+    ``capacity`` senders in index order (``O(E^2)``: for systems whose graph is dense already, and for
+    tests), the rest counted in ``overflow``."""
+    e = adj.shape[-1]
+    k = min(capacity, e)
+    score = jnp.where(adj, -jnp.arange(e, dtype=jnp.float32), -jnp.inf)
+    top, index = jax.lax.top_k(score, k)
+    valid = jnp.isfinite(top)
+    nbr_edges = jnp.take_along_axis(edges, index[..., None], axis=-2)
+    if k < capacity:
+        pad = capacity - k
+        index = jnp.pad(index, ((0, 0), (0, pad)))
+        valid = jnp.pad(valid, ((0, 0), (0, pad)))
+        nbr_edges = jnp.pad(nbr_edges, ((0, 0), (0, pad), (0, 0)))
+    degree = jnp.sum(adj, axis=-1)
+    return Neighbours(
+        index=jnp.where(valid, index, NO_NEIGHBOUR).astype(jnp.int32),
+        valid=valid,
+        edges=jnp.where(valid[..., None], nbr_edges, 0.0),
+        overflow=jnp.maximum(degree - capacity, 0).astype(jnp.int32),
     )

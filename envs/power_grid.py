@@ -104,6 +104,7 @@ import numpy as np
 from flax import struct
 
 from envs import ieee39, links, monotone
+from envs.neighbours import from_adjacency
 from envs.system import (
     GraphObs,
     NetworkSystem,
@@ -228,6 +229,10 @@ class PowerGridParams:
     # its averaging with the neighbours' mean over the model's lines (stable for c dt < 1)
     base_integral_gain: float = 0.0
     base_consensus_gain: float = 8.0
+    # > 0: the observation also carries G_c as neighbour lists of this many entries per bus
+    # (GraphObs.neighbours), on which the policy's graph networks do E K work instead of E^2; a bus
+    # with more links than that loses its last ones, counted in the ``graph_overflow`` metric
+    neighbour_capacity: int = struct.field(pytree_node=False, default=0)
 
     def __post_init__(self):
         for f in ("inertia_range", "damping_range", "susceptance_range", "step_window"):  # JSON gives lists
@@ -240,9 +245,9 @@ class PowerGridParams:
 
         need(self, self.instance in INSTANCES, "instance", f"must be one of {INSTANCES}")
         need(self, self.comm_graph in COMM_GRAPHS, "comm_graph", f"must be one of {COMM_GRAPHS}")
-        for f in ("max_agents", "episode_length", "substeps", "num_line_trips"):
+        for f in ("max_agents", "episode_length", "substeps", "num_line_trips", "neighbour_capacity"):
             v = getattr(self, f)
-            least = 0 if f == "num_line_trips" else 1
+            least = 0 if f in ("num_line_trips", "neighbour_capacity") else 1
             need(
                 self,
                 isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= least,
@@ -463,6 +468,8 @@ class StepInfo:
     control: jax.Array  # (A,) |u_i| (pu)
     error_norm: jax.Array  # () ||e_t||_2 over the active buses
     nonfinite_action: jax.Array  # (A,) bool, a NaN/inf action replaced by 0
+    # () links of G_c the neighbour lists could not hold (None without neighbour lists)
+    graph_overflow: Any = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -830,7 +837,11 @@ def observe(state: GridState, params: PowerGridParams, key=None) -> GraphObs:
     stiffness = b_nom * jnp.cos(star[:, None] - star[None, :])
     edges = jnp.where(adj[..., None], jnp.stack([b_nom, stiffness], axis=-1), 0.0)
     a = params.max_agents
+    neighbours = None
+    if params.neighbour_capacity:
+        neighbours = from_adjacency(adj, edges, params.neighbour_capacity)
     return GraphObs(
+        neighbours=neighbours,
         agent_obs=own,
         nodes=nodes,
         node_type=jnp.zeros((a,), jnp.int32),
@@ -935,14 +946,16 @@ def step(key: jax.Array, state: GridState, action: jax.Array, params: PowerGridP
     if params.has_integral:  # the controller's state, known exactly: no residual
         new = new.replace(integral=integrate(state, params))
     r = reward(new, u, params)
+    obs = observe(new, params, links.graph_key(key, params.link_drop_prob))
     info = StepInfo(
         freq_dev=jnp.abs(om),
         control=jnp.abs(u),
         error_norm=jnp.linalg.norm(error_state(new)),
         nonfinite_action=nonfinite & m,
+        graph_overflow=None if obs.neighbours is None else jnp.sum(obs.neighbours.overflow),
     )
     done = t >= params.episode_length
-    return observe(new, params, links.graph_key(key, params.link_drop_prob)), new, r, done, info
+    return obs, new, r, done, info
 
 
 # --------------------------------------------------------------------------------------------
@@ -1074,11 +1087,14 @@ class PowerGrid(NetworkSystem):
     def episode_metrics(self, info: StepInfo, num_agents) -> dict:
         n = jnp.asarray(num_agents, jnp.float32)
         steps = info.control.shape[0]
-        return {
+        metrics = {
             "max_freq_dev_hz": info.freq_dev.max() / (2 * jnp.pi),
             "final_error_norm": info.error_norm[-1],
             "mean_abs_control": info.control.sum() / (n * steps),
         }
+        if info.graph_overflow is not None:
+            metrics["graph_overflow"] = info.graph_overflow.max().astype(jnp.float32)
+        return metrics
 
     def reference_controllers(self) -> dict[str, ReferenceController]:
         return {

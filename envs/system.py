@@ -91,6 +91,21 @@ class ReferenceController:
 
 
 @struct.dataclass
+class Neighbours:
+    """The communication graph as fixed-capacity neighbour lists: the sparse form of ``GraphObs.adj``
+    and ``GraphObs.edges``, for graphs whose nodes have few neighbours (``envs.neighbours`` builds it).
+
+    ``index[i, k]``: the k-th node that node i receives from (``-1`` where ``valid`` is false);
+    ``edges[i, k]``: that edge's features; ``overflow[i]``: the senders of i that the K entries could
+    not hold (dropped; a system reports it as a metric, ``envs.neighbours``)."""
+
+    index: jax.Array  # (E, K) int32
+    valid: jax.Array  # (E, K) bool
+    edges: jax.Array  # (E, K, edge_dim)
+    overflow: jax.Array  # (E,) int32
+
+
+@struct.dataclass
 class GraphObs:
     """What the policy sees of one environment (A agent slots, E graph nodes).
 
@@ -113,6 +128,9 @@ class GraphObs:
     disturbance: jax.Array  # (A, disturbance_dim) w_t = x_t - f_nom(x_{t-1}, u_{t-1}); w_0 = x_0
     u_base: jax.Array  # (A, action_dim) the base controller's action at this state
     t: jax.Array  # () int32, steps taken in this episode
+    # the same graph as neighbour lists; where given, the scene-mode graph networks run on them
+    # (E K messages instead of E^2, mad_gnn.gnn) and read no adj or edges
+    neighbours: Optional[Neighbours] = None
 
     @property
     def ego_nodes(self) -> jax.Array:

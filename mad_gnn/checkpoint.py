@@ -92,6 +92,8 @@ LEGACY_VALUES = {
     "env.wind_start": 0,
     "env.base_integral_gain": 0.0,
     "env.base_consensus_gain": 8.0,
+    "env.neighbour_capacity": 0,
+    "env.neighbour_cell_capacity": 32,
 }
 # fields renamed since, old name -> new name (same group, same meaning)
 RENAMED_FIELDS = {"env.edge_radius": "env.comm_radius"}

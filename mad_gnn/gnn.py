@@ -80,6 +80,25 @@ def masked_mean(h: jax.Array, node_mask: jax.Array) -> jax.Array:
     return jnp.sum(h * m, axis=-2) / jnp.maximum(count, 1.0)
 
 
+def gather_neighbours(h: jax.Array, index: jax.Array, axis: int = -2) -> jax.Array:
+    """``h`` with its node axis ``axis`` (``(..., E, F)`` by default) at the neighbour lists ``index
+    (E, K)`` -> ``(..., E, K, F)``; a padded entry (any index, masked by the caller) reads node 0."""
+    return jnp.take(h, jnp.maximum(index, 0), axis=axis)
+
+
+def neighbour_receive_mask(valid: jax.Array, index: jax.Array, node_mask: jax.Array) -> jax.Array:
+    """``(E, K)``: list entry (i, k) carries a message, its receiver i and sender ``index[i, k]`` both
+    active (the neighbour-list form of ``edge_mask``)."""
+    return valid & node_mask[..., :, None] & jnp.take(node_mask, jnp.maximum(index, 0), axis=-1)
+
+
+def with_self_loops(index: jax.Array, valid: jax.Array, node_mask: jax.Array):
+    """The lists with every active node's own index appended: ``(E, K + 1)``."""
+    e = index.shape[-2]
+    own = jnp.broadcast_to(jnp.arange(e, dtype=index.dtype)[:, None], index.shape[:-1] + (1,))
+    return jnp.concatenate([index, own], axis=-1), jnp.concatenate([valid, node_mask[..., :, None]], axis=-1)
+
+
 class LayerNorm(nn.Module):
     """Layer normalisation over the last axis with learned ``scale`` and ``bias`` (as ``flax.linen.LayerNorm``).
 
@@ -162,6 +181,17 @@ class EmbedMessageLayer(nn.Module):
         pre = self.node_in(jnp.concatenate([xj, emb], axis=-1)) + edge_feats @ self.edge_kernel
         return jraph.segment_sum(self._mlp_tail(pre), receivers, num_segments=x.shape[0])
 
+    def neighbours(self, x, entity_type, nbr_edges, index, recv, offset=None):
+        """Neighbour-list path: receiver i's K senders ``index (E, K)``, their edge features
+        ``nbr_edges (E, K, F_e)`` and the mask ``recv (E, K)`` (``neighbour_receive_mask``); the
+        dense path's maths on ``E K`` messages instead of ``E^2``."""
+        node = gather_neighbours(self._node_part(x, entity_type), index)  # (..., E, K, H)
+        pre = node + nbr_edges @ self.edge_kernel
+        if offset is not None:
+            w_x = self.node_in.variables["params"]["kernel"][: offset.shape[-1]]
+            pre = pre - (offset @ w_x)[..., :, None, :]
+        return jnp.sum(jnp.where(recv[..., None], self._mlp_tail(pre), 0.0), axis=-2)
+
 
 # --------------------------------------------------------------------------------------------
 # UniMP / TransformerConv attention layer
@@ -241,6 +271,18 @@ class GraphTransformerLayer(nn.Module):
         agg = jraph.segment_sum(alpha[..., None] * vj, receivers, num_segments=n)
         return self._finish(x, agg)
 
+    def neighbours(self, x, nbr_edges, index, recv):
+        """Neighbour-list path (see ``EmbedMessageLayer.neighbours``): the softmax over each
+        receiver's K list entries."""
+        q, k, v = self._qkv(x)  # (..., E, H, C)
+        kj, vj = gather_neighbours(k, index, -3), gather_neighbours(v, index, -3)  # (..., E, K, H, C)
+        if self.use_edge:
+            e = jnp.einsum("ikf,fhc->ikhc", nbr_edges, self._edge_kernel())
+            kj, vj = kj + e, vj + e
+        logits = jnp.einsum("...ihc,...ikhc->...ikh", q, kj) / math.sqrt(self.features)
+        alpha = masked_softmax(logits, recv[..., None], axis=-2)  # over k
+        return self._finish(x, jnp.einsum("...ikh,...ikhc->...ihc", alpha, vj))
+
 
 # --------------------------------------------------------------------------------------------
 # direction / critic GNN
@@ -294,6 +336,19 @@ class DirectionGNN(nn.Module):
             if i > 0:
                 h = nn.relu(h)
             h = layer.segment(h, edge_feats, senders, receivers)
+        return h
+
+    def neighbours(self, x, entity_type, nbr_edges, index, valid, node_mask, offset=None):
+        """Neighbour-list path: ``index``/``valid (E, K)`` receiver i's senders, ``nbr_edges (E, K, F_e)``."""
+        if nbr_edges.ndim == index.ndim:
+            nbr_edges = nbr_edges[..., None]
+        recv = neighbour_receive_mask(valid, index, node_mask)
+        alive = node_mask[..., None].astype(x.dtype)
+        h = self.message.neighbours(x, entity_type, nbr_edges, index, recv, offset) * alive
+        for i, layer in enumerate(self.attention):
+            if i > 0:
+                h = nn.relu(h)
+            h = layer.neighbours(h, nbr_edges, index, recv) * alive
         return h
 
 
@@ -360,6 +415,18 @@ class ZeroPreservingAttention(nn.Module):
         alpha = jraph.segment_softmax(logits, receivers, num_segments=n)
         return self._finish(x, jraph.segment_sum(alpha[..., None] * v[senders], receivers, num_segments=n))
 
+    def neighbours(self, x, index, recv):
+        """Neighbour-list path: receiver i attends over its list ``index (E, K)`` where ``recv``."""
+        q, k, v = self._qkv(x)
+        if self.degree_normalized:
+            e = x.shape[-2]
+            receivers = jax.ops.segment_sum(recv.reshape(-1).astype(x.dtype), jnp.maximum(index, 0).reshape(-1), e)
+            v = v * jax.lax.rsqrt(jnp.maximum(receivers, 1.0))[..., :, None, None]
+        kj, vj = gather_neighbours(k, index, -3), gather_neighbours(v, index, -3)
+        logits = jnp.einsum("...ihc,...ikhc->...ikh", q, kj) / math.sqrt(self.features)
+        alpha = masked_softmax(logits, recv[..., None], axis=-2)
+        return self._finish(x, jnp.einsum("...ikh,...ikhc->...ihc", alpha, vj))
+
 
 class MagnitudeGNN(nn.Module):
     """Zero-preserving, finite-gain GNN ``z_t = Phi(W_t; S_c, theta_1)`` on the disturbance graph.
@@ -399,6 +466,19 @@ class MagnitudeGNN(nn.Module):
             if i > 0:
                 h = nn.relu(h)
             h = layer.segment(h, senders, receivers)
+        return h
+
+    def neighbours(self, w, index, valid, node_mask):
+        """Neighbour-list path: ``index``/``valid (E, K)`` receiver i's senders (self loops added here)."""
+        if self.self_loops:
+            index, valid = with_self_loops(index, valid, node_mask)
+        recv = neighbour_receive_mask(valid, index, node_mask)
+        alive = node_mask[..., None].astype(w.dtype)
+        h = w * alive
+        for i, layer in enumerate(self.layers):
+            if i > 0:
+                h = nn.relu(h)
+            h = layer.neighbours(h, index, recv) * alive
         return h
 
 

@@ -150,9 +150,15 @@ def stable_ssm(cfg, out_dim: int, name=None) -> StableSSM:
 
 
 def graph_embeddings(gnn: DirectionGNN, graph: str, obs) -> jax.Array:
-    """Node embeddings of the direction/critic GNN: ``(E, H)`` for ``"scene"``, ``(A, E, H)`` for
-    ``"ego"`` (one ego graph per agent, ``obs.ego_nodes``)."""
+    """Node embeddings of the direction/critic GNN: ``(E, H)`` for ``"scene"`` (on ``obs.neighbours``
+    where the system gives them, else on the dense ``adj``), ``(A, E, H)`` for ``"ego"`` (one ego
+    graph per agent, ``obs.ego_nodes``, dense)."""
     if graph == "scene":
+        nb = obs.neighbours
+        if nb is not None:  # the neighbour-list path: E K messages (mad_gnn.gnn)
+            return gnn.neighbours(
+                obs.nodes, obs.node_type, nb.edges, nb.index, nb.valid, obs.node_mask, offset=obs.frame
+            )
         return gnn(obs.nodes, obs.node_type, obs.edges, obs.adj, obs.node_mask, offset=obs.frame)
     return gnn(obs.ego_nodes, obs.node_type, obs.edges, obs.adj, obs.node_mask)
 
@@ -277,7 +283,11 @@ class GNNMagnitude(nn.Module):
         self.ssm = stable_ssm(cfg, cfg.mag_out_dim)
 
     def encode(self, obs):
-        return agent_nodes(self.gnn(obs.agent_disturbance_nodes(), obs.adj, obs.node_mask), obs)  # (A, z)
+        w = obs.agent_disturbance_nodes()
+        nb = obs.neighbours
+        if nb is not None:  # the neighbour-list path
+            return agent_nodes(self.gnn.neighbours(w, nb.index, nb.valid, obs.node_mask), obs)
+        return agent_nodes(self.gnn(w, obs.adj, obs.node_mask), obs)  # (A, z)
 
     def recur(self, xi, z):
         return self.ssm.state_update(xi, z)

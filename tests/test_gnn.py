@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from envs.neighbours import from_adjacency
 from mad_gnn.gnn import (
     DirectionGNN,
     MagnitudeGNN,
@@ -311,3 +312,56 @@ def test_magnitude_gnn_has_no_biases_or_norms(magnitude_gnn):
     _, params, _, _ = magnitude_gnn[True]
     names = {"/".join(str(k.key) for k in path) for path, _ in jax.tree_util.tree_leaves_with_path(params)}
     assert all(n.endswith("kernel") for n in names), names
+
+
+# --------------------------------------------------------------------------------------------
+# the neighbour-list path
+
+
+def neighbour_lists(g, capacity):
+    return from_adjacency(g["adj"], g["dist"][..., None], capacity)
+
+
+@settings(**HYP)
+@given(n_active=st.integers(1, E_MAX), seed=st.integers(0, 2**31 - 1), radius=st.sampled_from([0.5, 1.5]))
+def test_direction_gnn_neighbour_lists_match_dense(direction_gnn, n_active, seed, radius):
+    """Scene mode on K = E - 1 neighbour lists (every graph fits) equals the dense path; a node's list
+    in another order, or with padding entries pointing anywhere, changes nothing."""
+    model, params, dense, _ = direction_gnn
+    g = random_graph(seed, n_active, radius=radius)
+    x, offset = g["x"][0], g["x"][1]
+    out = np.asarray(dense.scene(params, g, offset))
+    nb = neighbour_lists(g, E_MAX - 1)
+    perm = np.random.default_rng(seed).permutation(E_MAX - 1)
+    index = jnp.where(nb.valid[:, perm], nb.index[:, perm], (seed % E_MAX))  # padding points at some node
+
+    def sparse(p, index, valid, edges):
+        return model.apply(p, x, g["types"], edges, index, valid, g["mask"], offset, method=DirectionGNN.neighbours)
+
+    got = np.asarray(fast_jit(sparse)(params, index, nb.valid[:, perm], nb.edges[:, perm]))
+    np.testing.assert_allclose(got, out, atol=2e-5, rtol=2e-5)
+
+
+@settings(**HYP)
+@given(
+    n_active=st.integers(1, E_MAX), seed=st.integers(0, 2**31 - 1), loops=st.sampled_from([True, False, "normalized"])
+)
+def test_magnitude_gnn_neighbour_lists_match_dense(magnitude_gnn, n_active, seed, loops):
+    model, params, dense, _ = magnitude_gnn[loops]
+    g = random_graph(seed, n_active, radius=1.5)
+    w = g["x"][0, :, :4]
+    out = np.asarray(dense(params, w, g["adj"], g["mask"]))
+    nb = neighbour_lists(g, E_MAX - 1)
+    got = fast_jit(lambda p, i, v: model.apply(p, w, i, v, g["mask"], method=MagnitudeGNN.neighbours))(
+        params, nb.index, nb.valid
+    )
+    np.testing.assert_allclose(np.asarray(got), out, atol=2e-5, rtol=2e-5)
+
+
+def test_neighbour_lists_report_what_they_cannot_hold():
+    g = random_graph(3, E_MAX, radius=3.0, garbage=False)  # every active pair linked
+    degree = np.asarray(g["adj"]).sum(1)
+    nb = neighbour_lists(g, 4)
+    np.testing.assert_array_equal(np.asarray(nb.overflow), np.maximum(degree - 4, 0))
+    np.testing.assert_array_equal(np.asarray(nb.valid).sum(1), np.minimum(degree, 4))
+    assert (np.asarray(nb.index)[~np.asarray(nb.valid)] == -1).all()

@@ -17,7 +17,7 @@ WORLD = 8.0
 
 def brute_force(pos, mask, radius):
     d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
-    near = (d <= radius) & mask[:, None] & mask[None, :] & ~np.eye(len(pos), dtype=bool)
+    near = (d < radius) & mask[:, None] & mask[None, :] & ~np.eye(len(pos), dtype=bool)
     return near, d
 
 

@@ -219,3 +219,46 @@ def test_critic_layer_norm_normalises_the_mlp_input_and_leaves_the_actor_alone()
     mlp = MLP((64, 64), layer_norm=True)
     p = mlp.init(jax.random.PRNGKey(2), x)
     np.testing.assert_allclose(mlp.apply(p, 7.0 * x), mlp.apply(p, x), rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("variant", ["mad_gnn", "no_stability"])
+def test_neighbour_lists_give_the_dense_policy(variant):
+    """A scene given as neighbour lists (``GraphObs.neighbours``, K = E - 1: every graph fits) gives
+    the actor's mean and magnitude and the critic's values of the dense graph, to float32 rounding."""
+    from envs.neighbours import from_adjacency
+
+    policy = make_policy(PolicyConfig(variant=variant), nav.spec(ENV))
+    params = fresh_params(policy.config, 1)
+
+    @jax.jit
+    def both(params, state):
+        obs = observe(state, ENV)
+        e = obs.node_mask.shape[0]
+        lists = obs.replace(neighbours=from_adjacency(obs.adj, obs.edges, e - 1))
+        run = lambda o: (policy.step(params, policy.initial_carry(), o)[1], policy.value(params, o))
+        return run(obs), run(lists)
+
+    for seed in range(3):
+        (dense, v_dense), (sparse, v_sparse) = both(params, scene(seed))
+        for a, b in ((dense.mean, sparse.mean), (dense.magnitude, sparse.magnitude), (v_dense, v_sparse)):
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=2e-5, rtol=2e-5)
+
+
+def test_navigation_neighbour_lists_from_the_cell_list_give_the_dense_policy():
+    """Navigation's own neighbour lists (``neighbour_capacity``: a cell list, nearest first) hold the
+    whole graph at K = E - 1, and the policy on them equals the dense one."""
+    lists_env = ENV.replace(neighbour_capacity=2 * ENV.max_agents + ENV.num_obstacles - 1)
+    policy = make_policy(PolicyConfig(), nav.spec(ENV))
+    params = fresh_params(policy.config, 2)
+
+    @jax.jit
+    def both(params, state):
+        run = lambda o: (policy.step(params, policy.initial_carry(), o)[1], policy.value(params, o))
+        lists = observe(state, lists_env)
+        return run(observe(state, ENV)), run(lists), lists.neighbours
+
+    for seed in range(3):
+        (dense, v_dense), (sparse, v_sparse), nb = both(params, scene(seed))
+        assert int(nb.overflow.sum()) == 0
+        for a, b in ((dense.mean, sparse.mean), (dense.magnitude, sparse.magnitude), (v_dense, v_sparse)):
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=2e-5, rtol=2e-5)

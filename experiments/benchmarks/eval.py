@@ -29,8 +29,9 @@ _CHUNK_BYTES = 3e8
 
 
 def chunk_size(n: int, graph: str, config: TrainConfig, episodes: int) -> int:
-    e = 2 * n + config.env.num_obstacles
-    per_env = e * e * config.policy.msg_hidden * 4 * (n if graph == "ego" else 1)
+    e = config.network_system.spec(config.env.replace(max_agents=n)).num_nodes
+    capacity = getattr(config.env, "neighbour_capacity", 0)
+    per_env = e * (capacity or e) * config.policy.msg_hidden * 4 * (n if graph == "ego" else 1)
     return int(max(1, min(episodes, _CHUNK_BYTES // per_env)))
 
 
@@ -53,7 +54,11 @@ def bench(config: TrainConfig, n: int, episodes: int, repeats: int):
     _, med, runs = time_median(compiled, params, keys, repeats=repeats)
     returns = jax.device_get(compiled(params, keys))
     return {
+        "system": config.network_system.name,
         "graph": config.policy.graph,
+        "path": f"lists, K = {config.env.neighbour_capacity}"
+        if getattr(config.env, "neighbour_capacity", 0)
+        else "dense",
         "N": n,
         "episodes": episodes,
         "chunk": chunk,
@@ -78,29 +83,44 @@ def main(argv=None):
         default=20,
         help="largest N run in the ego mode (at N=50 one call takes about 7 minutes here)",
     )
+    ap.add_argument("--system", default="navigation", help="the system (a name, module:CLASS or file.py:CLASS)")
+    ap.add_argument(
+        "--capacity",
+        type=int,
+        nargs="+",
+        default=[0],
+        help="graph paths: 0 the dense one, K > 0 neighbour lists of K entries (the system's "
+        "env.neighbour_capacity); each N runs every path",
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
+    stem = "bench_eval" if args.system == "navigation" else f"bench_eval_{args.system}"
     rows = []
     for graph in args.graph:
         for n in args.n:
             if graph == "ego" and n > args.ego_max_n:
                 print(f"graph=ego N={n}: skipped (> --ego-max-n {args.ego_max_n})", flush=True)
                 continue
-            config = TrainConfig().replace(**{"policy.graph": graph, "num_agents": n, "env.max_agents": n})
-            rows.append(bench(config, n, args.episodes, args.repeats))
-            r = rows[-1]
-            print(
-                f"graph={graph} N={n}: {r['run_s']:.2f} s for {args.episodes} episodes "
-                f"(compile {r['compile_s']:.1f} s)",
-                flush=True,
-            )
-            write_json("bench_eval", {"machine": machine(), "rows": rows, "complete": False}, args.out)
+            for capacity in args.capacity:
+                over = {"system": args.system, "policy.graph": graph, "num_agents": n, "env.max_agents": n}
+                if capacity:
+                    over["env.neighbour_capacity"] = capacity
+                config = TrainConfig().replace(**over)
+                rows.append(bench(config, n, args.episodes, args.repeats))
+                r = rows[-1]
+                print(
+                    f"graph={graph} {r['path']} N={n}: {r['run_s']:.2f} s for {args.episodes} episodes "
+                    f"(compile {r['compile_s']:.1f} s)",
+                    flush=True,
+                )
+                write_json(stem, {"machine": machine(), "rows": rows, "complete": False}, args.out)
     info = machine()
     print(f"\nmachine: {info}")
     print_table(
         rows,
         [
             ("graph", "graph"),
+            ("path", "path"),
             ("N", "N"),
             ("episodes", "episodes"),
             ("run_s", "s (median)"),
@@ -108,7 +128,7 @@ def main(argv=None):
             ("compile_s", "compile s"),
         ],
     )
-    print(f"wrote {write_json('bench_eval', {'machine': info, 'rows': rows, 'complete': True}, args.out)}")
+    print(f"wrote {write_json(stem, {'machine': info, 'rows': rows, 'complete': True}, args.out)}")
 
 
 if __name__ == "__main__":
