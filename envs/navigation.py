@@ -168,6 +168,9 @@ class EnvParams:
     # and the rest is counted in the ``graph_overflow`` metric
     neighbour_capacity: int = _static(0)
     neighbour_cell_capacity: int = _static(32)  # entities read per cell of the cell list
+    # > 0: each goal is drawn within this box half-width of its agent's start (clipped into the
+    # world), so that the task stays the same trip in a larger world; 0: anywhere (the paper's)
+    goal_spread: float = 0.0
 
     def __post_init__(self):
         for name in (
@@ -219,6 +222,7 @@ class EnvParams:
             "goal_reward",
             "collision_penalty",
             "base_integral_gain",
+            "goal_spread",
         )
         for name in nonneg:
             check_field(self, name, lambda v: _numbers(v) and np.all(v >= 0), "must be a finite number >= 0")
@@ -357,15 +361,21 @@ def _pairwise(a: jax.Array, b: jax.Array) -> tuple[jax.Array, jax.Array, jax.Arr
 # reset
 
 
-def _place(key, count, half_width, radius, fixed_pos, fixed_radius, fixed_mask, active, num_candidates):
+def _place(key, count, half_width, radius, fixed_pos, fixed_radius, fixed_mask, active, num_candidates, around=None):
     """Place ``count`` disks sequentially, each clear of ``fixed`` disks and of earlier ones.
 
     Bounded rejection sampling: each disk draws ``num_candidates`` uniform candidates and keeps
     the first one that overlaps nothing; if none does (vanishingly rare at the densities used
     here), the candidate with the largest clearance. Inactive slots are parked at 0 and ignored.
+    ``around = (centers (count, 2), spread, bound)``: disk i's candidates are uniform within
+    ``spread`` of ``centers[i]``, clipped into ``[-bound, bound]^2``.
     """
     dtype = fixed_pos.dtype
     cands = jax.random.uniform(key, (count, num_candidates, 2), dtype, -half_width, half_width)
+    if around is not None:  # a spread of 0 (a sweep's traced value) keeps the uniform candidates
+        centers, spread, bound = around
+        box = jax.random.uniform(key, (count, num_candidates, 2), dtype, -1.0, 1.0) * spread
+        cands = jnp.where(spread > 0, jnp.clip(centers[:, None, :] + box, -bound, bound), cands)
 
     def body(placed, i):
         pos, mask = placed
@@ -389,7 +399,9 @@ def reset(key: jax.Array, params: EnvParams, num_agents) -> tuple[GraphObs, EnvS
 
     1. obstacles uniform in ``spawn_fraction`` of the world;
     2. agents uniform in the world, not overlapping obstacles or each other;
-    3. goals uniform in ``spawn_fraction`` of the world, not overlapping obstacles or each other.
+    3. goals uniform in ``spawn_fraction`` of the world, not overlapping obstacles or each other
+       (with ``goal_spread > 0``: within ``goal_spread`` of their agent's start, see
+       ``constant_density``).
     """
     n = check_num_agents(num_agents, params.max_agents)
     A, M, dtype = params.max_agents, params.num_obstacles, _float_dtype()
@@ -410,8 +422,10 @@ def reset(key: jax.Array, params: EnvParams, num_agents) -> tuple[GraphObs, EnvS
         active,
         params.placement_candidates,
     )
+    spread = params.goal_spread
+    around = None if _is_concrete(spread) and float(spread) == 0 else (agent_pos, spread, inner)
     goal_pos = _place(
-        k_goal, A, inner, params.goal_radius, obstacle_pos, obs_r, obs_m, active, params.placement_candidates
+        k_goal, A, inner, params.goal_radius, obstacle_pos, obs_r, obs_m, active, params.placement_candidates, around
     )
     return _initial_state(params, agent_pos, goal_pos, obstacle_pos, n, key)
 
@@ -866,6 +880,34 @@ class Navigation(NetworkSystem):
         if info.graph_overflow is not None:
             metrics["graph_overflow"] = info.graph_overflow.max().astype(jnp.float32)
         return metrics
+
+
+def constant_density(params: EnvParams, num_agents: int, base_agents: int = 5) -> EnvParams:
+    """The scenario at ``num_agents`` with ``params``' density and task, as a swarm grows.
+
+    ``params`` (sized for ``base_agents``) sets the density: the world's side grows with
+    ``sqrt(num_agents / base_agents)`` and the obstacles with ``num_agents / base_agents``; each goal
+    is drawn in a box around its agent's start (``goal_spread``) whose mean offset, ``0.765
+    goal_spread``, is the base task's mean start-to-goal distance (0.947 ``world_size`` for the
+    paper's ``spawn_fraction`` 0.8: a start uniform in the world, a goal in its inner part), so every
+    agent keeps the trip of the ``base_agents`` task; the communication radius and every physical
+    constant stay. ``max_agents`` becomes ``num_agents``.
+    """
+    if not isinstance(num_agents, int) or num_agents < 1:
+        raise ValueError(f"num_agents must be a positive int, got {num_agents!r}")
+    grow = num_agents / base_agents
+    return params.replace(
+        max_agents=num_agents,
+        world_size=params.world_size * grow**0.5,
+        num_obstacles=int(round(params.num_obstacles * grow)),
+        goal_spread=params.world_size * BASE_TRIP / BOX_MEAN_OFFSET,
+    )
+
+
+# the mean distance between a point uniform in [-1, 1]^2 and one uniform in [-0.8, 0.8]^2 (the paper's
+# start and goal), and the mean norm of a point uniform in [-1, 1]^2 (both by 10^6 samples)
+BASE_TRIP = 0.947
+BOX_MEAN_OFFSET = 0.765
 
 
 def spec(params: EnvParams) -> SystemSpec:

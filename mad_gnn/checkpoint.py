@@ -94,6 +94,7 @@ LEGACY_VALUES = {
     "env.base_consensus_gain": 8.0,
     "env.neighbour_capacity": 0,
     "env.neighbour_cell_capacity": 32,
+    "env.goal_spread": 0.0,
 }
 # fields renamed since, old name -> new name (same group, same meaning)
 RENAMED_FIELDS = {"env.edge_radius": "env.comm_radius"}

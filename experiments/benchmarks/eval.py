@@ -92,9 +92,16 @@ def main(argv=None):
         help="graph paths: 0 the dense one, K > 0 neighbour lists of K entries (the system's "
         "env.neighbour_capacity); each N runs every path",
     )
+    ap.add_argument(
+        "--constant-density",
+        action="store_true",
+        help="navigation's world grown with sqrt(N) and its obstacles with N (envs.navigation.constant_density)",
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     stem = "bench_eval" if args.system == "navigation" else f"bench_eval_{args.system}"
+    if args.constant_density:
+        stem += "_constant_density"
     rows = []
     for graph in args.graph:
         for n in args.n:
@@ -105,6 +112,11 @@ def main(argv=None):
                 over = {"system": args.system, "policy.graph": graph, "num_agents": n, "env.max_agents": n}
                 if capacity:
                     over["env.neighbour_capacity"] = capacity
+                if args.constant_density:
+                    from envs.navigation import EnvParams, constant_density
+
+                    dense = constant_density(EnvParams(), n)
+                    over.update({f"env.{f}": getattr(dense, f) for f in ("world_size", "num_obstacles", "goal_spread")})
                 config = TrainConfig().replace(**over)
                 rows.append(bench(config, n, args.episodes, args.repeats))
                 r = rows[-1]
