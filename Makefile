@@ -39,6 +39,7 @@ help:
 	@echo "make fig-stability [RUN_OURS=runs/<mad_gnn run>] [RUN_NOSTAB=runs/<no_stability run>]   paper Fig. 1"
 	@echo "make gifs RUN_DIR=runs/<name>   one deterministic episode per N as GIFs (ARGS='--n 5 20 --seed 0')"
 	@echo "make sustained [SYSTEM=power_grid] [ARGS='--instance ieee39']   faults and model change, every controller on the same episodes"
+	@echo "make transfer-density  the navigation policies at N = 5..1000 at constant density (neighbour lists)"
 	@echo "make small-gain     how loose the magnitude's gain bound is; the model errors the small-gain condition certifies"
 	@echo "make robustness [SYSTEM=power_grid] [ROBUST_RUNS='runs/<mad_gnn run> runs/<no_stability run>']   Theorem 2 measured"
 
@@ -186,6 +187,10 @@ robustness: $(STAMP)
 .PHONY: sustained
 sustained: $(STAMP)
 	$(RUN) -m experiments.paper.sustained --system $(SYSTEM) $(ARGS)
+
+.PHONY: transfer-density
+transfer-density: $(STAMP)
+	$(RUN) -m experiments.paper.transfer_density $(ARGS)
 
 .PHONY: small-gain
 small-gain: $(STAMP)
