@@ -480,36 +480,10 @@ def _float():
     return jnp.zeros(()).dtype  # float32, or float64 under jax_enable_x64
 
 
-def line_flows(delta: jax.Array, b) -> jax.Array:
-    """``sum_j b_ij sin(delta_i - delta_j)``: for a dense ``b (A, A)`` as two mat-vecs (sin(a - b) =
-    sin a cos b - cos a sin b); for line lists ``(index (A, K), b_k (A, K))`` (``line_lists``) over
-    each bus's K lines, ``A K`` work."""
-    if isinstance(b, tuple):
-        index, b_k = b
-        return jnp.sum(b_k * jnp.sin(delta[:, None] - delta[index]), axis=-1)
+def line_flows(delta: jax.Array, b: jax.Array) -> jax.Array:
+    """``sum_j b_ij sin(delta_i - delta_j)`` as two mat-vecs: sin(a - b) = sin a cos b - cos a sin b."""
     s, c = jnp.sin(delta), jnp.cos(delta)
     return s * (b @ c) - c * (b @ s)
-
-
-def line_lists(b: jax.Array, capacity: int):
-    """``((index (A, K), b_k (A, K)), dropped ())``: each bus's first ``capacity`` lines of ``b`` in index
-    order (unused entries have ``b_k = 0``), and the lines they could not hold."""
-    a = b.shape[-1]
-    k = min(capacity, a)
-    score = jnp.where(b > 0, -jnp.arange(a, dtype=jnp.float32), -jnp.inf)
-    top, index = jax.lax.top_k(score, k)
-    b_k = jnp.where(jnp.isfinite(top), jnp.take_along_axis(b, index, axis=-1), 0.0)
-    return (index, b_k), jnp.sum(jnp.maximum(jnp.sum(b > 0, axis=-1) - k, 0))
-
-
-def physics_lines(b, params: "PowerGridParams"):
-    """The couplings the physics integrates with: ``b`` itself, or, with ``neighbour_capacity > 0``, its
-    line lists when every bus's lines fit them (``lax.cond`` keeps the dense matrix otherwise, so the
-    physics never drops a line)."""
-    if not params.neighbour_capacity:
-        return b, None
-    lists, dropped = line_lists(b, params.neighbour_capacity)
-    return lists, dropped
 
 
 def swing(delta, omega, u, b, inertia, damping, power):
@@ -563,20 +537,10 @@ def plant_power(grid: Grid, t) -> jax.Array:
     return grid.power + jnp.where(t >= grid.step_time, grid.power_step, 0.0)
 
 
-def integrate_lines(delta, omega, u, b, inertia, damping, power, params: PowerGridParams):
-    """``physics`` with the couplings ``b`` as line lists where they fit (``physics_lines``): ``A K``
-    work per substep instead of ``A^2``, the dense matrix otherwise."""
-    lists, dropped = physics_lines(b, params)
-    run = lambda c: physics(delta, omega, u, c, inertia, damping, power, params.dt, params.substeps)
-    if dropped is None:
-        return run(b)
-    return jax.lax.cond(dropped == 0, lambda: run(lists), lambda: run(b))
-
-
 def plant_step(state: GridState, u, params: PowerGridParams):
     g = state.grid
     power = plant_power(g, state.t)
-    d, w = integrate_lines(state.delta, state.omega, u, g.b, g.inertia, g.damping, power, params)
+    d, w = physics(state.delta, state.omega, u, g.b, g.inertia, g.damping, power, params.dt, params.substeps)
     m = state.agent_mask
     return jnp.where(m, d, 0.0), jnp.where(m, w, 0.0)
 
@@ -584,7 +548,7 @@ def plant_step(state: GridState, u, params: PowerGridParams):
 def nominal_step(state: GridState, u, params: PowerGridParams):
     m = state.agent_mask
     b, inertia, damping = nominal_constants(state.grid, params, m)
-    d, w = integrate_lines(state.delta, state.omega, u, b, inertia, damping, state.grid.power, params)
+    d, w = physics(state.delta, state.omega, u, b, inertia, damping, state.grid.power, params.dt, params.substeps)
     return jnp.where(m, d, 0.0), jnp.where(m, w, 0.0)
 
 

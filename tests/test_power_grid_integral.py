@@ -120,29 +120,3 @@ def test_bad_gains_name_their_field():
         PowerGridParams(base_integral_gain=-1.0)
     with pytest.raises(ValueError, match="base_consensus_gain"):
         PowerGridParams(base_consensus_gain=float("nan"))
-
-
-def test_the_physics_on_line_lists_is_the_dense_physics():
-    """With ``neighbour_capacity`` the swing equations run on each bus's line list: the same episode as
-    the dense couplings to float32 rounding, and a capacity below a bus's lines falls back to the dense
-    matrix rather than drop a line."""
-
-    def episode(params):
-        _, s = pg.reset(jax.random.PRNGKey(6), params, 10)
-
-        def body(s, k):
-            _, s, *_ = pg.step(k, s, pg.base_controller(s, params) + 0.05, params)
-            return s, (s.delta, s.omega, s.disturbance)
-
-        return jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(7), 20))[1]
-
-    base = PowerGridParams(nominal_inertia_scale=0.8)  # the model's physics runs too
-    dense = jax.device_get(jax.jit(lambda: episode(base))())
-    for capacity in (12, 1):
-        lists = jax.device_get(jax.jit(lambda c=capacity: episode(base.replace(neighbour_capacity=c)))())
-        for x, y in zip(dense, lists, strict=True):
-            np.testing.assert_allclose(y, x, atol=2e-5, rtol=1e-5)
-    (index, b_k), dropped = pg.line_lists(
-        jnp.asarray([[0, 2.0, 0, 1.0], [2.0, 0, 0, 0], [0, 0, 0, 0], [1.0, 0, 0, 0]]), 1
-    )
-    assert int(dropped) == 1 and float(b_k[0, 0]) == 2.0 and float(b_k[2, 0]) == 0.0
