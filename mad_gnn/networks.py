@@ -261,6 +261,24 @@ def prescribed_scale(cfg, raw_bound):
     return jnp.ones((), jnp.float32)
 
 
+def prescribed(magnitude, s):
+    """A magnitude part's SSM output ``s`` scaled to its prescribed gain (``s`` itself without one)."""
+    cfg = magnitude.cfg
+    if cfg.magnitude_gain <= 0:
+        return s
+    raw = magnitude.raw_gain_bound(magnitude.variables["params"], cfg, None, PRESCRIBED_GRID)
+    return s * prescribed_scale(cfg, raw)
+
+
+def magnitude_gain_bound(raw_gain_bound, params, cfg, max_degree):
+    """Upper bound on the l2 gain of a magnitude part whose bound before scaling is ``raw_gain_bound``:
+    the prescribed gain, or that bound (on ``REPORT_GRID`` frequencies)."""
+    if cfg.magnitude_gain > 0:
+        raw = raw_gain_bound(params, cfg, max_degree, PRESCRIBED_GRID)
+        return raw * prescribed_scale(cfg, raw)
+    return raw_gain_bound(params, cfg, max_degree)
+
+
 class GNNMagnitude(nn.Module):
     """Unsaturated magnitude ``SSM(z_{t:0})``, ``z_t = Phi(W_t)``.
 
@@ -293,11 +311,7 @@ class GNNMagnitude(nn.Module):
         return self.ssm.state_update(xi, z)
 
     def head(self, xi, z):
-        s = self.ssm.readout(xi, z)  # (A, mag_out_dim)
-        if self.cfg.magnitude_gain > 0:
-            raw = self.raw_gain_bound(self.variables["params"], self.cfg, None, PRESCRIBED_GRID)
-            s = s * prescribed_scale(self.cfg, raw)
-        return s
+        return prescribed(self, self.ssm.readout(xi, z))  # (A, mag_out_dim)
 
     @staticmethod
     def raw_gain_bound(params, cfg, max_degree, grid: int = REPORT_GRID):
@@ -309,12 +323,8 @@ class GNNMagnitude(nn.Module):
 
     @staticmethod
     def gain_bound(params, cfg, max_degree):
-        """Upper bound on the l2 gain of ``head(encode(.))`` over graphs of degree <= ``max_degree``:
-        the prescribed gain, or the operator's bound."""
-        if cfg.magnitude_gain > 0:
-            raw = GNNMagnitude.raw_gain_bound(params, cfg, max_degree, PRESCRIBED_GRID)
-            return raw * prescribed_scale(cfg, raw)
-        return GNNMagnitude.raw_gain_bound(params, cfg, max_degree)
+        """Upper bound on the l2 gain of ``head(encode(.))`` over graphs of degree <= ``max_degree``."""
+        return magnitude_gain_bound(GNNMagnitude.raw_gain_bound, params, cfg, max_degree)
 
 
 class CentralizedMagnitude(nn.Module):
@@ -334,11 +344,7 @@ class CentralizedMagnitude(nn.Module):
         return self.ssm.state_update(xi, z)
 
     def head(self, xi, z):
-        s = self.ssm.readout(xi, z)
-        if self.cfg.magnitude_gain > 0:
-            raw = self.raw_gain_bound(self.variables["params"], self.cfg, None, PRESCRIBED_GRID)
-            s = s * prescribed_scale(self.cfg, raw)
-        return s.reshape(self.num_agents, self.cfg.mag_out_dim)
+        return prescribed(self, self.ssm.readout(xi, z)).reshape(self.num_agents, self.cfg.mag_out_dim)
 
     @staticmethod
     def raw_gain_bound(params, cfg, max_degree, grid: int = REPORT_GRID):
@@ -347,10 +353,7 @@ class CentralizedMagnitude(nn.Module):
 
     @staticmethod
     def gain_bound(params, cfg, max_degree):
-        if cfg.magnitude_gain > 0:
-            raw = CentralizedMagnitude.raw_gain_bound(params, cfg, max_degree, PRESCRIBED_GRID)
-            return raw * prescribed_scale(cfg, raw)
-        return CentralizedMagnitude.raw_gain_bound(params, cfg, max_degree)
+        return magnitude_gain_bound(CentralizedMagnitude.raw_gain_bound, params, cfg, max_degree)
 
 
 # --------------------------------------------------------------------------------------------

@@ -187,3 +187,14 @@ def test_certified_policies_converge_under_the_model_error(certified_loop, scale
     e0, e_end, e_max = (np.asarray(x) for x in program(params, jax.random.split(jax.random.PRNGKey(8), 6), n, scale))
     print(f"gamma {gamma:.3f}: ||e_0|| {e0.min():.2f}..{e0.max():.2f} -> ||e_T|| max {e_end.max():.2e}")
     assert (e_end < 1e-3 * e0).all()
+
+
+def test_a_centralized_magnitude_takes_the_prescribed_gain_too():
+    policy = make_policy(PolicyConfig(variant="centralized_actor", magnitude_gain=0.5, **SMALL), SPEC)
+    params = policy.init(jax.random.PRNGKey(0))
+    obs, _ = nav.reset(jax.random.PRNGKey(1), ENV, ENV.max_agents)
+    est = fast_jit(lambda p, o, k: estimate_magnitude_gain(policy, p, o, k, horizon=6, steps=40, restarts=2))(
+        params, obs, jax.random.PRNGKey(2)
+    )
+    assert float(policy.magnitude_gain_bound(params)) == pytest.approx(0.5, rel=1e-5)
+    assert 0 < float(est) <= 0.5 * (1 + 1e-5)
