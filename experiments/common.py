@@ -39,3 +39,11 @@ def write_json(name: str, payload: dict, out: str | None = None) -> pathlib.Path
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(payload, indent=2))
     return path
+
+
+def write_report(out: pathlib.Path, stem: str, doc: dict, markdown: str) -> None:
+    """``<out>/<stem>.json`` (``doc``) and ``<out>/<stem>.md`` (``markdown``), and the markdown printed."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{stem}.json").write_text(json.dumps(doc, indent=2) + "\n")
+    (out / f"{stem}.md").write_text(markdown)
+    print(markdown)

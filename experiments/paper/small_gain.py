@@ -20,10 +20,9 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import pathlib
 
-from experiments.common import RESULTS, machine
+from experiments.common import RESULTS, machine, write_report
 from mad_gnn.cli import prepare
 
 RUNS = {
@@ -172,10 +171,7 @@ def main(argv=None) -> None:
         "bounds": [row for name, run in RUNS.items() for row in bound_rows(name, run)],
         "certificates": [row for name in SCENARIOS for row in certificate_rows(name)],
     }
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "small_gain.json").write_text(json.dumps(doc, indent=2) + "\n")
-    (args.out / "small_gain.md").write_text(markdown(doc))
-    print(markdown(doc))
+    write_report(args.out, "small_gain", doc, markdown(doc))
 
 
 if __name__ == "__main__":

@@ -18,11 +18,10 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import pathlib
 import time
 
-from experiments.common import RESULTS, machine, run_label
+from experiments.common import RESULTS, machine, run_label, write_report
 from mad_gnn.cli import prepare
 
 RUNS = {"ours": "experiments/checkpoints/mad_gnn_n5", "no stability": "experiments/checkpoints/no_stability_n5"}
@@ -89,10 +88,7 @@ def main(argv=None) -> None:
         "capacity": args.capacity,
         "rows": rows,
     }
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "transfer_density.json").write_text(json.dumps(doc, indent=2) + "\n")
-    (args.out / "transfer_density.md").write_text(markdown(doc))
-    print(markdown(doc))
+    write_report(args.out, "transfer_density", doc, markdown(doc))
 
 
 if __name__ == "__main__":
