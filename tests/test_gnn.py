@@ -138,14 +138,20 @@ def test_scene_gnn_dense_matches_segment_reference(direction_gnn, n_active, seed
         assert np.abs(np.asarray(dense.scene(params, g, jnp.zeros_like(offset))) - out).max() > 1e-4
 
 
-@settings(**HYP)
-@given(n_active=st.integers(1, E_MAX), seed=st.integers(0, 2**31 - 1), loops=st.booleans())
-def test_magnitude_gnn_dense_matches_segment_reference(magnitude_gnn, n_active, seed, loops):
+@settings(**{**HYP, "max_examples": 12})
+@given(
+    n_active=st.integers(1, E_MAX),
+    seed=st.integers(0, 2**31 - 1),
+    loops=st.sampled_from([True, False, "normalized"]),
+    radius=st.sampled_from([0.8, 1.5]),
+)
+def test_magnitude_gnn_dense_matches_segment_reference(magnitude_gnn, n_active, seed, loops, radius):
+    """With and without self loops, and with degree-normalized values (self loops on)."""
     model, params, dense, segment = magnitude_gnn[loops]
-    g = random_graph(seed, n_active)
+    g = random_graph(seed, n_active, radius=radius)
     w = g["x"][0, :, :4]
     out = np.asarray(dense(params, w, g["adj"], g["mask"]))
-    take, n, snd, rcv, _ = padded_edges(g, self_loops=loops, with_dist=False)
+    take, n, snd, rcv, _ = padded_edges(g, self_loops=bool(loops), with_dist=False)
     ref = segment(params, w[take], snd, rcv)[:n]
     np.testing.assert_allclose(out[take[:n]], ref, atol=2e-5, rtol=2e-5)
     assert (out[~np.asarray(g["mask"])] == 0).all()
@@ -239,19 +245,6 @@ def test_gain_bound_needs_the_degree_factor(magnitude_gnn):
     z = dense(params, jnp.asarray(w), jnp.asarray(adj), mask)
     bound = magnitude_gnn_gain_bound(params["params"], e - 1, True, heads=2)
     assert float(jnp.linalg.norm(z)) <= float(bound) * float(np.linalg.norm(w))
-
-
-@settings(**HYP)
-@given(n_active=st.integers(1, E_MAX), seed=st.integers(0, 2**31 - 1))
-def test_degree_normalized_magnitude_gnn_dense_matches_segment_reference(magnitude_gnn, n_active, seed):
-    model, params, dense, segment = magnitude_gnn["normalized"]
-    g = random_graph(seed, n_active, radius=1.5)
-    w = g["x"][0, :, :4]
-    out = np.asarray(dense(params, w, g["adj"], g["mask"]))
-    take, n, snd, rcv, _ = padded_edges(g, self_loops=True, with_dist=False)
-    ref = segment(params, w[take], snd, rcv)[:n]
-    np.testing.assert_allclose(out[take[:n]], ref, atol=2e-5, rtol=2e-5)
-    assert (out[~np.asarray(g["mask"])] == 0).all()
 
 
 @settings(**HYP)
