@@ -221,7 +221,6 @@ class PolicyConfig:
             "magnitude_gain",
             "must be a finite number >= 0 (0: no prescribed gain)",
         )
-
         need(
             self,
             self.mag_init_scale > 0 and math.isfinite(self.mag_init_scale),

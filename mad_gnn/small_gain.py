@@ -69,11 +69,11 @@ def loop_gain(
     which the certificate needs.
     """
     k_reset, k_settle, k_run, k_power = jax.random.split(key, 4)
+    spec = system.spec(params)
     _, state = system.reset(k_reset, params, num_agents)
     if settle is None:
-        settle = max(100, 4 * int(system.spec(params).episode_length))
+        settle = max(100, 4 * int(spec.episode_length))
     state = _settle(system, params, state, k_settle, settle)
-    spec = system.spec(params)
     step_keys = jax.random.split(k_run, horizon)
 
     def disturbances(v):
