@@ -65,7 +65,6 @@ the key ``reset``/``step`` receive (``link_key``, ``envs.links``), so the functi
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -165,7 +164,7 @@ class EnvParams:
     # > 0: the observation also carries G_c as neighbour lists of this many entries per entity
     # (GraphObs.neighbours, found by a cell list, envs.neighbours), on which the policy's graph
     # networks do E K work instead of E^2; an entity with more neighbours keeps the nearest,
-    # and the rest is counted in the ``graph_overflow`` metric
+    # and the rest is counted in the ``graph_overflow`` metric (mad_gnn.rollout.graph_overflow)
     neighbour_capacity: int = _static(0)
     neighbour_cell_capacity: int = _static(32)  # entities read per cell of the cell list
     # > 0: each goal is drawn within this box half-width of its agent's start (clipped into the
@@ -331,8 +330,6 @@ class StepInfo:
     agent_collisions: jax.Array  # (A,) int32, number of other agents in contact
     obstacle_collisions: jax.Array  # (A,) bool, touching any obstacle
     nonfinite_action: jax.Array  # (A,) bool, the action had a NaN/inf and was replaced by 0
-    # () neighbours the neighbour lists could not hold (None without neighbour lists)
-    graph_overflow: Any = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -641,11 +638,9 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams, 
     if params.has_integral:  # without it nothing is computed: z stays 0
         new_state = new_state.replace(integral=integrate(params, state))
     rewards, info = _rewards(params, new_state)
-    obs = observe(new_state, params, graph_key(key, params.link_drop_prob))
-    overflow = None if obs.neighbours is None else jnp.sum(obs.neighbours.overflow)
-    info = info.replace(nonfinite_action=nonfinite & mask, graph_overflow=overflow)
+    info = info.replace(nonfinite_action=nonfinite & mask)
     done = t >= params.episode_length
-    return obs, new_state, rewards, done, info
+    return observe(new_state, params, graph_key(key, params.link_drop_prob)), new_state, rewards, done, info
 
 
 def _rewards(params: EnvParams, state: EnvState) -> tuple[jax.Array, StepInfo]:
@@ -755,12 +750,11 @@ def neighbour_lists(pos, emask, adj, edge_dist, params: EnvParams):
         capacity=k,
         cell_capacity=params.neighbour_cell_capacity,
     )
-    dist = _safe_norm(pos[:, None, :] - pos[jnp.maximum(found.index, 0)])
-    valid = found.valid & (dist > 0)  # the dense graph's 0 < d < radius (coincident entities excluded)
+    valid = found.valid & (found.distance > 0)  # the dense graph's 0 < d < radius (coincident ones excluded)
     return Neighbours(
         index=jnp.where(valid, found.index, -1),
         valid=valid,
-        edges=jnp.where(valid, dist, 0.0)[..., None],
+        edges=jnp.where(valid, found.distance, 0.0)[..., None],
         overflow=found.overflow + found.cell_overflow,
     )
 
@@ -876,10 +870,7 @@ class Navigation(NetworkSystem):
     def episode_metrics(self, info: StepInfo, num_agents) -> dict:
         n = jnp.asarray(num_agents, jnp.float32)
         collided = (info.agent_collisions > 0) | info.obstacle_collisions
-        metrics = {"goal_reach_rate": info.goal_reached[-1].sum() / n, "collisions_per_agent": collided.sum() / n}
-        if info.graph_overflow is not None:
-            metrics["graph_overflow"] = info.graph_overflow.max().astype(jnp.float32)
-        return metrics
+        return {"goal_reach_rate": info.goal_reached[-1].sum() / n, "collisions_per_agent": collided.sum() / n}
 
 
 def constant_density(params: EnvParams, num_agents: int, base_agents: int = 5) -> EnvParams:

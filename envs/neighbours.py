@@ -29,11 +29,13 @@ NO_NEIGHBOUR = -1
 @struct.dataclass
 class NeighbourList:
     """``index (N, K)`` int32 neighbour indices (``NO_NEIGHBOUR`` where ``valid`` is false), nearest
-    first; ``valid (N, K)`` bool; ``overflow (N,)`` int32 neighbours within the radius beyond the K
-    kept; ``cell_overflow (N,)`` int32 candidates unread because a cell was over its capacity."""
+    first; ``valid (N, K)`` bool; ``distance (N, K)`` to each (0 where not valid); ``overflow (N,)``
+    int32 neighbours within the radius beyond the K kept; ``cell_overflow (N,)`` int32 candidates
+    unread because a cell was over its capacity."""
 
     index: jax.Array
     valid: jax.Array
+    distance: jax.Array
     overflow: jax.Array
     cell_overflow: jax.Array
 
@@ -92,12 +94,15 @@ def radius_neighbours(
     score, pick = jax.lax.top_k(jnp.where(near, -d2, -jnp.inf), k)
     valid = jnp.isfinite(score)
     index = jnp.where(valid, jnp.take_along_axis(cand, pick, axis=-1), NO_NEIGHBOUR)
+    distance = jnp.where(valid, jnp.sqrt(jnp.maximum(-score, 0.0)), 0.0)
     if k < capacity:  # a list wider than the candidates: padded
         index = jnp.pad(index, ((0, 0), (0, capacity - k)), constant_values=NO_NEIGHBOUR)
         valid = jnp.pad(valid, ((0, 0), (0, capacity - k)))
+        distance = jnp.pad(distance, ((0, 0), (0, capacity - k)))
     return NeighbourList(
         index=index.astype(jnp.int32),
         valid=valid,
+        distance=distance,
         overflow=jnp.where(mask, jnp.maximum(found - capacity, 0), 0).astype(jnp.int32),
         cell_overflow=jnp.where(mask, cell_overflow, 0).astype(jnp.int32),
     )

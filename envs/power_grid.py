@@ -232,6 +232,7 @@ class PowerGridParams:
     # > 0: the observation also carries G_c as neighbour lists of this many entries per bus
     # (GraphObs.neighbours), on which the policy's graph networks do E K work instead of E^2; a bus
     # with more links than that loses its last ones, counted in the ``graph_overflow`` metric
+    # (mad_gnn.rollout.graph_overflow)
     neighbour_capacity: int = struct.field(pytree_node=False, default=0)
 
     def __post_init__(self):
@@ -468,8 +469,6 @@ class StepInfo:
     control: jax.Array  # (A,) |u_i| (pu)
     error_norm: jax.Array  # () ||e_t||_2 over the active buses
     nonfinite_action: jax.Array  # (A,) bool, a NaN/inf action replaced by 0
-    # () links of G_c the neighbour lists could not hold (None without neighbour lists)
-    graph_overflow: Any = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -946,16 +945,14 @@ def step(key: jax.Array, state: GridState, action: jax.Array, params: PowerGridP
     if params.has_integral:  # the controller's state, known exactly: no residual
         new = new.replace(integral=integrate(state, params))
     r = reward(new, u, params)
-    obs = observe(new, params, links.graph_key(key, params.link_drop_prob))
     info = StepInfo(
         freq_dev=jnp.abs(om),
         control=jnp.abs(u),
         error_norm=jnp.linalg.norm(error_state(new)),
         nonfinite_action=nonfinite & m,
-        graph_overflow=None if obs.neighbours is None else jnp.sum(obs.neighbours.overflow),
     )
     done = t >= params.episode_length
-    return obs, new, r, done, info
+    return observe(new, params, links.graph_key(key, params.link_drop_prob)), new, r, done, info
 
 
 # --------------------------------------------------------------------------------------------
@@ -1087,14 +1084,11 @@ class PowerGrid(NetworkSystem):
     def episode_metrics(self, info: StepInfo, num_agents) -> dict:
         n = jnp.asarray(num_agents, jnp.float32)
         steps = info.control.shape[0]
-        metrics = {
+        return {
             "max_freq_dev_hz": info.freq_dev.max() / (2 * jnp.pi),
             "final_error_norm": info.error_norm[-1],
             "mean_abs_control": info.control.sum() / (n * steps),
         }
-        if info.graph_overflow is not None:
-            metrics["graph_overflow"] = info.graph_overflow.max().astype(jnp.float32)
-        return metrics
 
     def reference_controllers(self) -> dict[str, ReferenceController]:
         return {

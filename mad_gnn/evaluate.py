@@ -18,7 +18,7 @@ import numpy as np
 from envs.system import ReferenceController
 from mad_gnn.config import TrainConfig
 from mad_gnn.policy import make_policy
-from mad_gnn.rollout import NO_POLICY
+from mad_gnn.rollout import NO_POLICY, graph_overflow
 from mad_gnn.rollout import rollout as run_episode
 from mad_gnn.variants import policy_parts
 from mad_gnn.xla import check_cpu_scheduler
@@ -110,6 +110,9 @@ def make_rollout(
 
     def kept(state, obs):
         out = {"error_norm": jnp.linalg.norm(system.error_state(state, env_params))}
+        overflow = graph_overflow(obs)
+        if overflow is not None:
+            out["graph_overflow"] = overflow
         return {**out, "state": state} if record_states else out
 
     def rollout(params, key, num_agents):
@@ -140,6 +143,8 @@ def make_rollout(
             "converged": (ratio < CONVERGED).astype(jnp.float32),
             "settling_steps": settling.astype(jnp.float32),
         }
+        if "graph_overflow" in traj.extra:  # the largest count of any step's lists
+            result["graph_overflow"] = traj.extra["graph_overflow"].max().astype(jnp.float32)
         if record_states:
             result["states"] = traj.extra["state"]
             result["initial_state"] = start

@@ -45,7 +45,7 @@ from mad_gnn.config import TrainConfig
 from mad_gnn.conformance import check_spec
 from mad_gnn.loss import LossCoefficients, ValueNorm, explained_variance, gae, masked_mean, ppo_loss
 from mad_gnn.policy import make_policy
-from mad_gnn.rollout import Transition
+from mad_gnn.rollout import Transition, graph_overflow
 from mad_gnn.rollout import rollout as run_episode
 from mad_gnn.xla import check_cpu_scheduler
 
@@ -242,6 +242,9 @@ def _update_metrics(
         "ratio_dev_first": stats["ratio_dev"][0, 0],
         "ratio_dev_max": jnp.where(taken, stats["ratio_dev"], 0.0).max(),
     }
+    overflow = graph_overflow(traj.obs)  # (T, B): the lists the policy acted on
+    if overflow is not None:
+        metrics["graph_overflow"] = overflow.max(0).astype(jnp.float32).mean()
     finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(params)]))
     metrics["nonfinite"] = ~finite | ~jnp.isfinite(metrics["loss"])
     return metrics

@@ -20,6 +20,13 @@ from mad_gnn.policy import ActionRecord, Policy
 from mad_gnn.xla import check_cpu_scheduler
 
 
+def graph_overflow(obs: GraphObs) -> Optional[jax.Array]:
+    """The links of ``G_c`` that the observation's neighbour lists could not hold, summed over the
+    nodes (``(...)`` over leading axes), or ``None`` for a dense observation: what every command
+    reports as the ``graph_overflow`` metric, for any system."""
+    return None if obs.neighbours is None else jnp.sum(obs.neighbours.overflow, axis=-1)
+
+
 class Transition(NamedTuple):
     """One step of an episode, stacked over time (``(T, [B,] ...)``)."""
 

@@ -51,6 +51,8 @@ def test_neighbours_agree_with_brute_force(seed, n, clustered, radius):
         dropped = out.overflow[i] + out.cell_overflow[i]
         assert (out.index[i][~out.valid[i]] == NO_NEIGHBOUR).all()
         assert np.all(np.diff(d[i, got]) >= -1e-6)  # nearest first
+        np.testing.assert_allclose(out.distance[i][out.valid[i]], d[i, got], atol=1e-5)
+        assert (out.distance[i][~out.valid[i]] == 0).all()
         assert set(got) <= set(truth)
         if out.cell_overflow[i] == 0:
             # every neighbour was read: the list holds the nearest min(K, count) and counts the rest
@@ -80,3 +82,22 @@ def test_a_radius_beyond_the_cells_is_refused():
         radius_neighbours(
             jnp.zeros((3, 2)), jnp.ones(3, bool), 1.5, world_size=WORLD, cell_size=1.0, capacity=2, cell_capacity=4
         )
+
+
+def test_every_command_reports_the_overflow():
+    """``mad_gnn.evaluate`` reports ``graph_overflow`` for a system that gives neighbour lists, the
+    largest count of any step's: positive with lists too short for the graph, zero with long ones, and
+    absent for a dense observation."""
+    from mad_gnn.config import TrainConfig
+    from mad_gnn.evaluate import actor_config, evaluate
+    from mad_gnn.policy import make_policy
+
+    def overflow(capacity):
+        config = TrainConfig().replace(**{"env.neighbour_capacity": capacity, "env.episode_length": 5})
+        spec = config.network_system.spec(config.env)
+        params = make_policy(actor_config(config), spec).init(jax.random.PRNGKey(0))
+        return evaluate(config, params, [5], episodes=2, seed=0)[5].get("graph_overflow")
+
+    assert overflow(0) is None
+    assert overflow(2) > 0
+    assert overflow(12) == 0
