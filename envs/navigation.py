@@ -19,6 +19,17 @@ Graph form (``envs.system.GraphObs``). The GNNs of ``mad_gnn`` consume the *dens
 (``GraphObs.ego_nodes``, the reference's ``node_obs``). The policy's graph networks run dense
 masked attention over these nodes (``mad_gnn.gnn``).
 
+Large networks (``EnvParams.neighbour_capacity = K > 0``): nothing of the step costs ``E^2``. The
+graph is given as neighbour lists only (``GraphObs.neighbours``, K nearest within ``comm_radius``,
+found by a cell list, ``envs.neighbours``; ``adj`` and ``edges`` are ``None``), and the contact
+forces, collisions and obstacle hits read the colliders in the cells around each agent (cells of
+side ``contact_reach``, at most ``CONTACT_RUN_CAPACITY`` colliders read per row of three cells). A collider
+farther than the reach is left out of the force; its term is below ``1e-17 contact_force
+contact_margin``, under float32's resolution of any force that matters. What the lists or the
+cells could not hold is counted (``graph_overflow``, ``contact_overflow``), never dropped in
+silence. With dropped links, or constants that are not numbers (a vmapped sweep over them), the
+dense computations run as without lists and the lists are read off the dense graph.
+
 API (gymnax order, observation first): ``obs, state = reset(key, params, num_agents)``,
 ``obs, state, rewards, done, info = step(key, state, action, params)``; ``Navigation()`` is the
 same as a ``NetworkSystem`` object.
@@ -73,7 +84,7 @@ from flax import struct
 
 # dropped_links and link_key: also this module's API (nav.dropped_links)
 from envs.links import drop_links, dropped_links, graph_key, link_key  # noqa: F401
-from envs.neighbours import from_adjacency, radius_neighbours
+from envs.neighbours import cell_candidates, from_adjacency, radius_neighbours
 from envs.system import (
     GraphObs,
     Neighbours,
@@ -93,6 +104,11 @@ OBS_DIM = 6  # [v, p, g - p]
 NODE_DIM = 6  # [v, p, g] of every entity (its type is GraphObs.node_type)
 EDGE_DIM = 1  # the distance
 DISTURBANCE_DIM = 4  # [p - g, v]
+# the contact cells' reach beyond the largest contact distance, in contact margins: a softplus
+# penetration force at that depth is e^-40 of the margin's, and the colliders read per row of three
+# cells (disks that do not overlap fill at most 10 of them)
+CONTACT_REACH_MARGINS = 40.0
+CONTACT_RUN_CAPACITY = 16
 
 
 def _static(default):
@@ -166,7 +182,7 @@ class EnvParams:
     # networks do E K work instead of E^2; an entity with more neighbours keeps the nearest,
     # and the rest is counted in the ``graph_overflow`` metric (mad_gnn.rollout.graph_overflow)
     neighbour_capacity: int = _static(0)
-    neighbour_cell_capacity: int = _static(32)  # entities read per cell of the cell list
+    neighbour_row_capacity: int = _static(32)  # entities the cell list reads per row of three cells
     # > 0: each goal is drawn within this box half-width of its agent's start (clipped into the
     # world), so that the task stays the same trip in a larger world; 0: anywhere (the paper's)
     goal_spread: float = 0.0
@@ -177,7 +193,7 @@ class EnvParams:
             "num_obstacles",
             "episode_length",
             "placement_candidates",
-            "neighbour_cell_capacity",
+            "neighbour_row_capacity",
         ):
             need(
                 self,
@@ -194,7 +210,7 @@ class EnvParams:
             "neighbour_capacity",
             "must be an int >= 0 (0: no neighbour lists)",
         )
-        need(self, self.neighbour_cell_capacity >= 1, "neighbour_cell_capacity", "must be >= 1")
+        need(self, self.neighbour_row_capacity >= 1, "neighbour_row_capacity", "must be >= 1")
         need(self, self.placement_candidates >= 1, "placement_candidates", "must be >= 1")
         need(self, isinstance(self.link_drop_symmetric, (bool, np.bool_)), "link_drop_symmetric", "must be a bool")
         # the leaves are checked where they are concrete (a vmapped sweep checks its values when made)
@@ -330,6 +346,10 @@ class StepInfo:
     agent_collisions: jax.Array  # (A,) int32, number of other agents in contact
     obstacle_collisions: jax.Array  # (A,) bool, touching any obstacle
     nonfinite_action: jax.Array  # (A,) bool, the action had a NaN/inf and was replaced by 0
+    # (A,) int32 colliders left unread by the contact cells (EnvParams.neighbour_capacity > 0), the
+    # more of the forces' (before the step) and the collisions' (after it); None where contacts are
+    # dense pairwise
+    contact_overflow: jax.Array | None = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -358,7 +378,9 @@ def _pairwise(a: jax.Array, b: jax.Array) -> tuple[jax.Array, jax.Array, jax.Arr
 # reset
 
 
-def _place(key, count, half_width, radius, fixed_pos, fixed_radius, fixed_mask, active, num_candidates, around=None):
+def _place(
+    key, count, half_width, radius, fixed_pos, fixed_radius, fixed_mask, active, num_candidates, around=None, cells=None
+):
     """Place ``count`` disks sequentially, each clear of ``fixed`` disks and of earlier ones.
 
     Bounded rejection sampling: each disk draws ``num_candidates`` uniform candidates and keeps
@@ -366,6 +388,10 @@ def _place(key, count, half_width, radius, fixed_pos, fixed_radius, fixed_mask, 
     here), the candidate with the largest clearance. Inactive slots are parked at 0 and ignored.
     ``around = (centers (count, 2), spread, bound)``: disk i's candidates are uniform within
     ``spread`` of ``centers[i]``, clipped into ``[-bound, bound]^2``.
+
+    ``cells = (world, reach)`` (static numbers): the same placement, with each candidate checked
+    against the disks in the 9 cells of side ``reach`` around it only (``_place_in_cells``), where
+    ``reach`` is at least the largest overlap distance: ``O(count)`` work instead of ``O(count^2)``.
     """
     dtype = fixed_pos.dtype
     cands = jax.random.uniform(key, (count, num_candidates, 2), dtype, -half_width, half_width)
@@ -373,6 +399,8 @@ def _place(key, count, half_width, radius, fixed_pos, fixed_radius, fixed_mask, 
         centers, spread, bound = around
         box = jax.random.uniform(key, (count, num_candidates, 2), dtype, -1.0, 1.0) * spread
         cands = jnp.where(spread > 0, jnp.clip(centers[:, None, :] + box, -bound, bound), cands)
+    if cells is not None:
+        return _place_in_cells(cands, radius, fixed_pos, fixed_radius, fixed_mask, active, *cells)
 
     def body(placed, i):
         pos, mask = placed
@@ -381,13 +409,104 @@ def _place(key, count, half_width, radius, fixed_pos, fixed_radius, fixed_mask, 
         others_m = jnp.concatenate([fixed_mask, mask])
         d = _safe_norm(cands[i][:, None, :] - others[None])  # (K, F + count)
         clearance = jnp.where(others_m[None], d - (radius + others_r)[None], jnp.inf).min(axis=1)
-        ok = clearance >= 0
-        choice = jnp.where(ok.any(), jnp.argmax(ok), jnp.argmax(clearance))
-        p = jnp.where(active[i], cands[i, choice], 0.0)
-        return (pos.at[i].set(p), mask.at[i].set(active[i])), None
+        return _choose(placed, i, cands[i], clearance, active), None
 
     init = (jnp.zeros((count, 2), dtype), jnp.zeros((count,), bool))
     (pos, _), _ = jax.lax.scan(body, init, jnp.arange(count))
+    return pos
+
+
+def _choose(placed, i, cands, clearance, active):
+    """Disk i at its first candidate clear of every disk, else at the one of largest clearance."""
+    pos, mask = placed
+    ok = clearance >= 0
+    choice = jnp.where(ok.any(), jnp.argmax(ok), jnp.argmax(clearance))
+    p = jnp.where(active[i], cands[choice], 0.0)
+    return pos.at[i].set(p), mask.at[i].set(active[i])
+
+
+# disks recorded per placement cell; a cell of the largest overlap distance holds at most 4 disks
+# that do not overlap (the fixed obstacles, drawn uniformly, may)
+PLACEMENT_CELL_CAPACITY = 8
+PLACEMENT_CHUNK = 8  # candidates checked at a time
+
+
+def _place_in_cells(cands, radius, fixed_pos, fixed_radius, fixed_mask, active, world, reach):
+    """``_place`` with the disks kept in a cell table (cells of side >= ``reach`` on a square of side
+    ``world`` centred at 0; points outside fall into the border cells): each candidate reads the 9
+    cells around it, and reads its candidates ``PLACEMENT_CHUNK`` at a time until one is clear. A
+    disk farther than ``reach`` cannot overlap, so every choice is the dense one's, bit for bit,
+    while no cell holds more than ``PLACEMENT_CELL_CAPACITY`` disks."""
+    count, dtype = cands.shape[0], fixed_pos.dtype
+    f = fixed_pos.shape[0]
+    side = max(1, int(world // reach))
+    size = world / side
+    empty = side * side  # a row of no disks, read for cells outside the world
+    cap = PLACEMENT_CELL_CAPACITY
+
+    def cell_ij(p):
+        return jnp.clip(jnp.floor((p + 0.5 * world) / size).astype(jnp.int32), 0, side - 1)
+
+    fij = cell_ij(fixed_pos)
+    fid = jnp.where(fixed_mask, fij[:, 0] * side + fij[:, 1], empty)
+    order = jnp.argsort(fid)
+    sid = fid[order]
+    rank = jnp.arange(f) - jnp.searchsorted(sid, sid, side="left")  # place within its cell
+    table = jnp.full((empty + 1, cap), -1, jnp.int32)
+    table = table.at[sid, jnp.where((rank < cap) & (sid < empty), rank, cap)].set(order.astype(jnp.int32), mode="drop")
+    filled = jnp.zeros((empty + 1,), jnp.int32).at[fid].add(1)
+    all_pos = jnp.concatenate([fixed_pos, jnp.zeros((count, 2), dtype)])
+    all_r = jnp.concatenate([fixed_radius, jnp.full((count,), radius, dtype)])
+    offsets = jnp.asarray([(di, dj) for di in (-1, 0, 1) for dj in (-1, 0, 1)], jnp.int32)
+
+    k = cands.shape[1]
+    chunk = min(PLACEMENT_CHUNK, k)
+    chunks = -(-k // chunk)
+    padded = jnp.pad(cands, ((0, 0), (0, chunks * chunk - k), (0, 0)))
+
+    def clearance(c, table, all_pos):
+        nij = cell_ij(c)[:, None, :] + offsets[None]  # (chunk, 9, 2)
+        inside = jnp.all((nij >= 0) & (nij < side), axis=-1)
+        ids = table[jnp.where(inside, nij[..., 0] * side + nij[..., 1], empty)]  # (chunk, 9, cap)
+        d = _safe_norm(c[:, None, None, :] - all_pos[jnp.maximum(ids, 0)])
+        return jnp.where(ids >= 0, d - (radius + all_r[jnp.maximum(ids, 0)]), jnp.inf).min(axis=(1, 2))
+
+    def first_clear(i, table, all_pos):
+        """The index of disk i's first candidate clear of every disk, else of its largest clearance:
+        the candidates read ``chunk`` at a time, until one is clear (the first chunk, nearly always)."""
+
+        def more(c):
+            j, found, _, _ = c
+            return (j < chunks) & ~found
+
+        def read(c):
+            j, _, best, best_gap = c
+            gap = clearance(jax.lax.dynamic_slice_in_dim(padded[i], j * chunk, chunk), table, all_pos)
+            gap = jnp.where(j * chunk + jnp.arange(chunk) < k, gap, -jnp.inf)  # padding is never chosen
+            ok = gap >= 0
+            top = jnp.argmax(gap)
+            better = gap[top] > best_gap  # the first of equal clearances, as argmax over all of them
+            pick = jnp.where(ok.any(), jnp.argmax(ok), top) + j * chunk
+            return j + 1, ok.any(), jnp.where(ok.any() | better, pick, best), jnp.maximum(best_gap, gap[top])
+
+        init = (jnp.int32(0), jnp.bool_(False), jnp.int32(0), jnp.asarray(-jnp.inf, dtype))
+        return jax.lax.while_loop(more, read, init)[2]
+
+    def body(carry, i):
+        placed, all_pos, table, filled = carry
+        pos, mask = placed
+        p = jnp.where(active[i], cands[i, first_clear(i, table, all_pos)], 0.0)
+        placed = (pos.at[i].set(p), mask.at[i].set(active[i]))
+        pij = cell_ij(p)
+        pid = jnp.where(active[i], pij[0] * side + pij[1], empty)
+        keep = (filled[pid] < cap) & (pid < empty)  # a full cell (or an inactive disk) records nothing
+        slot = jnp.minimum(filled[pid], cap - 1)
+        entry = jnp.where(keep, f + i, table[pid, slot]).astype(jnp.int32)
+        table = jax.lax.dynamic_update_slice(table, entry[None, None], (pid, slot))
+        return (placed, all_pos.at[f + i].set(p), table, filled.at[pid].add(1)), None
+
+    init = ((jnp.zeros((count, 2), dtype), jnp.zeros((count,), bool)), all_pos, table, filled)
+    ((pos, _), *_), _ = jax.lax.scan(body, init, jnp.arange(count))
     return pos
 
 
@@ -408,6 +527,12 @@ def reset(key: jax.Array, params: EnvParams, num_agents) -> tuple[GraphObs, EnvS
     obs_r = jnp.full((M,), params.obstacle_radius, dtype)
     obs_m = jnp.ones((M,), bool)
     active = jnp.arange(A) < n
+    agent_cells = goal_cells = None
+    if contact_cells(params) and _is_concrete(params.goal_radius) and np.ndim(params.goal_radius) == 0:
+        world = 2.0 * float(params.world_size) + 1.0  # the candidates' square, with a margin
+        r_obs = float(params.obstacle_radius)
+        agent_cells = (world, float(params.agent_radius) + max(float(params.agent_radius), r_obs))
+        goal_cells = (world, float(params.goal_radius) + max(float(params.goal_radius), r_obs))
     agent_pos = _place(
         k_agent,
         A,
@@ -418,11 +543,22 @@ def reset(key: jax.Array, params: EnvParams, num_agents) -> tuple[GraphObs, EnvS
         obs_m,
         active,
         params.placement_candidates,
+        cells=agent_cells,
     )
     spread = params.goal_spread
     around = None if _is_concrete(spread) and float(spread) == 0 else (agent_pos, spread, inner)
     goal_pos = _place(
-        k_goal, A, inner, params.goal_radius, obstacle_pos, obs_r, obs_m, active, params.placement_candidates, around
+        k_goal,
+        A,
+        inner,
+        params.goal_radius,
+        obstacle_pos,
+        obs_r,
+        obs_m,
+        active,
+        params.placement_candidates,
+        around,
+        cells=goal_cells,
     )
     return _initial_state(params, agent_pos, goal_pos, obstacle_pos, n, key)
 
@@ -535,21 +671,71 @@ def _initial_state(params, agent_pos, goal_pos, obstacle_pos, n, key=None):
 # dynamics
 
 
+@struct.dataclass
+class Contacts:
+    """The pairs that may touch: agent a and collider ``P`` of ``[agents, obstacles]``, as ``(A, P)``
+    arrays (every collider with dense pairs; those in the cells around a with ``contact_cells``)."""
+
+    dx: jax.Array  # p_a - p_other, by components
+    dy: jax.Array
+    dist: jax.Array
+    dist_min: jax.Array  # the sum of the two radii
+    valid: jax.Array  # a real pair of an active agent and another active collider
+    with_agent: jax.Array  # the other is an agent (else an obstacle)
+    overflow: jax.Array | None  # (A,) colliders left unread (contact cells only)
+
+
+def contact_cells(params: EnvParams) -> bool:
+    """Static: whether contacts are read from cells (``EnvParams.neighbour_capacity > 0`` with
+    concrete radii, margin and world) instead of every pair."""
+    fields = (params.agent_radius, params.obstacle_radius, params.contact_margin, params.world_size)
+    return params.neighbour_capacity > 0 and all(_is_concrete(f) and np.ndim(f) == 0 for f in fields)
+
+
+def contact_reach(params: EnvParams) -> float:
+    """The cells' side: the largest contact distance and ``CONTACT_REACH_MARGINS`` margins."""
+    touch = max(2 * float(params.agent_radius), float(params.agent_radius) + float(params.obstacle_radius))
+    return touch + CONTACT_REACH_MARGINS * float(params.contact_margin)
+
+
+def contact_pairs(params: EnvParams, agent_pos, obstacle_pos, agent_mask) -> Contacts:
+    """The agent-collider pairs of the contact forces and collision counts (``Contacts``)."""
+    A, M = agent_pos.shape[0], obstacle_pos.shape[0]
+    others = jnp.concatenate([agent_pos, obstacle_pos])
+    other_mask = jnp.concatenate([agent_mask, jnp.ones((M,), bool)])
+    if contact_cells(params):
+        reach = contact_reach(params)
+        c = cell_candidates(
+            others,
+            other_mask,
+            world_size=2.0 * float(params.world_size) + 2.0 * reach,
+            cell_size=reach,
+            run_capacity=CONTACT_RUN_CAPACITY,
+            queries=A,
+        )
+        idx, valid, overflow = c.index, c.read, c.cell_overflow
+        dx = agent_pos[:, 0][:, None] - others[idx, 0]
+        dy = agent_pos[:, 1][:, None] - others[idx, 1]
+        dist = safe_sqrt(dx * dx + dy * dy)
+        with_agent = idx < A
+    else:
+        dx, dy, dist = _pairwise(agent_pos, others)
+        valid = agent_mask[:, None] & other_mask[None, :] & ~jnp.eye(A, A + M, dtype=bool)
+        with_agent = jnp.broadcast_to(jnp.arange(A + M) < A, valid.shape)
+        overflow = None
+    dist_min = jnp.where(with_agent, 2 * params.agent_radius, params.agent_radius + params.obstacle_radius).astype(
+        dist.dtype
+    )
+    return Contacts(dx, dy, dist, dist_min, valid, with_agent, overflow)
+
+
 def _contact_forces(params: EnvParams, agent_pos, obstacle_pos, agent_mask):
     """Softplus-penetration contact force on every agent from other agents and obstacles."""
     k = params.contact_margin
-    A = agent_pos.shape[0]
-    others = jnp.concatenate([agent_pos, obstacle_pos])  # the entities that collide
-    dx, dy, dist = _pairwise(agent_pos, others)
-    M = obstacle_pos.shape[0]
-    dist_min = jnp.concatenate(
-        [jnp.full((A,), 2 * params.agent_radius), jnp.full((M,), params.agent_radius + params.obstacle_radius)]
-    ).astype(dist.dtype)
-    other_mask = jnp.concatenate([agent_mask, jnp.ones((M,), bool)])
-    valid = agent_mask[:, None] & other_mask[None, :] & ~jnp.eye(A, A + M, dtype=bool)
-    penetration = jax.nn.softplus(-(dist - dist_min[None]) / k) * k
-    scale = jnp.where(valid, params.contact_force * penetration / jnp.where(dist > 0, dist, 1.0), 0.0)
-    return jnp.stack([(scale * dx).sum(axis=1), (scale * dy).sum(axis=1)], axis=-1)
+    c = contact_pairs(params, agent_pos, obstacle_pos, agent_mask)
+    penetration = jax.nn.softplus(-(c.dist - c.dist_min) / k) * k
+    scale = jnp.where(c.valid, params.contact_force * penetration / jnp.where(c.dist > 0, c.dist, 1.0), 0.0)
+    return jnp.stack([(scale * c.dx).sum(axis=1), (scale * c.dy).sum(axis=1)], axis=-1)
 
 
 def physics(
@@ -639,30 +825,29 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams, 
         new_state = new_state.replace(integral=integrate(params, state))
     rewards, info = _rewards(params, new_state)
     info = info.replace(nonfinite_action=nonfinite & mask)
+    if info.contact_overflow is not None:  # the forces' cells too, read at the state before the step
+        before = contact_pairs(params, state.agent_pos, state.obstacle_pos, mask).overflow
+        info = info.replace(contact_overflow=jnp.maximum(before, info.contact_overflow))
     done = t >= params.episode_length
     return observe(new_state, params, graph_key(key, params.link_drop_prob)), new_state, rewards, done, info
 
 
 def _rewards(params: EnvParams, state: EnvState) -> tuple[jax.Array, StepInfo]:
     mask = state.agent_mask
-    A = mask.shape[0]
     goal_dist = _safe_norm(state.agent_pos - state.goal_pos)
     reached = goal_dist < params.goal_threshold
-    *_, d_aa = _pairwise(state.agent_pos, state.agent_pos)
-    contact = (d_aa < 2 * params.agent_radius) & mask[:, None] & mask[None, :] & ~jnp.eye(A, dtype=bool)
-    n_contacts = contact.sum(axis=1).astype(jnp.int32)
-    if params.num_obstacles:
-        *_, d_ao = _pairwise(state.agent_pos, state.obstacle_pos)
-        hit_obstacle = (d_ao < params.agent_radius + params.obstacle_radius).any(axis=1) & mask
-    else:
-        hit_obstacle = jnp.zeros((A,), bool)
+    c = contact_pairs(params, state.agent_pos, state.obstacle_pos, mask)
+    touching = c.valid & (c.dist < c.dist_min)
+    n_contacts = (touching & c.with_agent).sum(axis=1).astype(jnp.int32)
+    hit_obstacle = (touching & ~c.with_agent).any(axis=1) & mask
     r = jnp.where(reached, params.goal_reward, -goal_dist)
     r = r - params.collision_penalty * n_contacts - params.collision_penalty * hit_obstacle
     info = StepInfo(
         goal_reached=reached & mask,
         agent_collisions=n_contacts,
         obstacle_collisions=hit_obstacle,
-        nonfinite_action=jnp.zeros((A,), bool),
+        nonfinite_action=jnp.zeros(mask.shape, bool),
+        contact_overflow=c.overflow,
     )
     return jnp.where(mask, r, 0.0), info
 
@@ -708,19 +893,25 @@ def observe(state: EnvState, params: EnvParams, key: jax.Array | None = None) ->
     mask = state.agent_mask
     pos, vel, goal, etype, emask = entity_arrays(state, params)
     feats = jnp.where(emask[:, None], jnp.concatenate([vel, pos, goal], axis=-1), 0.0)
-    adj, edge_dist = communication_graph(
-        pos, emask, params.comm_radius, params.link_drop_prob, key, params.link_drop_symmetric
-    )
     agent_obs = jnp.concatenate([state.agent_vel, state.agent_pos, state.goal_pos - state.agent_pos], -1)
     agent_obs = jnp.where(mask[:, None], agent_obs, 0.0)
+    if lists_only(params):  # no E^2 graph: the cell list's neighbour lists alone
+        adj = edges = None
+        neighbours = cell_list_neighbours(pos, emask, params)
+    else:
+        adj, edge_dist = communication_graph(
+            pos, emask, params.comm_radius, params.link_drop_prob, key, params.link_drop_symmetric
+        )
+        edges = edge_dist[..., None]
+        neighbours = from_adjacency(adj, edges, params.neighbour_capacity) if params.neighbour_capacity else None
     return GraphObs(
-        neighbours=neighbour_lists(pos, emask, adj, edge_dist, params),
+        neighbours=neighbours,
         agent_obs=agent_obs,
         nodes=feats,
         node_type=etype,
         node_mask=emask,
         adj=adj,
-        edges=edge_dist[..., None],
+        edges=edges,
         frame=receiver_frame(feats),
         agent_node=jnp.arange(params.max_agents, dtype=jnp.int32),
         agent_mask=mask,
@@ -730,16 +921,20 @@ def observe(state: EnvState, params: EnvParams, key: jax.Array | None = None) ->
     )
 
 
-def neighbour_lists(pos, emask, adj, edge_dist, params: EnvParams):
-    """``GraphObs.neighbours`` with ``params.neighbour_capacity > 0`` (else None): the cell list's
-    nearest neighbours within ``comm_radius`` (``envs.neighbours.radius_neighbours``, cells of the
-    radius); with dropped links, or a radius that is not a number (a sweep), the dense graph's."""
-    k = params.neighbour_capacity
-    if not k:
-        return None
-    concrete = _is_concrete(params.comm_radius) and _is_concrete(params.link_drop_prob)
-    if not concrete or float(params.link_drop_prob) > 0:
-        return from_adjacency(adj, edge_dist[..., None], k)
+def lists_only(params: EnvParams) -> bool:
+    """Static: whether the observation carries its graph as the cell list's neighbour lists alone
+    (``neighbour_capacity > 0``, no dropped links, a concrete radius); otherwise the dense graph is
+    built, and with ``neighbour_capacity > 0`` the lists are read off it (``from_adjacency``)."""
+    if not params.neighbour_capacity:
+        return False
+    fields = (params.comm_radius, params.link_drop_prob, params.world_size)
+    concrete = all(_is_concrete(f) and np.ndim(f) == 0 for f in fields)
+    return concrete and float(params.link_drop_prob) == 0
+
+
+def cell_list_neighbours(pos, emask, params: EnvParams) -> Neighbours:
+    """``GraphObs.neighbours``: the cell list's ``neighbour_capacity`` nearest entities within
+    ``comm_radius`` (``envs.neighbours.radius_neighbours``, cells of the radius)."""
     radius = float(params.comm_radius)
     found = radius_neighbours(
         pos,
@@ -747,8 +942,8 @@ def neighbour_lists(pos, emask, adj, edge_dist, params: EnvParams):
         radius,
         world_size=2.0 * params.world_size,
         cell_size=radius,
-        capacity=k,
-        cell_capacity=params.neighbour_cell_capacity,
+        capacity=params.neighbour_capacity,
+        run_capacity=params.neighbour_row_capacity,
     )
     valid = found.valid & (found.distance > 0)  # the dense graph's 0 < d < radius (coincident ones excluded)
     return Neighbours(
@@ -870,7 +1065,10 @@ class Navigation(NetworkSystem):
     def episode_metrics(self, info: StepInfo, num_agents) -> dict:
         n = jnp.asarray(num_agents, jnp.float32)
         collided = (info.agent_collisions > 0) | info.obstacle_collisions
-        return {"goal_reach_rate": info.goal_reached[-1].sum() / n, "collisions_per_agent": collided.sum() / n}
+        out = {"goal_reach_rate": info.goal_reached[-1].sum() / n, "collisions_per_agent": collided.sum() / n}
+        if info.contact_overflow is not None:  # the most colliders any step's contact cells left unread
+            out["contact_overflow"] = jnp.max(jnp.sum(info.contact_overflow, axis=-1)).astype(jnp.float32)
+        return out
 
 
 def constant_density(params: EnvParams, num_agents: int, base_agents: int = 5) -> EnvParams:

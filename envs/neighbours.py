@@ -2,17 +2,18 @@
 
 A swarm at constant density has a bounded number of neighbours within a communication radius, so
 each agent's graph work should be proportional to them. ``radius_neighbours`` finds, for every
-point, up to ``capacity`` other active points within ``radius``, in ``O(N log N + N * 9 *
-cell_capacity)``: the points are sorted by the cell (of side ``radius``) they fall in, each cell's
-run in the sorted order is found by binary search, and each point reads the runs of its own and
-the 8 surrounding cells, at most ``cell_capacity`` points from each. Every shape is static (jit,
-vmap), set by the capacities and the number of cells per side.
+point, up to ``capacity`` other active points within ``radius``, in ``O(N log N + cells + N * 3 *
+run_capacity)``: the points are sorted by the cell (of side ``radius``) they fall in, row by row,
+so the three cells of one row of a point's 3 x 3 block are one contiguous run of that order; each
+run's place is found by counting, and each point reads its three runs, at most ``run_capacity``
+points from each. Every shape is static (jit, vmap), set by the capacities and the number of cells
+per side.
 
 Nothing is dropped in silence. ``NeighbourList.overflow`` counts, per point, the neighbours within
 the radius that the list could not hold (more than ``capacity`` of them: the farthest are left
-out); ``NeighbourList.cell_overflow`` counts, per point, the candidates left unread in its 9 cells
-because a cell held more than ``cell_capacity`` points (an upper bound on the neighbours missed
-that way). Both are zero when the list is exact; a caller reports them as metrics.
+out); ``NeighbourList.cell_overflow`` counts, per point, the candidates left unread because a run
+held more than ``run_capacity`` points (an upper bound on the neighbours missed that way). Both are
+zero when the list is exact; a caller reports them as metrics.
 """
 
 from __future__ import annotations
@@ -31,13 +32,66 @@ class NeighbourList:
     """``index (N, K)`` int32 neighbour indices (``NO_NEIGHBOUR`` where ``valid`` is false), nearest
     first; ``valid (N, K)`` bool; ``distance (N, K)`` to each (0 where not valid); ``overflow (N,)``
     int32 neighbours within the radius beyond the K kept; ``cell_overflow (N,)`` int32 candidates
-    unread because a cell was over its capacity."""
+    unread because a row of cells was over its capacity."""
 
     index: jax.Array
     valid: jax.Array
     distance: jax.Array
     overflow: jax.Array
     cell_overflow: jax.Array
+
+
+@struct.dataclass
+class Candidates:
+    """What a cell list reads for every query point: ``index (N, 3 R)`` the points of the 3 x 3 cells
+    around it, row by row (at most ``run_capacity`` R of each row's three cells; a valid entry where
+    ``read``, the query itself excluded) and ``cell_overflow (N,)`` the points those rows held
+    beyond R, left unread."""
+
+    index: jax.Array
+    read: jax.Array
+    cell_overflow: jax.Array
+
+
+def cell_candidates(
+    pos: jax.Array, mask: jax.Array, *, world_size: float, cell_size: float, run_capacity: int, queries=None
+) -> Candidates:
+    """Every active point's candidates in the 3 x 3 cells around it (``Candidates``).
+
+    The world ``[-world_size/2, world_size/2]^2`` is cut into ``floor(world_size / cell_size)`` cells
+    per side, each at least ``cell_size`` wide, so every point closer than ``cell_size`` lies in one
+    of the 9 cells around; points outside the world are clipped into its border cells. The points
+    are sorted by cell id ``row * side + column``, so a row's three cells ``(r, c - 1 .. c + 1)`` are
+    one run of that order, found by counting (``O(N + cells)``). ``mask``: inactive points are
+    nobody's candidates and have none. ``queries`` (static): only the first ``queries`` points ask
+    (``N`` rows by default).
+    """
+    n = pos.shape[0]
+    side = max(1, int(world_size // cell_size))
+    cell = world_size / side
+    ij = jnp.clip(jnp.floor((pos + 0.5 * world_size) / cell).astype(jnp.int32), 0, side - 1)  # (N, 2)
+    empty = side * side  # the inactive points' cell, never read
+    ids = jnp.where(mask, ij[:, 0] * side + ij[:, 1], empty)
+    order = jnp.argsort(ids)
+    # where each cell's run starts in the sorted order, by counting (the cells grow with the world)
+    count = jnp.zeros((empty + 1,), jnp.int32).at[ids].add(1)
+    start = jnp.cumsum(count) - count  # (cells + 1,); start[empty] is past every active point
+
+    q = n if queries is None else int(queries)
+    row = ij[:q, 0:1] + jnp.arange(-1, 2, dtype=jnp.int32)[None]  # (Q, 3) the block's rows
+    inside = (row >= 0) & (row < side) & mask[:q, None]
+    first = row * side + jnp.maximum(ij[:q, 1:2] - 1, 0)  # the run's first and last cells
+    last = row * side + jnp.minimum(ij[:q, 1:2] + 1, side - 1)
+    r_start = start[jnp.where(inside, first, empty)]
+    r_count = jnp.where(
+        inside, start[jnp.where(inside, last, empty)] + count[jnp.where(inside, last, empty)] - r_start, 0
+    )
+    slot = jnp.arange(run_capacity, dtype=jnp.int32)
+    read = slot[None, None, :] < r_count[..., None]  # (Q, 3, R)
+    index = order[jnp.clip(r_start[..., None] + slot, 0, n - 1)].reshape(q, -1)  # (Q, 3 R)
+    read = read.reshape(q, -1) & (index != jnp.arange(q)[:, None])
+    cell_overflow = jnp.sum(jnp.maximum(r_count - run_capacity, 0), axis=-1)
+    return Candidates(index=index.astype(jnp.int32), read=read, cell_overflow=cell_overflow.astype(jnp.int32))
 
 
 def radius_neighbours(
@@ -48,7 +102,7 @@ def radius_neighbours(
     world_size: float,
     cell_size: float,
     capacity: int,
-    cell_capacity: int,
+    run_capacity: int,
 ) -> NeighbourList:
     """Up to ``capacity`` active points closer than ``radius`` to each point (itself excluded), nearest first.
 
@@ -57,38 +111,18 @@ def radius_neighbours(
         into the border cells (still found, by their true distance).
       mask: ``(N,)`` bool, active points; inactive ones neither have nor are neighbours.
       radius: the communication radius (may be traced), at most ``cell_size``.
-      world_size, cell_size: static; the world is cut into ``floor(world_size / cell_size)`` cells per
-        side, each at least ``cell_size`` wide, so every neighbour lies in one of the 9 cells around.
-      capacity: K, the neighbour list's width; ``cell_capacity``: the points read per cell.
+      world_size, cell_size, run_capacity: static, the cells of ``cell_candidates``.
+      capacity: K, the neighbour list's width.
     """
-    n = pos.shape[0]
-    side = max(1, int(world_size // cell_size))
-    cell = world_size / side
     if not isinstance(radius, jax.core.Tracer) and float(radius) > cell_size:
         raise ValueError(f"radius {float(radius)} exceeds cell_size {cell_size}: neighbours could be missed")
-    ij = jnp.clip(jnp.floor((pos + 0.5 * world_size) / cell).astype(jnp.int32), 0, side - 1)  # (N, 2)
-    empty = side * side  # the inactive points' cell, never read
-    ids = jnp.where(mask, ij[:, 0] * side + ij[:, 1], empty)
-    order = jnp.argsort(ids)
-    sorted_ids = ids[order]
-    cells = jnp.arange(empty + 1, dtype=ids.dtype)
-    start = jnp.searchsorted(sorted_ids, cells, side="left")
-    count = jnp.searchsorted(sorted_ids, cells, side="right") - start  # (cells + 1,)
-
-    offsets = jnp.asarray([(di, dj) for di in (-1, 0, 1) for dj in (-1, 0, 1)], jnp.int32)  # (9, 2)
-    nij = ij[:, None, :] + offsets[None]  # (N, 9, 2)
-    inside = jnp.all((nij >= 0) & (nij < side), axis=-1)
-    nid = jnp.where(inside, nij[..., 0] * side + nij[..., 1], empty)
-    c_start, c_count = start[nid], jnp.where(inside, count[nid], 0)  # (N, 9)
-    slot = jnp.arange(cell_capacity, dtype=jnp.int32)
-    read = slot[None, None, :] < c_count[..., None]  # (N, 9, C)
-    cand = order[jnp.clip(c_start[..., None] + slot, 0, n - 1)]  # (N, 9, C)
-    cell_overflow = jnp.sum(jnp.maximum(c_count - cell_capacity, 0), axis=-1)
-
-    cand = cand.reshape(n, -1)
-    read = read.reshape(n, -1) & (cand != jnp.arange(n)[:, None])
-    d2 = jnp.sum((pos[cand] - pos[:, None, :]) ** 2, axis=-1)
-    near = read & (d2 < jnp.asarray(radius, pos.dtype) ** 2) & mask[:, None]
+    c = cell_candidates(pos, mask, world_size=world_size, cell_size=cell_size, run_capacity=run_capacity)
+    cand = c.index
+    # by components, which XLA:CPU runs faster than a reduction over a size-2 minor axis
+    dx = pos[:, 0][cand] - pos[:, 0][:, None]
+    dy = pos[:, 1][cand] - pos[:, 1][:, None]
+    d2 = dx * dx + dy * dy
+    near = c.read & (d2 < jnp.asarray(radius, pos.dtype) ** 2)
     found = jnp.sum(near, axis=-1)
     k = min(capacity, cand.shape[1])
     score, pick = jax.lax.top_k(jnp.where(near, -d2, -jnp.inf), k)
@@ -104,7 +138,7 @@ def radius_neighbours(
         valid=valid,
         distance=distance,
         overflow=jnp.where(mask, jnp.maximum(found - capacity, 0), 0).astype(jnp.int32),
-        cell_overflow=jnp.where(mask, cell_overflow, 0).astype(jnp.int32),
+        cell_overflow=c.cell_overflow,
     )
 
 

@@ -107,6 +107,7 @@ from envs import ieee39, links, monotone
 from envs.neighbours import from_adjacency
 from envs.system import (
     GraphObs,
+    Neighbours,
     NetworkSystem,
     ReferenceController,
     SystemSpec,
@@ -229,10 +230,12 @@ class PowerGridParams:
     # its averaging with the neighbours' mean over the model's lines (stable for c dt < 1)
     base_integral_gain: float = 0.0
     base_consensus_gain: float = 8.0
-    # > 0: the observation also carries G_c as neighbour lists of this many entries per bus
-    # (GraphObs.neighbours), on which the policy's graph networks do E K work instead of E^2; a bus
-    # with more links than that loses its last ones, counted in the ``graph_overflow`` metric
-    # (mad_gnn.rollout.graph_overflow)
+    # > 0: the large-network mode. The lines are kept as lists of this many per bus (Grid.lines), on
+    # which every step's physics and averaging run in O(A K); the observation carries G_c as
+    # neighbour lists (GraphObs.neighbours; alone, without the (A, A) graph, when G_c is the lines
+    # and no link drops), on which the policy's graph networks do E K work instead of E^2. A bus
+    # with more lines than that loses its last ones from the plant, the model and G_c alike,
+    # counted in the ``line_overflow`` and ``graph_overflow`` metrics
     neighbour_capacity: int = struct.field(pytree_node=False, default=0)
 
     def __post_init__(self):
@@ -428,6 +431,43 @@ def _fixed_arrays(params: PowerGridParams) -> dict:
 
 
 @struct.dataclass
+class Couplings:
+    """Line couplings as per-bus lists, the sparse form of a ``(A, A)`` matrix b: ``b[i, k]`` joins bus
+    i to bus ``index[i, k]`` (``-1`` and 0 where there is no line). ``line_flows`` takes either form."""
+
+    index: jax.Array  # (A, K) int32
+    b: jax.Array  # (A, K)
+
+
+@struct.dataclass
+class LineLists:
+    """The grid's lines as fixed-capacity lists (``PowerGridParams.neighbour_capacity = K > 0``): every
+    bus's first K model lines in bus order, with the plant's and the model's couplings on each
+    (a tripped line is 0 in ``b``); ``overflow[i]`` the lines of bus i beyond K, left out of the
+    simulated plant, its model and G_c alike (the ``line_overflow`` metric)."""
+
+    index: jax.Array  # (A, K) int32, -1 where there is no line
+    b: jax.Array  # (A, K) the plant's couplings
+    b_nom: jax.Array  # (A, K) the model's
+    overflow: jax.Array  # (A,) int32
+
+    def plant(self) -> Couplings:
+        return Couplings(self.index, self.b)
+
+    def model(self) -> Couplings:
+        return Couplings(self.index, self.b_nom)
+
+
+def line_lists(b_plant: jax.Array, b_model: jax.Array, capacity: int) -> LineLists:
+    """``LineLists`` of the dense couplings (once per episode, at reset); the plant's lines are among
+    the model's (trips only remove lines)."""
+    nb = from_adjacency(b_model > 0, b_model[..., None], capacity)
+    at = jnp.maximum(nb.index, 0)
+    plant = jnp.where(nb.valid, jnp.take_along_axis(b_plant, at, axis=-1), 0.0)
+    return LineLists(index=nb.index, b=plant, b_nom=nb.edges[..., 0], overflow=nb.overflow)
+
+
+@struct.dataclass
 class Grid:
     """One episode's grid, padded to A slots (padded: no lines, M = 1, everything else 0)."""
 
@@ -445,6 +485,17 @@ class Grid:
     step_time: jax.Array  # () int32, the first step from which it acts (NEVER without one)
     delta_after: jax.Array  # (A,) the plant's equilibrium angles under droop once the step acts
     omega_after: jax.Array  # () the common frequency the droop-controlled plant settles at then
+    # the lines as lists (neighbour_capacity > 0): every step's physics, G_c and averaging read them,
+    # O(A K) instead of O(A^2); None: the dense b and b_nom
+    lines: LineLists | None = None
+
+    def plant_couplings(self):
+        """The plant's b, as lists where the grid has them."""
+        return self.b if self.lines is None else self.lines.plant()
+
+    def model_couplings(self):
+        """The model's b (every line), as lists where the grid has them."""
+        return self.b_nom if self.lines is None else self.lines.model()
 
 
 @struct.dataclass
@@ -469,6 +520,9 @@ class StepInfo:
     control: jax.Array  # (A,) |u_i| (pu)
     error_norm: jax.Array  # () ||e_t||_2 over the active buses
     nonfinite_action: jax.Array  # (A,) bool, a NaN/inf action replaced by 0
+    # (A,) int32 lines left out of the line lists (neighbour_capacity > 0), hence of the simulated
+    # plant and its model; None with dense couplings
+    line_overflow: jax.Array | None = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -479,9 +533,13 @@ def _float():
     return jnp.zeros(()).dtype  # float32, or float64 under jax_enable_x64
 
 
-def line_flows(delta: jax.Array, b: jax.Array) -> jax.Array:
-    """``sum_j b_ij sin(delta_i - delta_j)`` as two mat-vecs: sin(a - b) = sin a cos b - cos a sin b."""
+def line_flows(delta: jax.Array, b) -> jax.Array:
+    """``sum_j b_ij sin(delta_i - delta_j)`` as two mat-vecs, sin(a - b) = sin a cos b - cos a sin b;
+    with ``b`` as ``Couplings``, the same sums over each bus's lists (``O(A K)``)."""
     s, c = jnp.sin(delta), jnp.cos(delta)
+    if isinstance(b, Couplings):
+        j = jnp.maximum(b.index, 0)
+        return s * jnp.sum(b.b * c[j], axis=-1) - c * jnp.sum(b.b * s[j], axis=-1)
     return s * (b @ c) - c * (b @ s)
 
 
@@ -512,7 +570,7 @@ def nominal_constants(grid: Grid, params: PowerGridParams, mask):
     """The model's (b, M, D): every line (the plant's, with ``breaker_telemetry``), and the plant's M
     and D times the nominal scales."""
     inertia = jnp.where(mask, grid.inertia * params.nominal_inertia_scale, 1.0)
-    b = grid.b if params.breaker_telemetry else grid.b_nom
+    b = grid.plant_couplings() if params.breaker_telemetry else grid.model_couplings()
     return b, inertia, grid.damping * params.nominal_damping_scale
 
 
@@ -539,7 +597,9 @@ def plant_power(grid: Grid, t) -> jax.Array:
 def plant_step(state: GridState, u, params: PowerGridParams):
     g = state.grid
     power = plant_power(g, state.t)
-    d, w = physics(state.delta, state.omega, u, g.b, g.inertia, g.damping, power, params.dt, params.substeps)
+    d, w = physics(
+        state.delta, state.omega, u, g.plant_couplings(), g.inertia, g.damping, power, params.dt, params.substeps
+    )
     m = state.agent_mask
     return jnp.where(m, d, 0.0), jnp.where(m, w, 0.0)
 
@@ -584,11 +644,17 @@ def integrate(state: GridState, params: PowerGridParams) -> jax.Array:
     """DAI's next state ``z + dt (omega - c (z_i - mean_{j ~ i} z_j))`` from the state before the step,
     the neighbours over the model's lines (forward Euler), zero in padded slots."""
     m = state.agent_mask
-    a = ((state.grid.b_nom > 0) & m[:, None] & m[None, :]).astype(state.integral.dtype)
     z = state.integral
-    degree = a.sum(axis=1)
+    lines = state.grid.lines
+    if lines is None:
+        a = ((state.grid.b_nom > 0) & m[:, None] & m[None, :]).astype(z.dtype)
+        degree, total = a.sum(axis=1), a @ z
+    else:
+        j = jnp.maximum(lines.index, 0)
+        a = ((lines.index >= 0) & m[:, None] & m[j]).astype(z.dtype)
+        degree, total = a.sum(axis=1), jnp.sum(a * z[j], axis=1)
     # z_i - mean of its neighbours' z: the random-walk Laplacian, eigenvalues in [0, 2] on any graph
-    disagreement = jnp.where(degree > 0, z - (a @ z) / jnp.maximum(degree, 1.0), 0.0)
+    disagreement = jnp.where(degree > 0, z - total / jnp.maximum(degree, 1.0), 0.0)
     z = z + params.dt * (state.omega - params.base_consensus_gain * disagreement)
     return jnp.where(m, z, 0.0)
 
@@ -778,6 +844,7 @@ def make_grid(key, params: PowerGridParams, n) -> Grid:
         res = jnp.maximum(res, res_after)
     else:
         delta_after, omega_after = delta_eq, jnp.zeros((), b.dtype)
+    lines = line_lists(b_plant, b, params.neighbour_capacity) if params.neighbour_capacity else None
     return Grid(
         b=b_plant,
         b_nom=b,
@@ -793,11 +860,21 @@ def make_grid(key, params: PowerGridParams, n) -> Grid:
         step_time=t_step,
         delta_after=delta_after,
         omega_after=omega_after,
+        lines=lines,
     )
 
 
 # --------------------------------------------------------------------------------------------
 # graphs and observations
+
+
+def lists_only(params: PowerGridParams) -> bool:
+    """Static: whether the observation carries G_c as the line lists alone (``neighbour_capacity >
+    0``, G_c the lines, no dropped links); otherwise the dense ``(A, A)`` graph is built, and with
+    ``neighbour_capacity > 0`` the lists are read off it."""
+    drop = params.link_drop_prob
+    no_drops = is_concrete(drop) and np.ndim(drop) == 0 and float(drop) == 0
+    return bool(params.neighbour_capacity) and params.comm_graph == "lines" and no_drops
 
 
 def communication_graph(grid: Grid, params: PowerGridParams, mask, key=None) -> jax.Array:
@@ -828,17 +905,31 @@ def observe(state: GridState, params: PowerGridParams, key=None) -> GraphObs:
     k = droop_gains(g, params, m)
     star = model_equilibrium(g, params)
     ang = coi_error(state.delta, star, inertia, m)
-    imbalance = g.power - line_flows(state.delta, g.b)
+    imbalance = g.power - line_flows(state.delta, g.plant_couplings())
     own = jnp.stack([state.omega, imbalance, g.power, inertia, damping, k], axis=-1)
     own = jnp.where(m[:, None], own, 0.0)
     nodes = jnp.concatenate([ang[:, None], own], axis=-1)
-    adj = communication_graph(g, params, m, key)
-    stiffness = b_nom * jnp.cos(star[:, None] - star[None, :])
-    edges = jnp.where(adj[..., None], jnp.stack([b_nom, stiffness], axis=-1), 0.0)
     a = params.max_agents
-    neighbours = None
-    if params.neighbour_capacity:
-        neighbours = from_adjacency(adj, edges, params.neighbour_capacity)
+    if lists_only(params):  # G_c is the model's lines: their lists, and no (A, A) graph
+        adj = edges = None
+        j = jnp.maximum(g.lines.index, 0)
+        valid = (g.lines.index >= 0) & m[:, None] & m[j]
+        b_edge = jnp.where(valid, b_nom.b, 0.0)
+        stiffness = b_edge * jnp.cos(star[:, None] - star[j])
+        neighbours = Neighbours(
+            index=jnp.where(valid, g.lines.index, -1),
+            valid=valid,
+            edges=jnp.stack([b_edge, stiffness], axis=-1),
+            overflow=jnp.where(m, g.lines.overflow, 0),
+        )
+    else:
+        adj = communication_graph(g, params, m, key)
+        b_dense = b_nom if g.lines is None else (g.b if params.breaker_telemetry else g.b_nom)
+        stiffness = b_dense * jnp.cos(star[:, None] - star[None, :])
+        edges = jnp.where(adj[..., None], jnp.stack([b_dense, stiffness], axis=-1), 0.0)
+        neighbours = None
+        if params.neighbour_capacity:
+            neighbours = from_adjacency(adj, edges, params.neighbour_capacity)
     return GraphObs(
         neighbours=neighbours,
         agent_obs=own,
@@ -950,6 +1041,7 @@ def step(key: jax.Array, state: GridState, action: jax.Array, params: PowerGridP
         control=jnp.abs(u),
         error_norm=jnp.linalg.norm(error_state(new)),
         nonfinite_action=nonfinite & m,
+        line_overflow=None if new.grid.lines is None else jnp.where(m, new.grid.lines.overflow, 0),
     )
     done = t >= params.episode_length
     return observe(new, params, links.graph_key(key, params.link_drop_prob)), new, r, done, info
@@ -1088,6 +1180,11 @@ class PowerGrid(NetworkSystem):
             "max_freq_dev_hz": info.freq_dev.max() / (2 * jnp.pi),
             "final_error_norm": info.error_norm[-1],
             "mean_abs_control": info.control.sum() / (n * steps),
+            **(
+                {}
+                if info.line_overflow is None
+                else {"line_overflow": jnp.max(jnp.sum(info.line_overflow, axis=-1)).astype(jnp.float32)}
+            ),
         }
 
     def reference_controllers(self) -> dict[str, ReferenceController]:

@@ -114,14 +114,19 @@ class GraphObs:
     self loops; only between active nodes). A message ``j -> i`` reads ``nodes[j] - frame[i]``:
     the sender in the receiver's frame (zeros where the system has no such symmetry), which makes
     the policy invariant to, e.g., a shift of the world or of every phase angle.
+
+    The graph is given densely (``adj``, ``edges``), as neighbour lists (``neighbours``), or both.
+    A system of many nodes gives the lists alone, with ``adj = edges = None``, so that nothing of
+    its step costs ``E^2``; the scene-mode policy runs on either form (the ego mode needs the dense
+    one).
     """
 
     agent_obs: jax.Array  # (A, obs_dim) each agent's own observation
     nodes: jax.Array  # (E, node_dim) node features, zero at inactive nodes
     node_type: jax.Array  # (E,) int32 in [0, num_node_types)
     node_mask: jax.Array  # (E,) bool, active nodes
-    adj: jax.Array  # (E, E) bool, G_c
-    edges: jax.Array  # (E, E, edge_dim) edge features, zero off the graph
+    adj: Optional[jax.Array]  # (E, E) bool, G_c; None where only neighbours are given
+    edges: Optional[jax.Array]  # (E, E, edge_dim) edge features, zero off the graph; None with adj
     frame: jax.Array  # (E, node_dim) the receiver frame of each node
     agent_node: jax.Array  # (A,) int32, node index of each agent slot
     agent_mask: jax.Array  # (A,) bool, active agents
@@ -142,11 +147,22 @@ class GraphObs:
 
     def agent_disturbance_nodes(self) -> jax.Array:
         """(E, disturbance_dim): the magnitude GNN's input ``W_t``, agents' nodes carry their
-        ``w_t``, every other node zero."""
+        ``w_t``, every other node zero (a scatter: ``O(A + E)``)."""
         e = self.node_mask.shape[-1]
         w = jnp.where(self.agent_mask[..., None], self.disturbance, 0.0)
-        at = self.agent_node[..., :, None] == jnp.arange(e)  # (..., A, E): agent a sits at node e
-        return jnp.where(at[..., None], w[..., :, None, :], 0.0).sum(axis=-3)
+        batch = w.shape[:-2]
+        flat_w = w.reshape((-1,) + w.shape[-2:])
+        flat_node = jnp.broadcast_to(self.agent_node, batch + self.agent_node.shape[-1:]).reshape(flat_w.shape[:2])
+        out = jax.vmap(lambda w, n: jnp.zeros((e, w.shape[-1]), w.dtype).at[n].add(w))(flat_w, flat_node)
+        return out.reshape(batch + out.shape[-2:])
+
+    def in_degree(self) -> jax.Array:
+        """(E,) int32: the senders each node receives from, from ``adj`` or, without it, from the
+        neighbour lists (their entries and what overflowed them)."""
+        if self.adj is not None:
+            return jnp.sum(self.adj, axis=-1, dtype=jnp.int32)
+        nb = self.neighbours
+        return jnp.sum(nb.valid, axis=-1, dtype=jnp.int32) + nb.overflow
 
 
 class NetworkSystem:

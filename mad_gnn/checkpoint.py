@@ -93,11 +93,11 @@ LEGACY_VALUES = {
     "env.base_integral_gain": 0.0,
     "env.base_consensus_gain": 8.0,
     "env.neighbour_capacity": 0,
-    "env.neighbour_cell_capacity": 32,
+    "env.neighbour_row_capacity": 32,
     "env.goal_spread": 0.0,
 }
 # fields renamed since, old name -> new name (same group, same meaning)
-RENAMED_FIELDS = {"env.edge_radius": "env.comm_radius"}
+RENAMED_FIELDS = {"env.edge_radius": "env.comm_radius", "env.neighbour_cell_capacity": "env.neighbour_row_capacity"}
 
 
 def _json_error(e: json.JSONDecodeError) -> str:

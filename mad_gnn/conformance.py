@@ -12,7 +12,8 @@ and a user runs it on their own system before training on it:
     ``system.spec(params)``: at every team size tried, at reset and after an episode's first and
     last steps;
   * masks, at the same sizes and times: padded agents earn nothing, see nothing (zero
-    ``agent_obs`` and ``disturbance``) and get no base action; the graph links only active nodes,
+    ``agent_obs`` and ``disturbance``) and get no base action; the graph (dense, neighbour lists,
+    or both, and then the lists hold only the dense graph's links) links only active nodes,
     without self loops, and has no edge features off it; inactive nodes have zero features; every
     active agent sits on an active node of its own; node types are in range; every observed array
     and the reward are finite; ``done`` is true at the last step only;
@@ -65,9 +66,22 @@ _SPEC_SHAPES = {
 
 def check_shapes(system, params, obs: GraphObs, reward=None) -> None:
     """Every ``GraphObs`` field (arrays or ``jax.ShapeDtypeStruct``s) has the shape that
-    ``system.spec(params)`` sets, masks are bool and indices int; ``reward`` is ``(max_agents,)``."""
+    ``system.spec(params)`` sets, masks are bool and indices int; ``reward`` is ``(max_agents,)``.
+    The graph is dense (``adj``, ``edges``), neighbour lists, or both, never neither."""
     spec = system.spec(params)
+    _expect(
+        (obs.adj is None) == (obs.edges is None),
+        f"{system.name}: GraphObs.adj and GraphObs.edges are given together or not at all",
+    )
+    _expect(
+        obs.adj is not None or obs.neighbours is not None,
+        f"{system.name}: GraphObs has no graph (neither adj nor neighbours)",
+    )
+    if obs.neighbours is not None:
+        check_neighbour_shapes(system, spec, obs.neighbours)
     for name, dims in _SPEC_SHAPES.items():
+        if getattr(obs, name) is None:
+            continue
         got, want = tuple(getattr(obs, name).shape), tuple(int(getattr(spec, d)) for d in dims)
         _expect(
             got == want,
@@ -75,6 +89,8 @@ def check_shapes(system, params, obs: GraphObs, reward=None) -> None:
             f"{want} = ({', '.join(dims)}{',' if len(dims) == 1 else ''})",
         )
     for name in ("node_mask", "adj", "agent_mask"):
+        if getattr(obs, name) is None:
+            continue
         dtype = getattr(obs, name).dtype
         _expect(dtype == jnp.bool_, f"{system.name}: GraphObs.{name} must be bool, got {dtype}")
     for name in ("node_type", "agent_node", "t"):
@@ -85,6 +101,24 @@ def check_shapes(system, params, obs: GraphObs, reward=None) -> None:
             tuple(reward.shape) == (spec.max_agents,),
             f"{system.name}: step's reward has shape {tuple(reward.shape)}, want ({spec.max_agents},)",
         )
+
+
+def check_neighbour_shapes(system, spec, nb) -> None:
+    """``GraphObs.neighbours``: ``index``/``valid`` ``(num_nodes, K)`` int / bool, ``edges``
+    ``(num_nodes, K, edge_dim)``, ``overflow`` ``(num_nodes,)`` int."""
+    e = int(spec.num_nodes)
+    k = nb.index.shape[-1] if len(nb.index.shape) == 2 else None
+    want = {"index": (e, k), "valid": (e, k), "edges": (e, k, int(spec.edge_dim)), "overflow": (e,)}
+    for name, shape in want.items():
+        got = tuple(getattr(nb, name).shape)
+        _expect(
+            k is not None and got == shape,
+            f"{system.name}: GraphObs.neighbours.{name} has shape {got}, want {shape} (num_nodes, K...)",
+        )
+    _expect(nb.valid.dtype == jnp.bool_, f"{system.name}: GraphObs.neighbours.valid must be bool")
+    for name in ("index", "overflow"):
+        dtype = getattr(nb, name).dtype
+        _expect(jnp.issubdtype(dtype, jnp.integer), f"{system.name}: GraphObs.neighbours.{name} must be int")
 
 
 def check_spec(system, params) -> None:
@@ -114,11 +148,14 @@ def check_masks(system, params, obs: GraphObs, reward=None) -> None:
     _expect(np.all((0 <= node) & (node < spec.num_nodes)), f"{system.name}: agent_node out of [0, num_nodes)")
     _expect(np.all(nm[node[am]]), f"{system.name}: an active agent's node is not active")
     _expect(len(set(node[am].tolist())) == am.sum(), f"{system.name}: two active agents share a node")
-    adj = np.asarray(o.adj)
-    _expect(not adj[~nm].any() and not adj[:, ~nm].any(), f"{system.name}: the graph links an inactive node")
-    _expect(not np.diag(adj).any(), f"{system.name}: the graph has self loops (the GNNs add their own)")
+    if o.adj is not None:
+        adj = np.asarray(o.adj)
+        _expect(not adj[~nm].any() and not adj[:, ~nm].any(), f"{system.name}: the graph links an inactive node")
+        _expect(not np.diag(adj).any(), f"{system.name}: the graph has self loops (the GNNs add their own)")
+        _expect(np.all(np.asarray(o.edges)[~adj] == 0), f"{system.name}: edge features off the graph are nonzero")
+    if o.neighbours is not None:
+        check_neighbour_masks(system, o.neighbours, nm, None if o.adj is None else np.asarray(o.adj))
     _expect(np.all(np.asarray(o.nodes)[~nm] == 0), f"{system.name}: inactive nodes have nonzero features")
-    _expect(np.all(np.asarray(o.edges)[~adj] == 0), f"{system.name}: edge features off the graph are nonzero")
     _expect(
         np.all((0 <= np.asarray(o.node_type)) & (np.asarray(o.node_type) < spec.num_node_types)),
         f"{system.name}: node_type out of [0, num_node_types)",
@@ -126,6 +163,8 @@ def check_masks(system, params, obs: GraphObs, reward=None) -> None:
     for name in ("agent_obs", "disturbance", "u_base"):
         _expect(np.all(np.asarray(getattr(o, name))[~am] == 0), f"{system.name}: padded agents have nonzero {name}")
     for name in ("agent_obs", "nodes", "edges", "frame", "disturbance", "u_base"):
+        if getattr(o, name) is None:
+            continue
         _expect(np.all(np.isfinite(np.asarray(getattr(o, name)))), f"{system.name}: GraphObs.{name} is not finite")
     if reward is not None:
         r = np.asarray(reward)
@@ -380,3 +419,25 @@ def check_conformance(system, params=None, sizes: Sequence[int] | None = None, s
     check_team_sizes(system, params, keys[0], sizes)
     check_disturbance(system, params, keys[1], sizes[-1])
     check_policy(system, params, keys[2], sizes[0] if len(sizes) == 1 else sizes[-2])
+
+
+def check_neighbour_masks(system, nb, node_mask: np.ndarray, adj=None) -> None:
+    """The neighbour lists link active nodes only, without self loops or repeats, pad with zeros, count
+    their overflow only at active nodes and, beside a dense ``adj``, hold only its links."""
+    index, valid = np.asarray(nb.index), np.asarray(nb.valid)
+    e = node_mask.shape[0]
+    _expect(np.all((0 <= index[valid]) & (index[valid] < e)), f"{system.name}: a neighbour index is out of [0, E)")
+    receiver = np.broadcast_to(np.arange(e)[:, None], index.shape)
+    _expect(
+        np.all(node_mask[receiver[valid]]) and np.all(node_mask[index[valid]]),
+        f"{system.name}: the neighbour lists link an inactive node",
+    )
+    _expect(not np.any(index[valid] == receiver[valid]), f"{system.name}: the neighbour lists have self loops")
+    pairs = receiver[valid].astype(np.int64) * e + index[valid]
+    _expect(len(np.unique(pairs)) == len(pairs), f"{system.name}: a neighbour list names a sender twice")
+    _expect(np.all(np.asarray(nb.edges)[~valid] == 0), f"{system.name}: padded neighbour entries have nonzero edges")
+    _expect(np.all(np.isfinite(np.asarray(nb.edges))), f"{system.name}: GraphObs.neighbours.edges is not finite")
+    overflow = np.asarray(nb.overflow)
+    _expect(np.all(overflow >= 0) and not overflow[~node_mask].any(), f"{system.name}: a bad neighbour overflow count")
+    if adj is not None:
+        _expect(np.all(adj[receiver[valid], index[valid]]), f"{system.name}: the neighbour lists hold a link adj lacks")

@@ -83,13 +83,13 @@ def masked_mean(h: jax.Array, node_mask: jax.Array) -> jax.Array:
 def gather_neighbours(h: jax.Array, index: jax.Array, axis: int = -2) -> jax.Array:
     """``h`` with its node axis ``axis`` (``(..., E, F)`` by default) at the neighbour lists ``index
     (E, K)`` -> ``(..., E, K, F)``; a padded entry (any index, masked by the caller) reads node 0."""
-    return jnp.take(h, jnp.maximum(index, 0), axis=axis)
+    return jnp.take(h, index, axis=axis, mode="clip")  # clipped, not filled: no select on the messages
 
 
 def neighbour_receive_mask(valid: jax.Array, index: jax.Array, node_mask: jax.Array) -> jax.Array:
     """``(E, K)``: list entry (i, k) carries a message, its receiver i and sender ``index[i, k]`` both
     active (the neighbour-list form of ``edge_mask``)."""
-    return valid & node_mask[..., :, None] & jnp.take(node_mask, jnp.maximum(index, 0), axis=-1)
+    return valid & node_mask[..., :, None] & jnp.take(node_mask, index, axis=-1, mode="clip")
 
 
 def with_self_loops(index: jax.Array, valid: jax.Array, node_mask: jax.Array):
@@ -271,17 +271,40 @@ class GraphTransformerLayer(nn.Module):
         agg = jraph.segment_sum(alpha[..., None] * vj, receivers, num_segments=n)
         return self._finish(x, agg)
 
-    def neighbours(self, x, nbr_edges, index, recv):
+    def neighbours(self, x, nbr_edges, index, recv, rows=None):
         """Neighbour-list path (see ``EmbedMessageLayer.neighbours``): the softmax over each
-        receiver's K list entries."""
-        q, k, v = self._qkv(x)  # (..., E, H, C)
-        kj, vj = gather_neighbours(k, index, -3), gather_neighbours(v, index, -3)  # (..., E, K, H, C)
+        receiver's K list entries. ``rows (R,)``: only these receivers' outputs ``(..., R, F)``, the
+        others not computed (a readout's last layer).
+
+        The keys and values are affine in the sender's input, so the layer reads the senders'
+        inputs ``x_j`` (``(E, K, F)``), never per-head keys and values ``(E, K, heads, C)``:
+        ``q_i . (W_k x_j + b_k) = (W_k^T q_i) . x_j + q_i . b_k`` and ``sum_j alpha_ij (W_v x_j +
+        b_v + W_e e_ij) = W_v (sum_j alpha_ij x_j) + b_v sum_j alpha_ij + W_e (sum_j alpha_ij e_ij)``."""
+        if self.is_initializing():  # the dense path's parameters, created by calling it
+            self(x[..., :1, :], jnp.zeros((1, 1, self.edge_dim), x.dtype), jnp.ones((1, 1), bool))
+        h, c = self.heads, self.features
+        kernel = lambda d: d.variables["params"]["kernel"].reshape(-1, h, c)
+        bias = lambda d: d.variables["params"]["bias"].reshape(h, c)
+        xj = gather_neighbours(x, index)  # (..., E, K, F): every receiver's senders
+        if rows is not None:
+            x, xj, nbr_edges, recv = (
+                jnp.take(x, rows, axis=-2),
+                jnp.take(xj, rows, axis=-3),
+                nbr_edges[rows],
+                recv[rows],
+            )
+        q = self.query(x).reshape(x.shape[:-1] + (h, c))  # (..., R, H, C)
+        logits = jnp.einsum("...rhf,...rkf->...rkh", jnp.einsum("...rhc,fhc->...rhf", q, kernel(self.key)), xj)
+        logits = logits + jnp.einsum("...rhc,hc->...rh", q, bias(self.key))[..., None, :]
         if self.use_edge:
-            e = jnp.einsum("ikf,fhc->ikhc", nbr_edges, self._edge_kernel())
-            kj, vj = kj + e, vj + e
-        logits = jnp.einsum("...ihc,...ikhc->...ikh", q, kj) / math.sqrt(self.features)
-        alpha = masked_softmax(logits, recv[..., None], axis=-2)  # over k
-        return self._finish(x, jnp.einsum("...ikh,...ikhc->...ihc", alpha, vj))
+            we = self._edge_kernel()  # (F_e, H, C)
+            logits = logits + jnp.einsum("...rhg,rkg->...rkh", jnp.einsum("...rhc,ghc->...rhg", q, we), nbr_edges)
+        alpha = masked_softmax(logits / math.sqrt(c), recv[..., None], axis=-2)  # over k: (..., R, K, H)
+        agg = jnp.einsum("...rhf,fhc->...rhc", jnp.einsum("...rkh,...rkf->...rhf", alpha, xj), kernel(self.value))
+        agg = agg + jnp.sum(alpha, axis=-2)[..., None] * bias(self.value)
+        if self.use_edge:
+            agg = agg + jnp.einsum("...rhg,ghc->...rhc", jnp.einsum("...rkh,rkg->...rhg", alpha, nbr_edges), we)
+        return self._finish(x, agg)
 
 
 # --------------------------------------------------------------------------------------------
@@ -338,8 +361,10 @@ class DirectionGNN(nn.Module):
             h = layer.segment(h, edge_feats, senders, receivers)
         return h
 
-    def neighbours(self, x, entity_type, nbr_edges, index, valid, node_mask, offset=None):
-        """Neighbour-list path: ``index``/``valid (E, K)`` receiver i's senders, ``nbr_edges (E, K, F_e)``."""
+    def neighbours(self, x, entity_type, nbr_edges, index, valid, node_mask, offset=None, rows=None):
+        """Neighbour-list path: ``index``/``valid (E, K)`` receiver i's senders, ``nbr_edges (E, K,
+        F_e)``. ``rows (R,)``: the embeddings of these nodes only, ``(R, hidden)``, the last layer
+        computed for them alone (the actor reads its agents' nodes)."""
         if nbr_edges.ndim == index.ndim:
             nbr_edges = nbr_edges[..., None]
         recv = neighbour_receive_mask(valid, index, node_mask)
@@ -348,8 +373,10 @@ class DirectionGNN(nn.Module):
         for i, layer in enumerate(self.attention):
             if i > 0:
                 h = nn.relu(h)
-            h = layer.neighbours(h, nbr_edges, index, recv) * alive
-        return h
+            last = i == len(self.attention) - 1 and rows is not None
+            h = layer.neighbours(h, nbr_edges, index, recv, rows if last else None)
+            h = h * (jnp.take(alive, rows, axis=-2) if last else alive)
+        return jnp.take(h, rows, axis=-2) if rows is not None and not self.attention else h
 
 
 def ego_readout(h: jax.Array, agent_node: jax.Array) -> jax.Array:
@@ -415,13 +442,16 @@ class ZeroPreservingAttention(nn.Module):
         alpha = jraph.segment_softmax(logits, receivers, num_segments=n)
         return self._finish(x, jraph.segment_sum(alpha[..., None] * v[senders], receivers, num_segments=n))
 
-    def neighbours(self, x, index, recv):
-        """Neighbour-list path: receiver i attends over its list ``index (E, K)`` where ``recv``."""
+    def neighbours(self, x, index, recv, rows=None):
+        """Neighbour-list path: receiver i attends over its list ``index (E, K)`` where ``recv``;
+        ``rows (R,)``: only these receivers' outputs (see ``GraphTransformerLayer.neighbours``)."""
         q, k, v = self._qkv(x)
         if self.degree_normalized:
             e = x.shape[-2]
             receivers = jax.ops.segment_sum(recv.reshape(-1).astype(x.dtype), jnp.maximum(index, 0).reshape(-1), e)
             v = v * jax.lax.rsqrt(jnp.maximum(receivers, 1.0))[..., :, None, None]
+        if rows is not None:
+            x, q, index, recv = jnp.take(x, rows, axis=-2), jnp.take(q, rows, axis=-3), index[rows], recv[rows]
         kj, vj = gather_neighbours(k, index, -3), gather_neighbours(v, index, -3)
         logits = jnp.einsum("...ihc,...ikhc->...ikh", q, kj) / math.sqrt(self.features)
         alpha = masked_softmax(logits, recv[..., None], axis=-2)
@@ -468,8 +498,9 @@ class MagnitudeGNN(nn.Module):
             h = layer.segment(h, senders, receivers)
         return h
 
-    def neighbours(self, w, index, valid, node_mask):
-        """Neighbour-list path: ``index``/``valid (E, K)`` receiver i's senders (self loops added here)."""
+    def neighbours(self, w, index, valid, node_mask, rows=None):
+        """Neighbour-list path: ``index``/``valid (E, K)`` receiver i's senders (self loops added
+        here); ``rows (R,)``: these nodes' outputs only, the last layer computed for them alone."""
         if self.self_loops:
             index, valid = with_self_loops(index, valid, node_mask)
         recv = neighbour_receive_mask(valid, index, node_mask)
@@ -478,8 +509,10 @@ class MagnitudeGNN(nn.Module):
         for i, layer in enumerate(self.layers):
             if i > 0:
                 h = nn.relu(h)
-            h = layer.neighbours(h, index, recv) * alive
-        return h
+            last = i == len(self.layers) - 1 and rows is not None
+            h = layer.neighbours(h, index, recv, rows if last else None)
+            h = h * (jnp.take(alive, rows, axis=-2) if last else alive)
+        return jnp.take(h, rows, axis=-2) if rows is not None and not self.layers else h
 
 
 def spectral_norm(w: jax.Array) -> jax.Array:

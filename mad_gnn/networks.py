@@ -160,6 +160,28 @@ def graph_embeddings(gnn: DirectionGNN, graph: str, obs) -> jax.Array:
                 obs.nodes, obs.node_type, nb.edges, nb.index, nb.valid, obs.node_mask, offset=obs.frame
             )
         return gnn(obs.nodes, obs.node_type, obs.edges, obs.adj, obs.node_mask, offset=obs.frame)
+    return ego_embeddings(gnn, obs)
+
+
+def agent_embeddings(gnn: DirectionGNN, graph: str, obs) -> jax.Array:
+    """``(A, H)``: each agent's embedding, its node of the scene graph or of its own ego graph. On
+    neighbour lists the last layer runs at the agents' nodes alone."""
+    if graph == "scene" and obs.neighbours is not None:
+        nb = obs.neighbours
+        return gnn.neighbours(
+            obs.nodes, obs.node_type, nb.edges, nb.index, nb.valid, obs.node_mask, offset=obs.frame, rows=obs.agent_node
+        )
+    return agent_readout(graph_embeddings(gnn, graph, obs), graph, obs)
+
+
+def ego_embeddings(gnn: DirectionGNN, obs) -> jax.Array:
+    """``(A, E, H)``: one dense ego graph per agent (``obs.ego_nodes``)."""
+    if obs.adj is None:
+        raise ValueError(
+            "policy.graph 'ego' builds one dense graph per agent and needs GraphObs.adj, which this "
+            "observation leaves out (neighbour lists alone); use policy.graph 'scene', or the "
+            "system's dense graph (navigation: env.neighbour_capacity 0)"
+        )
     return gnn(obs.ego_nodes, obs.node_type, obs.edges, obs.adj, obs.node_mask)
 
 
@@ -201,7 +223,7 @@ class GNNDirection(nn.Module):
         self.log_std = self.param("log_std", nn.initializers.constant(cfg.log_std_init), (m,))
 
     def encode(self, obs):
-        v = agent_readout(graph_embeddings(self.gnn, self.cfg.graph, obs), self.cfg.graph, obs)
+        v = agent_embeddings(self.gnn, self.cfg.graph, obs)
         if self.cfg.concat_agent_obs:
             v = jnp.concatenate([v, obs.agent_obs], axis=-1)
         return self.mlp(v)
@@ -304,7 +326,7 @@ class GNNMagnitude(nn.Module):
         w = obs.agent_disturbance_nodes()
         nb = obs.neighbours
         if nb is not None:  # the neighbour-list path
-            return agent_nodes(self.gnn.neighbours(w, nb.index, nb.valid, obs.node_mask), obs)
+            return self.gnn.neighbours(w, nb.index, nb.valid, obs.node_mask, rows=obs.agent_node)
         return agent_nodes(self.gnn(w, obs.adj, obs.node_mask), obs)  # (A, z)
 
     def recur(self, xi, z):

@@ -558,7 +558,7 @@ def estimate_magnitude_gain(
 def magnitude_gain_report(policy: Policy, params, obs, key, **kwargs) -> dict:
     """``{"estimate": empirical sup ||M(w)||/||w||, "bound": analytic gamma(SSM) gamma(Phi)}`` on the
     graph of ``obs`` (the bound uses that graph's maximum degree)."""
-    max_degree = jnp.max(jnp.sum(obs.adj, axis=-1))
+    max_degree = jnp.max(obs.in_degree())
     return {
         "estimate": estimate_magnitude_gain(policy, params, obs, key, **kwargs),
         "bound": policy.magnitude_gain_bound(params, max_degree),

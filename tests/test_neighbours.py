@@ -22,10 +22,10 @@ def brute_force(pos, mask, radius):
 
 
 @functools.lru_cache(maxsize=None)
-def search(capacity, cell_capacity):
+def search(capacity, run_capacity):
     return jax.jit(
         functools.partial(
-            radius_neighbours, world_size=WORLD, cell_size=1.0, capacity=capacity, cell_capacity=cell_capacity
+            radius_neighbours, world_size=WORLD, cell_size=1.0, capacity=capacity, run_capacity=run_capacity
         )
     )
 
@@ -65,8 +65,8 @@ def test_neighbours_agree_with_brute_force(seed, n, clustered, radius):
 
 
 def test_overflow_is_counted_not_silent():
-    """Thirty points in one cell: a list of 4 keeps the 4 nearest and counts 25 more; a cell read of
-    8 counts the candidates it left unread."""
+    """Thirty points in one cell: a list of 4 keeps the 4 nearest and counts 25 more; a read of 8 per
+    row of cells counts the candidates it left unread."""
     rng = np.random.default_rng(0)
     pos = jnp.asarray(rng.uniform(0.1, 0.4, (30, 2)), jnp.float32)
     mask = jnp.ones(30, bool)
@@ -80,7 +80,7 @@ def test_overflow_is_counted_not_silent():
 def test_a_radius_beyond_the_cells_is_refused():
     with pytest.raises(ValueError, match="cell_size"):
         radius_neighbours(
-            jnp.zeros((3, 2)), jnp.ones(3, bool), 1.5, world_size=WORLD, cell_size=1.0, capacity=2, cell_capacity=4
+            jnp.zeros((3, 2)), jnp.ones(3, bool), 1.5, world_size=WORLD, cell_size=1.0, capacity=2, run_capacity=4
         )
 
 

@@ -3,7 +3,8 @@
 For each graph mode and N, ``--episodes`` deterministic 25-step episodes of the MAD-GNN actor
 (the disturbance on, as Table 1) run as one jitted program (``lax.map`` over chunks of
 episodes, each chunk vmapped), compiled ahead of time so compile and run times are apart; the
-run time is the median of ``--repeats`` calls. The parameters are an initialisation: the cost
+run time is the median of ``--repeats`` calls; one episode's working memory is XLA's plan for a
+single-episode program (``memory_analysis().temp_size_in_bytes``). The parameters are an initialisation: the cost
 does not depend on their values. The ego mode's per-agent graphs cost O(N E^2) memory per
 step, so it is skipped above ``--ego-max-n``. The JSON is rewritten after every row. Prints a table, writes
 experiments/results/bench_eval.json.
@@ -51,6 +52,9 @@ def bench(config: TrainConfig, n: int, episodes: int, repeats: int):
     t0 = time.perf_counter()
     compiled = run.lower(params, keys).compile()
     compile_s = time.perf_counter() - t0
+    # one episode's working memory, as XLA's buffer assignment plans it (temporaries, not the inputs)
+    one = jax.jit(lambda p, k: rollout(p, k, n)["team_return"]).lower(params, keys[0]).compile()
+    episode_mib = one.memory_analysis().temp_size_in_bytes / 2**20
     _, med, runs = time_median(compiled, params, keys, repeats=repeats)
     returns = jax.device_get(compiled(params, keys))
     return {
@@ -65,6 +69,7 @@ def bench(config: TrainConfig, n: int, episodes: int, repeats: int):
         "run_s": med,
         "ms_per_episode": med / episodes * 1e3,
         "compile_s": compile_s,
+        "episode_temp_mib": episode_mib,
         "runs_s": runs,
         "finite": bool(jnp.isfinite(returns).all()),
     }
@@ -138,6 +143,7 @@ def main(argv=None):
             ("run_s", "s (median)"),
             ("ms_per_episode", "ms / episode"),
             ("compile_s", "compile s"),
+            ("episode_temp_mib", "MiB / episode"),
         ],
     )
     print(f"wrote {write_json(stem, {'machine': info, 'rows': rows, 'complete': True}, args.out)}")

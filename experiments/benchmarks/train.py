@@ -5,7 +5,8 @@ For each graph mode, N and seed count, the program that ``make train`` runs
 ``--updates`` updates is compiled (timed separately) and then timed by median over ``--repeats`` calls.
 Throughput counts the env steps of all seeds. Both graph modes (``policy.graph`` = scene, ego) run
 in the same invocation, so their ratio is measured on the same machine at the same time.
-``--system`` picks the network system (default navigation). Prints a table, writes
+``--system`` picks the network system (default navigation), ``--capacity`` the graph paths (0 dense,
+K the large-network mode) and ``--constant-density`` navigation's growing world. Prints a table, writes
 experiments/results/bench_train.json (``bench_train_<system>.json`` for another system).
 """
 
@@ -40,12 +41,26 @@ def main(argv=None):
     ap.add_argument("--update-epochs", type=int, default=None)
     ap.add_argument("--num-minibatches", type=int, default=None)
     ap.add_argument("--system", default="navigation", help="the network system (envs.registry)")
+    ap.add_argument(
+        "--capacity",
+        type=int,
+        nargs="+",
+        default=[0],
+        help="graph paths: 0 the dense one, K > 0 the large-network mode (env.neighbour_capacity K)",
+    )
+    ap.add_argument(
+        "--constant-density",
+        action="store_true",
+        help="navigation's world grown with sqrt(N) and its obstacles with N (envs.navigation.constant_density)",
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     name = "bench_train" if args.system == "navigation" else f"bench_train_{args.system}"
+    if args.constant_density:
+        name += "_constant_density"
     rows = []
     for n in args.n:
-        for graph in args.graph:
+        for graph, capacity in ((g, c) for g in args.graph for c in args.capacity):
             over = {
                 "system": args.system,
                 "num_agents": n,
@@ -53,10 +68,18 @@ def main(argv=None):
                 "variant": args.variant,
                 "policy.graph": graph,
             }
+            if capacity:
+                over["env.neighbour_capacity"] = capacity
+            if args.constant_density:
+                from envs.navigation import EnvParams, constant_density
+
+                grown = constant_density(EnvParams(), n)
+                over.update({f"env.{f}": getattr(grown, f) for f in ("world_size", "num_obstacles", "goal_spread")})
             for k in ("num_envs", "update_epochs", "num_minibatches"):
                 if getattr(args, k) is not None:
                     over[k] = getattr(args, k)
             config = TrainConfig().replace(**over)
+            path = f"lists, K = {capacity}" if capacity else "dense"
             for s in args.seeds:
                 if graph == "ego" and (n > args.ego_max_n or s > args.ego_max_seeds):
                     print(
@@ -82,6 +105,7 @@ def main(argv=None):
                 rows.append(
                     {
                         "graph": graph,
+                        "path": path,
                         "N": n,
                         "seeds": s,
                         "env_steps_per_s": steps / med,
@@ -93,7 +117,7 @@ def main(argv=None):
                     }
                 )
                 print(
-                    f"graph={graph} N={n} seeds={s}: {rows[-1]['env_steps_per_s']:,.0f} env-steps/s, "
+                    f"graph={graph} {path} N={n} seeds={s}: {rows[-1]['env_steps_per_s']:,.0f} env-steps/s, "
                     f"{med:.2f} s/update",
                     flush=True,
                 )
@@ -109,10 +133,10 @@ def main(argv=None):
                     },
                     args.out,
                 )
-        ego = {(r["N"], r["seeds"]): r for r in rows if r["graph"] == "ego" and r["N"] == n}
+        ego = {(r["N"], r["seeds"], r["path"]): r for r in rows if r["graph"] == "ego" and r["N"] == n}
         for r in rows:
-            if r["graph"] == "scene" and r["N"] == n and (n, r["seeds"]) in ego:
-                r["speedup_vs_ego"] = r["env_steps_per_s"] / ego[(n, r["seeds"])]["env_steps_per_s"]
+            if r["graph"] == "scene" and r["N"] == n and (n, r["seeds"], r["path"]) in ego:
+                r["speedup_vs_ego"] = r["env_steps_per_s"] / ego[(n, r["seeds"], r["path"])]["env_steps_per_s"]
     info = machine()
     print(f"\nmachine: {info}")
     for r in rows:
@@ -121,6 +145,7 @@ def main(argv=None):
         rows,
         [
             ("graph", "graph"),
+            ("path", "path"),
             ("N", "N"),
             ("seeds", "seeds"),
             ("env_steps_per_s", "env-steps/s (all seeds)"),

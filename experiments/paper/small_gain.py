@@ -64,7 +64,7 @@ def bound_rows(system_name: str, run: str) -> list[dict]:
     spec = system.spec(config.env)
     policy = make_policy(actor_config(config), spec)
     obs, _ = system.reset(jax.random.PRNGKey(0), config.env, NUM_AGENTS[system_name])
-    degree = jnp.max(jnp.sum(obs.adj, axis=-1))
+    degree = jnp.max(obs.in_degree())
     rows = []
     for label, params in (
         ("fresh parameters", policy.init(jax.random.PRNGKey(0))),
