@@ -3,7 +3,8 @@
 Every (team size, episode) pair is one environment of a padded scenario with ``max_agents =
 max(sizes)``: the team size is data, so all sizes share one compiled program. Actions are
 deterministic (``y = mu``) and the disturbance is on, as in the paper's Table 1. Episodes run in
-chunks (``lax.map`` with ``batch_size``) to bound memory at large N.
+chunks (``lax.map`` with ``batch_size``, ``episodes_per_batch``), which bounds memory at large N and
+keeps each batch's graph work where it runs fastest.
 """
 
 from __future__ import annotations
@@ -48,6 +49,29 @@ def check_sizes(config: TrainConfig, sizes: Sequence[int]) -> None:
             )
     if any(int(n) < 1 for n in sizes):
         raise ValueError(f"team sizes must be >= 1, got {list(sizes)}")
+
+
+# message slots (nodes x senders read per node) of the episodes vmapped together: more is slower per
+# episode on the 2-core CPU (docs/performance.md, "Episodes per batch")
+MESSAGE_SLOTS_PER_BATCH = 160_000
+MAX_EPISODES_PER_BATCH = 64
+
+
+def episodes_per_batch(config: TrainConfig, max_agents: int, system=None) -> int:
+    """How many episodes ``evaluate`` vmaps together at ``max_agents``: the largest power of two whose
+    graph work, ``E x K`` message slots per episode (``K = E`` on a dense graph, times the agents in
+    the ego mode), stays within ``MESSAGE_SLOTS_PER_BATCH``, from 1 to ``MAX_EPISODES_PER_BATCH``.
+    The sizes come from the first observation's shapes (``jax.eval_shape``: nothing runs)."""
+    system = config.network_system if system is None else system
+    env_params = system.with_max_agents(config.env, max_agents)
+    n = jax.ShapeDtypeStruct((), jnp.int32)
+    obs, _ = jax.eval_shape(lambda k, n: system.reset(k, env_params, n), jax.random.PRNGKey(0), n)
+    e = obs.node_mask.shape[-1]
+    slots = e * (e if obs.neighbours is None else obs.neighbours.index.shape[-1])
+    if config.policy.graph == "ego":
+        slots *= obs.agent_mask.shape[-1]
+    fit = max(1, MESSAGE_SLOTS_PER_BATCH // slots)
+    return int(min(MAX_EPISODES_PER_BATCH, 2 ** (fit.bit_length() - 1)))
 
 
 CONVERGED = 0.05  # an episode converged where its final error is below this fraction of its initial one
@@ -159,7 +183,7 @@ def evaluate(
     sizes: Sequence[int],
     episodes: int = 100,
     seed: int = 0,
-    chunk: int = 64,
+    chunk: Optional[int] = None,
     stacked: bool = False,
     system=None,
     controller: Optional[str] = None,
@@ -174,7 +198,8 @@ def evaluate(
     result is a list with one dict per seed; otherwise one dict ``{N: {...}}``. ``controller``
     names a reference controller that acts instead of the policy (``params`` is then unused, and
     the result is that of one "seed": a list of one dict with ``stacked``), on the same episodes:
-    the same ``seed`` gives the same starts and disturbances.
+    the same ``seed`` gives the same starts and disturbances. ``chunk``: the episodes vmapped
+    together (``episodes_per_batch`` by default), the rest mapped in sequence.
     """
     check_cpu_scheduler("mad_gnn.evaluate.evaluate")
     sizes = [int(n) for n in sizes]
@@ -185,6 +210,10 @@ def evaluate(
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     rollout = make_rollout(config, max(sizes), system=system, controller=controller)
+    if chunk is None:
+        chunk = episodes_per_batch(config, max(sizes), system=system)
+    elif chunk < 1:
+        raise ValueError(f"chunk must be >= 1 episodes, got {chunk}")
     n_arr = jnp.repeat(jnp.asarray(sizes, jnp.int32), episodes)
     keys = jax.random.split(jax.random.PRNGKey(seed), len(sizes) * episodes)
     if controller is None:

@@ -2,7 +2,8 @@
 
 For each graph mode and N, ``--episodes`` deterministic 25-step episodes of the MAD-GNN actor
 (the disturbance on, as Table 1) run as one jitted program (``lax.map`` over chunks of
-episodes, each chunk vmapped), compiled ahead of time so compile and run times are apart; the
+episodes, each chunk vmapped, as many as ``mad_gnn.evaluate.episodes_per_batch`` gives),
+compiled ahead of time so compile and run times are apart; the
 run time is the median of ``--repeats`` calls; one episode's working memory is XLA's plan for a
 single-episode program (``memory_analysis().temp_size_in_bytes``). The parameters are an initialisation: the cost
 does not depend on their values. The ego mode's per-agent graphs cost O(N E^2) memory per
@@ -22,18 +23,8 @@ from experiments.benchmarks import compile_cold
 from experiments.benchmarks.timing import time_median
 from experiments.common import machine, print_table, write_json
 from mad_gnn.config import TrainConfig
-from mad_gnn.evaluate import make_rollout
+from mad_gnn.evaluate import episodes_per_batch, make_rollout
 from mad_gnn.policy import make_policy
-
-# bytes of one (E, E, hidden) float32 message tensor budgeted per chunk of episodes
-_CHUNK_BYTES = 3e8
-
-
-def chunk_size(n: int, graph: str, config: TrainConfig, episodes: int) -> int:
-    e = config.network_system.spec(config.env.replace(max_agents=n)).num_nodes
-    capacity = getattr(config.env, "neighbour_capacity", 0)
-    per_env = e * (capacity or e) * config.policy.msg_hidden * 4 * (n if graph == "ego" else 1)
-    return int(max(1, min(episodes, _CHUNK_BYTES // per_env)))
 
 
 def bench(config: TrainConfig, n: int, episodes: int, repeats: int):
@@ -41,7 +32,7 @@ def bench(config: TrainConfig, n: int, episodes: int, repeats: int):
         jax.random.PRNGKey(0)
     )
     rollout = make_rollout(config, n)
-    chunk = chunk_size(n, config.policy.graph, config, episodes)
+    chunk = min(episodes, episodes_per_batch(config, n))  # the library's choice (mad_gnn.evaluate)
     keys = jax.random.split(jax.random.PRNGKey(1), episodes)
 
     @jax.jit

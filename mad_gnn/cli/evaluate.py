@@ -93,7 +93,12 @@ def main(argv=None):
     ap.add_argument("--n", type=int, nargs="+", default=[5, 7, 10])
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=1234, help="evaluation seed (independent of training seeds)")
-    ap.add_argument("--chunk", type=int, default=64, help="episodes per vectorised chunk (memory bound)")
+    ap.add_argument(
+        "--chunk",
+        type=int,
+        default=None,
+        help="episodes per vectorised chunk (default: from the graph's size, mad_gnn.evaluate.episodes_per_batch)",
+    )
     ap.add_argument(
         "--controller",
         default=None,
