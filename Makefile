@@ -14,7 +14,7 @@ RUN_DIR ?= runs/mad_gnn_n5_s1
 EVAL_N ?= 5 7 10 20 50
 EPISODES ?= 100
 
-.PHONY: help venv test lint format test-slow train sweep evaluate bench-env bench-train bench-eval profile-update bench-startup clean
+.PHONY: help venv test lint format test-slow train sweep evaluate bench-env bench-train bench-eval bench-large profile-update bench-startup clean
 
 help:
 	@echo "make test          create .venv if needed, install, lint (ruff), run the test suite on the CPU"
@@ -25,6 +25,7 @@ help:
 	@echo "make bench-env     env steps/s table, writes experiments/results/bench_env.json"
 	@echo "make bench-train   training-loop env steps/s, both graph modes, writes experiments/results/bench_train.json"
 	@echo "make bench-eval    s to evaluate 100 episodes at N = 5..200, writes experiments/results/bench_eval.json"
+	@echo "make bench-large   the large-network mode against the dense path to N = 2,000, both systems (bench_eval_*.json)"
 	@echo "make profile-update  where one PPO update's time goes, writes experiments/results/profile_update.json"
 	@echo "make bench-host    s of host work per segment (imports, a checkpoint, a plot), writes experiments/results/bench_host.json"
 	@echo "make bench-startup s to the first update, compilation cache cold and warm, writes experiments/results/bench_startup.json"
@@ -81,6 +82,13 @@ bench-train: $(STAMP)
 
 bench-eval: $(STAMP)
 	$(RUN) -m experiments.benchmarks.eval $(ARGS)
+
+# the large-network mode against the dense path, N up to 2,000 on both systems (about 20 minutes)
+bench-large: $(STAMP)
+	$(RUN) -m experiments.benchmarks.eval --graph scene --constant-density --n 5 20 50 100 250 500 1000 2000 \
+		--capacity 32 0 --dense-max-n 250 --episodes 20 $(ARGS)
+	$(RUN) -m experiments.benchmarks.eval --graph scene --system power_grid --n 10 50 100 250 500 1000 2000 \
+		--capacity 16 0 --dense-max-n 500 --episodes 8 $(ARGS)
 
 profile-update: $(STAMP)
 	$(RUN) -m experiments.benchmarks.profile_update $(ARGS)

@@ -147,9 +147,13 @@ class GraphObs:
 
     def agent_disturbance_nodes(self) -> jax.Array:
         """(E, disturbance_dim): the magnitude GNN's input ``W_t``, agents' nodes carry their
-        ``w_t``, every other node zero (a scatter: ``O(A + E)``)."""
+        ``w_t``, every other node zero (with neighbour lists a scatter, ``O(A + E)``; on a dense
+        graph, whose work is ``E^2`` anyway, a one-hot sum)."""
         e = self.node_mask.shape[-1]
         w = jnp.where(self.agent_mask[..., None], self.disturbance, 0.0)
+        if self.neighbours is None:
+            at = self.agent_node[..., :, None] == jnp.arange(e)  # (..., A, E): agent a sits at node e
+            return jnp.where(at[..., None], w[..., :, None, :], 0.0).sum(axis=-3)
         batch = w.shape[:-2]
         flat_w = w.reshape((-1,) + w.shape[-2:])
         flat_node = jnp.broadcast_to(self.agent_node, batch + self.agent_node.shape[-1:]).reshape(flat_w.shape[:2])

@@ -89,6 +89,12 @@ def main(argv=None):
         "env.neighbour_capacity); each N runs every path",
     )
     ap.add_argument(
+        "--dense-max-n",
+        type=int,
+        default=None,
+        help="largest N run on the dense path (capacity 0); above it only the lists run",
+    )
+    ap.add_argument(
         "--constant-density",
         action="store_true",
         help="navigation's world grown with sqrt(N) and its obstacles with N (envs.navigation.constant_density)",
@@ -105,6 +111,9 @@ def main(argv=None):
                 print(f"graph=ego N={n}: skipped (> --ego-max-n {args.ego_max_n})", flush=True)
                 continue
             for capacity in args.capacity:
+                if not capacity and args.dense_max_n is not None and n > args.dense_max_n:
+                    print(f"graph={graph} dense N={n}: skipped (> --dense-max-n {args.dense_max_n})", flush=True)
+                    continue
                 over = {"system": args.system, "policy.graph": graph, "num_agents": n, "env.max_agents": n}
                 if capacity:
                     over["env.neighbour_capacity"] = capacity
