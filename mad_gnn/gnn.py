@@ -24,10 +24,11 @@ Graph form. Both networks run on the *dense* graph of one environment: node feat
 ``adj (E, E)`` with ``adj[i, j]`` meaning "i receives from j", optional edge features
 ``(E, E, F_e)`` and a node mask ``(E,)``. Padded nodes neither send nor receive: messages are
 masked by ``adj & mask_i & mask_j`` and the outputs of padded nodes are set to zero, so results on
-active nodes equal those on the unpadded graph. The policy runs this dense path; every layer also
-has a ``*_segment`` method implementing the same maths with ``jraph.segment_softmax`` /
-``jraph.segment_sum`` on an edge list. The segment path is the reference the tests compare the
-dense path against; it shares the parameters.
+active nodes equal those on the unpadded graph. Every layer also has a ``neighbours`` method, the
+same maths on fixed-capacity neighbour lists (``GraphObs.neighbours``: ``E K`` messages), which
+the policy runs where a system gives lists, and a ``segment`` method with ``jraph.segment_softmax``
+/ ``jraph.segment_sum`` on an edge list. The segment path is the reference the tests compare the
+dense and list paths against; all three share the parameters.
 """
 
 from __future__ import annotations
@@ -285,14 +286,11 @@ class GraphTransformerLayer(nn.Module):
         h, c = self.heads, self.features
         kernel = lambda d: d.variables["params"]["kernel"].reshape(-1, h, c)
         bias = lambda d: d.variables["params"]["bias"].reshape(h, c)
-        xj = gather_neighbours(x, index)  # (..., E, K, F): every receiver's senders
         if rows is not None:
-            x, xj, nbr_edges, recv = (
-                jnp.take(x, rows, axis=-2),
-                jnp.take(xj, rows, axis=-3),
-                nbr_edges[rows],
-                recv[rows],
-            )
+            index, nbr_edges, recv = index[rows], nbr_edges[rows], recv[rows]
+        xj = gather_neighbours(x, index)  # (..., R, K, F): every receiver's senders
+        if rows is not None:
+            x = jnp.take(x, rows, axis=-2)
         q = self.query(x).reshape(x.shape[:-1] + (h, c))  # (..., R, H, C)
         logits = jnp.einsum("...rhf,...rkf->...rkh", jnp.einsum("...rhc,fhc->...rhf", q, kernel(self.key)), xj)
         logits = logits + jnp.einsum("...rhc,hc->...rh", q, bias(self.key))[..., None, :]
