@@ -729,30 +729,39 @@ def contact_pairs(params: EnvParams, agent_pos, obstacle_pos, agent_mask) -> Con
     return Contacts(dx, dy, dist, dist_min, valid, with_agent, overflow)
 
 
-def _contact_forces(params: EnvParams, agent_pos, obstacle_pos, agent_mask):
-    """Softplus-penetration contact force on every agent from other agents and obstacles."""
+def _contact_forces(params: EnvParams, c: Contacts):
+    """Softplus-penetration contact force on every agent from the colliders of its pairs ``c``."""
     k = params.contact_margin
-    c = contact_pairs(params, agent_pos, obstacle_pos, agent_mask)
     penetration = jax.nn.softplus(-(c.dist - c.dist_min) / k) * k
     scale = jnp.where(c.valid, params.contact_force * penetration / jnp.where(c.dist > 0, c.dist, 1.0), 0.0)
     return jnp.stack([(scale * c.dx).sum(axis=1), (scale * c.dy).sum(axis=1)], axis=-1)
 
 
 def physics(
-    params: EnvParams, state: EnvState, action: jax.Array, mass=None, damping=None, sensitivity=None, push=None
+    params: EnvParams,
+    state: EnvState,
+    action: jax.Array,
+    mass=None,
+    damping=None,
+    sensitivity=None,
+    push=None,
+    contacts: Contacts | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """The noise-free map ``(p, v), u -> (p', v')``: f in the paper's eq. (1).
 
     ``mass``, ``damping``, ``sensitivity`` (may be traced) replace the values of ``params``: a
     model ``f_nom`` whose constants are data, so a sweep over model mismatch is one program.
     ``push`` (``(A, 2)``, e.g. ``wind_push``) is an external force added to the others; ``None``
-    adds nothing (not even a zero).
+    adds nothing (not even a zero). ``contacts``: the state's ``contact_pairs``, where the caller
+    has them already (they depend on the positions and radii only).
     """
     mass = params.mass if mass is None else mass
     damping = params.damping if damping is None else damping
     sensitivity = params.sensitivity if sensitivity is None else sensitivity
     mask = state.agent_mask
-    force = sensitivity * action + _contact_forces(params, state.agent_pos, state.obstacle_pos, mask)
+    if contacts is None:
+        contacts = contact_pairs(params, state.agent_pos, state.obstacle_pos, mask)
+    force = sensitivity * action + _contact_forces(params, contacts)
     if push is not None:
         force = force + push
     vel = state.agent_vel * (1.0 - damping) + force / mass * params.dt
@@ -812,10 +821,13 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams, 
             raise ValueError(f"disturbance must have shape ({A}, {DISTURBANCE_DIM}), got {disturbance.shape}")
     disturbance = disturbance * mask[:, None]
 
-    pos, vel = physics(params, state, action, push=wind_push(params, state) if params.has_wind else None)
+    pairs = contact_pairs(params, state.agent_pos, state.obstacle_pos, mask)  # the plant's and the model's
+    pos, vel = physics(
+        params, state, action, push=wind_push(params, state) if params.has_wind else None, contacts=pairs
+    )
     pos, vel = pos + disturbance[:, :2], vel + disturbance[:, 2:]
     if params.has_model_mismatch or params.has_wind:  # the nominal model knows no wind
-        pos_nom, vel_nom = physics(params.nominal, state, action)
+        pos_nom, vel_nom = physics(params.nominal, state, action, contacts=pairs)
         observed_w = jnp.concatenate([pos - pos_nom, vel - vel_nom], axis=-1) * mask[:, None]
     else:
         observed_w = disturbance  # e_t - f_nom(e_{t-1}, u_{t-1}) is exactly the injected noise
@@ -826,8 +838,7 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams, 
     rewards, info = _rewards(params, new_state)
     info = info.replace(nonfinite_action=nonfinite & mask)
     if info.contact_overflow is not None:  # the forces' cells too, read at the state before the step
-        before = contact_pairs(params, state.agent_pos, state.obstacle_pos, mask).overflow
-        info = info.replace(contact_overflow=jnp.maximum(before, info.contact_overflow))
+        info = info.replace(contact_overflow=jnp.maximum(pairs.overflow, info.contact_overflow))
     done = t >= params.episode_length
     return observe(new_state, params, graph_key(key, params.link_drop_prob)), new_state, rewards, done, info
 

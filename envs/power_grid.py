@@ -451,6 +451,12 @@ class LineLists:
     b_nom: jax.Array  # (A, K) the model's
     overflow: jax.Array  # (A,) int32
 
+    def linked(self, mask):
+        """``(j, a)``: each entry's bus (0 where there is none) and whether it is a line between two
+        active buses, ``(A, K)`` each."""
+        j = jnp.maximum(self.index, 0)
+        return j, (self.index >= 0) & mask[:, None] & mask[j]
+
     def plant(self) -> Couplings:
         return Couplings(self.index, self.b)
 
@@ -650,8 +656,8 @@ def integrate(state: GridState, params: PowerGridParams) -> jax.Array:
         a = ((state.grid.b_nom > 0) & m[:, None] & m[None, :]).astype(z.dtype)
         degree, total = a.sum(axis=1), a @ z
     else:
-        j = jnp.maximum(lines.index, 0)
-        a = ((lines.index >= 0) & m[:, None] & m[j]).astype(z.dtype)
+        j, a = lines.linked(m)
+        a = a.astype(z.dtype)
         degree, total = a.sum(axis=1), jnp.sum(a * z[j], axis=1)
     # z_i - mean of its neighbours' z: the random-walk Laplacian, eigenvalues in [0, 2] on any graph
     disagreement = jnp.where(degree > 0, z - total / jnp.maximum(degree, 1.0), 0.0)
@@ -912,8 +918,7 @@ def observe(state: GridState, params: PowerGridParams, key=None) -> GraphObs:
     a = params.max_agents
     if lists_only(params):  # G_c is the model's lines: their lists, and no (A, A) graph
         adj = edges = None
-        j = jnp.maximum(g.lines.index, 0)
-        valid = (g.lines.index >= 0) & m[:, None] & m[j]
+        j, valid = g.lines.linked(m)
         b_edge = jnp.where(valid, b_nom.b, 0.0)
         stiffness = b_edge * jnp.cos(star[:, None] - star[j])
         neighbours = Neighbours(
@@ -924,7 +929,7 @@ def observe(state: GridState, params: PowerGridParams, key=None) -> GraphObs:
         )
     else:
         adj = communication_graph(g, params, m, key)
-        b_dense = b_nom if g.lines is None else (g.b if params.breaker_telemetry else g.b_nom)
+        b_dense = g.b if params.breaker_telemetry else g.b_nom  # nominal_constants' b, dense
         stiffness = b_dense * jnp.cos(star[:, None] - star[None, :])
         edges = jnp.where(adj[..., None], jnp.stack([b_dense, stiffness], axis=-1), 0.0)
         neighbours = None

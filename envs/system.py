@@ -147,18 +147,15 @@ class GraphObs:
 
     def agent_disturbance_nodes(self) -> jax.Array:
         """(E, disturbance_dim): the magnitude GNN's input ``W_t``, agents' nodes carry their
-        ``w_t``, every other node zero (with neighbour lists a scatter, ``O(A + E)``; on a dense
-        graph, whose work is ``E^2`` anyway, a one-hot sum)."""
+        ``w_t``, every other node zero. With neighbour lists (one environment, as the list path
+        reads it) a scatter, ``O(A + E)``; on a dense graph, whose work is ``E^2`` anyway, a one-hot
+        sum over any leading axes."""
         e = self.node_mask.shape[-1]
         w = jnp.where(self.agent_mask[..., None], self.disturbance, 0.0)
         if self.neighbours is None:
             at = self.agent_node[..., :, None] == jnp.arange(e)  # (..., A, E): agent a sits at node e
             return jnp.where(at[..., None], w[..., :, None, :], 0.0).sum(axis=-3)
-        batch = w.shape[:-2]
-        flat_w = w.reshape((-1,) + w.shape[-2:])
-        flat_node = jnp.broadcast_to(self.agent_node, batch + self.agent_node.shape[-1:]).reshape(flat_w.shape[:2])
-        out = jax.vmap(lambda w, n: jnp.zeros((e, w.shape[-1]), w.dtype).at[n].add(w))(flat_w, flat_node)
-        return out.reshape(batch + out.shape[-2:])
+        return jnp.zeros((e, w.shape[-1]), w.dtype).at[self.agent_node].add(w)
 
     def in_degree(self) -> jax.Array:
         """(E,) int32: the senders each node receives from, from ``adj`` or, without it, from the

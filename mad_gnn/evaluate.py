@@ -52,7 +52,7 @@ def check_sizes(config: TrainConfig, sizes: Sequence[int]) -> None:
 
 
 # message slots (nodes x senders read per node) of the episodes vmapped together: more is slower per
-# episode on the 2-core CPU (docs/performance.md, "Episodes per batch")
+# episode on the 2-core CPU (docs/design_choices.md, "Implementation choices measured for speed")
 MESSAGE_SLOTS_PER_BATCH = 160_000
 MAX_EPISODES_PER_BATCH = 64
 

@@ -154,23 +154,23 @@ def graph_embeddings(gnn: DirectionGNN, graph: str, obs) -> jax.Array:
     where the system gives them, else on the dense ``adj``), ``(A, E, H)`` for ``"ego"`` (one ego
     graph per agent, ``obs.ego_nodes``, dense)."""
     if graph == "scene":
-        nb = obs.neighbours
-        if nb is not None:  # the neighbour-list path: E K messages (mad_gnn.gnn)
-            return gnn.neighbours(
-                obs.nodes, obs.node_type, nb.edges, nb.index, nb.valid, obs.node_mask, offset=obs.frame
-            )
+        if obs.neighbours is not None:  # the neighbour-list path: E K messages (mad_gnn.gnn)
+            return list_embeddings(gnn, obs)
         return gnn(obs.nodes, obs.node_type, obs.edges, obs.adj, obs.node_mask, offset=obs.frame)
     return ego_embeddings(gnn, obs)
+
+
+def list_embeddings(gnn: DirectionGNN, obs, rows=None) -> jax.Array:
+    """The scene embeddings on ``obs.neighbours``: ``(E, H)``, or ``(R, H)`` at the nodes ``rows``."""
+    nb = obs.neighbours
+    return gnn.neighbours(obs.nodes, obs.node_type, nb.edges, nb.index, nb.valid, obs.node_mask, obs.frame, rows)
 
 
 def agent_embeddings(gnn: DirectionGNN, graph: str, obs) -> jax.Array:
     """``(A, H)``: each agent's embedding, its node of the scene graph or of its own ego graph. On
     neighbour lists the last layer runs at the agents' nodes alone."""
     if graph == "scene" and obs.neighbours is not None:
-        nb = obs.neighbours
-        return gnn.neighbours(
-            obs.nodes, obs.node_type, nb.edges, nb.index, nb.valid, obs.node_mask, offset=obs.frame, rows=obs.agent_node
-        )
+        return list_embeddings(gnn, obs, rows=obs.agent_node)
     return agent_readout(graph_embeddings(gnn, graph, obs), graph, obs)
 
 
